@@ -1,0 +1,1 @@
+"""The WarehouseSTL generator: layouts, rendering, STL tasks, expert planning, corpus builds."""

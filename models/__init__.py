@@ -1,0 +1,1 @@
+"""S-MSP, the dense baseline, smooth STL robustness, training and evaluation."""

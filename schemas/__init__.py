@@ -1,0 +1,7 @@
+"""The WarehouseSTL data model: STL language, geometry and episode files.
+
+Light by design: it needs only numpy, protobuf and the mcap libraries, so a consumer who
+downloads and reads the corpus never installs a simulator or a planner.
+"""
+
+__version__ = "0.1.0"
