@@ -86,7 +86,7 @@ def polygon_signed_distance(points: ArrayLike, vertices: ArrayLike) -> FloatArra
 
 
 def oriented_box(center: Point, size: Point, yaw: float = 0.0) -> tuple[Point, ...]:
-    """The four corners (counter-clockwise) of a box of ``size`` (length, width) rotated by ``yaw``."""
+    """The four corners (counter-clockwise) of a ``size`` (length, width) box rotated by ``yaw``."""
     cx, cy = center
     hx, hy = size[0] / 2.0, size[1] / 2.0
     c, s = math.cos(yaw), math.sin(yaw)
@@ -113,7 +113,9 @@ class Arena:
 
     def signed_distance(self, points: ArrayLike) -> FloatArray:
         """Distance to the nearest wall, positive inside the arena."""
-        return _rect_signed_distance(_as_points(points), self.x_min, self.y_min, self.x_max, self.y_max)
+        return _rect_signed_distance(
+            _as_points(points), self.x_min, self.y_min, self.x_max, self.y_max
+        )
 
 
 def _rect_signed_distance(p: FloatArray, x0: float, y0: float, x1: float, y1: float) -> FloatArray:
@@ -154,27 +156,46 @@ class Region:
 
     @classmethod
     def circle(cls, name: str, center: Point, radius: float, color: Color = (1, 1, 1, 1)) -> Region:
-        return cls(name, Shape.CIRCLE, (float(center[0]), float(center[1])), radius=float(radius),
-                   color=tuple(float(c) for c in color))  # type: ignore[arg-type]
+        return cls(
+            name,
+            Shape.CIRCLE,
+            (float(center[0]), float(center[1])),
+            radius=float(radius),
+            color=tuple(float(c) for c in color),
+        )  # type: ignore[arg-type]
 
     @classmethod
     def rect(cls, name: str, center: Point, size: Point, color: Color = (1, 1, 1, 1)) -> Region:
-        return cls(name, Shape.RECT, (float(center[0]), float(center[1])),
-                   size=(float(size[0]), float(size[1])),
-                   color=tuple(float(c) for c in color))  # type: ignore[arg-type]
+        return cls(
+            name,
+            Shape.RECT,
+            (float(center[0]), float(center[1])),
+            size=(float(size[0]), float(size[1])),
+            color=tuple(float(c) for c in color),
+        )  # type: ignore[arg-type]
 
     @classmethod
     def polygon(cls, name: str, vertices: ArrayLike, color: Color = (1, 1, 1, 1)) -> Region:
         verts = _as_vertices(vertices)
         centroid = tuple(float(v) for v in np.mean(np.asarray(verts), axis=0))
-        return cls(name, Shape.POLYGON, centroid, vertices=verts,  # type: ignore[arg-type]
-                   color=tuple(float(c) for c in color))  # type: ignore[arg-type]
+        return cls(
+            name,
+            Shape.POLYGON,
+            centroid,
+            vertices=verts,  # type: ignore[arg-type]
+            color=tuple(float(c) for c in color),
+        )  # type: ignore[arg-type]
 
     @property
     def bounds(self) -> tuple[float, float, float, float]:
         """``(x_min, y_min, x_max, y_max)`` of the region."""
         v = self.as_polygon()
-        return (float(v[:, 0].min()), float(v[:, 1].min()), float(v[:, 0].max()), float(v[:, 1].max()))
+        return (
+            float(v[:, 0].min()),
+            float(v[:, 1].min()),
+            float(v[:, 0].max()),
+            float(v[:, 1].max()),
+        )
 
     def signed_distance(self, points: ArrayLike) -> FloatArray:
         """The predicate function μ of ``agent in <name>``: positive inside (DESIGN §3)."""
@@ -191,8 +212,13 @@ class Region:
         """Vertices ``[N, 2]`` (counter-clockwise); a circle as a regular ``n``-gon."""
         if self.shape is Shape.CIRCLE:
             ang = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
-            return np.stack([self.center[0] + self.radius * np.cos(ang),
-                             self.center[1] + self.radius * np.sin(ang)], axis=-1)
+            return np.stack(
+                [
+                    self.center[0] + self.radius * np.cos(ang),
+                    self.center[1] + self.radius * np.sin(ang),
+                ],
+                axis=-1,
+            )
         if self.shape is Shape.RECT:
             return np.asarray(oriented_box(self.center, self.size), dtype=np.float64)
         return np.asarray(self.vertices, dtype=np.float64)
@@ -212,7 +238,9 @@ class Obstacle:
             raise ValueError(f"obstacle height must be positive, got {self.height}")
 
     @classmethod
-    def box(cls, kind: str, center: Point, size: Point, height: float, yaw: float = 0.0) -> Obstacle:
+    def box(
+        cls, kind: str, center: Point, size: Point, height: float, yaw: float = 0.0
+    ) -> Obstacle:
         return cls(kind, oriented_box(center, size, yaw), float(height))
 
     @property
@@ -224,15 +252,26 @@ class Obstacle:
         return polygon_signed_distance(points, self.vertices)
 
 
-def _segments_intersect(p1: FloatArray, p2: FloatArray, q1: FloatArray, q2: FloatArray) -> NDArray[np.bool_]:
+def _segments_intersect(
+    p1: FloatArray, p2: FloatArray, q1: FloatArray, q2: FloatArray
+) -> NDArray[np.bool_]:
     """Whether segments p1–p2 and q1–q2 intersect (touching counts), broadcast together."""
 
     def orient(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
-        return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
+        return (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (
+            c[..., 0] - a[..., 0]
+        )
 
     d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
     d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
-    proper = ((d1 > 0) != (d2 > 0)) & ((d3 > 0) != (d4 > 0)) & (d1 != 0) & (d2 != 0) & (d3 != 0) & (d4 != 0)
+    proper = (
+        ((d1 > 0) != (d2 > 0))
+        & ((d3 > 0) != (d4 > 0))
+        & (d1 != 0)
+        & (d2 != 0)
+        & (d3 != 0)
+        & (d4 != 0)
+    )
     return proper
 
 
@@ -274,12 +313,14 @@ class ObstacleField:
         if not self.obstacles:
             return np.full(s.shape[:-1], np.inf)
         s3, e3 = s[..., None, :], e[..., None, :]
-        d = np.minimum.reduce([
-            point_segment_distance(s3, self._a, self._b),
-            point_segment_distance(e3, self._a, self._b),
-            point_segment_distance(self._a, s3, e3),
-            point_segment_distance(self._b, s3, e3),
-        ]).min(axis=-1)
+        d = np.minimum.reduce(
+            [
+                point_segment_distance(s3, self._a, self._b),
+                point_segment_distance(e3, self._a, self._b),
+                point_segment_distance(self._a, s3, e3),
+                point_segment_distance(self._b, s3, e3),
+            ]
+        ).min(axis=-1)
         crossing = _segments_intersect(s3, e3, self._a, self._b).any(axis=-1)
         inside = np.zeros(s.shape[:-1], dtype=bool)
         for ob in self.obstacles:
@@ -318,7 +359,9 @@ def swept_check(
     wall_seg = np.minimum(wall[:-1], wall[1:]) if len(xy) > 1 else wall
     clearance = np.minimum(seg, wall_seg) - radius
     min_c = float(clearance.min())
-    return SweptCheck(min_clearance=min_c, collision_free=bool(min_c > 0.0), segment_clearance=clearance)
+    return SweptCheck(
+        min_clearance=min_c, collision_free=bool(min_c > 0.0), segment_clearance=clearance
+    )
 
 
 def wrap_angle(angle: ArrayLike) -> FloatArray:

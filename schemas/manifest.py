@@ -1,0 +1,224 @@
+"""The corpus manifest (``<root>/manifest.json``): what a corpus holds and how to check it.
+
+The manifest lists every episode file with its size and SHA-256; verification, publishing and
+downloading all start from it. A manifest read from elsewhere is untrusted: :func:`load_manifest`
+validates its structure and every path before anything touches the disk.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import tempfile
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+MANIFEST_NAME = "manifest.json"
+MANIFEST_FORMAT_VERSION = 1
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_SEGMENT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_HASH_BLOCK = 1 << 20
+
+
+class ManifestError(ValueError):
+    """A manifest is malformed or unsafe."""
+
+
+def safe_relative_path(path: str) -> PurePosixPath:
+    """Validate a manifest path: relative, POSIX, no ``..``, no hidden or odd segments."""
+    if not isinstance(path, str) or not path:
+        raise ManifestError(f"manifest path must be a non-empty string, got {path!r}")
+    if "\\" in path or "\x00" in path or path.startswith("/") or re.match(r"^[A-Za-z]:", path):
+        raise ManifestError(f"manifest path must be relative POSIX: {path!r}")
+    parts = path.split("/")
+    for part in parts:
+        if part in ("", ".", "..") or not _SEGMENT.match(part):
+            raise ManifestError(f"unsafe manifest path {path!r} (segment {part!r})")
+    return PurePosixPath(path)
+
+
+def resolve_inside(root: str | os.PathLike[str], path: str) -> Path:
+    """The local path of manifest entry ``path`` under ``root``; refuses escapes and links."""
+    rel = safe_relative_path(path)
+    base = Path(root).resolve()
+    target = base.joinpath(*rel.parts)
+    # A symlinked folder inside root could still point elsewhere: check every existing level.
+    probe = base
+    for part in rel.parts:
+        probe = probe / part
+        if probe.is_symlink():
+            raise ManifestError(f"refusing to follow a link inside the corpus: {probe}")
+    if base not in target.resolve().parents:
+        raise ManifestError(f"manifest path escapes the corpus folder: {path!r}")
+    return target
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(_HASH_BLOCK):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class FileEntry:
+    """One file of the corpus."""
+
+    path: str  # POSIX path relative to the corpus root, e.g. "ood2/ood2_000004.mcap"
+    bytes: int  # exact size in bytes
+    sha256: str  # hex digest of the content
+    split: str = ""  # split the file belongs to ("" for corpus-level files)
+    subset: str = ""  # STL subset of the episode ("" for non-episode files)
+
+    def __post_init__(self) -> None:
+        safe_relative_path(self.path)
+        if not isinstance(self.bytes, int) or isinstance(self.bytes, bool) or self.bytes < 0:
+            raise ManifestError(f"{self.path}: bytes must be a non-negative integer")
+        if not isinstance(self.sha256, str) or not _SHA256.match(self.sha256):
+            raise ManifestError(f"{self.path}: sha256 must be 64 lowercase hex digits")
+
+
+@dataclass
+class Manifest:
+    """The parsed ``manifest.json``."""
+
+    generator_version: str  # version of warehouse-stl that built the corpus
+    config: dict[str, Any]  # the build configuration (preset, seed, counts, rendering options)
+    files: list[FileEntry] = field(default_factory=list)  # every episode file, sorted by path
+    format_version: int = MANIFEST_FORMAT_VERSION  # version of the episode/manifest format
+
+    def __post_init__(self) -> None:
+        seen: set[str] = set()
+        for entry in self.files:
+            if entry.path in seen:
+                raise ManifestError(f"duplicate manifest path {entry.path!r}")
+            seen.add(entry.path)
+
+    @property
+    def splits(self) -> dict[str, dict[str, int]]:
+        """Episode counts per split and subset (plus ``"all"`` per split)."""
+        counts: dict[str, dict[str, int]] = {}
+        for entry in self.files:
+            if not entry.split:
+                continue
+            per = counts.setdefault(entry.split, {"all": 0})
+            per["all"] += 1
+            if entry.subset:
+                per[entry.subset] = per.get(entry.subset, 0) + 1
+        return counts
+
+    def select(self, splits: Iterable[str] | None = None) -> list[FileEntry]:
+        """Entries of the given splits (all entries when ``splits`` is None)."""
+        if splits is None:
+            return list(self.files)
+        wanted = set(splits)
+        unknown = wanted - set(self.splits)
+        if unknown:
+            raise ManifestError(
+                f"split(s) {', '.join(sorted(unknown))} not in manifest "
+                f"(has {', '.join(sorted(self.splits)) or 'none'})"
+            )
+        return [e for e in self.files if e.split in wanted]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format_version": self.format_version,
+            "generator_version": self.generator_version,
+            "config": self.config,
+            "splits": self.splits,
+            "total_bytes": sum(e.bytes for e in self.files),
+            "files": [
+                {
+                    "path": e.path,
+                    "bytes": e.bytes,
+                    "sha256": e.sha256,
+                    "split": e.split,
+                    "subset": e.subset,
+                }
+                for e in sorted(self.files, key=lambda e: e.path)
+            ],
+        }
+
+    @classmethod
+    def from_json(cls, data: Any) -> Manifest:
+        if not isinstance(data, dict):
+            raise ManifestError("manifest must be a JSON object")
+        try:
+            version = data["format_version"]
+            files = data["files"]
+            if not isinstance(files, list) or not isinstance(data.get("config", {}), dict):
+                raise ManifestError("manifest 'files' must be a list and 'config' an object")
+            entries = [
+                FileEntry(
+                    path=f["path"],
+                    bytes=f["bytes"],
+                    sha256=f["sha256"],
+                    split=str(f.get("split", "")),
+                    subset=str(f.get("subset", "")),
+                )
+                for f in files
+            ]
+        except (KeyError, TypeError) as exc:
+            raise ManifestError(f"manifest is missing a field: {exc}") from None
+        if version != MANIFEST_FORMAT_VERSION:
+            raise ManifestError(
+                f"manifest format_version {version!r} is not supported (expected "
+                f"{MANIFEST_FORMAT_VERSION})"
+            )
+        return cls(
+            generator_version=str(data.get("generator_version", "")),
+            config=dict(data.get("config", {})),
+            files=entries,
+            format_version=version,
+        )
+
+
+def loads_manifest(text: str | bytes) -> Manifest:
+    """Parse and validate manifest JSON text."""
+    try:
+        data = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ManifestError(f"manifest is not valid JSON: {exc}") from None
+    return Manifest.from_json(data)
+
+
+def load_manifest(root: str | os.PathLike[str]) -> Manifest:
+    """Read ``<root>/manifest.json``."""
+    path = Path(root) / MANIFEST_NAME
+    if not path.is_file():
+        raise ManifestError(f"no {MANIFEST_NAME} in {root}")
+    return loads_manifest(path.read_bytes())
+
+
+def dumps_manifest(manifest: Manifest) -> str:
+    """Canonical JSON text of a manifest (sorted keys, stable across runs)."""
+    return json.dumps(manifest.to_json(), indent=2, sort_keys=True) + "\n"
+
+
+def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_manifest(root: str | os.PathLike[str], manifest: Manifest) -> Path:
+    """Write ``<root>/manifest.json`` atomically and return its path."""
+    path = Path(root) / MANIFEST_NAME
+    write_atomic(path, dumps_manifest(manifest).encode())
+    return path

@@ -1,0 +1,115 @@
+import hashlib
+import json
+import os
+
+import pytest
+
+from schemas.manifest import (
+    FileEntry,
+    Manifest,
+    ManifestError,
+    dumps_manifest,
+    load_manifest,
+    loads_manifest,
+    resolve_inside,
+    safe_relative_path,
+    save_manifest,
+    sha256_file,
+    write_atomic,
+)
+
+SHA = "0" * 64
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "../x",
+        "../../x",
+        "/etc/passwd",
+        "a/../b",
+        "a//b",
+        "./a",
+        "C:/x",
+        "a\\b",
+        "",
+        ".hidden/x",
+        "a/b\x00",
+    ],
+)
+def test_unsafe_paths_are_refused(path):
+    with pytest.raises(ManifestError):
+        safe_relative_path(path)
+
+
+def test_safe_paths_pass():
+    assert str(safe_relative_path("ood2/ood2_000004.mcap")) == "ood2/ood2_000004.mcap"
+
+
+def test_resolve_inside_refuses_links(tmp_path):
+    (tmp_path / "outside").mkdir()
+    root = tmp_path / "root"
+    root.mkdir()
+    os.symlink(tmp_path / "outside", root / "train")
+    with pytest.raises(ManifestError, match="link"):
+        resolve_inside(root, "train/x.mcap")
+    assert resolve_inside(root, "val/x.mcap") == root.resolve() / "val" / "x.mcap"
+
+
+def test_round_trip_and_counts(tmp_path):
+    files = [
+        FileEntry("train/train_000001.mcap", 10, SHA, "train", "single-F"),
+        FileEntry("train/train_000000.mcap", 12, SHA, "train", "only-OR"),
+        FileEntry("ood2/ood2_000000.mcap", 5, SHA, "ood2", "single-F"),
+    ]
+    m = Manifest(generator_version="0.1.0", config={"seed": 0}, files=files)
+    save_manifest(tmp_path, m)
+    back = load_manifest(tmp_path)
+    assert {e.path for e in back.files} == {e.path for e in files}
+    assert back.splits == {
+        "train": {"all": 2, "single-F": 1, "only-OR": 1},
+        "ood2": {"all": 1, "single-F": 1},
+    }
+    assert [e.split for e in back.select(["ood2"])] == ["ood2"]
+    with pytest.raises(ManifestError, match="not in manifest"):
+        back.select(["ood3"])
+    # Canonical text is stable: sorted paths and keys.
+    assert dumps_manifest(back) == dumps_manifest(m)
+    data = json.loads(dumps_manifest(m))
+    assert [f["path"] for f in data["files"]] == sorted(f.path for f in files)
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda d: d["files"][0].update(path="../../x"), "unsafe"),
+        (lambda d: d["files"][0].update(bytes=-1), "non-negative"),
+        (lambda d: d["files"][0].update(sha256="xyz"), "sha256"),
+        (lambda d: d.update(format_version=99), "format_version"),
+        (lambda d: d["files"].append(dict(d["files"][0])), "duplicate"),
+        (lambda d: d["files"][0].pop("sha256"), "missing"),
+    ],
+)
+def test_bad_manifests_are_refused(mutate, message):
+    data = {
+        "format_version": 1,
+        "generator_version": "0.1.0",
+        "config": {},
+        "files": [{"path": "train/a.mcap", "bytes": 1, "sha256": SHA}],
+    }
+    mutate(data)
+    with pytest.raises(ManifestError, match=message):
+        loads_manifest(json.dumps(data))
+
+
+def test_not_json_is_refused():
+    with pytest.raises(ManifestError, match="JSON"):
+        loads_manifest(b"\x80not json")
+
+
+def test_write_atomic_leaves_no_temp_files(tmp_path):
+    target = tmp_path / "sub" / "f.bin"
+    write_atomic(target, b"hello")
+    assert target.read_bytes() == b"hello"
+    assert sha256_file(target) == hashlib.sha256(b"hello").hexdigest()
+    assert os.listdir(target.parent) == ["f.bin"]
