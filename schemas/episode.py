@@ -1,0 +1,1205 @@
+"""Episode files: one MCAP file per episode, protobuf-encoded throughout (DESIGN §4).
+
+:class:`Episode` holds everything of one episode in memory; :func:`write_episode` stores it
+as an MCAP file (zstd chunks, summary, message index, every schema embedded as a
+FileDescriptorSet) that opens in Rerun and Foxglove, and :func:`read_episode` reads it back
+exactly. :func:`read_metadata` returns only the ``episode`` metadata record.
+
+Stream images are written in chunks of their own, so ``read_episode(path, stream=False)``
+does not even decompress them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+import struct
+import zlib
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.TriangleListPrimitive_pb2 import TriangleListPrimitive
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from google.protobuf.message import DecodeError
+from google.protobuf.message import Message as ProtoMessage
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Message as McapMessage
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import build_file_descriptor_set
+from numpy.typing import ArrayLike, NDArray
+
+from schemas import __version__, stl
+from schemas.certify import Certificate
+from schemas.geometry import Arena, Obstacle, Region, Shape
+from schemas.proto import warehouse_stl_pb2 as pb
+
+try:  # zstandard is what mcap decompresses zstd chunks with
+    from zstandard import ZstdError
+except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without it
+    ZstdError = McapError  # type: ignore[assignment,misc]
+
+FloatArray = NDArray[np.float64]
+
+#: Version of the episode file format written and accepted here.
+FORMAT_VERSION = 1
+#: Name of the MCAP metadata record that describes the episode.
+METADATA_NAME = "episode"
+#: Keys of the ``episode`` metadata record (DESIGN §4), then the ones this version adds.
+METADATA_KEYS: tuple[str, ...] = (
+    "format_version",
+    "episode_id",
+    "split",
+    "subset",
+    "layout_family",
+    "layout_id",
+    "template_id",
+    "formula",
+    "seed",
+    "generator_version",
+    "config_hash",
+    "horizon",
+    "dt",
+    "frame_stride",
+)
+#: Splits of the corpus (DESIGN §2).
+SPLITS: tuple[str, ...] = ("train", "val", "test", "ood1", "ood2", "ood3")
+#: STL subsets of the corpus (the paper's table columns).
+SUBSETS: tuple[str, ...] = ("single-F", "single-G", "only-AND", "only-OR", "and-or")
+#: Encodings accepted for camera images.
+IMAGE_FORMATS: tuple[str, ...] = ("jpeg", "png")
+
+WORLD_FRAME = "world"
+ROBOT_FRAME = "base_link"
+TOPIC_TASK = "/task"
+TOPIC_MAP = "/map"
+TOPIC_SCENE = "/map/scene"
+TOPIC_TF_STATIC = "/tf_static"
+TOPIC_TRAJECTORY = "/expert/trajectory"
+TOPIC_STATE = "/expert/state"
+TOPIC_TF = "/tf"
+TOPIC_CERTIFICATE = "/expert/certificate"
+
+#: Chunks close after this many uncompressed bytes.
+CHUNK_SIZE = 1 << 20
+_PROFILE = "warehouse_stl"
+_LIBRARY = f"warehouse-stl/{__version__}"
+_NS = 1_000_000_000
+_CAMERA_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+_IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
+_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER = struct.Struct("<BQQQI")  # opcode, record length, summary_start, offsets, crc
+_DATA_END = struct.Struct("<BQI")  # opcode, record length, data section crc
+_OP_FOOTER, _OP_DATA_END = 0x02, 0x0F
+_ROTATION_TOLERANCE = 1e-6
+_KIND_COLORS: dict[str, tuple[float, float, float, float]] = {
+    "rack": (0.85, 0.45, 0.15, 1.0),
+    "shelf": (0.35, 0.45, 0.75, 1.0),
+    "pallet": (0.65, 0.5, 0.3, 1.0),
+    "wall": (0.6, 0.6, 0.6, 1.0),
+}
+_DEFAULT_KIND_COLOR = (0.5, 0.5, 0.5, 1.0)
+
+
+class CorruptEpisodeError(Exception):
+    """An episode file is truncated, damaged, incomplete or of another format version."""
+
+    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+        self.path = os.fspath(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+    def __reduce__(self) -> tuple[type[CorruptEpisodeError], tuple[str, str]]:
+        return (type(self), (self.path, self.reason))
+
+
+def camera_image_topic(camera: str) -> str:
+    """The image topic of camera ``camera``."""
+    return f"/cameras/{camera}/image"
+
+
+def camera_calibration_topic(camera: str) -> str:
+    """The calibration topic of camera ``camera``."""
+    return f"/cameras/{camera}/calibration"
+
+
+def log_time_ns(t: int, dt: float) -> int:
+    """The MCAP log time (nanoseconds from 0) of time step ``t``."""
+    return int(round(t * dt * _NS))
+
+
+# --------------------------------------------------------------------------- data model
+
+
+def _quaternion_from_rotation(r: FloatArray) -> tuple[float, float, float, float]:
+    """Unit quaternion ``(x, y, z, w)`` of a rotation matrix, ``w >= 0`` (Shepperd's method)."""
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4.0)
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = (s / 4.0, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s)
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = ((r[0, 1] + r[1, 0]) / s, s / 4.0, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = ((r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4.0, (r[1, 0] - r[0, 1]) / s)
+    return _normalised_quaternion(q)
+
+
+def _normalised_quaternion(q: Iterable[float]) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(c) for c in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not (n > 0.0 and math.isfinite(n)):
+        raise ValueError(f"quaternion must be finite and non-zero, got {(x, y, z, w)}")
+    if abs(n - 1.0) > 1e-12:  # leave unit quaternions bit for bit as they are
+        x, y, z, w = x / n, y / n, z / n, w / n
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    return (x, y, z, w)
+
+
+def _rotation_from_quaternion(q: tuple[float, float, float, float]) -> FloatArray:
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ],
+        dtype=np.float64,
+    )
+
+
+def _yaw_quaternion(yaw: float) -> Quaternion:
+    return Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2.0), w=math.cos(yaw / 2.0))
+
+
+def _frozen_array(value: ArrayLike, shape: tuple[int, ...], what: str) -> FloatArray:
+    arr = np.array(value, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(f"{what} must have shape {list(shape)}, got {list(arr.shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what} must be finite")
+    arr.setflags(write=False)
+    return arr
+
+
+def _equal(a: Any, b: Any) -> bool:
+    """Exact, field-by-field equality that also handles numpy arrays."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and a.shape == b.shape
+            and a.dtype == b.dtype
+            and bool(np.array_equal(a, b))
+        )
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        if type(a) is not type(b):
+            return False
+        return all(
+            _equal(getattr(a, f.name), getattr(b, f.name))
+            for f in dataclasses.fields(a)
+            if f.compare
+        )
+    if isinstance(a, (list, tuple)):
+        return (
+            isinstance(b, (list, tuple))
+            and len(a) == len(b)
+            and all(_equal(x, y) for x, y in zip(a, b, strict=True))
+        )
+    if isinstance(a, Mapping):
+        return (
+            isinstance(b, Mapping)
+            and list(a.keys()) == list(b.keys())
+            and all(_equal(a[k], b[k]) for k in a)
+        )
+    return bool(a == b) and type(a) is type(b)
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A pinhole ceiling camera (no distortion), in the optical convention: z forward, x right,
+    y down.
+
+    The rotation of ``world_from_camera`` is stored in files as a unit quaternion (the
+    ``/tf_static`` transform); it is normalised on construction to the exact matrix of that
+    quaternion, so a camera survives a write and a read bit for bit.
+    """
+
+    name: str  # frame id and topic segment, e.g. "cam0"
+    width: int  # image width in pixels
+    height: int  # image height in pixels
+    K: FloatArray  # 3x3 intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+    world_from_camera: FloatArray  # 4x4 pose of the camera frame in the world
+    rotation_xyzw: tuple[float, float, float, float] | None = None  # orientation as a unit
+    # quaternion (x, y, z, w); derived from world_from_camera when None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _CAMERA_NAME.match(self.name):
+            raise ValueError(f"camera name must match {_CAMERA_NAME.pattern}, got {self.name!r}")
+        if self.name in (WORLD_FRAME, ROBOT_FRAME):
+            raise ValueError(f"camera name {self.name!r} is a reserved frame id")
+        for what in ("width", "height"):
+            value = getattr(self, what)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise ValueError(
+                    f"camera {self.name}: {what} must be a positive int, got {value!r}"
+                )
+            object.__setattr__(self, what, int(value))
+        k = _frozen_array(self.K, (3, 3), f"camera {self.name}: K")
+        if not (k[0, 0] > 0 and k[1, 1] > 0 and k[1, 0] == 0 and tuple(k[2]) == (0.0, 0.0, 1.0)):
+            raise ValueError(
+                f"camera {self.name}: K is not a pinhole intrinsic matrix: {k.tolist()}"
+            )
+        pose = _frozen_array(
+            self.world_from_camera, (4, 4), f"camera {self.name}: world_from_camera"
+        )
+        rot = pose[:3, :3]
+        if tuple(pose[3]) != (0.0, 0.0, 0.0, 1.0) or not (
+            np.allclose(rot.T @ rot, np.eye(3), atol=_ROTATION_TOLERANCE) and np.linalg.det(rot) > 0
+        ):
+            raise ValueError(f"camera {self.name}: world_from_camera is not a rigid transform")
+        if self.rotation_xyzw is None:
+            q = _quaternion_from_rotation(rot)
+        else:
+            q = _normalised_quaternion(self.rotation_xyzw)
+            if not np.allclose(_rotation_from_quaternion(q), rot, atol=_ROTATION_TOLERANCE):
+                raise ValueError(
+                    f"camera {self.name}: rotation_xyzw disagrees with world_from_camera"
+                )
+        exact = np.eye(4)
+        exact[:3, :3] = _rotation_from_quaternion(q)
+        exact[:3, 3] = pose[:3, 3]
+        exact.setflags(write=False)
+        object.__setattr__(self, "K", k)
+        object.__setattr__(self, "world_from_camera", exact)
+        object.__setattr__(self, "rotation_xyzw", q)
+
+    def __eq__(self, other: object) -> bool:
+        return _equal(self, other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    @property
+    def position(self) -> FloatArray:
+        """The optical centre in the world frame."""
+        return self.world_from_camera[:3, 3]
+
+
+@dataclass(frozen=True)
+class EncodedImage:
+    """One encoded camera image."""
+
+    data: bytes  # the encoded file contents
+    format: str  # "jpeg" or "png"
+
+    def __post_init__(self) -> None:
+        _check_image(self.data, self.format, "image")
+
+
+@dataclass(frozen=True)
+class StreamFrame:
+    """One image of the stream (the scene with the robot) at time step ``t``."""
+
+    t: int  # time step, 0 < t <= horizon, a multiple of the episode's frame_stride
+    camera: str  # name of the camera that took it
+    data: bytes  # the encoded file contents
+    format: str  # "jpeg" or "png"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.t, bool) or not isinstance(self.t, (int, np.integer)):
+            raise ValueError(f"stream frame t must be an int, got {self.t!r}")
+        object.__setattr__(self, "t", int(self.t))
+        _check_image(self.data, self.format, f"stream frame t={self.t} of {self.camera}")
+
+
+def _check_image(data: bytes, fmt: str, what: str) -> None:
+    if fmt not in IMAGE_FORMATS:
+        raise ValueError(f"{what}: format must be one of {IMAGE_FORMATS}, got {fmt!r}")
+    if not isinstance(data, bytes):
+        raise ValueError(f"{what}: data must be bytes, got {type(data).__name__}")
+    if not data.startswith(_IMAGE_MAGIC[fmt]):
+        raise ValueError(f"{what}: data is not a {fmt} file")
+
+
+def _check_int(value: Any, what: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{what} must be an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_positive(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{what} must be a number, got {value!r}")
+    value = float(value)
+    if not (value > 0.0 and math.isfinite(value)):
+        raise ValueError(f"{what} must be positive and finite, got {value}")
+    return value
+
+
+@dataclass(eq=False, kw_only=True)
+class Episode:
+    """Everything of one episode: metadata, task, layout, cameras, images, expert, certificate.
+
+    Equality is exact and field by field (arrays included), so ``read_episode(p) == e``
+    after ``write_episode(p, e)``.
+    """
+
+    # metadata
+    episode_id: str  # "<split>_<index:06d>"
+    split: str  # one of SPLITS
+    subset: str  # one of SUBSETS
+    layout_family: str  # generator-parameter family of the layout, e.g. "id"
+    layout_id: str  # identifier of the layout instance
+    template_id: str  # identifier of the STL template the formula came from
+    formula: str  # canonical STL text (str(schemas.stl.parse(formula)) == formula)
+    seed: int  # seed the episode was generated from
+    generator_version: str  # version of the generator that made it
+    config_hash: str  # hash of the generator configuration
+    horizon: int  # T: the trajectory has T+1 poses
+    dt: float  # seconds per time step
+    # task
+    start_pose: tuple[float, float, float]  # (x, y, yaw) of pose 0
+    d_max: float  # largest step length, metres
+    dpsi_max: float  # largest heading change per step, radians
+    robot_radius: float  # footprint disc radius, metres
+    # layout
+    arena: Arena  # walled rectangle
+    obstacles: list[Obstacle]  # racks, shelves, pallets, walls
+    regions: list[Region]  # task regions, unique names
+    # cameras and images
+    cameras: list[Camera]  # ceiling cameras, unique names
+    images: dict[str, EncodedImage]  # static scene at t = 0 per camera name (the model input)
+    stream: list[StreamFrame] = field(default_factory=list)  # images with the robot, sorted by
+    # (t, camera order)
+    frame_stride: int = 1  # stream frames are taken every frame_stride steps
+    # expert
+    trajectory: FloatArray  # [T+1, 3] expert poses (x, y, yaw), pose 0 = start_pose
+    v: FloatArray  # [T+1] speed at each step, m/s
+    w: FloatArray  # [T+1] turn rate at each step, rad/s
+    certificate: Certificate  # exact checks of the expert trajectory
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def __eq__(self, other: object) -> bool:
+        return _equal(self, other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def validate(self) -> None:
+        """Check every field (and normalise arrays); raises ``ValueError`` naming the problem."""
+        texts = ("episode_id", "layout_family", "layout_id", "template_id", "formula")
+        for name in (*texts, "generator_version", "config_hash"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"{name} must be a string, got {getattr(self, name)!r}")
+        if not self.episode_id or "/" in self.episode_id:
+            raise ValueError(f"episode_id must be a non-empty name, got {self.episode_id!r}")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {self.split!r}")
+        if self.subset not in SUBSETS:
+            raise ValueError(f"subset must be one of {SUBSETS}, got {self.subset!r}")
+        if not self.formula:
+            raise ValueError("formula must not be empty")
+        self.seed = _check_int(self.seed, "seed", 0)
+        self.horizon = _check_int(self.horizon, "horizon", 1)
+        self.frame_stride = _check_int(self.frame_stride, "frame_stride", 1)
+        self.dt = _check_positive(self.dt, "dt")
+        self.d_max = _check_positive(self.d_max, "d_max")
+        self.dpsi_max = _check_positive(self.dpsi_max, "dpsi_max")
+        self.robot_radius = _check_positive(self.robot_radius, "robot_radius")
+        x, y, yaw = _frozen_array(self.start_pose, (3,), "start_pose").tolist()
+        self.start_pose = (x, y, yaw)
+        if not isinstance(self.arena, Arena):
+            raise ValueError(f"arena must be a schemas.geometry.Arena, got {type(self.arena)}")
+        self.obstacles = list(self.obstacles)
+        if not all(isinstance(o, Obstacle) for o in self.obstacles):
+            raise ValueError("obstacles must be schemas.geometry.Obstacle instances")
+        self.regions = list(self.regions)
+        if not all(isinstance(r, Region) for r in self.regions):
+            raise ValueError("regions must be schemas.geometry.Region instances")
+        names = [r.name for r in self.regions]
+        if len(set(names)) != len(names):
+            raise ValueError(f"region names must be unique, got {names}")
+        self.cameras = list(self.cameras)
+        if not self.cameras or not all(isinstance(c, Camera) for c in self.cameras):
+            raise ValueError("cameras must be a non-empty list of Camera")
+        cams = [c.name for c in self.cameras]
+        if len(set(cams)) != len(cams):
+            raise ValueError(f"camera names must be unique, got {cams}")
+        self.images = dict(self.images)
+        if sorted(self.images) != sorted(cams):
+            raise ValueError(
+                f"images must hold one image per camera {cams}, got {list(self.images)}"
+            )
+        if not all(isinstance(i, EncodedImage) for i in self.images.values()):
+            raise ValueError("images must be EncodedImage instances")
+        self.images = {name: self.images[name] for name in cams}
+        self.stream = list(self.stream)
+        order = {name: i for i, name in enumerate(cams)}
+        keys = []
+        for frame in self.stream:
+            if not isinstance(frame, StreamFrame):
+                raise ValueError("stream must hold StreamFrame instances")
+            if frame.camera not in order:
+                raise ValueError(f"stream frame t={frame.t}: unknown camera {frame.camera!r}")
+            if not 0 < frame.t <= self.horizon or frame.t % self.frame_stride:
+                raise ValueError(
+                    f"stream frame t={frame.t} must be in 1..{self.horizon} and a multiple "
+                    f"of frame_stride={self.frame_stride}"
+                )
+            keys.append((frame.t, order[frame.camera]))
+        if any(a >= b for a, b in zip(keys, keys[1:], strict=False)):
+            raise ValueError("stream frames must be unique and sorted by (t, camera order)")
+        steps = self.horizon + 1
+        self.trajectory = _frozen_array(self.trajectory, (steps, 3), "trajectory")
+        self.v = _frozen_array(self.v, (steps,), "v")
+        self.w = _frozen_array(self.w, (steps,), "w")
+        if tuple(self.trajectory[0].tolist()) != self.start_pose:
+            raise ValueError(
+                f"trajectory[0] {self.trajectory[0].tolist()} is not the start pose "
+                f"{self.start_pose}"
+            )
+        if not isinstance(self.certificate, Certificate):
+            raise ValueError("certificate must be a schemas.certify.Certificate")
+
+
+# --------------------------------------------------------------------------- messages
+
+
+def _timestamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // _NS, nanos=ns % _NS)
+
+
+def _metadata(ep: Episode) -> dict[str, str]:
+    values = {
+        "format_version": str(FORMAT_VERSION),
+        "episode_id": ep.episode_id,
+        "split": ep.split,
+        "subset": ep.subset,
+        "layout_family": ep.layout_family,
+        "layout_id": ep.layout_id,
+        "template_id": ep.template_id,
+        "formula": ep.formula,
+        "seed": str(ep.seed),
+        "generator_version": ep.generator_version,
+        "config_hash": ep.config_hash,
+        "horizon": str(ep.horizon),
+        "dt": repr(ep.dt),
+        "frame_stride": str(ep.frame_stride),
+    }
+    return {k: values[k] for k in METADATA_KEYS}
+
+
+def _task_nodes(formula: str, horizon: int) -> list[pb.StlNode]:
+    phi = stl.parse(formula, horizon=horizon, regions=None)
+    canonical = str(phi)
+    if canonical != formula:
+        raise ValueError(f"formula is not in canonical form: {formula!r} (canonical {canonical!r})")
+    return [
+        pb.StlNode(op=tok.op, a=tok.a, b=tok.b, region=tok.region, depth=tok.depth, arity=tok.arity)
+        for tok in stl.structural_tokens(phi)
+    ]
+
+
+def _task_message(ep: Episode) -> pb.Task:
+    x, y, yaw = ep.start_pose
+    return pb.Task(
+        formula=ep.formula,
+        subset=ep.subset,
+        template_id=ep.template_id,
+        horizon=ep.horizon,
+        dt=ep.dt,
+        start_pose=pb.Pose2D(x=x, y=y, yaw=yaw),
+        d_max=ep.d_max,
+        dpsi_max=ep.dpsi_max,
+        robot_radius=ep.robot_radius,
+        nodes=_task_nodes(ep.formula, ep.horizon),
+    )
+
+
+def _points2(vertices: ArrayLike) -> list[pb.Point2]:
+    return [pb.Point2(x=float(x), y=float(y)) for x, y in np.asarray(vertices, dtype=np.float64)]
+
+
+def _layout_message(ep: Episode) -> pb.Layout:
+    a = ep.arena
+    return pb.Layout(
+        layout_id=ep.layout_id,
+        family=ep.layout_family,
+        arena=pb.Arena(x_min=a.x_min, x_max=a.x_max, y_min=a.y_min, y_max=a.y_max),
+        obstacles=[
+            pb.Obstacle(kind=o.kind, polygon=_points2(o.vertices), height=o.height)
+            for o in ep.obstacles
+        ],
+        regions=[
+            pb.Region(
+                name=r.name,
+                shape=int(r.shape),
+                polygon=_points2(r.as_polygon()),
+                center=pb.Point2(x=r.center[0], y=r.center[1]),
+                radius=r.radius,
+                size=pb.Size2(x=r.size[0], y=r.size[1]),
+                color=pb.ColorRGBA(r=r.color[0], g=r.color[1], b=r.color[2], a=r.color[3]),
+            )
+            for r in ep.regions
+        ],
+    )
+
+
+def _triangulate(polygon: FloatArray) -> list[tuple[int, int, int]]:
+    """Ear-clipping triangulation of a simple polygon (either orientation)."""
+    pts = polygon
+    n = len(pts)
+    area = 0.5 * float(
+        np.sum(pts[:, 0] * np.roll(pts[:, 1], -1) - np.roll(pts[:, 0], -1) * pts[:, 1])
+    )
+    idx = list(range(n)) if area >= 0 else list(range(n))[::-1]
+
+    def cross(o: int, a: int, b: int) -> float:
+        return float(
+            (pts[a, 0] - pts[o, 0]) * (pts[b, 1] - pts[o, 1])
+            - (pts[a, 1] - pts[o, 1]) * (pts[b, 0] - pts[o, 0])
+        )
+
+    def inside(p: int, a: int, b: int, c: int) -> bool:
+        return cross(a, b, p) >= 0 and cross(b, c, p) >= 0 and cross(c, a, p) >= 0
+
+    tris: list[tuple[int, int, int]] = []
+    if all(cross(idx[k - 1], idx[k], idx[(k + 1) % n]) >= 0 for k in range(n)):
+        return [(idx[0], idx[k], idx[k + 1]) for k in range(1, n - 1)]  # convex: a fan
+    guard = 0
+    while len(idx) > 3 and guard < 2 * n * n:
+        guard += 1
+        m = len(idx)
+        for k in range(m):
+            a, b, c = idx[k - 1], idx[k], idx[(k + 1) % m]
+            if cross(a, b, c) <= 0:
+                continue
+            if any(inside(p, a, b, c) for p in idx if p not in (a, b, c)):
+                continue
+            tris.append((a, b, c))
+            del idx[k]
+            break
+        else:  # degenerate polygon: fall back to a fan over what is left
+            break
+    tris.extend((idx[0], idx[k], idx[k + 1]) for k in range(1, len(idx) - 1))
+    return tris
+
+
+def _color(rgba: Iterable[float]) -> Color:
+    r, g, b, a = rgba
+    return Color(r=r, g=g, b=b, a=a)
+
+
+def _prism(polygon: FloatArray, height: float, rgba: Iterable[float]) -> TriangleListPrimitive:
+    """An extruded footprint: side walls and a top cap, as an indexed triangle list."""
+    n = len(polygon)
+    points = [Point3(x=float(x), y=float(y), z=0.0) for x, y in polygon]
+    points += [Point3(x=float(x), y=float(y), z=float(height)) for x, y in polygon]
+    indices: list[int] = []
+    for i in range(n):
+        j = (i + 1) % n
+        indices += [i, j, n + j, i, n + j, n + i]
+    for a, b, c in _triangulate(polygon):
+        indices += [n + a, n + b, n + c]
+    return TriangleListPrimitive(
+        pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
+        points=points,
+        color=_color(rgba),
+        indices=indices,
+    )
+
+
+def _flat(polygon: FloatArray, z: float, rgba: Iterable[float]) -> TriangleListPrimitive:
+    points = [Point3(x=float(x), y=float(y), z=z) for x, y in polygon]
+    indices = [i for tri in _triangulate(polygon) for i in tri]
+    return TriangleListPrimitive(
+        pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
+        points=points,
+        color=_color(rgba),
+        indices=indices,
+    )
+
+
+def _outline(polygon: FloatArray, z: float, rgba: Iterable[float]) -> LinePrimitive:
+    return LinePrimitive(
+        type=LinePrimitive.Type.LINE_LOOP,
+        pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
+        thickness=0.05,
+        scale_invariant=False,
+        points=[Point3(x=float(x), y=float(y), z=z) for x, y in polygon],
+        color=_color(rgba),
+    )
+
+
+def _scene_message(ep: Episode) -> SceneUpdate:
+    stamp = _timestamp(0)
+    a = ep.arena
+    walls = np.array(
+        [[a.x_min, a.y_min], [a.x_max, a.y_min], [a.x_max, a.y_max], [a.x_min, a.y_max]]
+    )
+    entities = [
+        SceneEntity(
+            timestamp=stamp,
+            frame_id=WORLD_FRAME,
+            id="arena",
+            lines=[_outline(walls, 0.0, (0.2, 0.2, 0.2, 1.0))],
+        )
+    ]
+    for i, ob in enumerate(ep.obstacles):
+        entities.append(
+            SceneEntity(
+                timestamp=stamp,
+                frame_id=WORLD_FRAME,
+                id=f"obstacle/{i:03d}",
+                metadata=[KeyValuePair(key="kind", value=ob.kind)],
+                triangles=[
+                    _prism(ob.polygon, ob.height, _KIND_COLORS.get(ob.kind, _DEFAULT_KIND_COLOR))
+                ],
+            )
+        )
+    for region in ep.regions:
+        poly = region.as_polygon()
+        entities.append(
+            SceneEntity(
+                timestamp=stamp,
+                frame_id=WORLD_FRAME,
+                id=f"region/{region.name}",
+                metadata=[KeyValuePair(key="shape", value=region.shape.name.lower())],
+                triangles=[_flat(poly, 0.005, region.color)],
+                lines=[_outline(poly, 0.01, (0.1, 0.1, 0.1, 1.0))],
+            )
+        )
+    return SceneUpdate(entities=entities)
+
+
+def _camera_transform(cam: Camera) -> FrameTransform:
+    x, y, z = (float(c) for c in cam.world_from_camera[:3, 3])
+    qx, qy, qz, qw = cam.rotation_xyzw  # type: ignore[misc]
+    return FrameTransform(
+        timestamp=_timestamp(0),
+        parent_frame_id=WORLD_FRAME,
+        child_frame_id=cam.name,
+        translation=Vector3(x=x, y=y, z=z),
+        rotation=Quaternion(x=qx, y=qy, z=qz, w=qw),
+    )
+
+
+def _calibration_message(cam: Camera) -> CameraCalibration:
+    k = cam.K
+    p = np.zeros((3, 4))
+    p[:, :3] = k
+    return CameraCalibration(
+        timestamp=_timestamp(0),
+        frame_id=cam.name,
+        width=cam.width,
+        height=cam.height,
+        distortion_model="plumb_bob",
+        D=[0.0] * 5,
+        K=k.reshape(-1).tolist(),
+        R=np.eye(3).reshape(-1).tolist(),
+        P=p.reshape(-1).tolist(),
+    )
+
+
+def _pose(x: float, y: float, yaw: float) -> Pose:
+    return Pose(position=Vector3(x=x, y=y, z=0.0), orientation=_yaw_quaternion(yaw))
+
+
+def _certificate_message(cert: Certificate) -> pb.Certificate:
+    return pb.Certificate(**{f.name: getattr(cert, f.name) for f in dataclasses.fields(cert)})
+
+
+# --------------------------------------------------------------------------- writing
+
+
+class _TopicWriter:
+    """An MCAP writer that registers one protobuf channel per topic on first use."""
+
+    def __init__(self, stream: IO[bytes]) -> None:
+        self.mcap = McapWriter(
+            stream,
+            chunk_size=CHUNK_SIZE,
+            compression=CompressionType.ZSTD,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self.mcap.start(profile=_PROFILE, library=_LIBRARY)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+
+    def write(self, topic: str, message: ProtoMessage, log_time: int, sequence: int = 0) -> None:
+        channel = self._channels.get(topic)
+        if channel is None:
+            type_name = message.DESCRIPTOR.full_name
+            schema = self._schemas.get(type_name)
+            if schema is None:
+                schema = self.mcap.register_schema(
+                    name=type_name,
+                    encoding=SchemaEncoding.Protobuf,
+                    data=build_file_descriptor_set(type(message)).SerializeToString(),
+                )
+                self._schemas[type_name] = schema
+            channel = self.mcap.register_channel(
+                topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=schema
+            )
+            self._channels[topic] = channel
+        self.mcap.add_message(
+            channel_id=channel,
+            log_time=log_time,
+            publish_time=log_time,
+            data=message.SerializeToString(deterministic=True),
+            sequence=sequence,
+        )
+
+
+def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
+    out = _TopicWriter(stream)
+    out.mcap.add_metadata(METADATA_NAME, _metadata(ep))
+    out.write(TOPIC_TASK, task, 0)
+    out.write(TOPIC_MAP, _layout_message(ep), 0)
+    out.write(TOPIC_SCENE, _scene_message(ep), 0)
+    out.write(
+        TOPIC_TF_STATIC, FrameTransforms(transforms=[_camera_transform(c) for c in ep.cameras]), 0
+    )
+    for cam in ep.cameras:
+        out.write(camera_calibration_topic(cam.name), _calibration_message(cam), 0)
+    for cam in ep.cameras:
+        image = ep.images[cam.name]
+        msg = CompressedImage(
+            timestamp=_timestamp(0), frame_id=cam.name, data=image.data, format=image.format
+        )
+        out.write(camera_image_topic(cam.name), msg, 0)
+    poses = [_pose(x, y, yaw) for x, y, yaw in ep.trajectory.tolist()]
+    out.write(
+        TOPIC_TRAJECTORY,
+        PosesInFrame(timestamp=_timestamp(0), frame_id=WORLD_FRAME, poses=poses),
+        0,
+    )
+    out.write(TOPIC_CERTIFICATE, _certificate_message(ep.certificate), 0)
+
+    frames: dict[int, list[StreamFrame]] = {}
+    for frame in ep.stream:
+        frames.setdefault(frame.t, []).append(frame)
+    traj, v, w = ep.trajectory.tolist(), ep.v.tolist(), ep.w.tolist()
+    for t in range(ep.horizon + 1):
+        ns = log_time_ns(t, ep.dt)
+        x, y, yaw = traj[t]
+        out.write(TOPIC_STATE, pb.EgoState(t=t, x=x, y=y, yaw=yaw, v=v[t], w=w[t]), ns, t)
+        tf = FrameTransform(
+            timestamp=_timestamp(ns),
+            parent_frame_id=WORLD_FRAME,
+            child_frame_id=ROBOT_FRAME,
+            translation=Vector3(x=x, y=y, z=0.0),
+            rotation=_yaw_quaternion(yaw),
+        )
+        out.write(TOPIC_TF, tf, ns, t)
+        if t in frames:
+            # Stream images get chunks of their own, so readers can skip them cheaply.
+            out.mcap.flush()
+            for frame in frames[t]:
+                msg = CompressedImage(
+                    timestamp=_timestamp(ns),
+                    frame_id=frame.camera,
+                    data=frame.data,
+                    format=frame.format,
+                )
+                out.write(camera_image_topic(frame.camera), msg, ns, t)
+            out.mcap.flush()
+    out.mcap.finish()
+
+
+def write_episode(path: str | os.PathLike[str], episode: Episode) -> None:
+    """Write ``episode`` to the MCAP file ``path`` atomically and deterministically.
+
+    The file is written to a temporary file in the same folder, synced and renamed over
+    ``path``; on any error no file is left behind and an existing ``path`` is untouched.
+    """
+    if not isinstance(episode, Episode):
+        raise TypeError(f"write_episode needs an Episode, got {type(episode).__name__}")
+    episode.validate()
+    for frame in episode.stream:
+        if log_time_ns(frame.t, episode.dt) == 0:
+            raise ValueError(f"dt={episode.dt} is too small: step {frame.t} falls at log time 0")
+    task = _task_message(episode)
+    target = Path(path)
+    folder = target.parent if str(target.parent) else Path(".")
+    if not folder.is_dir():
+        raise FileNotFoundError(f"folder of episode file does not exist: {folder}")
+    fd, tmp = _create_temp(folder, target.name)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            _write_mcap(f, episode, task)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with _suppress_os_error():
+            os.unlink(tmp)
+        raise
+    _sync_folder(folder)
+
+
+def _create_temp(folder: Path, name: str) -> tuple[int, str]:
+    """A new, exclusively created temporary file next to ``name`` (permissions from the umask)."""
+    for attempt in range(1000):
+        tmp = os.path.join(folder, f".{name}.{os.getpid()}.{attempt}.tmp")
+        try:
+            return os.open(
+                tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666
+            ), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"could not create a temporary file for {name} in {folder}")
+
+
+class _suppress_os_error:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> bool:
+        return isinstance(exc, OSError)
+
+
+def _sync_folder(folder: Path) -> None:
+    """Make the rename durable where the platform allows syncing a directory."""
+    if not hasattr(os, "O_DIRECTORY"):
+        return
+    with _suppress_os_error():
+        dir_fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+# --------------------------------------------------------------------------- reading
+
+_PARSE_ERRORS = (
+    McapError,
+    DecodeError,
+    ZstdError,
+    ValueError,
+    KeyError,
+    IndexError,
+    EOFError,
+    struct.error,
+    OverflowError,
+)
+
+
+def _footer(tail: bytes) -> tuple[int, int, int, bytes]:
+    """``(summary_start, summary_offset_start, summary_crc, crc-covered footer bytes)``."""
+    if len(tail) != _FOOTER.size + len(_MAGIC) or tail[-len(_MAGIC) :] != _MAGIC:
+        raise ValueError("no MCAP end magic (truncated file?)")
+    opcode, length, start, offsets, crc = _FOOTER.unpack(tail[: _FOOTER.size])
+    if opcode != _OP_FOOTER or length != _FOOTER.size - 9:
+        raise ValueError("no MCAP footer (truncated file?)")
+    return start, offsets, crc, tail[: _FOOTER.size - 4]
+
+
+def _check_summary(f: IO[bytes], size: int) -> int:
+    """Verify the summary section's CRC; return where the summary starts."""
+    tail_size = _FOOTER.size + len(_MAGIC)
+    if size < len(_MAGIC) + _DATA_END.size + tail_size:
+        raise ValueError(f"file too short for an MCAP file ({size} bytes)")
+    f.seek(0)
+    if f.read(len(_MAGIC)) != _MAGIC:
+        raise ValueError("not an MCAP file (bad magic)")
+    f.seek(size - tail_size)
+    start, _, crc, covered = _footer(f.read(tail_size))
+    if start == 0:
+        raise ValueError("the file has no summary section")
+    if not len(_MAGIC) + _DATA_END.size <= start <= size - tail_size:
+        raise ValueError(f"summary offset {start} out of range")
+    if crc == 0:
+        raise ValueError("the summary section has no CRC")
+    f.seek(start)
+    actual = zlib.crc32(covered, zlib.crc32(f.read(size - tail_size - start)))
+    if actual != crc:
+        raise ValueError(f"summary CRC mismatch (stored {crc:#010x}, computed {actual:#010x})")
+    return start
+
+
+def _check_data_section(f: IO[bytes], summary_start: int) -> None:
+    """Verify the data section's CRC (covers the header, every chunk and the metadata)."""
+    end = summary_start - _DATA_END.size
+    f.seek(end)
+    opcode, length, crc = _DATA_END.unpack(f.read(_DATA_END.size))
+    if opcode != _OP_DATA_END or length != 4:
+        raise ValueError("no DataEnd record before the summary")
+    if crc == 0:
+        raise ValueError("the data section has no CRC")
+    f.seek(0)
+    actual = 0
+    remaining = end
+    while remaining:
+        block = f.read(min(remaining, 1 << 22))
+        if not block:
+            raise ValueError("unexpected end of data section")
+        actual = zlib.crc32(block, actual)
+        remaining -= len(block)
+    if actual != crc:
+        raise ValueError(f"data section CRC mismatch (stored {crc:#010x}, computed {actual:#010x})")
+
+
+def _episode_metadata(reader: SeekingReader) -> dict[str, str]:
+    records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
+    if len(records) != 1:
+        raise ValueError(f"expected one {METADATA_NAME!r} metadata record, found {len(records)}")
+    meta = dict(records[0].metadata)
+    missing = [k for k in METADATA_KEYS if k not in meta]
+    if missing:
+        raise ValueError(f"metadata record lacks keys {missing}")
+    if meta["format_version"] != str(FORMAT_VERSION):
+        raise ValueError(
+            f"unsupported format_version {meta['format_version']!r} "
+            f"(this reader reads {FORMAT_VERSION})"
+        )
+    return meta
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
+    """The ``episode`` metadata record of an episode file (all values strings).
+
+    Reads only the summary and the record itself; the summary's CRC is checked.
+    """
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            _check_summary(f, size)
+            f.seek(0)
+            return _episode_metadata(SeekingReader(f, validate_crcs=True))
+    except _PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc)) from exc
+
+
+class _Messages:
+    """Decoded messages of one episode file, grouped by topic."""
+
+    def __init__(self) -> None:
+        self.by_topic: dict[str, list[tuple[int, ProtoMessage]]] = {}
+
+    def add(self, topic: str, log_time: int, message: ProtoMessage) -> None:
+        self.by_topic.setdefault(topic, []).append((log_time, message))
+
+    def once(self, topic: str) -> ProtoMessage:
+        items = self.all(topic)
+        if len(items) != 1:
+            raise ValueError(f"expected one message on {topic}, found {len(items)}")
+        return items[0][1]
+
+    def all(self, topic: str) -> list[tuple[int, ProtoMessage]]:
+        items = self.by_topic.get(topic)
+        if not items:
+            raise ValueError(f"missing topic {topic}")
+        return items
+
+
+_STATIC_TYPES: dict[str, type[ProtoMessage]] = {
+    TOPIC_TASK: pb.Task,
+    TOPIC_MAP: pb.Layout,
+    TOPIC_SCENE: SceneUpdate,
+    TOPIC_TF_STATIC: FrameTransforms,
+    TOPIC_TRAJECTORY: PosesInFrame,
+    TOPIC_STATE: pb.EgoState,
+    TOPIC_TF: FrameTransform,
+    TOPIC_CERTIFICATE: pb.Certificate,
+}
+_CAMERA_TOPIC = re.compile(r"^/cameras/([A-Za-z][A-Za-z0-9_]*)/(image|calibration)$")
+
+
+def _topic_type(topic: str) -> type[ProtoMessage]:
+    if topic in _STATIC_TYPES:
+        return _STATIC_TYPES[topic]
+    m = _CAMERA_TOPIC.match(topic)
+    if m is None:
+        raise ValueError(f"unexpected topic {topic}")
+    return CompressedImage if m.group(2) == "image" else CameraCalibration
+
+
+def _decode(items: Iterator[tuple[Any, Any, McapMessage]], into: _Messages) -> None:
+    for schema, channel, message in items:
+        cls = _topic_type(channel.topic)
+        if schema is None or schema.name != cls.DESCRIPTOR.full_name:
+            found = None if schema is None else schema.name
+            raise ValueError(
+                f"topic {channel.topic} has schema {found}, expected {cls.DESCRIPTOR.full_name}"
+            )
+        into.add(channel.topic, message.log_time, cls.FromString(message.data))
+
+
+def _point_list(points: Iterable[pb.Point2]) -> tuple[tuple[float, float], ...]:
+    return tuple((p.x, p.y) for p in points)
+
+
+def _region_from(msg: pb.Region) -> Region:
+    if msg.shape not in (Shape.CIRCLE, Shape.RECT, Shape.POLYGON):
+        raise ValueError(f"region {msg.name!r} has unknown shape {msg.shape}")
+    shape = Shape(msg.shape)
+    c = msg.color
+    return Region(
+        name=msg.name,
+        shape=shape,
+        center=(msg.center.x, msg.center.y),
+        radius=msg.radius,
+        size=(msg.size.x, msg.size.y),
+        vertices=_point_list(msg.polygon) if shape is Shape.POLYGON else (),
+        color=(c.r, c.g, c.b, c.a),
+    )
+
+
+def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
+    task: pb.Task = msgs.once(TOPIC_TASK)  # type: ignore[assignment]
+    layout: pb.Layout = msgs.once(TOPIC_MAP)  # type: ignore[assignment]
+    msgs.once(TOPIC_SCENE)
+    msgs.once(TOPIC_TRAJECTORY)
+    tf_static: FrameTransforms = msgs.once(TOPIC_TF_STATIC)  # type: ignore[assignment]
+    cert_msg: pb.Certificate = msgs.once(TOPIC_CERTIFICATE)  # type: ignore[assignment]
+    horizon, dt = int(meta["horizon"]), float(meta["dt"])
+    if (task.horizon, task.dt, task.formula) != (horizon, dt, meta["formula"]):
+        raise ValueError("/task disagrees with the metadata record")
+
+    cameras: list[Camera] = []
+    images: dict[str, EncodedImage] = {}
+    frames: list[StreamFrame] = []
+    for tf in tf_static.transforms:
+        name = tf.child_frame_id
+        if tf.parent_frame_id != WORLD_FRAME:
+            raise ValueError(f"/tf_static: camera {name} is not a child of {WORLD_FRAME}")
+        calib: CameraCalibration = msgs.once(camera_calibration_topic(name))  # type: ignore[assignment]
+        q = (tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w)
+        pose = np.eye(4)
+        pose[:3, :3] = _rotation_from_quaternion(_normalised_quaternion(q))
+        pose[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
+        cameras.append(
+            Camera(
+                name=name,
+                width=calib.width,
+                height=calib.height,
+                K=np.array(calib.K, dtype=np.float64).reshape(3, 3),
+                world_from_camera=pose,
+                rotation_xyzw=q,
+            )
+        )
+        for log_time, img in msgs.all(camera_image_topic(name)):
+            if log_time == 0:
+                if name in images:
+                    raise ValueError(f"camera {name} has more than one image at t=0")
+                images[name] = EncodedImage(data=img.data, format=img.format)  # type: ignore[attr-defined]
+            elif stream:
+                t = round(log_time / (dt * _NS))
+                if log_time_ns(t, dt) != log_time:
+                    raise ValueError(
+                        f"image of {name} at log time {log_time} is not on a time step"
+                    )
+                frames.append(StreamFrame(t=t, camera=name, data=img.data, format=img.format))  # type: ignore[attr-defined]
+    known = {c.name for c in cameras}
+    for topic in msgs.by_topic:
+        m = _CAMERA_TOPIC.match(topic)
+        if m and m.group(1) not in known:
+            raise ValueError(f"topic {topic} belongs to no camera of /tf_static")
+    order = {c.name: i for i, c in enumerate(cameras)}
+    frames.sort(key=lambda f: (f.t, order[f.camera]))
+
+    states = msgs.all(TOPIC_STATE)
+    if [s.t for _, s in states] != list(range(horizon + 1)):  # type: ignore[attr-defined]
+        raise ValueError(f"/expert/state must hold t = 0..{horizon} once each, in order")
+    rows = np.array([[s.x, s.y, s.yaw, s.v, s.w] for _, s in states], dtype=np.float64)  # type: ignore[attr-defined]
+    if len(msgs.all(TOPIC_TF)) != horizon + 1:
+        raise ValueError(f"/tf must hold {horizon + 1} transforms")
+
+    sp = task.start_pose
+    arena = layout.arena
+    return Episode(
+        episode_id=meta["episode_id"],
+        split=meta["split"],
+        subset=meta["subset"],
+        layout_family=meta["layout_family"],
+        layout_id=meta["layout_id"],
+        template_id=meta["template_id"],
+        formula=meta["formula"],
+        seed=int(meta["seed"]),
+        generator_version=meta["generator_version"],
+        config_hash=meta["config_hash"],
+        horizon=horizon,
+        dt=dt,
+        start_pose=(sp.x, sp.y, sp.yaw),
+        d_max=task.d_max,
+        dpsi_max=task.dpsi_max,
+        robot_radius=task.robot_radius,
+        arena=Arena(x_min=arena.x_min, x_max=arena.x_max, y_min=arena.y_min, y_max=arena.y_max),
+        obstacles=[Obstacle(o.kind, _point_list(o.polygon), o.height) for o in layout.obstacles],
+        regions=[_region_from(r) for r in layout.regions],
+        cameras=cameras,
+        images=images,
+        stream=frames,
+        frame_stride=int(meta["frame_stride"]),
+        trajectory=rows[:, :3],
+        v=rows[:, 3],
+        w=rows[:, 4],
+        certificate=Certificate(
+            **{f.name: getattr(cert_msg, f.name) for f in dataclasses.fields(Certificate)}
+        ),
+    )
+
+
+def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episode:
+    """Read an episode file written by :func:`write_episode`.
+
+    With ``stream=True`` every byte of the file is CRC-checked before decoding. With
+    ``stream=False`` the stream frames are left out (``episode.stream == []``) and their
+    chunks are not read; the summary and every chunk that is read are CRC-checked.
+    Raises :class:`CorruptEpisodeError` for a damaged, incomplete or foreign file.
+    """
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            summary_start = _check_summary(f, size)
+            if stream:
+                _check_data_section(f, summary_start)
+            f.seek(0)
+            reader = SeekingReader(f, validate_crcs=True)
+            meta = _episode_metadata(reader)
+            summary = reader.get_summary()
+            if summary is None:
+                raise ValueError("the file has no summary section")
+            topics = {c.topic for c in summary.channels.values()}
+            msgs = _Messages()
+            if stream:
+                _decode(reader.iter_messages(), msgs)
+            else:
+                images = {t for t in topics if t.endswith("/image")}
+                _decode(reader.iter_messages(topics=sorted(topics - images)), msgs)
+                if images:
+                    static = reader.iter_messages(topics=sorted(images), ending_before=1)
+                    _decode(static, msgs)
+            return _build(msgs, meta, stream)
+    except _PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc)) from exc
