@@ -1,0 +1,462 @@
+"""Publish a built corpus to a folder, an fsspec URL or a Hugging Face dataset repo.
+
+Publishing starts by checking the corpus against its manifest and refuses a corpus with
+problems. Files go up one by one under a temporary name and take their final name only when
+complete; files already at the target with the same content are skipped, so running the same
+command again finishes an interrupted publish. ``manifest.json`` goes last: a target that
+holds a manifest holds the whole corpus.
+
+Also home of the ``datagen publish`` and ``datagen download`` verbs (:func:`register_cli`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import errno
+import hashlib
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from schemas.manifest import (
+    MANIFEST_NAME,
+    Manifest,
+    ManifestError,
+    load_manifest,
+    resolve_inside,
+    sha256_file,
+)
+from schemas.transfer import DEFAULT_SOURCE, DownloadError, default_target, download
+
+CARD_NAME = "DATASET_CARD.md"
+HF_CARD_NAME = "README.md"
+HF_STAGING_NAME = ".hf-staging"
+_CHUNK = 1 << 20
+_HF_TARGET = re.compile(
+    r"^hf://datasets/(?P<repo>[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*)"
+    r"(?:@(?P<revision>[^\s@]+))?/?$"
+)
+# Object stores make a put visible only once complete, and "rename" there is a full copy.
+_ATOMIC_PUT_PROTOCOLS = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "oci"})
+_MAX_PROBLEMS_SHOWN = 5
+
+
+class PublishError(RuntimeError):
+    """The corpus cannot be published as asked; ``problems`` lists what is wrong."""
+
+    def __init__(self, message: str, problems: list[str] | None = None) -> None:
+        super().__init__(message)
+        self.problems = list(problems or [])
+
+
+@dataclass
+class PublishReport:
+    """What one :func:`publish` call did."""
+
+    target: str  # where the corpus went, as given
+    files: int  # files published: manifest entries, plus the card and the manifest itself
+    uploaded: int  # files sent in this run
+    skipped: int  # files already at the target with the same content
+    bytes_uploaded: int  # bytes sent in this run
+    seconds: float  # wall time of the call
+
+    def summary(self) -> str:
+        """One line for people."""
+        mib = self.bytes_uploaded / (1 << 20)
+        return (
+            f"published {self.files} files to {self.target}: {self.uploaded} sent "
+            f"({mib:.1f} MiB), {self.skipped} already there, in {self.seconds:.1f} s"
+        )
+
+
+# --------------------------------------------------------------------------- verification
+
+
+def check_corpus_files(root: str | os.PathLike[str], *, hashes: bool = True) -> list[str]:
+    """Problems of the corpus at ``root`` against its manifest (empty when it is intact).
+
+    Every listed file must exist as a regular file inside ``root`` with the listed size and,
+    when ``hashes`` is true, the listed SHA-256.
+    """
+    try:
+        manifest = load_manifest(root)
+    except (ManifestError, OSError) as exc:
+        return [f"manifest: {exc}"]
+    problems: list[str] = []
+    for entry in manifest.files:
+        try:
+            path = resolve_inside(root, entry.path)
+        except ManifestError as exc:
+            problems.append(f"{entry.path}: {exc}")
+            continue
+        if not path.is_file():
+            problems.append(f"{entry.path}: missing")
+            continue
+        size = path.stat().st_size
+        if size != entry.bytes:
+            problems.append(f"{entry.path}: {size} bytes, manifest says {entry.bytes}")
+        elif hashes and sha256_file(path) != entry.sha256:
+            problems.append(f"{entry.path}: sha256 differs from the manifest")
+    return problems
+
+
+def _checked_manifest(root: Path, verify: bool) -> Manifest:
+    problems = check_corpus_files(root, hashes=verify)
+    if problems:
+        shown = "; ".join(problems[:_MAX_PROBLEMS_SHOWN])
+        more = len(problems) - _MAX_PROBLEMS_SHOWN
+        tail = f" (and {more} more)" if more > 0 else ""
+        raise PublishError(
+            f"refusing to publish {root}: {len(problems)} problem(s): {shown}{tail}", problems
+        )
+    return load_manifest(root)
+
+
+def _published_files(root: Path, manifest: Manifest) -> list[tuple[str, Path, str | None]]:
+    """(relative path, local path, expected sha256 or None) in upload order, manifest last."""
+    items: list[tuple[str, Path, str | None]] = [
+        (e.path, resolve_inside(root, e.path), e.sha256) for e in manifest.files
+    ]
+    card = root / CARD_NAME
+    if (
+        card.is_file()
+        and not card.is_symlink()
+        and CARD_NAME not in {e.path for e in manifest.files}
+    ):
+        items.append((CARD_NAME, card, None))
+    items.append((MANIFEST_NAME, root / MANIFEST_NAME, None))
+    return items
+
+
+# --------------------------------------------------------------------------- targets
+
+
+def _copy_hashing(src: Path, write: Callable[[bytes], Any]) -> tuple[str, int]:
+    digest = hashlib.sha256()
+    size = 0
+    with open(src, "rb") as fh:
+        while block := fh.read(_CHUNK):
+            write(block)
+            digest.update(block)
+            size += len(block)
+    return digest.hexdigest(), size
+
+
+def _publish_to_folder(
+    root: Path, items: list[tuple[str, Path, str | None]], target: Path, progress: bool
+) -> tuple[int, int, int]:
+    if target.resolve() == root.resolve():
+        raise PublishError(f"target {target} is the corpus folder itself")
+    target.mkdir(parents=True, exist_ok=True)
+    uploaded = skipped = sent = 0
+    with _ProgressBar(sum(p.stat().st_size for _, p, _ in items), progress) as advance:
+        for rel, src, expected in items:
+            dest = resolve_inside(target, rel)
+            want = expected or sha256_file(src)
+            same_size = dest.is_file() and dest.stat().st_size == src.stat().st_size
+            if same_size and sha256_file(dest) == want:
+                skipped += 1
+                advance(src.stat().st_size)
+                continue
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+            try:
+                with os.fdopen(fd, "wb") as out:
+                    digest, size = _copy_hashing(src, out.write)
+                    out.flush()
+                    os.fsync(out.fileno())
+                if digest != want:
+                    raise PublishError(f"{rel} changed while it was being published")
+                os.replace(tmp, dest)
+            except BaseException:
+                Path(tmp).unlink(missing_ok=True)
+                raise
+            uploaded += 1
+            sent += size
+            advance(size)
+    return uploaded, skipped, sent
+
+
+def _remote_sha256(fs: Any, path: str, info: dict[str, Any]) -> str | None:
+    """The SHA-256 of a remote file when the filesystem gives it cheaply, else None."""
+    for key in ("sha256", "ChecksumSHA256", "checksum_sha256"):
+        value = info.get(key)
+        if isinstance(value, str) and value:
+            if re.fullmatch(r"[0-9a-f]{64}", value):
+                return value
+            try:
+                return base64.b64decode(value, validate=True).hex()
+            except ValueError:
+                return None
+    protocols = fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,)
+    if {"memory", "file", "local"} & set(protocols):
+        digest = hashlib.sha256()
+        with fs.open(path, "rb") as fh:
+            while block := fh.read(_CHUNK):
+                digest.update(block)
+        return digest.hexdigest()
+    return None
+
+
+def _publish_to_fsspec(
+    items: list[tuple[str, Path, str | None]], url: str, progress: bool
+) -> tuple[int, int, int]:
+    try:
+        import fsspec
+    except ImportError:
+        raise PublishError(
+            "publishing to a URL needs fsspec: pip install 'warehouse-stl[publish]'"
+        ) from None
+    try:
+        fs, base = fsspec.core.url_to_fs(url)
+    except (ValueError, ImportError) as exc:
+        raise PublishError(f"cannot open {url}: {exc}") from None
+    base = base.rstrip("/")
+    protocols = fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,)
+    direct = bool(_ATOMIC_PUT_PROTOCOLS & set(protocols))
+    uploaded = skipped = sent = 0
+    with _ProgressBar(sum(p.stat().st_size for _, p, _ in items), progress) as advance:
+        for rel, src, expected in items:
+            remote = f"{base}/{rel}"
+            size = src.stat().st_size
+            try:
+                info = fs.info(remote)
+            except FileNotFoundError:
+                info = None
+            if info is not None and info.get("type") == "file" and info.get("size") == size:
+                have = _remote_sha256(fs, remote, info)
+                if have is None or have == (expected or sha256_file(src)):
+                    skipped += 1
+                    advance(size)
+                    continue
+            parent = remote.rsplit("/", 1)[0]
+            fs.makedirs(parent, exist_ok=True)
+            if direct:
+                fs.put_file(str(src), remote)
+            else:
+                tmp = f"{parent}/.{rel.rsplit('/', 1)[-1]}.uploading"
+                fs.put_file(str(src), tmp)
+                try:
+                    fs.mv(tmp, remote)
+                except NotImplementedError:
+                    fs.put_file(str(src), remote)
+                    fs.rm(tmp)
+            uploaded += 1
+            sent += size
+            advance(size)
+    return uploaded, skipped, sent
+
+
+def parse_hf_target(target: str) -> tuple[str, str | None]:
+    """``hf://datasets/ORG/NAME[@revision]`` -> (``ORG/NAME``, revision or None)."""
+    match = _HF_TARGET.match(target)
+    if not match:
+        raise PublishError(
+            f"bad Hugging Face target {target!r} (expected hf://datasets/ORG/NAME[@revision])"
+        )
+    return match.group("repo"), match.group("revision")
+
+
+def stage_hf_folder(
+    root: str | os.PathLike[str], staging: str | os.PathLike[str] | None = None
+) -> Path:
+    """Build the folder handed to the hub: the corpus files as hard links, the card as README.
+
+    The manifest is not staged (it is uploaded on its own, last). Hard links cost no space;
+    where the staging folder is on another device, symbolic links are used instead. The
+    hub client's resume state (``.cache/``) in the staging folder is kept between runs.
+    """
+    base = Path(root)
+    manifest = load_manifest(base)
+    stage = Path(staging) if staging is not None else base / HF_STAGING_NAME
+    stage.mkdir(parents=True, exist_ok=True)
+    wanted: dict[str, Path] = {e.path: resolve_inside(base, e.path) for e in manifest.files}
+    card = base / CARD_NAME
+    if card.is_file() and not card.is_symlink():
+        wanted[HF_CARD_NAME] = card
+    for rel, src in wanted.items():
+        dest = resolve_inside(stage, rel)
+        if dest.exists() and os.path.samefile(dest, src):
+            continue
+        dest.unlink(missing_ok=True)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(src, dest)
+        except OSError as exc:
+            if exc.errno not in (errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP):
+                raise
+            os.symlink(src.resolve(), dest)
+    for path in sorted(stage.rglob("*"), reverse=True):
+        rel = path.relative_to(stage).as_posix()
+        if rel == ".cache" or rel.startswith(".cache/"):
+            continue
+        if path.is_dir() and not path.is_symlink():
+            if not any(path.iterdir()):
+                path.rmdir()
+        elif rel not in wanted:
+            path.unlink()
+    return stage
+
+
+def _publish_to_hf(root: Path, manifest: Manifest, target: str, token: str | None) -> int:
+    repo_id, revision = parse_hf_target(target)
+    try:
+        from huggingface_hub import HfApi
+    except ImportError:
+        raise PublishError(
+            "publishing to the hub needs huggingface_hub: pip install 'warehouse-stl[publish]'"
+        ) from None
+    stage = stage_hf_folder(root)
+    api = HfApi(token=token)
+    api.create_repo(repo_id, repo_type="dataset", exist_ok=True)
+    if revision:
+        api.create_branch(repo_id, branch=revision, repo_type="dataset", exist_ok=True)
+    large = getattr(api, "upload_large_folder", None)
+    if large is not None:
+        large(repo_id=repo_id, folder_path=stage, repo_type="dataset", revision=revision)
+    else:
+        # huggingface_hub >= 1.x: upload_folder itself is multi-commit and resumable.
+        api.upload_folder(
+            repo_id=repo_id,
+            folder_path=stage,
+            repo_type="dataset",
+            revision=revision,
+            commit_message=f"Upload WarehouseSTL corpus {manifest.generator_version}",
+        )
+    api.upload_file(
+        path_or_fileobj=str(root / MANIFEST_NAME),
+        path_in_repo=MANIFEST_NAME,
+        repo_id=repo_id,
+        repo_type="dataset",
+        revision=revision,
+        commit_message="Add manifest.json",
+    )
+    shutil.rmtree(stage, ignore_errors=True)
+    return sum(e.bytes for e in manifest.files)
+
+
+class _ProgressBar:
+    """A byte progress bar (tqdm when installed and wanted) used as a context manager."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self._tqdm: Any = None
+        if enabled:
+            try:
+                from tqdm.auto import tqdm
+            except ImportError:
+                return
+            self._tqdm = tqdm(total=total, unit="B", unit_scale=True, unit_divisor=1024)
+
+    def __enter__(self) -> Callable[[int], None]:
+        return self._tqdm.update if self._tqdm is not None else (lambda n: None)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._tqdm is not None:
+            self._tqdm.close()
+
+
+def publish(
+    root: str | os.PathLike[str],
+    to: str,
+    *,
+    verify: bool = True,
+    token: str | None = None,
+    progress: bool = True,
+) -> PublishReport:
+    """Publish the corpus at ``root`` to a folder, ``file://``, an fsspec URL or ``hf://``.
+
+    ``verify`` checks every file's SHA-256 first (sizes are always checked); ``token`` is the
+    Hugging Face token (default: the logged-in one). Re-running finishes an interrupted publish.
+    """
+    started = time.monotonic()
+    base = Path(root).expanduser()
+    if not isinstance(to, str) or not to.strip():
+        raise PublishError(f"publish target must be a non-empty string, got {to!r}")
+    manifest = _checked_manifest(base, verify)
+    items = _published_files(base, manifest)
+    if to.startswith("hf://"):
+        sent = _publish_to_hf(base, manifest, to, token)
+        uploaded, skipped = len(items), 0
+    elif to.startswith("file://") or "://" not in to:
+        folder = Path(to.removeprefix("file://")).expanduser()
+        uploaded, skipped, sent = _publish_to_folder(base, items, folder, progress)
+    else:
+        uploaded, skipped, sent = _publish_to_fsspec(items, to, progress)
+    return PublishReport(
+        target=to,
+        files=len(items),
+        uploaded=uploaded,
+        skipped=skipped,
+        bytes_uploaded=sent,
+        seconds=time.monotonic() - started,
+    )
+
+
+# --------------------------------------------------------------------------- CLI
+
+_CLI_ERRORS = (PublishError, ManifestError, DownloadError, OSError, ValueError)
+
+
+def _cmd_publish(args: argparse.Namespace) -> int:
+    try:
+        report = publish(args.dir, args.to, verify=not args.no_verify, progress=not args.quiet)
+    except _CLI_ERRORS as exc:
+        print(f"datagen publish: error: {exc}", file=sys.stderr)
+        return 2
+    print(report.summary())
+    return 0
+
+
+def _cmd_download(args: argparse.Namespace) -> int:
+    try:
+        report = download(
+            args.source,
+            args.to or default_target(args.source),
+            splits=args.splits,
+            workers=args.workers,
+            retries=args.retries,
+            progress=not args.quiet,
+        )
+    except _CLI_ERRORS as exc:
+        print(f"datagen download: error: {exc}", file=sys.stderr)
+        return 2
+    print(report.summary())
+    return 0
+
+
+def register_cli(subparsers: Any) -> None:
+    """Add ``publish`` and ``download`` to the ``datagen`` CLI; handlers return an exit code."""
+    pub = subparsers.add_parser(
+        "publish", help="publish a corpus to a folder, an fsspec URL or hf://datasets/ORG/NAME"
+    )
+    pub.add_argument("dir", type=Path, help="corpus folder (holds manifest.json)")
+    pub.add_argument("--to", required=True, help="target folder, URL or hf://datasets/ORG/NAME")
+    pub.add_argument("--no-verify", action="store_true", help="check sizes only, not SHA-256")
+    pub.add_argument("--quiet", action="store_true", help="no progress bar")
+    pub.set_defaults(func=_cmd_publish)
+
+    dl = subparsers.add_parser("download", help="download (or complete) a published corpus")
+    dl.add_argument(
+        "source", nargs="?", default=DEFAULT_SOURCE, help=f"URL, folder or hf:// ({DEFAULT_SOURCE})"
+    )
+    dl.add_argument(
+        "--split",
+        dest="splits",
+        action="extend",
+        nargs="+",
+        metavar="SPLIT",
+        help="split(s) to fetch (default: all)",
+    )
+    dl.add_argument("--to", default=None, help="target folder (default: the source's name)")
+    dl.add_argument("--workers", type=int, default=4, help="parallel transfers")
+    dl.add_argument("--retries", type=int, default=3, help="tries per file after the first")
+    dl.add_argument("--quiet", action="store_true", help="no progress bar")
+    dl.set_defaults(func=_cmd_download)

@@ -1,0 +1,616 @@
+"""Download a published corpus: verified, resumable, parallel, and safe against its source.
+
+A source is an HTTP(S) base URL (``<url>/manifest.json``, ``<url>/<path>``), a local folder
+(or ``file://`` URL), or a Hugging Face dataset repo ``hf://datasets/ORG/NAME[@revision]``,
+which resolves to the hub's ``resolve`` URLs so it goes through the same HTTP code.
+
+Everything the source says is untrusted: the manifest is validated before any file moves,
+every path must stay inside the target folder (no links, no ``..``, no absolute paths), no
+file may grow past the size the manifest gives it, and every file is checked against its
+SHA-256 before it takes its final name. Files arrive as ``<path>.part`` and an interrupted
+download resumes from there with an HTTP ``Range`` request. The local ``manifest.json`` is
+written last, so a folder holding a manifest holds a complete, verified download.
+
+Only the standard library and :mod:`schemas.manifest` are used (tqdm for a progress bar when
+it is installed), so a consumer needs nothing else to fetch the corpus.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import http.client
+import os
+import re
+import shutil
+import threading
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO, Protocol
+
+from schemas.manifest import (
+    MANIFEST_NAME,
+    FileEntry,
+    Manifest,
+    ManifestError,
+    load_manifest,
+    loads_manifest,
+    resolve_inside,
+    save_manifest,
+    sha256_file,
+)
+
+DEFAULT_SOURCE = "hf://datasets/warehouse-stl/warehouse-stl-v1"
+HF_DEFAULT_ENDPOINT = "https://huggingface.co"
+PART_SUFFIX = ".part"
+MAX_MANIFEST_BYTES = 64 << 20  # a manifest larger than this is refused unread
+_CHUNK = 1 << 20
+_TIMEOUT_S = 60.0
+_HF_SOURCE = re.compile(
+    r"^hf://datasets/(?P<repo>[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*)"
+    r"(?:@(?P<revision>[^\s@]+))?/?$"
+)
+# HTTP statuses worth another try; any other 4xx is final for that file.
+_TRANSIENT_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
+_USER_AGENT = "warehouse-stl-download/1"
+
+
+class DownloadError(OSError):
+    """A download could not complete; ``failures`` maps each failed path to its reason."""
+
+    def __init__(
+        self,
+        message: str,
+        failures: dict[str, str] | None = None,
+        report: DownloadReport | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.failures = dict(failures or {})
+        self.report = report
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+@dataclass
+class DownloadReport:
+    """What one :func:`download` call did."""
+
+    source: str  # the source as given
+    target: Path  # the local corpus folder
+    files: int = 0  # files in the selection (requested splits plus corpus-level files)
+    downloaded: int = 0  # files transferred and verified in this run
+    skipped: int = 0  # files already present with the right size and SHA-256
+    resumed: int = 0  # files continued from an earlier ``.part``
+    bytes_total: int = 0  # size of the selection according to the manifest
+    bytes_transferred: int = 0  # bytes received from the source in this run
+    failed: dict[str, str] = field(default_factory=dict)  # path -> reason, for failed files
+    manifest_written: bool = False  # the local manifest.json was written (download complete)
+    seconds: float = 0.0  # wall time of the call
+
+    def summary(self) -> str:
+        """One line for people."""
+        mib = self.bytes_transferred / (1 << 20)
+        line = (
+            f"{self.files} files in {self.target}: {self.downloaded} downloaded "
+            f"({mib:.1f} MiB), {self.skipped} already present, {len(self.failed)} failed "
+            f"in {self.seconds:.1f} s"
+        )
+        return line if not self.resumed else f"{line}, {self.resumed} resumed"
+
+
+class _Fetch(Protocol):
+    """An open response: the body from ``start`` on, and the full length when it is known."""
+
+    start: int
+    length: int | None
+
+    def read(self, n: int) -> bytes: ...
+
+
+class _Source(Protocol):
+    description: str
+
+    def read_manifest(self) -> bytes: ...
+
+    def open(self, path: str, offset: int) -> AbstractContextManager[_Fetch]: ...
+
+
+class _PermanentError(Exception):
+    """A failure another try cannot fix (404, oversize, refused path)."""
+
+
+class _TransientError(Exception):
+    """A failure worth another try (cut connection, 5xx, checksum mismatch)."""
+
+
+# --------------------------------------------------------------------------- sources
+
+
+@dataclass
+class _HttpFetch:
+    response: http.client.HTTPResponse
+    start: int
+    length: int | None
+
+    def read(self, n: int) -> bytes:
+        try:
+            return self.response.read(n)
+        except http.client.IncompleteRead as exc:
+            # Keep what did arrive; the short length is noticed by the caller.
+            return bytes(exc.partial)
+
+
+class _SameOriginAuthRedirect(urllib.request.HTTPRedirectHandler):
+    """Follows redirects but sends the token only back to the origin that was asked.
+
+    Hugging Face answers ``resolve`` URLs with a redirect to a CDN holding a signed URL; the
+    CDN must never see the user's token.
+    """
+
+    def redirect_request(self, req, fp, code, msg, headers, newurl):  # type: ignore[override]
+        new = super().redirect_request(req, fp, code, msg, headers, newurl)
+        auth = req.unredirected_hdrs.get("Authorization")
+        if new is not None and auth:
+            old = urllib.parse.urlsplit(req.full_url)
+            nxt = urllib.parse.urlsplit(new.full_url)
+            if (old.scheme, old.netloc) == (nxt.scheme, nxt.netloc):
+                new.add_unredirected_header("Authorization", auth)
+        return new
+
+
+class _HttpSource:
+    def __init__(self, base: str, description: str, token: str | None = None) -> None:
+        self.base = base.rstrip("/")
+        self.description = description
+        self._token = token
+        self._opener = urllib.request.build_opener(_SameOriginAuthRedirect)
+
+    def _request(self, path: str, offset: int = 0) -> http.client.HTTPResponse:
+        url = f"{self.base}/{urllib.parse.quote(path)}"
+        req = urllib.request.Request(url, headers={"User-Agent": _USER_AGENT})
+        if offset:
+            req.add_header("Range", f"bytes={offset}-")
+        if self._token:
+            req.add_unredirected_header("Authorization", f"Bearer {self._token}")
+        try:
+            return self._opener.open(req, timeout=_TIMEOUT_S)
+        except urllib.error.HTTPError as exc:
+            exc.close()
+            if exc.code == 416:
+                raise _RangeNotSatisfiable() from None
+            kind = _TransientError if exc.code in _TRANSIENT_STATUS else _PermanentError
+            raise kind(f"HTTP {exc.code} {exc.reason} for {url}") from None
+        except (urllib.error.URLError, OSError, http.client.HTTPException) as exc:
+            reason = getattr(exc, "reason", exc)
+            raise _TransientError(f"cannot reach {url}: {reason}") from None
+
+    def read_manifest(self) -> bytes:
+        with self._request(MANIFEST_NAME) as resp:
+            data = resp.read(MAX_MANIFEST_BYTES + 1)
+        if len(data) > MAX_MANIFEST_BYTES:
+            raise ManifestError(f"remote manifest is larger than {MAX_MANIFEST_BYTES} bytes")
+        return data
+
+    @contextmanager
+    def open(self, path: str, offset: int) -> Iterator[_Fetch]:
+        resp = self._request(path, offset)
+        try:
+            start = 0
+            if resp.status == 206:
+                start = _content_range_start(resp.headers.get("Content-Range"))
+            elif resp.status != 200:
+                raise _TransientError(f"unexpected HTTP {resp.status} for {path}")
+            length = resp.headers.get("Content-Length")
+            total = start + int(length) if length and length.isdigit() else None
+            yield _HttpFetch(resp, start, total)
+        finally:
+            resp.close()
+
+
+class _RangeNotSatisfiable(Exception):
+    """The server refused the resume offset (HTTP 416): start the file again."""
+
+
+def _content_range_start(value: str | None) -> int:
+    match = re.match(r"^bytes (\d+)-\d+/(?:\d+|\*)$", value or "")
+    if not match:
+        raise _TransientError(f"partial response without a valid Content-Range ({value!r})")
+    return int(match.group(1))
+
+
+@dataclass
+class _FileFetch:
+    fh: BinaryIO
+    start: int
+    length: int | None
+
+    def read(self, n: int) -> bytes:
+        return self.fh.read(n)
+
+
+class _LocalSource:
+    def __init__(self, root: Path, description: str) -> None:
+        self.root = root
+        self.description = description
+
+    def read_manifest(self) -> bytes:
+        path = self.root / MANIFEST_NAME
+        if path.is_symlink() or not path.is_file():
+            raise DownloadError(f"no {MANIFEST_NAME} in {self.root}")
+        if path.stat().st_size > MAX_MANIFEST_BYTES:
+            raise ManifestError(f"manifest is larger than {MAX_MANIFEST_BYTES} bytes")
+        return path.read_bytes()
+
+    @contextmanager
+    def open(self, path: str, offset: int) -> Iterator[_Fetch]:
+        try:
+            local = resolve_inside(self.root, path)
+        except ManifestError as exc:
+            raise _PermanentError(str(exc)) from None
+        try:
+            fh = open(local, "rb")  # noqa: SIM115 - closed below, after the caller's reads
+        except FileNotFoundError:
+            raise _PermanentError(f"{path} is missing from {self.root}") from None
+        with fh:
+            size = os.fstat(fh.fileno()).st_size
+            start = min(offset, size)
+            fh.seek(start)
+            yield _FileFetch(fh, start, size)
+
+
+def resolve_source(source: str) -> tuple[str, dict[str, str]]:
+    """The HTTP base URL (or local folder) a source names, and the headers to send.
+
+    ``hf://datasets/ORG/NAME[@revision]`` becomes
+    ``{HF_ENDPOINT}/datasets/ORG/NAME/resolve/{revision}`` with ``HF_TOKEN`` as bearer token.
+    """
+    if source.startswith("hf://"):
+        match = _HF_SOURCE.match(source)
+        if not match:
+            raise DownloadError(
+                f"bad Hugging Face source {source!r} (expected hf://datasets/ORG/NAME[@revision])"
+            )
+        endpoint = os.environ.get("HF_ENDPOINT", "").strip() or HF_DEFAULT_ENDPOINT
+        revision = urllib.parse.quote(match.group("revision") or "main", safe="")
+        base = f"{endpoint.rstrip('/')}/datasets/{match.group('repo')}/resolve/{revision}"
+        token = os.environ.get("HF_TOKEN", "").strip()
+        return base, ({"Authorization": f"Bearer {token}"} if token else {})
+    if source.startswith(("http://", "https://")):
+        return source.rstrip("/"), {}
+    if source.startswith("file://"):
+        parsed = urllib.parse.urlsplit(source)
+        if parsed.netloc not in ("", "localhost"):
+            raise DownloadError(f"file:// source must name a local path: {source!r}")
+        return urllib.parse.unquote(parsed.path), {}
+    if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*://", source):
+        raise DownloadError(
+            f"unsupported source {source!r} (use an http(s):// URL, a folder, file:// or "
+            "hf://datasets/ORG/NAME)"
+        )
+    return source, {}
+
+
+def _open_source(source: str) -> _Source:
+    base, headers = resolve_source(source)
+    if base.startswith(("http://", "https://")):
+        auth = headers.get("Authorization", "")
+        token = auth.removeprefix("Bearer ") if auth else None
+        return _HttpSource(base, source, token)
+    root = Path(base).expanduser()
+    if not root.is_dir():
+        raise DownloadError(f"source folder {root} does not exist")
+    return _LocalSource(root.resolve(), source)
+
+
+# --------------------------------------------------------------------------- download
+
+
+class _Progress:
+    """A thread-safe byte counter with an optional tqdm bar."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self._lock = threading.Lock()
+        self.transferred = 0
+        self._bar: Any = None
+        if enabled:
+            try:
+                from tqdm.auto import tqdm
+            except ImportError:
+                tqdm = None
+            if tqdm is not None:
+                self._bar = tqdm(total=total, unit="B", unit_scale=True, unit_divisor=1024)
+
+    def advance(self, n: int, *, transferred: bool) -> None:
+        with self._lock:
+            if transferred:
+                self.transferred += n
+            if self._bar is not None:
+                self._bar.update(n)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+def _verified(path: Path, entry: FileEntry) -> bool:
+    try:
+        st = path.lstat()
+    except FileNotFoundError:
+        return False
+    if not path.is_file() or path.is_symlink() or st.st_size != entry.bytes:
+        return False
+    return sha256_file(path) == entry.sha256
+
+
+def _open_part(part: Path, *, append: bool) -> BinaryIO:
+    """Open a ``.part`` file without following a link planted at its name."""
+    if part.is_symlink():
+        raise _PermanentError(f"refusing to write through a link: {part}")
+    flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0)
+    flags |= os.O_APPEND if append else os.O_TRUNC
+    return os.fdopen(os.open(part, flags, 0o644), "ab" if append else "wb")
+
+
+def _hash_prefix(part: Path) -> tuple[Any, int]:
+    """A running SHA-256 over an existing part, and its size."""
+    digest = hashlib.sha256()
+    size = 0
+    with open(part, "rb") as fh:
+        while block := fh.read(_CHUNK):
+            digest.update(block)
+            size += len(block)
+    return digest, size
+
+
+def _transfer_once(
+    src: _Source, entry: FileEntry, target: Path, progress: _Progress
+) -> tuple[bool, int]:
+    """One try at fetching ``entry`` into ``target``: (resumed, bytes received).
+
+    Raises ``_TransientError`` when another try may succeed, ``_PermanentError`` otherwise.
+    """
+    part = target.with_name(target.name + PART_SUFFIX)
+    if part.is_symlink():
+        raise _PermanentError(f"refusing to write through a link: {part}")
+    offset = part.stat().st_size if part.exists() else 0
+    if offset >= entry.bytes and offset:
+        # A complete part from an earlier run (stopped before its rename): check it here.
+        if offset == entry.bytes and sha256_file(part) == entry.sha256:
+            os.replace(part, target)
+            return True, 0
+        part.unlink()
+        offset = 0
+    received = 0
+    try:
+        with src.open(entry.path, offset) as fetch:
+            if fetch.start != offset:
+                # The source ignored or changed the range: start the file over.
+                offset = 0
+                if fetch.start != 0:
+                    raise _TransientError(f"{entry.path}: source resumed at the wrong offset")
+            if fetch.length is not None and fetch.length > entry.bytes:
+                raise _PermanentError(
+                    f"{entry.path}: larger than manifest ({fetch.length} > {entry.bytes} bytes)"
+                )
+            if offset:
+                digest, offset = _hash_prefix(part)
+            else:
+                digest = hashlib.sha256()
+            size = offset
+            with _open_part(part, append=bool(offset)) as out:
+                while True:
+                    # Ask for one byte past the manifest size to notice an oversize body.
+                    block = fetch.read(min(_CHUNK, entry.bytes - size + 1))
+                    if not block:
+                        break
+                    if size + len(block) > entry.bytes:
+                        raise _PermanentError(
+                            f"{entry.path}: larger than manifest (more than {entry.bytes} bytes)"
+                        )
+                    out.write(block)
+                    digest.update(block)
+                    size += len(block)
+                    received += len(block)
+                    progress.advance(len(block), transferred=True)
+                out.flush()
+                os.fsync(out.fileno())
+    except _RangeNotSatisfiable:
+        part.unlink(missing_ok=True)
+        raise _TransientError(f"{entry.path}: server refused to resume; starting over") from None
+    except _PermanentError:
+        part.unlink(missing_ok=True)
+        raise
+    except (OSError, http.client.HTTPException) as exc:
+        raise _TransientError(f"{entry.path}: transfer interrupted ({exc})") from None
+    if size < entry.bytes:
+        raise _TransientError(f"{entry.path}: connection ended at {size} of {entry.bytes} bytes")
+    if digest.hexdigest() != entry.sha256:
+        part.unlink(missing_ok=True)
+        raise _TransientError(f"{entry.path}: sha256 mismatch (corrupted on the source?)")
+    os.replace(part, target)
+    return offset > 0, received
+
+
+def _fetch_file(
+    src: _Source,
+    entry: FileEntry,
+    target: Path,
+    retries: int,
+    backoff_s: float,
+    progress: _Progress,
+) -> tuple[str, bool, int]:
+    """Fetch one file with retries: ("skipped" | "downloaded", resumed, bytes received)."""
+    if _verified(target, entry):
+        progress.advance(entry.bytes, transferred=False)
+        return "skipped", False, 0
+    target.parent.mkdir(parents=True, exist_ok=True)
+    last = ""
+    for attempt in range(retries + 1):
+        if attempt:
+            time.sleep(backoff_s * 2 ** (attempt - 1))
+        try:
+            resumed, received = _transfer_once(src, entry, target, progress)
+        except _TransientError as exc:
+            last = str(exc)
+            continue
+        except _PermanentError as exc:
+            raise DownloadError(str(exc)) from None
+        return "downloaded", resumed, received
+    raise DownloadError(f"{last} (after {retries + 1} tries)")
+
+
+def _selection(manifest: Manifest, splits: Sequence[str]) -> list[FileEntry]:
+    """Entries of ``splits`` plus the corpus-level files (those without a split)."""
+    wanted = set(splits)
+    return [e for e in manifest.files if e.split in wanted or not e.split]
+
+
+def _local_splits(to: Path) -> set[str]:
+    """Splits a previous complete download into ``to`` holds (empty when there is none)."""
+    try:
+        return set(load_manifest(to).splits)
+    except (ManifestError, OSError):
+        return set()
+
+
+def download(
+    source: str = DEFAULT_SOURCE,
+    to: str | os.PathLike[str] = "warehouse-stl-v1",
+    splits: Sequence[str] | None = None,
+    workers: int = 4,
+    retries: int = 3,
+    progress: bool = True,
+    *,
+    backoff_s: float = 0.5,
+) -> DownloadReport:
+    """Download (or complete, or check) a corpus from ``source`` into the folder ``to``.
+
+    ``splits`` picks splits (all when None); corpus-level files always come along, and
+    splits an earlier download put in ``to`` are kept listed and checked. Files already
+    present and intact are skipped. Raises :class:`ManifestError` for an unsafe manifest or an
+    unknown split (before anything is written) and :class:`DownloadError` naming every file
+    that could not be fetched after all others completed.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if retries < 0:
+        raise ValueError(f"retries must be >= 0, got {retries}")
+    started = time.monotonic()
+    target = Path(to).expanduser()
+    src = _open_source(source)
+    manifest = _read_remote_manifest(src, retries, backoff_s)
+    if splits is None:
+        entries = list(manifest.files)
+    else:
+        requested = [splits] if isinstance(splits, str) else list(splits)
+        manifest.select(requested)  # names the unknown splits the user asked for
+        kept = _local_splits(target) & set(manifest.splits)
+        entries = _selection(manifest, sorted(set(requested) | kept))
+
+    target.mkdir(parents=True, exist_ok=True)
+    # Every destination is checked before the first byte moves.
+    destinations = {e.path: resolve_inside(target, e.path) for e in entries}
+    report = DownloadReport(
+        source=source,
+        target=target,
+        files=len(entries),
+        bytes_total=sum(e.bytes for e in entries),
+    )
+    _check_free_space(target, entries, destinations)
+
+    bar = _Progress(report.bytes_total, progress)
+    try:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            futures = {
+                pool.submit(_fetch_file, src, e, destinations[e.path], retries, backoff_s, bar): e
+                for e in entries
+            }
+            for future in as_completed(futures):
+                entry = futures[future]
+                try:
+                    outcome, resumed, _ = future.result()
+                except (DownloadError, OSError) as exc:
+                    report.failed[entry.path] = str(exc)
+                    continue
+                if outcome == "skipped":
+                    report.skipped += 1
+                else:
+                    report.downloaded += 1
+                    report.resumed += int(resumed)
+    finally:
+        bar.close()
+    report.bytes_transferred = bar.transferred
+    report.seconds = time.monotonic() - started
+    if report.failed:
+        names = sorted(report.failed)
+        shown = "; ".join(f"{p}: {report.failed[p]}" for p in names[:5])
+        more = f" (and {len(names) - 5} more)" if len(names) > 5 else ""
+        raise DownloadError(
+            f"{len(names)} of {len(entries)} file(s) failed from {src.description}: {shown}{more}",
+            report.failed,
+            report,
+        )
+    local = Manifest(
+        generator_version=manifest.generator_version,
+        config=manifest.config,
+        files=entries,
+        format_version=manifest.format_version,
+    )
+    save_manifest(target, local)
+    report.manifest_written = True
+    report.seconds = time.monotonic() - started
+    return report
+
+
+def _read_remote_manifest(src: _Source, retries: int, backoff_s: float) -> Manifest:
+    last = ""
+    for attempt in range(retries + 1):
+        if attempt:
+            time.sleep(backoff_s * 2 ** (attempt - 1))
+        try:
+            return loads_manifest(src.read_manifest())
+        except _TransientError as exc:
+            last = str(exc)
+        except (_PermanentError, _RangeNotSatisfiable) as exc:
+            raise DownloadError(f"cannot read the manifest of {src.description}: {exc}") from None
+    raise DownloadError(f"cannot read the manifest of {src.description}: {last}")
+
+
+def _check_free_space(target: Path, entries: list[FileEntry], dest: dict[str, Path]) -> None:
+    needed = 0
+    for e in entries:
+        path = dest[e.path]
+        if not (path.is_file() and path.stat().st_size == e.bytes):
+            needed += e.bytes
+    free = shutil.disk_usage(target).free
+    if needed > free:
+        raise DownloadError(
+            f"not enough free space in {target}: need {needed / 2**30:.2f} GiB, "
+            f"have {free / 2**30:.2f} GiB"
+        )
+
+
+def default_target(source: str) -> str:
+    """The folder name a download of ``source`` goes to by default (its last path segment)."""
+    base = source.split("@", 1)[0] if source.startswith("hf://") else source
+    name = base.rstrip("/").rsplit("/", 1)[-1]
+    return name or "warehouse-stl"
+
+
+__all__ = [
+    "DEFAULT_SOURCE",
+    "HF_DEFAULT_ENDPOINT",
+    "PART_SUFFIX",
+    "DownloadError",
+    "DownloadReport",
+    "default_target",
+    "download",
+    "resolve_source",
+]

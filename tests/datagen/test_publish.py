@@ -1,0 +1,330 @@
+"""Publishing to a folder, to fsspec memory://, and the hub staging view; then downloading back."""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import threading
+from collections.abc import Iterator
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import fsspec
+import numpy as np
+import pytest
+from fsspec.implementations.memory import MemoryFileSystem
+
+from datagen.publish import (
+    CARD_NAME,
+    HF_CARD_NAME,
+    PublishError,
+    check_corpus_files,
+    parse_hf_target,
+    publish,
+    register_cli,
+    stage_hf_folder,
+)
+from schemas.manifest import (
+    MANIFEST_NAME,
+    FileEntry,
+    Manifest,
+    ManifestError,
+    load_manifest,
+    save_manifest,
+)
+from schemas.transfer import download
+
+CARD = "---\nlicense: cc-by-4.0\npretty_name: WarehouseSTL\n---\n# WarehouseSTL\n"
+
+
+def make_corpus(root: Path, seed: int = 0) -> Manifest:
+    """Small random episode files, a dataset card and a real manifest."""
+    rng = np.random.default_rng(seed)
+    entries = []
+    for split, n in {"train": 4, "ood1": 2}.items():
+        for i in range(n):
+            data = rng.integers(0, 256, size=int(rng.integers(5_000, 30_000)), dtype=np.uint8)
+            rel = f"{split}/{split}_{i:06d}.mcap"
+            (root / split).mkdir(parents=True, exist_ok=True)
+            (root / rel).write_bytes(data.tobytes())
+            digest = hashlib.sha256(data.tobytes()).hexdigest()
+            entries.append(FileEntry(rel, int(data.size), digest, split, "single-F"))
+    (root / CARD_NAME).write_text(CARD)
+    manifest = Manifest(generator_version="0.1.0", config={"seed": seed}, files=entries)
+    save_manifest(root, manifest)
+    return manifest
+
+
+@pytest.fixture
+def corpus(tmp_path: Path) -> tuple[Path, Manifest]:
+    root = tmp_path / "corpus"
+    return root, make_corpus(root)
+
+
+@pytest.fixture
+def memory_url(tmp_path: Path) -> Iterator[str]:
+    fs = fsspec.filesystem("memory")
+    base = f"/published/{tmp_path.name}"
+    yield f"memory://{base}"
+    if fs.exists(base):
+        fs.rm(base, recursive=True)
+
+
+class _MemoryHandler(SimpleHTTPRequestHandler):
+    """GET with Range straight out of an fsspec memory filesystem."""
+
+    base = ""
+
+    def log_message(self, *args: object) -> None:
+        pass
+
+    def do_GET(self) -> None:  # noqa: N802 - http.server's naming
+        fs = fsspec.filesystem("memory")
+        path = f"{self.base}{self.path}"
+        if not fs.isfile(path):
+            self.send_error(404)
+            return
+        data = fs.cat_file(path)
+        start = int(self.headers["Range"][6:].split("-")[0]) if "Range" in self.headers else 0
+        self.send_response(206 if start else 200)
+        if start:
+            self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
+        self.send_header("Content-Length", str(len(data) - start))
+        self.end_headers()
+        self.wfile.write(data[start:])
+
+
+@pytest.fixture
+def http_over_memory() -> Iterator:
+    servers: list[ThreadingHTTPServer] = []
+
+    def start(memory_url: str) -> str:
+        handler = type("H", (_MemoryHandler,), {"base": memory_url.removeprefix("memory://")})
+        httpd = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+        threading.Thread(target=httpd.serve_forever, args=(0.05,), daemon=True).start()
+        servers.append(httpd)
+        return f"http://127.0.0.1:{httpd.server_address[1]}"
+
+    yield start
+    for httpd in servers:
+        httpd.shutdown()
+        httpd.server_close()
+
+
+def _same_files(a: Path, b: Path, manifest: Manifest) -> None:
+    for e in manifest.files:
+        assert hashlib.sha256((b / e.path).read_bytes()).hexdigest() == e.sha256
+        assert (a / e.path).read_bytes() == (b / e.path).read_bytes()
+
+
+def test_check_corpus_files_names_every_problem(corpus):
+    root, manifest = corpus
+    assert check_corpus_files(root) == []
+    missing, short, flipped = (e.path for e in manifest.files[:3])
+    (root / missing).unlink()
+    (root / short).write_bytes((root / short).read_bytes()[:-1])
+    data = bytearray((root / flipped).read_bytes())
+    data[10] ^= 1
+    (root / flipped).write_bytes(bytes(data))
+    problems = check_corpus_files(root)
+    assert len(problems) == 3
+    assert any(missing in p and "missing" in p for p in problems)
+    assert any(short in p and "bytes" in p for p in problems)
+    assert any(flipped in p and "sha256" in p for p in problems)
+    assert len(check_corpus_files(root, hashes=False)) == 2
+    (root / MANIFEST_NAME).unlink()
+    assert check_corpus_files(root)[0].startswith("manifest:")
+
+
+def test_corpus_with_problems_is_not_published(corpus, tmp_path):
+    root, manifest = corpus
+    data = bytearray((root / manifest.files[0].path).read_bytes())
+    data[0] ^= 1
+    (root / manifest.files[0].path).write_bytes(bytes(data))
+    target = tmp_path / "public"
+    with pytest.raises(PublishError, match="1 problem") as info:
+        publish(root, str(target), progress=False)
+    assert info.value.problems == [f"{manifest.files[0].path}: sha256 differs from the manifest"]
+    assert "\n" not in str(info.value)
+    assert not target.exists()
+
+
+def test_publish_to_a_folder_then_download_back(corpus, tmp_path):
+    root, manifest = corpus
+    target = tmp_path / "public"
+    report = publish(root, str(target), progress=False)
+    assert report.files == len(manifest.files) + 2  # episodes, card, manifest
+    assert report.uploaded == report.files and report.skipped == 0
+    assert (target / CARD_NAME).read_text() == CARD
+    assert (target / MANIFEST_NAME).read_bytes() == (root / MANIFEST_NAME).read_bytes()
+    assert not [p for p in target.rglob("*") if p.name.endswith(".tmp")]
+
+    back = tmp_path / "back"
+    download(str(target), back, progress=False)
+    _same_files(root, back, manifest)
+
+    again = publish(root, target.as_uri(), progress=False)
+    assert again.uploaded == 0 and again.skipped == again.files and again.bytes_uploaded == 0
+
+
+def test_interrupted_folder_publish_finishes_on_rerun(corpus, tmp_path):
+    root, _ = corpus
+    manifest = load_manifest(root)  # publish order: the manifest's, sorted by path
+    target = tmp_path / "public"
+    k = 3
+    blocker = target / manifest.files[k].path  # a folder where the k-th file must go
+    blocker.mkdir(parents=True)
+    with pytest.raises(OSError):
+        publish(root, str(target), progress=False)
+    assert not (target / MANIFEST_NAME).exists(), "the manifest must come last"
+    assert all((target / e.path).is_file() for e in manifest.files[:k])
+    blocker.rmdir()
+    report = publish(root, str(target), progress=False)
+    assert report.skipped == k and report.uploaded == report.files - k
+    back = tmp_path / "back"
+    download(str(target), back, progress=False)
+    _same_files(root, back, manifest)
+
+
+def test_publish_to_memory_then_download_back_over_http(
+    corpus, tmp_path, memory_url, http_over_memory
+):
+    root, manifest = corpus
+    report = publish(root, memory_url, progress=False)
+    assert report.uploaded == len(manifest.files) + 2
+    fs = fsspec.filesystem("memory")
+    base = memory_url.removeprefix("memory://")
+    assert not [p for p in fs.find(base) if p.endswith(".uploading")]
+
+    back = tmp_path / "back"
+    download(http_over_memory(memory_url), back, progress=False)
+    _same_files(root, back, manifest)
+    assert (back / MANIFEST_NAME).read_bytes() == (root / MANIFEST_NAME).read_bytes()
+
+    # Same size but other content remotely: the cheap hash catches it and it is sent again.
+    victim = f"{base}/{manifest.files[0].path}"
+    fs.pipe_file(victim, b"\0" * manifest.files[0].bytes)
+    again = publish(root, memory_url, progress=False)
+    assert again.uploaded == 1 and again.skipped == again.files - 1
+    assert fs.cat_file(victim) == (root / manifest.files[0].path).read_bytes()
+
+
+class FlakyMemoryFileSystem(MemoryFileSystem):
+    """An in-memory store whose connection drops after a number of uploads."""
+
+    protocol = "flakymem"
+    puts_left = 0
+
+    @classmethod
+    def _strip_protocol(cls, path):
+        return super()._strip_protocol(path.replace("flakymem://", "memory://", 1))
+
+    def put_file(self, lpath, rpath, *args, **kwargs):
+        if FlakyMemoryFileSystem.puts_left <= 0:
+            raise ConnectionError("connection to the store dropped")
+        FlakyMemoryFileSystem.puts_left -= 1
+        return super().put_file(lpath, rpath, *args, **kwargs)
+
+
+def test_interrupted_fsspec_publish_finishes_on_rerun(corpus, memory_url):
+    root, manifest = corpus
+    fsspec.register_implementation("flakymem", FlakyMemoryFileSystem, clobber=True)
+    url = memory_url.replace("memory://", "flakymem://")
+    FlakyMemoryFileSystem.puts_left = 2
+    with pytest.raises(ConnectionError):
+        publish(root, url, progress=False)
+    fs = fsspec.filesystem("memory")
+    base = memory_url.removeprefix("memory://")
+    assert not fs.exists(f"{base}/{MANIFEST_NAME}")
+    FlakyMemoryFileSystem.puts_left = 100
+    report = publish(root, url, progress=False)
+    assert report.skipped == 2 and report.uploaded == report.files - 2
+    for e in manifest.files:
+        assert fs.cat_file(f"{base}/{e.path}") == (root / e.path).read_bytes()
+    assert fs.cat_file(f"{base}/{MANIFEST_NAME}") == (root / MANIFEST_NAME).read_bytes()
+
+
+def test_hub_staging_view_links_files_and_renames_the_card(corpus):
+    root, manifest = corpus
+    stage = stage_hf_folder(root, root.parent / "stage")
+    staged = sorted(p.relative_to(stage).as_posix() for p in stage.rglob("*") if p.is_file())
+    assert staged == sorted([e.path for e in manifest.files] + [HF_CARD_NAME])
+    for e in manifest.files:
+        assert (stage / e.path).stat().st_ino == (root / e.path).stat().st_ino, "no copies"
+    assert (stage / HF_CARD_NAME).read_text() == CARD
+    assert not (stage / MANIFEST_NAME).exists(), "the manifest is uploaded last, on its own"
+
+    # A re-run keeps the hub client's resume state and drops files the corpus no longer has.
+    (stage / ".cache" / "huggingface").mkdir(parents=True)
+    (stage / ".cache" / "huggingface" / "state").write_text("x")
+    (stage / "train" / "stale.mcap").write_bytes(b"old")
+    stage_hf_folder(root, root.parent / "stage")
+    assert (stage / ".cache" / "huggingface" / "state").exists()
+    assert not (stage / "train" / "stale.mcap").exists()
+    assert (stage / manifest.files[0].path).stat().st_ino == (
+        (root / manifest.files[0].path).stat().st_ino
+    )
+
+
+def test_hub_targets_are_validated_before_any_network(corpus):
+    root, _ = corpus
+    assert parse_hf_target("hf://datasets/warehouse-stl/warehouse-stl-v1") == (
+        "warehouse-stl/warehouse-stl-v1",
+        None,
+    )
+    assert parse_hf_target("hf://datasets/org/name@v1") == ("org/name", "v1")
+    for bad in ["hf://datasets/org", "hf://models/org/name", "hf://datasets/o/n/extra"]:
+        with pytest.raises(PublishError, match="expected hf://datasets/ORG/NAME"):
+            publish(root, bad, progress=False)
+    assert not (root / ".hf-staging").exists()
+
+
+def test_link_in_the_target_folder_is_refused(corpus, tmp_path):
+    root, _ = corpus
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    target = tmp_path / "public"
+    target.mkdir()
+    (target / "train").symlink_to(outside, target_is_directory=True)
+    with pytest.raises(ManifestError, match="link"):
+        publish(root, str(target), progress=False)
+    assert not list(outside.iterdir())
+
+
+def _cli() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="datagen")
+    register_cli(parser.add_subparsers(dest="verb", required=True))
+    return parser
+
+
+def test_cli_publish_and_download(corpus, tmp_path, capsys):
+    root, manifest = corpus
+    target = tmp_path / "public"
+    args = _cli().parse_args(["publish", str(root), "--to", str(target), "--quiet"])
+    assert args.func(args) == 0
+    assert capsys.readouterr().out.startswith(f"published {len(manifest.files) + 2} files")
+
+    back = tmp_path / "back"
+    argv = ["download", str(target), "--split", "ood1", "--to", str(back), "--workers", "2"]
+    args = _cli().parse_args([*argv, "--quiet"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1 and "2 downloaded" in out
+    assert sorted(p.name for p in (back / "ood1").iterdir()) == [
+        e.path.split("/")[1] for e in manifest.files if e.split == "ood1"
+    ]
+
+    args = _cli().parse_args(["download", str(target), "--split", "nope", "--to", str(back)])
+    assert args.func(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "nope" in err and "ood1, train" in err
+
+    args = _cli().parse_args(["publish", str(tmp_path / "nothing"), "--to", str(target)])
+    assert args.func(args) == 2
+    assert "no manifest.json" in capsys.readouterr().err
+
+
+def test_cli_download_defaults_to_the_published_corpus():
+    args = _cli().parse_args(["download"])
+    assert args.source == "hf://datasets/warehouse-stl/warehouse-stl-v1"
+    assert args.splits is None and args.workers == 4

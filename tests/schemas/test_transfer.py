@@ -1,0 +1,482 @@
+"""Downloads against a real HTTP server on loopback that can be told to misbehave."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import loaders.download as consumer
+import schemas.transfer as core
+from schemas.manifest import (
+    MANIFEST_NAME,
+    FileEntry,
+    Manifest,
+    ManifestError,
+    load_manifest,
+    save_manifest,
+)
+from schemas.transfer import (
+    DEFAULT_SOURCE,
+    PART_SUFFIX,
+    DownloadError,
+    default_target,
+    download,
+    resolve_source,
+)
+
+SUBSETS = ("single-F", "single-G", "only-AND", "only-OR", "and-or")
+
+
+def make_corpus(root: Path, seed: int = 0, counts: dict[str, int] | None = None) -> Manifest:
+    """A corpus of small random files with a real manifest."""
+    rng = np.random.default_rng(seed)
+    entries = []
+    for split, n in (counts or {"train": 3, "test": 2, "ood2": 2}).items():
+        for i in range(n):
+            data = rng.integers(0, 256, size=int(rng.integers(20_000, 60_000)), dtype=np.uint8)
+            rel = f"{split}/{split}_{i:06d}.mcap"
+            path = root / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data.tobytes())
+            entries.append(
+                FileEntry(
+                    path=rel,
+                    bytes=int(data.size),
+                    sha256=hashlib.sha256(data.tobytes()).hexdigest(),
+                    split=split,
+                    subset=SUBSETS[i % len(SUBSETS)],
+                )
+            )
+    manifest = Manifest(generator_version="0.1.0", config={"seed": seed}, files=entries)
+    save_manifest(root, manifest)
+    return manifest
+
+
+@dataclass
+class Server:
+    """Serves ``root`` under ``prefix`` with Range support, and misbehaves on request."""
+
+    root: Path
+    prefix: str = ""
+    cut_after: dict[str, int] = field(default_factory=dict)  # path -> bytes sent before the cut
+    cuts_left: dict[str, int] = field(default_factory=dict)  # path -> how many responses to cut
+    corrupt: set[str] = field(default_factory=set)  # paths served with one byte flipped
+    oversize: dict[str, int] = field(default_factory=dict)  # path -> extra bytes appended
+    no_length: set[str] = field(default_factory=set)  # paths served without Content-Length
+    ignore_range: bool = False  # answer Range requests with 200 and the whole file
+    refuse_range: bool = False  # answer Range requests with 416
+    redirect_to: str | None = None  # base URL to redirect file requests to (302)
+    requests: list[tuple[str, str | None, str | None]] = field(default_factory=list)
+    url: str = ""
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def fetched(self, path: str) -> list[str | None]:
+        """Range headers of the requests for ``path`` (None for a plain GET)."""
+        return [rng for p, rng, _ in self.requests if p == path]
+
+
+def _handler(server: Server) -> type[BaseHTTPRequestHandler]:
+    class Handler(BaseHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
+
+        def do_GET(self) -> None:  # noqa: N802 - http.server's naming
+            if not self.path.startswith(server.prefix + "/"):
+                self.send_error(404)
+                return
+            rel = self.path[len(server.prefix) + 1 :]
+            rng = self.headers.get("Range")
+            with server.lock:
+                server.requests.append((rel, rng, self.headers.get("Authorization")))
+            if server.redirect_to and rel != MANIFEST_NAME:
+                self.send_response(302)
+                self.send_header("Location", f"{server.redirect_to}/{rel}")
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return
+            path = server.root / rel
+            if not path.is_file():
+                self.send_error(404)
+                return
+            data = path.read_bytes()
+            if rel in server.corrupt:
+                data = bytes([data[0] ^ 0xFF]) + data[1:]
+            data += b"\0" * server.oversize.get(rel, 0)
+            start = 0
+            if rng and not server.ignore_range:
+                start = int(rng.removeprefix("bytes=").split("-")[0])
+                if server.refuse_range or start >= len(data):
+                    self.send_error(416)
+                    return
+                self.send_response(206)
+                self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
+            else:
+                self.send_response(200)
+            body = data[start:]
+            if rel not in server.no_length:
+                self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            with server.lock:
+                cut = server.cuts_left.get(rel, 0) > 0
+                if cut:
+                    server.cuts_left[rel] -= 1
+            if cut:
+                self.wfile.write(body[: server.cut_after[rel]])
+                self.wfile.flush()
+                self.close_connection = True
+                return
+            self.wfile.write(body)
+
+    return Handler
+
+
+@pytest.fixture
+def serve() -> Iterator:
+    started: list[ThreadingHTTPServer] = []
+
+    def start(root: Path, prefix: str = "") -> Server:
+        server = Server(root=root, prefix=prefix)
+        httpd = ThreadingHTTPServer(("127.0.0.1", 0), _handler(server))
+        httpd.daemon_threads = True
+        threading.Thread(target=httpd.serve_forever, args=(0.05,), daemon=True).start()
+        started.append(httpd)
+        server.url = f"http://127.0.0.1:{httpd.server_address[1]}{prefix}"
+        return server
+
+    yield start
+    for httpd in started:
+        httpd.shutdown()
+        httpd.server_close()
+
+
+@pytest.fixture
+def corpus(tmp_path: Path) -> tuple[Path, Manifest]:
+    root = tmp_path / "published"
+    return root, make_corpus(root)
+
+
+def _assert_identical(root: Path, copy: Path, entries: list[FileEntry]) -> None:
+    for e in entries:
+        assert (copy / e.path).read_bytes() == (root / e.path).read_bytes(), e.path
+        assert hashlib.sha256((copy / e.path).read_bytes()).hexdigest() == e.sha256
+
+
+def _quick(source: str, to: Path, **kw) -> object:
+    kw.setdefault("progress", False)
+    kw.setdefault("backoff_s", 0.0)
+    return download(source, to, **kw)
+
+
+def test_download_everything_and_second_run_transfers_nothing(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    to = tmp_path / "copy"
+    report = _quick(server.url, to)
+    _assert_identical(root, to, manifest.files)
+    assert report.files == len(manifest.files) == report.downloaded
+    assert report.bytes_transferred == sum(e.bytes for e in manifest.files)
+    assert report.manifest_written
+    assert (to / MANIFEST_NAME).read_bytes() == (root / MANIFEST_NAME).read_bytes()
+    assert not list(to.rglob(f"*{PART_SUFFIX}"))
+
+    server.requests.clear()
+    again = _quick(server.url, to)
+    assert again.bytes_transferred == 0 and again.downloaded == 0
+    assert again.skipped == len(manifest.files)
+    assert [p for p, _, _ in server.requests] == [MANIFEST_NAME]
+
+
+def test_only_the_requested_split_is_fetched(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    to = tmp_path / "copy"
+    report = _quick(server.url, to, splits=["ood2"])
+    ood2 = [e for e in manifest.files if e.split == "ood2"]
+    assert sorted(p for p, _, _ in server.requests) == sorted(
+        [MANIFEST_NAME] + [e.path for e in ood2]
+    )
+    assert report.files == len(ood2) and not (to / "train").exists()
+    assert set(load_manifest(to).splits) == {"ood2"}
+    _assert_identical(root, to, ood2)
+
+    # A later split joins the earlier one in the local manifest; ood2 is checked, not re-fetched.
+    server.requests.clear()
+    report = _quick(server.url, to, splits=["test"])
+    assert set(load_manifest(to).splits) == {"ood2", "test"}
+    assert report.skipped == len(ood2)
+    assert all(p.startswith(("test/", MANIFEST_NAME)) for p, _, _ in server.requests)
+
+
+def test_unknown_split_names_the_available_ones_and_writes_nothing(serve, corpus, tmp_path):
+    root, _ = corpus
+    server = serve(root)
+    to = tmp_path / "copy"
+    with pytest.raises(ManifestError, match=r"ood9.*ood2, test, train"):
+        _quick(server.url, to, splits=["ood9"])
+    assert not to.exists()
+
+
+def test_cut_connection_resumes_with_a_range_request(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    victim = manifest.files[0].path
+    server.cut_after[victim] = 7_000
+    server.cuts_left[victim] = 1
+    to = tmp_path / "copy"
+    report = _quick(server.url, to, splits=[manifest.files[0].split])
+    assert server.fetched(victim) == [None, "bytes=7000-"]
+    assert report.resumed == 1
+    _assert_identical(root, to, [e for e in manifest.files if e.split == manifest.files[0].split])
+
+
+def test_interrupted_run_is_resumed_by_the_next_run(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    victim = next(e for e in manifest.files if e.split == "ood2")
+    server.cut_after[victim.path] = 12_345
+    server.cuts_left[victim.path] = 1
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError, match=victim.path) as info:
+        _quick(server.url, to, splits=["ood2"], retries=0)
+    assert set(info.value.failures) == {victim.path}
+    part = to / (victim.path + PART_SUFFIX)
+    assert part.stat().st_size == 12_345
+    assert not (to / MANIFEST_NAME).exists(), "an incomplete download must not get a manifest"
+    report = _quick(server.url, to, splits=["ood2"], retries=0)
+    assert server.fetched(victim.path)[-1] == "bytes=12345-"
+    assert report.resumed == 1 and report.skipped == 1
+    assert report.bytes_transferred == victim.bytes - 12_345
+    _assert_identical(root, to, [e for e in manifest.files if e.split == "ood2"])
+    assert not part.exists()
+
+
+@pytest.mark.parametrize("mode", ["ignore_range", "refuse_range"])
+def test_server_without_ranges_restarts_the_file(serve, corpus, tmp_path, mode):
+    root, manifest = corpus
+    server = serve(root)
+    setattr(server, mode, True)
+    entry = manifest.files[0]
+    to = tmp_path / "copy"
+    part = to / (entry.path + PART_SUFFIX)
+    part.parent.mkdir(parents=True)
+    part.write_bytes((root / entry.path).read_bytes()[:5_000])
+    _quick(server.url, to, splits=[entry.split])
+    _assert_identical(root, to, [entry])
+    assert server.fetched(entry.path)[0] == "bytes=5000-"
+
+
+def test_corrupted_file_on_the_server_is_reported_not_kept(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    bad = next(e for e in manifest.files if e.split == "test")
+    server.corrupt.add(bad.path)
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError, match="sha256 mismatch") as info:
+        _quick(server.url, to, splits=["test"], retries=2)
+    assert list(info.value.failures) == [bad.path]
+    assert len(server.fetched(bad.path)) == 3, "a mismatch is retried, then reported"
+    assert not (to / bad.path).exists() and not (to / (bad.path + PART_SUFFIX)).exists()
+    assert not (to / MANIFEST_NAME).exists()
+    # The other files of the split did complete.
+    good = [e for e in manifest.files if e.split == "test" and e.path != bad.path]
+    _assert_identical(root, to, good)
+    assert info.value.report is not None and info.value.report.downloaded == len(good)
+
+
+def test_corrupted_local_part_is_discarded(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    entry = manifest.files[1]
+    to = tmp_path / "copy"
+    part = to / (entry.path + PART_SUFFIX)
+    part.parent.mkdir(parents=True)
+    part.write_bytes(b"\xaa" * 4_000)  # not a prefix of the real file
+    _quick(server.url, to, splits=[entry.split])
+    _assert_identical(root, to, [entry])
+    assert server.fetched(entry.path) == ["bytes=4000-", None]
+
+
+def test_existing_file_with_wrong_content_is_replaced(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    entry = manifest.files[0]
+    to = tmp_path / "copy"
+    (to / entry.path).parent.mkdir(parents=True)
+    (to / entry.path).write_bytes(b"\0" * entry.bytes)
+    report = _quick(server.url, to, splits=[entry.split])
+    _assert_identical(root, to, [entry])
+    assert report.skipped == 0
+
+
+@pytest.mark.parametrize("with_length", [True, False])
+def test_file_larger_than_manifest_is_refused(serve, corpus, tmp_path, with_length):
+    root, manifest = corpus
+    server = serve(root)
+    big = manifest.files[0]
+    server.oversize[big.path] = 3 << 20
+    if not with_length:
+        server.no_length.add(big.path)
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError, match="larger than manifest"):
+        _quick(server.url, to, splits=[big.split], retries=3)
+    assert len(server.fetched(big.path)) == 1, "an oversize file is not worth another try"
+    assert not (to / big.path).exists() and not (to / (big.path + PART_SUFFIX)).exists()
+
+
+def _raw_manifest(root: Path, path: str) -> None:
+    text = json.loads((root / MANIFEST_NAME).read_text())
+    text["files"][0]["path"] = path
+    (root / MANIFEST_NAME).write_text(json.dumps(text))
+
+
+@pytest.mark.parametrize("path", ["../../x", "/etc/passwd", "train/../../../x", "a\\..\\x"])
+def test_unsafe_manifest_path_is_refused_before_any_transfer(serve, corpus, tmp_path, path):
+    root, _ = corpus
+    _raw_manifest(root, path)
+    server = serve(root)
+    to = tmp_path / "deep" / "copy"
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    with pytest.raises(ManifestError):
+        _quick(server.url, to)
+    assert [p for p, _, _ in server.requests] == [MANIFEST_NAME]
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+def test_link_in_the_target_is_refused(serve, corpus, tmp_path):
+    root, _ = corpus
+    server = serve(root)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    to = tmp_path / "copy"
+    to.mkdir()
+    (to / "train").symlink_to(outside, target_is_directory=True)
+    with pytest.raises(ManifestError, match="link"):
+        _quick(server.url, to)
+    assert not list(outside.iterdir())
+    assert [p for p, _, _ in server.requests] == [MANIFEST_NAME]
+
+
+def test_planted_part_link_is_not_written_through(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    entry = manifest.files[0]
+    victim = tmp_path / "victim.txt"
+    victim.write_bytes(b"keep me")
+    to = tmp_path / "copy"
+    (to / entry.path).parent.mkdir(parents=True)
+    (to / (entry.path + PART_SUFFIX)).symlink_to(victim)
+    with pytest.raises(DownloadError, match="link"):
+        _quick(server.url, to, splits=[entry.split])
+    assert victim.read_bytes() == b"keep me"
+
+
+def test_local_folder_and_file_url_sources(corpus, tmp_path):
+    root, manifest = corpus
+    for i, source in enumerate([str(root), root.as_uri()]):
+        to = tmp_path / f"copy{i}"
+        report = _quick(source, to, workers=2)
+        _assert_identical(root, to, manifest.files)
+        assert report.downloaded == len(manifest.files)
+
+
+def test_link_in_a_local_source_is_not_followed(corpus, tmp_path):
+    root, manifest = corpus
+    secret = tmp_path / "secret.bin"
+    entry = manifest.files[0]
+    secret.write_bytes((root / entry.path).read_bytes())
+    (root / entry.path).unlink()
+    (root / entry.path).symlink_to(secret)
+    with pytest.raises(DownloadError, match="link") as info:
+        _quick(str(root), tmp_path / "copy", retries=0)
+    assert list(info.value.failures) == [entry.path]
+
+
+def test_hf_source_goes_through_hf_endpoint_with_the_token(serve, corpus, tmp_path, monkeypatch):
+    root, manifest = corpus
+    server = serve(root, prefix="/datasets/warehouse-stl/mini/resolve/refs%2Fpr%2F3")
+    endpoint = server.url.split("/datasets/")[0]
+    monkeypatch.setenv("HF_ENDPOINT", endpoint)
+    monkeypatch.setenv("HF_TOKEN", "hf_secret")
+    to = tmp_path / "copy"
+    _quick("hf://datasets/warehouse-stl/mini@refs/pr/3", to, splits=["ood2"])
+    _assert_identical(root, to, [e for e in manifest.files if e.split == "ood2"])
+    assert {auth for _, _, auth in server.requests} == {"Bearer hf_secret"}
+
+
+def test_token_is_not_sent_to_another_origin_after_a_redirect(serve, corpus, tmp_path, monkeypatch):
+    root, manifest = corpus
+    cdn = serve(root)
+    hub = serve(root, prefix="/datasets/org/name/resolve/main")
+    hub.redirect_to = cdn.url
+    monkeypatch.setenv("HF_ENDPOINT", hub.url.split("/datasets/")[0])
+    monkeypatch.setenv("HF_TOKEN", "hf_secret")
+    to = tmp_path / "copy"
+    _quick("hf://datasets/org/name", to, splits=["train"])
+    _assert_identical(root, to, [e for e in manifest.files if e.split == "train"])
+    assert {auth for _, _, auth in hub.requests} == {"Bearer hf_secret"}
+    assert cdn.requests and {auth for _, _, auth in cdn.requests} == {None}
+
+
+def test_resolve_source(monkeypatch):
+    monkeypatch.delenv("HF_ENDPOINT", raising=False)
+    monkeypatch.delenv("HF_TOKEN", raising=False)
+    assert resolve_source(DEFAULT_SOURCE) == (
+        "https://huggingface.co/datasets/warehouse-stl/warehouse-stl-v1/resolve/main",
+        {},
+    )
+    monkeypatch.setenv("HF_ENDPOINT", "http://mirror.local/")
+    base, headers = resolve_source("hf://datasets/a/b@v1.0")
+    assert base == "http://mirror.local/datasets/a/b/resolve/v1.0" and headers == {}
+    assert resolve_source("https://x.org/corpus/") == ("https://x.org/corpus", {})
+    assert resolve_source("file:///data/c") == ("/data/c", {})
+    for bad in ["hf://models/a/b", "hf://datasets/a", "hf://datasets/a/../b", "ftp://x/y"]:
+        with pytest.raises(DownloadError):
+            resolve_source(bad)
+    assert default_target(DEFAULT_SOURCE) == "warehouse-stl-v1"
+    assert default_target("hf://datasets/a/b@v2") == "b"
+
+
+def test_bad_arguments_and_missing_source(tmp_path):
+    with pytest.raises(DownloadError, match="does not exist"):
+        _quick(str(tmp_path / "nowhere"), tmp_path / "copy")
+    with pytest.raises(ValueError, match="workers"):
+        _quick(str(tmp_path), tmp_path / "copy", workers=0)
+
+
+def test_progress_bar_reaches_the_end(serve, corpus, tmp_path, capsys):
+    root, _ = corpus
+    server = serve(root)
+    download(server.url, tmp_path / "copy", splits=["ood2"], progress=True)
+    assert (tmp_path / "copy" / MANIFEST_NAME).exists()
+    assert "100%" in capsys.readouterr().err
+
+
+def test_consumer_entry_point_reuses_the_core_without_torch(serve, corpus, tmp_path, capsys):
+    assert consumer.download is core.download and consumer.DownloadError is core.DownloadError
+    code = "import sys, loaders.download; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+    root, manifest = corpus
+    server = serve(root)
+    to = tmp_path / "copy"
+    assert consumer.ensure_corpus(to, ["ood2"], server.url, progress=False) == to
+    first = len(server.requests)
+    assert consumer.ensure_corpus(to, ["ood2"], server.url, progress=False) == to
+    assert len(server.requests) == first, "a complete local split needs no network"
+    consumer.ensure_corpus(to, ["ood2", "test"], server.url, progress=False)
+    assert set(load_manifest(to).splits) == {"ood2", "test"}
+
+    assert consumer.main([server.url, "--split", "train", "--to", str(to), "--no-progress"]) == 0
+    assert "downloaded" in capsys.readouterr().out
+    assert consumer.main([server.url, "--split", "ood7", "--to", str(to)]) == 2
+    assert "ood7" in capsys.readouterr().err
