@@ -1,0 +1,629 @@
+"""The certified expert planner: STL-aware scheduling on top of OMPL legs (DESIGN §5).
+
+:func:`plan_expert` turns a task (formula, start pose, limits) in a layout into a trajectory of
+``T+1`` poses, or a rejection with a reason:
+
+1. *Alternatives.* The formula's top-level and/or over temporal terms is expanded into its
+   disjunctive normal form, and so is each term's Boolean χ; an alternative is a set of
+   requirements "F[a,b] in zones S" / "G[a,b] in zones S" (S a conjunction of zones). Each
+   alternative implies the formula, so satisfying any one with a margin is enough.
+2. *Targets.* Each zone set gets one target point: the free point deepest inside all its zones
+   (F's robustness is the depth of the deepest visit, G's the shallowest pose of the dwell).
+3. *Schedules.* For every order of an alternative's visits the earliest feasible times are
+   computed from the exact step counts of the OMPL legs between targets (a leg is driven at
+   ``speed_fraction · d_max`` per step, turning in place by at most ``turn_fraction · δ_max``
+   per step); F visits happen at ``max(a, arrival)``, G visits dwell through ``[a, b]``. The
+   schedule kept is the one with the largest minimum slack before a deadline.
+4. *Trajectory.* The chosen schedule is time-parameterised at dt = 1 s, certified with
+   :func:`schemas.certify.certify` and accepted only if ``certificate.expert_ok()``.
+
+Geometric legs between zone targets depend only on the layout and are cached per layout;
+legs from the start pose are seeded from the task's seed, so a trajectory depends only on
+(layout, task, seed, config).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import math
+import time
+import zlib
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from datagen.roadmap import PLANNER_NAME, ClearanceGrid, Leg, LegPlanner, build_clearance_grid
+from datagen.templates import TaskSpec
+from schemas import stl
+from schemas.certify import MIN_EXPERT_ROBUSTNESS, Certificate, certify
+from schemas.geometry import ObstacleField, Region, wrap_angle
+
+FloatArray = NDArray[np.float64]
+
+#: Name recorded in the certificates of expert trajectories.
+EXPERT_PLANNER = f"{PLANNER_NAME}+stl-schedule"
+_START = "start"
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Tuning of the expert planner (the defaults build the published corpus)."""
+
+    grid_resolution: float = 0.05  # clearance grid spacing (m)
+    clearance_margin: float = 0.05  # clearance kept beyond the robot radius on planned paths (m)
+    target_margin: float = 0.15  # extra clearance of zone target points beyond paths' (m)
+    speed_fraction: float = 0.8  # steps are at most this fraction of d_max
+    turn_fraction: float = 0.8  # heading changes are at most this fraction of dpsi_max
+    min_depth: float = 0.2  # target points lie at least this deep inside their zones (m)
+    max_iterations: int = 20_000  # RRT-Connect iterations per attempt before giving up
+    attempts: int = 2  # OMPL attempts per leg; the shortest path is kept
+    max_alternatives: int = 64  # DNF alternatives considered per formula
+    max_orders: int = 5040  # visit orders tried per alternative (7! covers 7 visits)
+    max_candidates: int = 3  # best schedules time-parameterised and certified before giving up
+    min_robustness: float = MIN_EXPERT_ROBUSTNESS  # certificate threshold for acceptance
+
+    def __post_init__(self) -> None:
+        if not self.grid_resolution > 0:
+            raise ValueError(f"grid_resolution must be positive, got {self.grid_resolution}")
+        if self.clearance_margin < 0 or self.target_margin < 0:
+            raise ValueError("clearance margins must be non-negative")
+        if not (0 < self.speed_fraction <= 1 and 0 < self.turn_fraction <= 1):
+            raise ValueError("speed_fraction and turn_fraction must be in (0, 1]")
+        if self.min_depth <= 0:
+            raise ValueError(f"min_depth must be positive, got {self.min_depth}")
+        if (
+            min(
+                self.max_iterations,
+                self.attempts,
+                self.max_alternatives,
+                self.max_orders,
+                self.max_candidates,
+            )
+            < 1
+        ):
+            raise ValueError(
+                "iteration, attempt, alternative, order and candidate caps must be >= 1"
+            )
+        if self.min_robustness <= 0:
+            raise ValueError(f"min_robustness must be positive, got {self.min_robustness}")
+
+
+@dataclass(frozen=True)
+class Requirement:
+    """One temporal requirement of an alternative: be in all of ``zones`` per ``op``."""
+
+    op: str  # "F" (some step of [a, b]), "G" (every step of [a, b]) or "now" (t = 0)
+    a: int  # window start
+    b: int  # window end (inclusive)
+    zones: frozenset[str]  # conjunction of zones
+
+    @property
+    def label(self) -> str:
+        return " and ".join(sorted(self.zones))
+
+    def __str__(self) -> str:
+        return f"{self.op}[{self.a},{self.b}] in {self.label}"
+
+
+@dataclass(frozen=True)
+class Target:
+    """The point a zone set is visited at."""
+
+    label: str  # "A", or "A and B" for a conjunction
+    point: tuple[float, float]  # world position
+    depth: float  # min over the zones of the signed distance at the point
+
+
+@dataclass(frozen=True)
+class Visit:
+    """One scheduled visit of the chosen schedule."""
+
+    requirement: Requirement  # what the visit satisfies
+    arrive: int  # step at which the robot is (or already was) at the target
+    leave: int  # last step spent at the target for this visit
+
+
+@dataclass(frozen=True)
+class ExpertResult:
+    """The outcome of :func:`plan_expert`."""
+
+    trajectory: FloatArray | None  # [T+1, 3] poses (x, y, yaw) when accepted, else None
+    certificate: Certificate | None  # certificate of the last trajectory built, if any
+    accepted: bool  # certified with robustness >= min_robustness
+    reason: str  # "" when accepted, else "<category>: <explanation>"
+    plan_time_s: float  # wall time of this call (informative)
+    counters: Mapping[str, int] = field(default_factory=dict)  # work done, for reports
+    schedule: tuple[Visit, ...] = ()  # visits of the accepted schedule
+
+    @property
+    def category(self) -> str:
+        """The rejection category (``unreachable``, ``g-conflict``, ...), "" when accepted."""
+        return self.reason.split(":", 1)[0] if self.reason else ""
+
+
+class _Infeasible(Exception):
+    def __init__(self, reason: str, score: float) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.score = score  # higher = closer to feasible; used to pick the reason reported
+
+
+# Scores of structural failures: below any (negative) slack of an order that merely runs late.
+_SCORE_PLANNER = -1e6
+_SCORE_STRUCTURE = -1e5
+
+
+def _dnf_chi(f: stl.Formula) -> list[frozenset[str]]:
+    """χ as a disjunction of zone conjunctions."""
+    if isinstance(f, stl.Atom):
+        return [frozenset({f.region})]
+    if isinstance(f, stl.Or):
+        return list(dict.fromkeys(c for child in f.children for c in _dnf_chi(child)))
+    if isinstance(f, stl.And):
+        out: list[frozenset[str]] = [frozenset()]
+        for child in f.children:
+            out = [a | b for a in out for b in _dnf_chi(child)]
+        return list(dict.fromkeys(out))
+    raise TypeError(f"not a temporal-free formula: {f}")
+
+
+def alternatives(f: stl.Formula, limit: int = 64) -> list[tuple[Requirement, ...]]:
+    """The formula's DNF over requirements; each alternative implies the formula.
+
+    ``G[a,b](A or B)`` is strengthened to "G in A, or G in B" (dwelling in one zone).
+    Raises ``ValueError`` when the expansion exceeds ``limit`` alternatives.
+    """
+
+    def expand(node: stl.Formula) -> list[tuple[Requirement, ...]]:
+        if isinstance(node, stl.Temporal):
+            op = "F" if isinstance(node, stl.Eventually) else "G"
+            return [(Requirement(op, node.a, node.b, c),) for c in _dnf_chi(node.child)]
+        if node.is_temporal_free:
+            return [(Requirement("now", 0, 0, c),) for c in _dnf_chi(node)]
+        if isinstance(node, stl.Or):
+            out = [alt for child in node.children for alt in expand(child)]
+        elif isinstance(node, stl.And):
+            out = [()]
+            for child in node.children:
+                out = [a + b for a in out for b in expand(child)]
+                if len(out) > limit:
+                    break
+        else:
+            raise TypeError(f"not a formula of the fragment: {node}")
+        if len(out) > limit:
+            raise ValueError(f"formula {f} expands into more than {limit} alternatives")
+        return [tuple(dict.fromkeys(alt)) for alt in out]
+
+    alts = list(dict.fromkeys(expand(f)))
+    if len(alts) > limit:
+        raise ValueError(f"formula {f} expands into more than {limit} alternatives")
+    return alts
+
+
+def _fingerprint(layout: Any) -> str:
+    text = repr((layout.arena, tuple(layout.obstacles), tuple(layout.regions)))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _derived_seed(*parts: object) -> int:
+    digest = hashlib.sha256("|".join(map(str, parts)).encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+@dataclass(frozen=True)
+class _Motion:
+    """Step counts of driving one leg; used both to schedule and to build poses."""
+
+    headings: FloatArray  # [K-1] heading of each segment
+    move_steps: tuple[int, ...]  # steps per segment
+    points: FloatArray  # [K, 2] waypoints
+
+
+class ExpertPlanner:
+    """The expert planner of one layout, holding its clearance grid, targets and legs."""
+
+    def __init__(
+        self, layout: Any, robot_radius: float = 0.3, config: ExpertConfig | None = None
+    ) -> None:
+        self.layout = layout
+        self.config = config or ExpertConfig()
+        self.robot_radius = float(robot_radius)
+        self.fingerprint = _fingerprint(layout)
+        self.regions: dict[str, Region] = stl.region_map(layout.regions)
+        self.field = ObstacleField(layout.obstacles)
+        cfg = self.config
+        self.grid: ClearanceGrid = build_clearance_grid(
+            layout.arena,
+            self.field.obstacles,
+            cfg.grid_resolution,
+            cap=max(2.0, robot_radius + cfg.clearance_margin + cfg.target_margin + 0.5),
+        )
+        self.legs = LegPlanner(
+            layout.arena,
+            self.field,
+            self.grid,
+            robot_radius,
+            cfg.clearance_margin,
+            max_iterations=cfg.max_iterations,
+            attempts=cfg.attempts,
+        )
+        self._targets: dict[frozenset[str], Target | str] = {}
+        self._target_legs: dict[tuple[str, str], Leg | None] = {}
+
+    # -- targets ---------------------------------------------------------------------------
+
+    def target(self, zones: frozenset[str]) -> Target:
+        """The target point of a zone conjunction; raises :class:`_Infeasible` if none."""
+        if zones not in self._targets:
+            self._targets[zones] = self._find_target(zones)
+        found = self._targets[zones]
+        if isinstance(found, str):
+            raise _Infeasible(found, _SCORE_STRUCTURE)
+        return found
+
+    def _find_target(self, zones: frozenset[str]) -> Target | str:
+        label = " and ".join(sorted(zones))
+        missing = sorted(zones - set(self.regions))
+        if missing:
+            raise ValueError(
+                f"the formula uses zone {missing[0]}, the layout has {sorted(self.regions)}"
+            )
+        regions = [self.regions[z] for z in sorted(zones)]
+        boxes = np.array([r.bounds for r in regions])
+        x0, y0 = boxes[:, 0].max(), boxes[:, 1].max()
+        x1, y1 = boxes[:, 2].min(), boxes[:, 3].min()
+        disjoint = f"disjoint: zones {label} do not overlap, no point is in all of them"
+        if x0 >= x1 or y0 >= y1:
+            return disjoint
+        g = self.grid
+        (i0, i1), (j0, j1) = g.nearest_index(np.array([[x0, y0], [x1, y1]]))
+        nodes = g.nodes()[i0 : i1 + 1, j0 : j1 + 1]
+        depth = np.min([r.signed_distance(nodes) for r in regions], axis=0)
+        if depth.max() <= 0:
+            return disjoint
+        free = g.values[i0 : i1 + 1, j0 : j1 + 1] >= self.legs.threshold + self.config.target_margin
+        score = np.where(free, depth, -np.inf)
+        k = int(np.argmax(score))
+        i, j = np.unravel_index(k, score.shape)
+        if not score[i, j] >= self.config.min_depth:
+            return (
+                f"shallow: no free point lies {self.config.min_depth:g} m inside zone "
+                f"{label} with the robot's clearance"
+            )
+        p = nodes[i, j]
+        return Target(label, (float(p[0]), float(p[1])), float(depth[i, j]))
+
+    # -- legs ------------------------------------------------------------------------------
+
+    def target_leg(self, a: Target, b: Target) -> Leg | None:
+        """The cached leg between two targets (planned once per layout, in either direction)."""
+        if a.label == b.label:
+            return Leg(np.array([a.point, a.point]), 0.0, math.inf)
+        key = (a.label, b.label) if a.label < b.label else (b.label, a.label)
+        if key not in self._target_legs:
+            lo, hi = (a, b) if a.label < b.label else (b, a)
+            seed = _derived_seed(self.fingerprint, self.robot_radius, *key)
+            self._target_legs[key] = self.legs.plan(lo.point, hi.point, seed)
+        leg = self._target_legs[key]
+        if leg is None or a.label == key[0]:
+            return leg
+        return leg.reversed()
+
+    # -- motion ----------------------------------------------------------------------------
+
+    def _motion(self, leg: Leg, d_max: float) -> _Motion:
+        pts = leg.waypoints
+        delta = np.diff(pts, axis=0)
+        lengths = np.hypot(delta[:, 0], delta[:, 1])
+        keep = lengths > 1e-9
+        headings = np.arctan2(delta[keep, 1], delta[keep, 0])
+        v = self.config.speed_fraction * d_max
+        steps = tuple(int(math.ceil(L / v - 1e-9)) for L in lengths[keep])
+        pts = np.concatenate([pts[:1], pts[1:][keep]])
+        return _Motion(headings, steps, pts)
+
+    def _turn_steps(self, dyaw: float, dpsi_max: float) -> int:
+        """Steps to turn by ``dyaw``, the last of which moves along the new heading."""
+        w = self.config.turn_fraction * dpsi_max
+        return int(math.ceil(abs(dyaw) / w - 1e-9))
+
+    def _travel_steps(self, motion: _Motion, yaw: float, dpsi_max: float) -> tuple[int, float]:
+        """(steps, final yaw) of driving ``motion`` starting with heading ``yaw``."""
+        total = 0
+        for heading, n in zip(motion.headings, motion.move_steps, strict=True):
+            turn = self._turn_steps(float(wrap_angle(heading - yaw)), dpsi_max)
+            total += max(turn - 1, 0) + n
+            yaw = float(heading)
+        return total, yaw
+
+    def _drive(self, motion: _Motion, pose: FloatArray, dpsi_max: float) -> list[FloatArray]:
+        """Poses after ``pose`` along ``motion``: turn in place where needed, then move."""
+        out: list[FloatArray] = []
+        yaw = float(pose[2])
+        for k, (heading, n) in enumerate(zip(motion.headings, motion.move_steps, strict=True)):
+            dyaw = float(wrap_angle(heading - yaw))
+            turns = self._turn_steps(dyaw, dpsi_max)
+            p0, p1 = motion.points[k], motion.points[k + 1]
+            for m in range(1, turns):
+                out.append(np.array([p0[0], p0[1], yaw + dyaw * m / turns]))
+            for m in range(1, n + 1):
+                p = p0 + (p1 - p0) * (m / n)
+                out.append(np.array([p[0], p[1], heading]))
+            yaw = float(heading)
+        return out
+
+    # -- scheduling ------------------------------------------------------------------------
+
+    def plan(self, task: TaskSpec, seed: int) -> ExpertResult:
+        """Plan, time-parameterise and certify an expert trajectory for ``task``."""
+        t0 = time.perf_counter()
+        if task.start_pose is None:
+            raise ValueError(
+                "the task has no start pose; draw one with sample_start_pose(layout, rng)"
+            )
+        if abs(task.robot_radius - self.robot_radius) > 1e-12:
+            raise ValueError(
+                f"task robot radius {task.robot_radius} differs from the planner's "
+                f"{self.robot_radius}"
+            )
+        unknown = sorted(set(task.formula.regions) - set(self.regions))
+        if unknown:
+            raise ValueError(
+                f"the formula uses zone {unknown[0]}, the layout has {sorted(self.regions)}"
+            )
+        stats0 = (self.legs.stats.legs, self.legs.stats.attempts, self.legs.stats.validity_checks)
+        counters: dict[str, int] = {"alternatives": 0, "orders": 0, "candidates": 0}
+        result = self._plan(task, int(seed), counters)
+        s = self.legs.stats
+        counters["legs"] = s.legs - stats0[0]
+        counters["ompl_runs"] = s.attempts - stats0[1]
+        counters["validity_checks"] = s.validity_checks - stats0[2]
+        elapsed = time.perf_counter() - t0
+        cert = result[1]
+        if cert is not None:
+            cert = dataclasses.replace(cert, plan_time_s=elapsed)
+        return ExpertResult(result[0], cert, result[2], result[3], elapsed, counters, result[4])
+
+    def _plan(
+        self, task: TaskSpec, seed: int, counters: dict[str, int]
+    ) -> tuple[FloatArray | None, Certificate | None, bool, str, tuple[Visit, ...]]:
+        start = np.asarray(task.start_pose, dtype=np.float64)
+        if not self.legs.is_free(start[:2]):
+            return None, None, False, "start: the start pose is not in free space", ()
+        alts = alternatives(task.formula, self.config.max_alternatives)
+        counters["alternatives"] = len(alts)
+        start_legs: dict[str, Leg | None] = {}
+        candidates: list[tuple[float, float, int, list[Visit]]] = []
+        best_failure: _Infeasible | None = None
+        for k, alt in enumerate(alts):
+            try:
+                slack, length, visits = self._schedule(alt, task, seed, start, start_legs, counters)
+            except _Infeasible as exc:
+                if best_failure is None or exc.score > best_failure.score:
+                    best_failure = exc
+                continue
+            candidates.append((-slack, length, k, visits))
+        if not candidates:
+            assert best_failure is not None
+            return None, None, False, best_failure.reason, ()
+        candidates.sort(key=lambda c: (c[0], c[1], c[2]))
+        last: tuple[FloatArray | None, Certificate | None] = (None, None)
+        for _, _, _, visits in candidates[: self.config.max_candidates]:
+            counters["candidates"] += 1
+            traj = self._trajectory(visits, task, start, start_legs)
+            cert = certify(
+                traj,
+                task.formula,
+                self.regions,
+                self.field,
+                self.layout.arena,
+                d_max=task.d_max,
+                dpsi_max=task.dpsi_max,
+                robot_radius=task.robot_radius,
+                planner=EXPERT_PLANNER,
+            )
+            last = (traj, cert)
+            if cert.expert_ok(self.config.min_robustness):
+                return traj, cert, True, "", tuple(visits)
+        traj, cert = last
+        assert cert is not None
+        if not cert.success:
+            what = (
+                "collides"
+                if not cert.collision_free
+                else "breaks the limits"
+                if not cert.feasible
+                else "misses the formula"
+            )
+            return None, cert, False, f"certificate: the trajectory {what}", ()
+        return (
+            None,
+            cert,
+            False,
+            (f"certificate: robustness {cert.robustness:.3f} < {self.config.min_robustness:g}"),
+            (),
+        )
+
+    def _start_leg(
+        self, target: Target, start: FloatArray, seed: int, cache: dict[str, Leg | None]
+    ) -> Leg | None:
+        if target.label not in cache:
+            entropy = [seed, zlib.crc32(target.label.encode())]
+            leg_seed = int(np.random.SeedSequence(entropy).generate_state(1)[0])
+            cache[target.label] = self.legs.plan(start[:2], target.point, leg_seed)
+        return cache[target.label]
+
+    def _schedule(
+        self,
+        alt: Sequence[Requirement],
+        task: TaskSpec,
+        seed: int,
+        start: FloatArray,
+        start_legs: dict[str, Leg | None],
+        counters: dict[str, int],
+    ) -> tuple[float, float, list[Visit]]:
+        """(min slack, travel length, visits) of the best order of one alternative."""
+        reqs = [r for r in alt if r.op != "now"]
+        for r in alt:
+            if r.op == "now":
+                depth = min(float(self.regions[z].signed_distance(start[:2])) for z in r.zones)
+                if depth < self.config.min_robustness:
+                    raise _Infeasible(
+                        f"start: the start pose is not inside zone {r.label}", _SCORE_STRUCTURE
+                    )
+        targets = {r: self.target(r.zones) for r in reqs}
+        gs = [r for r in reqs if r.op == "G"]
+        for g1, g2 in itertools.combinations(gs, 2):
+            if g1.zones != g2.zones and max(g1.a, g2.a) <= min(g1.b, g2.b):
+                try:
+                    self.target(g1.zones | g2.zones)
+                except _Infeasible:
+                    raise _Infeasible(
+                        f"g-conflict: G windows [{g1.a},{g1.b}] in {g1.label} and "
+                        f"[{g2.a},{g2.b}] in {g2.label} overlap in disjoint zones",
+                        _SCORE_STRUCTURE,
+                    ) from None
+        if not reqs:
+            return float(task.horizon), 0.0, []
+
+        motions: dict[tuple[str, str], _Motion] = {}
+
+        def motion(src: Target | None, dst: Target) -> _Motion:
+            key = (src.label if src else _START, dst.label)
+            if key not in motions:
+                leg = (
+                    self._start_leg(dst, start, seed, start_legs)
+                    if src is None
+                    else self.target_leg(src, dst)
+                )
+                if leg is None:
+                    where = "the start" if src is None else f"zone {src.label}"
+                    raise _Infeasible(
+                        f"planner: no path found from {where} to zone {dst.label}", _SCORE_PLANNER
+                    )
+                motions[key] = self._motion(leg, task.d_max)
+            return motions[key]
+
+        best: tuple[float, float, list[Visit]] | None = None
+        worst_fail: _Infeasible | None = None
+        orders = itertools.islice(itertools.permutations(reqs), self.config.max_orders)
+        for order in orders:
+            counters["orders"] += 1
+            try:
+                slack, length, visits = self._evaluate(
+                    order, targets, motion, task, float(start[2])
+                )
+            except _Infeasible as exc:
+                if exc.score <= _SCORE_PLANNER:
+                    raise
+                if worst_fail is None or exc.score > worst_fail.score:
+                    worst_fail = exc
+                continue
+            if best is None or (slack, -length) > (best[0], -best[1]):
+                best = (slack, length, visits)
+        if best is None:
+            assert worst_fail is not None
+            raise worst_fail
+        return best
+
+    def _evaluate(
+        self,
+        order: Sequence[Requirement],
+        targets: Mapping[Requirement, Target],
+        motion: Any,
+        task: TaskSpec,
+        yaw: float,
+    ) -> tuple[float, float, list[Visit]]:
+        """Earliest times of one visit order; raises :class:`_Infeasible` if a deadline fails."""
+        here: Target | None = None
+        t_now, dwell_from = 0, 0
+        slack = math.inf
+        length = 0.0
+        visits: list[Visit] = []
+        for req in order:
+            tgt = targets[req]
+            if here is not None and here.label == tgt.label:
+                arrive = dwell_from
+            else:
+                m = motion(here, tgt)
+                steps, yaw = self._travel_steps(m, yaw, task.dpsi_max)
+                length += float(np.hypot(*np.diff(m.points, axis=0).T).sum())
+                arrive = t_now + steps
+                dwell_from = arrive
+                here = tgt
+            deadline = req.b if req.op == "F" else req.a
+            if arrive > deadline:
+                what = "the G window" if req.op == "G" else "the F window's end"
+                raise _Infeasible(
+                    f"unreachable: zone {tgt.label} not reachable before t={deadline} "
+                    f"({what}; earliest arrival t={arrive})",
+                    float(deadline - arrive),
+                )
+            slack = min(slack, float(deadline - arrive))
+            leave = max(req.a, arrive) if req.op == "F" else req.b
+            t_now = max(t_now, leave)
+            visits.append(Visit(req, arrive, t_now))
+        return slack, length, visits
+
+    def _trajectory(
+        self,
+        visits: Sequence[Visit],
+        task: TaskSpec,
+        start: FloatArray,
+        start_legs: Mapping[str, Leg | None],
+    ) -> FloatArray:
+        poses: list[FloatArray] = [start.copy()]
+        here: Target | None = None
+        for visit in visits:
+            tgt = self.target(visit.requirement.zones)
+            if here is None or here.label != tgt.label:
+                leg = start_legs[tgt.label] if here is None else self.target_leg(here, tgt)
+                assert leg is not None
+                poses.extend(self._drive(self._motion(leg, task.d_max), poses[-1], task.dpsi_max))
+                here = tgt
+            while len(poses) <= visit.leave:
+                poses.append(poses[-1].copy())
+        while len(poses) <= task.horizon:
+            poses.append(poses[-1].copy())
+        traj = np.array(poses[: task.horizon + 1])
+        traj[:, 2] = wrap_angle(traj[:, 2])
+        return traj
+
+
+_CACHE: OrderedDict[tuple[str, float, ExpertConfig], ExpertPlanner] = OrderedDict()
+_CACHE_SIZE = 4
+
+
+def planner_for(
+    layout: Any, robot_radius: float = 0.3, config: ExpertConfig | None = None
+) -> ExpertPlanner:
+    """The (cached) :class:`ExpertPlanner` of a layout; a few recent layouts are kept."""
+    config = config or ExpertConfig()
+    key = (_fingerprint(layout), float(robot_radius), config)
+    planner = _CACHE.get(key)
+    if planner is None:
+        planner = ExpertPlanner(layout, robot_radius, config)
+        _CACHE[key] = planner
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    else:
+        _CACHE.move_to_end(key)
+    return planner
+
+
+def plan_expert(
+    layout: Any, task: TaskSpec, seed: int, config: ExpertConfig | None = None
+) -> ExpertResult:
+    """Plan a certified expert trajectory for ``task`` in ``layout`` (DESIGN §5).
+
+    ``layout`` has ``arena``, ``obstacles`` and ``regions``. Infeasible tasks come back with
+    ``accepted=False`` and a reason; bad input (no start pose, unknown zones) raises
+    ``ValueError``. The same (layout, task, seed, config) always gives the same trajectory.
+    """
+    return planner_for(layout, task.robot_radius, config).plan(task, seed)
