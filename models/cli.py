@@ -1,0 +1,89 @@
+"""The ``smsp`` command line: ``smsp train ...`` (one sub-command per verb).
+
+A verb is a pair (``add_arguments(parser)``, ``run(args) -> int``) registered in
+:data:`VERBS`; adding one is a few lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from models.config import PRESETS, get_config
+from models.smsp import MODEL_NAMES
+
+Verb = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
+
+
+def _add_train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", choices=MODEL_NAMES, default="smsp", help="S-MSP or the baseline")
+    p.add_argument("--data", required=True, help="corpus folder (with train/ and optional val/)")
+    p.add_argument("--config", choices=sorted(PRESETS), default="tiny", help="preset")
+    p.add_argument("--out", default=None, help="run folder (default runs/<model>-<config>)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps")
+    p.add_argument("--epochs", type=int, default=None, help="epochs of the schedule")
+    p.add_argument("--batch-size", type=int, default=None, help="episodes per step per process")
+    p.add_argument("--lr", type=float, default=None, help="base learning rate")
+    p.add_argument("--seed", type=int, default=None, help="seed of init, shuffling, sampling")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--num-workers", type=int, default=None, help="DataLoader workers")
+    p.add_argument(
+        "--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last.pt"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    """Train S-MSP or the baseline on a corpus."""
+    from models.train import train
+
+    cfg = get_config(args.config)
+    overrides = {
+        "max_steps": args.max_steps,
+        "epochs": args.epochs,
+        "batch_size": args.batch_size,
+        "lr": args.lr,
+        "seed": args.seed,
+        "num_workers": args.num_workers,
+    }
+    cfg = cfg.replace(train={k: v for k, v in overrides.items() if v is not None})
+    result = train(
+        args.data,
+        model_name=args.model,
+        config=cfg,
+        run_dir=args.out,
+        device=args.device,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    print(
+        f"trained {args.model} for {result.step} steps: last loss {result.last_loss:.4f}, "
+        f"best {result.best_metric:.4f}; checkpoints in {result.run_dir / 'checkpoints'}"
+    )
+    return 0
+
+
+VERBS: list[Verb] = [("train", _add_train, _run_train)]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``smsp`` console script."""
+    parser = argparse.ArgumentParser(prog="smsp", description="S-MSP planner tools")
+    sub = parser.add_subparsers(dest="verb", required=True)
+    runners = {}
+    for name, add, run in VERBS:
+        add(sub.add_parser(name, help=(run.__doc__ or name).strip().splitlines()[0]))
+        runners[name] = run
+    args = parser.parse_args(argv)
+    from models.train import TrainingError
+
+    try:
+        return runners[args.verb](args)
+    except (TrainingError, ValueError, FileNotFoundError) as exc:
+        print(f"smsp {args.verb}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

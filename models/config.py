@@ -1,0 +1,303 @@
+"""Typed configurations of S-MSP, its loss and its training: ``tiny`` (CPU) and ``paper``.
+
+A :class:`RunConfig` bundles a :class:`ModelConfig`, a :class:`LossConfig` and a
+:class:`TrainConfig`; :func:`get_config` returns a named preset, and ``to_dict``/``from_dict``
+give the JSON-able form stored in checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+BACKBONES = ("cnn", "swin")
+TEXT_ENCODERS = ("char", "hf")
+ALPHA_MODES = ("scalar", "channel")
+HEADS = ("bounded", "free")
+
+
+def _positive(obj: object, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not value > 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be positive, got {value!r}")
+
+
+def _non_negative(obj: object, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not value >= 0:
+            raise ValueError(f"{type(obj).__name__}.{name} must be >= 0, got {value!r}")
+
+
+def _choice(obj: object, name: str, options: tuple[str, ...]) -> None:
+    value = getattr(obj, name)
+    if value not in options:
+        raise ValueError(f"{type(obj).__name__}.{name} must be one of {options}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of S-MSP (paper §V) and of the dense baseline."""
+
+    horizon: int = 80  # T, number of predicted poses
+    image_size: tuple[int, int] = (96, 144)  # (H, W) every view is resized to
+    max_views: int = 8  # size of the per-view embedding table
+    d_model: int = 64  # d, width of every token
+    num_heads: int = 4  # attention heads everywhere
+    dropout: float = 0.0  # dropout in attention and FFNs
+    backbone: str = "cnn"  # "cnn" (small CNN from scratch) or "swin" (timm Swin-B, local weights)
+    backbone_weights: str = ""  # path of a local Swin-B state dict (backbone "swin" only)
+    cnn_widths: tuple[int, int, int, int] = (16, 32, 48, 64)  # channels of the 4 CNN stages
+    num_latents: int = 32  # N, learned latent queries of the image aggregation
+    latent_layers: int = 2  # cross-attention aggregation layers
+    text_encoder: str = "char"  # "char" (byte-level transformer from scratch) or "hf"
+    text_model: str = ""  # local path / name of a Hugging Face encoder (text_encoder "hf")
+    text_layers: int = 1  # transformer layers of the char-level text encoder
+    max_text_len: int = 192  # formula text is cut to this many bytes
+    text_tokens: int = 1  # m_text, text tokens appended to the memory
+    struct_layers: int = 1  # transformer layers of the structural STL encoder
+    max_depth: int = 8  # size of the AST-depth embedding table
+    max_arity: int = 16  # size of the arity embedding table
+    struct_in_memory: bool = True  # also append [CLS; S] to the decoder memory
+    decoder_layers: int = 4  # causal decoder blocks
+    ffn_dim: int = 128  # hidden width of dense and expert FFNs
+    moe_layers: int = 2  # L_moe, last decoder layers whose FFN is the HKV-MoE (0 = dense)
+    num_bands: int = 3  # K, time bands per temporal operator; buckets = 2·K + 1 (free)
+    experts_per_bucket: int = 2  # E'
+    top_k: int = 2  # experts chosen inside the active bucket
+    router_dim: int = 32  # d_k of the hierarchical key-value router
+    router_temperature: float = 1.0  # τ dividing the router logits
+    alpha_mode: str = "scalar"  # MoE blend gate α: "scalar" or "channel"
+    alpha_init: float = -4.0  # initial gate logit, sigmoid(-4) ≈ 0.018 (towards the dense path)
+    head: str = "bounded"  # "bounded": |Δ| ≤ limits by tanh; "free": unbounded linear deltas
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
+        object.__setattr__(self, "cnn_widths", tuple(int(v) for v in self.cnn_widths))
+        _positive(
+            self,
+            "horizon",
+            "max_views",
+            "d_model",
+            "num_heads",
+            "num_latents",
+            "latent_layers",
+            "max_text_len",
+            "text_tokens",
+            "max_depth",
+            "max_arity",
+            "decoder_layers",
+            "ffn_dim",
+            "num_bands",
+            "experts_per_bucket",
+            "top_k",
+            "router_dim",
+            "router_temperature",
+        )
+        _non_negative(self, "text_layers", "struct_layers", "moe_layers", "dropout")
+        if len(self.image_size) != 2 or min(self.image_size) < 32:
+            raise ValueError(f"image_size must be (H, W) with both >= 32, got {self.image_size}")
+        if len(self.cnn_widths) != 4 or min(self.cnn_widths) < 1:
+            raise ValueError(f"cnn_widths must be 4 positive ints, got {self.cnn_widths}")
+        if self.d_model % self.num_heads:
+            raise ValueError(f"d_model {self.d_model} not divisible by num_heads {self.num_heads}")
+        if self.moe_layers > self.decoder_layers:
+            raise ValueError(
+                f"moe_layers {self.moe_layers} exceeds decoder_layers {self.decoder_layers}"
+            )
+        if self.top_k > self.experts_per_bucket:
+            raise ValueError(f"top_k {self.top_k} exceeds experts_per_bucket")
+        if not self.dropout < 1:
+            raise ValueError(f"dropout must be < 1, got {self.dropout}")
+        if not math.isfinite(self.alpha_init):
+            raise ValueError("alpha_init must be finite")
+        _choice(self, "backbone", BACKBONES)
+        _choice(self, "text_encoder", TEXT_ENCODERS)
+        _choice(self, "alpha_mode", ALPHA_MODES)
+        _choice(self, "head", HEADS)
+
+    @property
+    def num_buckets(self) -> int:
+        """Routing buckets: F and G × K bands, plus one for steps no temporal operator covers."""
+        return 2 * self.num_bands + 1
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights and constants of the composite loss, Eq. (11)."""
+
+    w_rec: float = 1.0  # reconstruction (mean over t of squared pose error, yaw wrapped)
+    w_end: float = 1.0  # end-point squared xy error
+    w_obs: float = 1.0  # obstacle barrier
+    w_feas: float = 1.0  # step-length / heading-change hinges
+    w_stl: float = 1.0  # STL hinge [γ − ρ̃]_+
+    w_moe: float = 0.01  # MoE regularisers
+    lambda_psi: float = 1.0  # weight of the heading hinge inside the feasibility term
+    lambda_bal: float = 1.0  # load-balancing weight inside R_MoE
+    lambda_ent: float = 0.1  # gate-entropy weight inside R_MoE
+    gamma: float = 0.2  # robustness margin γ of the STL hinge
+    stl_k: float = 300.0  # smoothing temperature k of the smooth robustness
+    obs_margin: float = 0.05  # metres of clearance beyond the robot radius still penalised
+    obs_sharpness: float = 10.0  # β of softplus(β·(margin − sd))/β, in 1/m
+
+    def __post_init__(self) -> None:
+        _non_negative(
+            self,
+            "w_rec",
+            "w_end",
+            "w_obs",
+            "w_feas",
+            "w_stl",
+            "w_moe",
+            "lambda_psi",
+            "lambda_bal",
+            "lambda_ent",
+            "gamma",
+            "obs_margin",
+        )
+        _positive(self, "stl_k", "obs_sharpness")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser, schedules and bookkeeping of a training run."""
+
+    batch_size: int = 4  # episodes per optimiser step (per process under DDP)
+    lr: float = 1e-3  # base learning rate
+    weight_decay: float = 1e-2  # decay of the weight group
+    router_lr_mult: float = 2.0  # router keys train at this multiple of lr
+    router_weight_decay: float = 1e-3  # small decay of the router keys
+    betas: tuple[float, float] = (0.9, 0.95)  # AdamW betas
+    epochs: int = 24  # training length when max_steps is 0
+    max_steps: int = 0  # stop after this many optimiser steps (0 = epochs decide)
+    lr_warmup_steps: int = 50  # linear learning-rate warm-up, then cosine decay to 10 %
+    tf_decay_epochs: float = 12.0  # E of ρ(e) = max(0, 1 − e/E), teacher-forcing probability
+    loss_warmup_epochs: float = 4.0  # E_warm of the secondary-weight warm-up r(e)
+    loss_warmup_min: float = 0.1  # r_min
+    grad_clip: float = 1.0  # max global gradient norm (0 disables)
+    log_every: int = 10  # steps between metrics.csv rows
+    val_every: int = 0  # steps between validations (0 = once per epoch)
+    val_batches: int = 8  # batches of the val split per validation (0 = all)
+    seed: int = 0  # seed of parameter init, shuffling, scheduled sampling and dropout
+    num_workers: int = 0  # DataLoader worker processes
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
+        _positive(self, "batch_size", "lr", "router_lr_mult", "epochs", "log_every")
+        _positive(self, "tf_decay_epochs", "loss_warmup_min")
+        _non_negative(
+            self,
+            "weight_decay",
+            "router_weight_decay",
+            "max_steps",
+            "lr_warmup_steps",
+            "loss_warmup_epochs",
+            "grad_clip",
+            "val_every",
+            "val_batches",
+            "seed",
+            "num_workers",
+        )
+        if self.loss_warmup_min > 1:
+            raise ValueError(f"loss_warmup_min must be in (0, 1], got {self.loss_warmup_min}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            raise ValueError(f"betas must be two values in [0, 1), got {self.betas}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything a training run needs besides the data and the model name."""
+
+    name: str = "tiny"  # preset name, informative only
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able dict (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        parts: dict[str, Any] = {"name": data.get("name", "custom")}
+        for key, kind in (("model", ModelConfig), ("loss", LossConfig), ("train", TrainConfig)):
+            values = dict(data.get(key, {}))
+            known = {f.name for f in dataclasses.fields(kind)}
+            unknown = sorted(set(values) - known)
+            if unknown:
+                raise ValueError(f"unknown {key} config keys: {unknown}")
+            parts[key] = kind(**values)
+        extra = sorted(set(data) - {"name", "model", "loss", "train"})
+        if extra:
+            raise ValueError(f"unknown config sections: {extra}")
+        return cls(**parts)
+
+    def replace(self, **sections: Any) -> RunConfig:
+        """A copy with ``model=``/``loss=``/``train=`` fields overridden by dicts."""
+        out: dict[str, Any] = {}
+        for key, value in sections.items():
+            if key == "name":
+                out[key] = value
+                continue
+            if key not in ("model", "loss", "train"):
+                raise ValueError(f"unknown config section {key!r}")
+            out[key] = dataclasses.replace(getattr(self, key), **value)
+        return dataclasses.replace(self, **out)
+
+
+def tiny() -> RunConfig:
+    """A model that trains on a laptop CPU in minutes: d = 64, 96×144 views."""
+    return RunConfig(name="tiny")
+
+
+def paper() -> RunConfig:
+    """The published configuration (paper §VI-B, DESIGN §7)."""
+    return RunConfig(
+        name="paper",
+        model=ModelConfig(
+            image_size=(480, 720),
+            d_model=512,
+            num_heads=4,
+            dropout=0.1,
+            backbone="cnn",
+            cnn_widths=(64, 128, 256, 512),
+            num_latents=512,
+            latent_layers=2,
+            text_layers=2,
+            struct_layers=2,
+            decoder_layers=4,
+            ffn_dim=128,
+            moe_layers=2,
+            num_bands=3,
+            experts_per_bucket=2,
+            top_k=2,
+            router_dim=64,
+            router_temperature=1.0,
+        ),
+        loss=LossConfig(gamma=0.2, stl_k=300.0),
+        train=TrainConfig(
+            batch_size=12,
+            lr=1e-5,
+            weight_decay=1e-2,
+            router_lr_mult=2.0,
+            router_weight_decay=1e-3,
+            betas=(0.9, 0.95),
+            epochs=24,
+            lr_warmup_steps=500,
+        ),
+    )
+
+
+PRESETS = {"tiny": tiny, "paper": paper}
+
+
+def get_config(name: str) -> RunConfig:
+    """The preset ``name`` (``tiny`` or ``paper``)."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}") from None

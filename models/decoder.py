@@ -1,0 +1,221 @@
+"""Autoregressive causal trajectory decoder with KV caching (paper §V-B).
+
+Step ``t`` (index ``i = t − 1``) reads the query ``E_frame(ỹ_{t−1}) + E_time(t) + E_pos(t)``,
+attends causally to the earlier steps and across to the memory ``M0``, and runs a dense FFN
+or, in the last ``L_moe`` blocks, the STL-structured :class:`~models.moe.HKVMoE`.
+
+For inference :class:`DecoderCache` keeps each block's self-attention keys/values in
+preallocated buffers and projects the memory to cross-attention keys/values once, so a step
+costs one token's work instead of re-encoding the whole memory and prefix.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from models.config import ModelConfig
+from models.encoders import sinusoidal_1d
+from models.moe import DenseFFN, HKVMoE, RoutingInfo, StepPlan
+
+
+class Attention(nn.Module):
+    """Multi-head attention whose key/value projection can be computed and cached apart."""
+
+    def __init__(self, d_model: int, num_heads: int, dropout: float) -> None:
+        super().__init__()
+        self.h = num_heads
+        self.dh = d_model // num_heads
+        self.q = nn.Linear(d_model, d_model)
+        self.kv = nn.Linear(d_model, 2 * d_model)
+        self.out = nn.Linear(d_model, d_model)
+        self.dropout = dropout
+
+    def keys_values(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``x [B, N, d]`` → keys, values ``[B, h, N, dh]``."""
+        k, v = self.kv(x).view(x.shape[0], x.shape[1], 2, self.h, self.dh).unbind(2)
+        return k.transpose(1, 2), v.transpose(1, 2)
+
+    def attend(
+        self,
+        x: Tensor,
+        k: Tensor,
+        v: Tensor,
+        mask: Tensor | None = None,
+        causal: bool = False,
+    ) -> Tensor:
+        """Queries from ``x [B, n, d]`` over keys/values ``[B, h, N, dh]``; ``mask`` True = keep."""
+        b, n, d = x.shape
+        q = self.q(x).view(b, n, self.h, self.dh).transpose(1, 2)
+        out = F.scaled_dot_product_attention(
+            q,
+            k,
+            v,
+            attn_mask=mask,
+            dropout_p=self.dropout if self.training else 0.0,
+            is_causal=causal,
+        )
+        return self.out(out.transpose(1, 2).reshape(b, n, d))
+
+
+class DecoderBlock(nn.Module):
+    """Pre-norm block: causal self-attention, memory cross-attention, dense or MoE FFN."""
+
+    def __init__(self, cfg: ModelConfig, moe: bool) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.norm_self = nn.LayerNorm(d)
+        self.self_attn = Attention(d, cfg.num_heads, cfg.dropout)
+        self.norm_cross = nn.LayerNorm(d)
+        self.cross_attn = Attention(d, cfg.num_heads, cfg.dropout)
+        self.norm_ffn = nn.LayerNorm(d)
+        self.ffn: nn.Module
+        if moe:
+            self.ffn = HKVMoE(
+                d,
+                cfg.ffn_dim,
+                cfg.num_buckets,
+                cfg.experts_per_bucket,
+                cfg.top_k,
+                cfg.router_dim,
+                cfg.router_temperature,
+                cfg.alpha_mode,
+                cfg.alpha_init,
+                cfg.dropout,
+            )
+        else:
+            self.ffn = DenseFFN(d, cfg.ffn_dim, cfg.dropout)
+        self.is_moe = moe
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def _ffn(self, x: Tensor, buckets: Tensor) -> tuple[Tensor, RoutingInfo | None]:
+        h = self.norm_ffn(x)
+        if self.is_moe:
+            out, info = self.ffn(h, buckets)
+            return x + self.drop(out), info
+        return x + self.drop(self.ffn(h)), None
+
+    def forward(
+        self, x: Tensor, mem_kv: tuple[Tensor, Tensor], mem_mask: Tensor, buckets: Tensor
+    ) -> tuple[Tensor, RoutingInfo | None]:
+        """All steps at once: ``x [B, n, d]``, ``buckets [B, n]``."""
+        hs = self.norm_self(x)
+        k, v = self.self_attn.keys_values(hs)
+        x = x + self.drop(self.self_attn.attend(hs, k, v, causal=True))
+        x = x + self.drop(self.cross_attn.attend(self.norm_cross(x), *mem_kv, mask=mem_mask))
+        return self._ffn(x, buckets)
+
+    def step(
+        self, x: Tensor, cache: _BlockCache, mem_mask: Tensor, buckets: Tensor, index: int
+    ) -> tuple[Tensor, RoutingInfo | None]:
+        """One step ``x [B, 1, d]`` at position ``index``, appending to the self-attention cache."""
+        hs = self.norm_self(x)
+        k, v = self.self_attn.keys_values(hs)
+        if cache.inplace:
+            cache.k[:, :, index : index + 1] = k
+            cache.v[:, :, index : index + 1] = v
+        else:  # under autograd the earlier keys must stay untouched: grow by concatenation
+            cache.k = torch.cat([cache.k[:, :, :index], k], dim=2)
+            cache.v = torch.cat([cache.v[:, :, :index], v], dim=2)
+        k_all, v_all = cache.k[:, :, : index + 1], cache.v[:, :, : index + 1]
+        x = x + self.drop(self.self_attn.attend(hs, k_all, v_all))
+        x = x + self.drop(
+            self.cross_attn.attend(self.norm_cross(x), cache.mem_k, cache.mem_v, mask=mem_mask)
+        )
+        if cache.plan is not None:
+            out, info = self.ffn.step(self.norm_ffn(x)[:, 0], cache.plan, index)
+            return x + self.drop(out[:, None]), info
+        return self._ffn(x, buckets)
+
+
+@dataclass
+class _BlockCache:
+    k: Tensor  # [B, h, T, dh] self-attention keys, filled up to the current step
+    v: Tensor  # [B, h, T, dh] self-attention values
+    mem_k: Tensor  # [B, h, M, dh] cross-attention keys of the memory (computed once)
+    mem_v: Tensor  # [B, h, M, dh]
+    inplace: bool  # preallocated buffers written in place (no autograd), else grown
+    plan: StepPlan | None = None  # fused one-token MoE tensors (MoE blocks with scalar α)
+
+
+@dataclass
+class DecoderCache:
+    """Per-block caches of one decoding run and the number of steps decoded so far."""
+
+    blocks: list[_BlockCache]
+    mem_mask: Tensor  # [B, 1, 1, M] True where the memory token is real
+    length: int = 0
+    routing: list[list[RoutingInfo]] = field(default_factory=list)  # per MoE block, per step
+
+
+class TrajectoryDecoder(nn.Module):
+    """Causal decoder over frame tokens with cross-attention to the memory ``M0``."""
+
+    def __init__(self, cfg: ModelConfig, use_moe: bool) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.horizon = cfg.horizon
+        self.frame = nn.Sequential(nn.Linear(4, d), nn.GELU(), nn.Linear(d, d))
+        self.time = nn.Embedding(cfg.horizon, d)
+        self.register_buffer("pos", sinusoidal_1d(torch.arange(cfg.horizon), d), persistent=False)
+        first_moe = cfg.decoder_layers - (cfg.moe_layers if use_moe else 0)
+        self.blocks = nn.ModuleList(
+            DecoderBlock(cfg, moe=i >= first_moe) for i in range(cfg.decoder_layers)
+        )
+        self.norm = nn.LayerNorm(d)
+        self.num_heads = cfg.num_heads
+
+    def embed(self, frames: Tensor, start: int) -> Tensor:
+        """Frame features ``[B, n, 4]`` of steps ``start..start+n−1`` → queries ``[B, n, d]``."""
+        n = frames.shape[1]
+        return (
+            self.frame(frames) + self.time.weight[start : start + n] + self.pos[start : start + n]
+        )
+
+    @staticmethod
+    def _mask(mem_mask: Tensor) -> Tensor:
+        return mem_mask[:, None, None, :]
+
+    def forward(
+        self, x: Tensor, memory: Tensor, mem_mask: Tensor, buckets: Tensor
+    ) -> tuple[Tensor, list[RoutingInfo]]:
+        """Teacher-forced pass over all ``n`` query tokens ``x [B, n, d]`` → ``[B, n, d]``."""
+        mask = self._mask(mem_mask)
+        infos = []
+        for block in self.blocks:
+            x, info = block(x, block.cross_attn.keys_values(memory), mask, buckets[:, : x.shape[1]])
+            if info is not None:
+                infos.append(info)
+        return self.norm(x), infos
+
+    def init_cache(self, memory: Tensor, mem_mask: Tensor, buckets: Tensor) -> DecoderCache:
+        """Project the memory for every block once, allocate the self-attention buffers and
+        prepare the MoE blocks for the run's buckets ``[B, T]``."""
+        b = memory.shape[0]
+        dh = memory.shape[-1] // self.num_heads
+        inplace = not torch.is_grad_enabled()
+        blocks = []
+        for block in self.blocks:
+            mk, mv = block.cross_attn.keys_values(memory)
+            buf = memory.new_zeros(b, self.num_heads, self.horizon if inplace else 0, dh)
+            plan = block.ffn.prepare(buckets) if block.is_moe else None
+            blocks.append(_BlockCache(buf, buf.clone(), mk, mv, inplace, plan))
+        n_moe = sum(blk.is_moe for blk in self.blocks)
+        return DecoderCache(blocks, self._mask(mem_mask), 0, [[] for _ in range(n_moe)])
+
+    def step(self, x: Tensor, cache: DecoderCache, buckets: Tensor) -> Tensor:
+        """Decode the next step from its query token ``x [B, 1, d]``; ``buckets [B]``."""
+        index = cache.length
+        if index >= self.horizon:
+            raise ValueError(f"cache is full: {self.horizon} steps already decoded")
+        j = 0
+        for block, bc in zip(self.blocks, cache.blocks, strict=True):
+            x, info = block.step(x, bc, cache.mem_mask, buckets[:, None], index)
+            if info is not None:
+                cache.routing[j].append(info)
+                j += 1
+        cache.length = index + 1
+        return self.norm(x)

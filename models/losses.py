@@ -1,0 +1,187 @@
+"""The composite training objective of S-MSP, paper Eq. (11), with a gradient in every term.
+
+``L = w_rec·L_rec + w_end·L_end + w_obs·L_obs + w_feas·L_feas + w_stl·[γ − ρ̃]_+ + w_moe·R_MoE``
+
+- ``rec``: mean over ``t`` of ``‖ŷ_t − y_t‖²`` with the yaw error wrapped (the paper's sum
+  divided by T, so weights do not depend on the horizon);
+- ``end``: ``‖ŷ_T^xy − y_T^xy‖²``;
+- ``obs``: mean over ``t`` of ``softplus(β·(m − sd_t))/β`` where ``sd_t`` is the signed
+  distance of the predicted position to the nearest obstacle polygon or arena wall minus the
+  robot radius (negative in collision), ``m`` a small margin;
+- ``feas``: mean over steps of ``[‖Δp‖ − d_max]_+ + λ_ψ·[|wrap Δψ| − δ_max]_+``, the first
+  step measured from ``p0``;
+- ``stl``: ``[γ − ρ̃_k(φ, p̂)]_+`` with the smooth robustness of :mod:`models.stl_torch` over
+  the predicate signals of ``[p0; p̂_{1..T}]``, formulas grouped so each is compiled once;
+- ``moe``: ``λ_bal·L_bal + λ_ent·L_ent`` (:func:`models.moe.moe_regularizers`).
+
+All terms are averaged over the batch. :func:`schedule` gives the teacher-forcing rate and
+the warm-up factor of the secondary weights (§V-C).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from models.config import LossConfig, TrainConfig
+from models.moe import RoutingInfo, moe_regularizers
+from models.smsp import wrap_angle_torch
+from models.stl_torch import predicate_signals_torch, robustness
+from schemas.stl import Formula, parse
+
+#: Clearance reported where a sample has no obstacle (metres); finite to keep gradients finite.
+FAR = 1.0e3
+
+LOSS_TERMS = ("rec", "end", "obs", "feas", "stl", "moe")
+
+
+def _safe_norm(v: Tensor, dim: int = -1) -> Tensor:
+    return torch.sqrt((v * v).sum(dim) + 1e-12)
+
+
+def polygon_signed_distance_torch(
+    points: Tensor, polygons: Tensor, obstacle_mask: Tensor, vertex_mask: Tensor
+) -> Tensor:
+    """Signed distance ``[B, N, O]`` of ``points [B, N, 2]`` to each padded polygon, positive
+    outside (the clearance), negative inside.
+
+    ``polygons [B, O, P, 2]`` hold each polygon's real vertices first (``vertex_mask``), the
+    last real vertex closing onto the first; padded obstacles get :data:`FAR`.
+    """
+    b, o, p, _ = polygons.shape
+    n_real = vertex_mask.sum(-1)  # [B, O]
+    idx = torch.arange(p, device=polygons.device)
+    nxt = torch.where(idx[None, None] + 1 < n_real[..., None], idx + 1, torch.zeros_like(idx))
+    a = polygons  # [B, O, P, 2]
+    c = torch.gather(polygons, 2, nxt[..., None].expand(-1, -1, -1, 2))
+    pa = points[:, :, None, None, :] - a[:, None]  # [B, N, O, P, 2]
+    ab = (c - a)[:, None]
+    denom = (ab * ab).sum(-1)
+    s = ((pa * ab).sum(-1) / torch.where(denom > 0, denom, torch.ones_like(denom))).clamp(0, 1)
+    dist = _safe_norm(pa - s[..., None] * ab)  # [B, N, O, P]
+    valid = vertex_mask[:, None]
+    dist = torch.where(valid, dist, torch.full_like(dist, FAR)).amin(-1)  # [B, N, O]
+    with torch.no_grad():
+        px, py = points[..., 0][:, :, None, None], points[..., 1][:, :, None, None]
+        ax, ay = a[..., 0][:, None], a[..., 1][:, None]
+        cx, cy = c[..., 0][:, None], c[..., 1][:, None]
+        crosses = ((ay > py) != (cy > py)) & valid
+        dy = torch.where(crosses, cy - ay, torch.ones_like(cy))
+        x_at = ax + (py - ay) * (cx - ax) / dy
+        inside = ((crosses & (px < x_at)).sum(-1) % 2) == 1
+    sd = torch.where(inside, -dist, dist)
+    return torch.where(obstacle_mask[:, None], sd, torch.full_like(sd, FAR))
+
+
+def clearance_torch(points: Tensor, batch: Mapping[str, Any]) -> Tensor:
+    """Footprint clearance ``[B, N]``: distance to the nearest obstacle or wall minus the robot
+    radius (negative when the disc overlaps an obstacle or leaves the arena)."""
+    obs = polygon_signed_distance_torch(
+        points, batch["obstacles"], batch["obstacle_mask"], batch["vertex_mask"]
+    )
+    nearest = obs.amin(-1) if obs.shape[-1] else torch.full_like(points[..., 0], FAR)
+    arena = batch["arena"][:, None]
+    x, y = points[..., 0], points[..., 1]
+    walls = torch.minimum(
+        torch.minimum(x - arena[..., 0], arena[..., 2] - x),
+        torch.minimum(y - arena[..., 1], arena[..., 3] - y),
+    )
+    return torch.minimum(nearest, walls) - batch["limits"][:, None, 2]
+
+
+def obstacle_loss(pred: Tensor, batch: Mapping[str, Any], cfg: LossConfig) -> Tensor:
+    """Mean barrier ``softplus(β·(m − clearance))/β`` over steps and batch."""
+    sd = clearance_torch(pred[..., :2], batch)
+    beta = cfg.obs_sharpness
+    return (F.softplus(beta * (cfg.obs_margin - sd)) / beta).mean()
+
+
+def feasibility_loss(pred: Tensor, start: Tensor, limits: Tensor, lambda_psi: float) -> Tensor:
+    """Hinges on step length and wrapped heading change, mean over steps and batch."""
+    full = torch.cat([start[:, None], pred], dim=1)
+    step = _safe_norm(full[:, 1:, :2] - full[:, :-1, :2])
+    turn = wrap_angle_torch(full[:, 1:, 2] - full[:, :-1, 2]).abs()
+    over = F.relu(step - limits[:, None, 0]) + lambda_psi * F.relu(turn - limits[:, None, 1])
+    return over.mean()
+
+
+@functools.lru_cache(maxsize=4096)
+def _parse(text: str, horizon: int) -> Formula:
+    return parse(text, horizon=horizon, regions=None)
+
+
+def smooth_robustness(pred: Tensor, batch: Mapping[str, Any], k: float) -> Tensor:
+    """Smooth robustness ``[B]`` of each item's formula over ``[p0; p̂]``."""
+    horizon = int(batch["horizon"])
+    full = torch.cat([batch["start_pose"][:, None, :2], pred[..., :2]], dim=1)
+    groups: dict[str, list[int]] = {}
+    for i, text in enumerate(batch["formula"]):
+        groups.setdefault(text, []).append(i)
+    rho = pred.new_zeros(pred.shape[0])
+    for text, rows in groups.items():
+        formula = _parse(text, horizon)
+        index = torch.tensor(rows, device=pred.device)
+        regions: Sequence[Any] = [batch["regions"][i] for i in rows]
+        signals = predicate_signals_torch(full[index], regions)
+        rho = rho.index_put((index,), robustness(formula, signals, k=k))
+    return rho
+
+
+@dataclass
+class LossOutput:
+    """Total loss, each unweighted term, and the smooth robustness of each item."""
+
+    total: Tensor  # scalar to backpropagate
+    terms: dict[str, Tensor]  # unweighted rec, end, obs, feas, stl, moe, balance, entropy
+    rho: Tensor  # [B] smooth robustness of the predictions
+
+
+def composite_loss(
+    pred: Tensor,
+    batch: Mapping[str, Any],
+    routing: Sequence[RoutingInfo],
+    cfg: LossConfig,
+    num_buckets: int,
+    warm: float = 1.0,
+) -> LossOutput:
+    """Eq. (11) for predictions ``pred [B, T, 3]``; ``warm`` scales obs/feas/stl/moe weights."""
+    gt = batch["trajectory"]
+    if pred.shape != gt.shape:
+        raise ValueError(f"predictions {tuple(pred.shape)} and ground truth {tuple(gt.shape)}")
+    dxy = pred[..., :2] - gt[..., :2]
+    dpsi = wrap_angle_torch(pred[..., 2] - gt[..., 2])
+    rec = ((dxy * dxy).sum(-1) + dpsi * dpsi).mean()
+    end = (dxy[:, -1] * dxy[:, -1]).sum(-1).mean()
+    obs = obstacle_loss(pred, batch, cfg)
+    feas = feasibility_loss(pred, batch["start_pose"], batch["limits"], cfg.lambda_psi)
+    rho = smooth_robustness(pred, batch, cfg.stl_k)
+    stl = F.relu(cfg.gamma - rho).mean()
+    terms = {"rec": rec, "end": end, "obs": obs, "feas": feas, "stl": stl}
+    if routing:
+        reg = moe_regularizers(routing, num_buckets)
+        terms["balance"], terms["entropy"] = reg["balance"], reg["entropy"]
+        terms["moe"] = cfg.lambda_bal * reg["balance"] + cfg.lambda_ent * reg["entropy"]
+    else:
+        terms["moe"] = rec.new_zeros(())
+    total = (
+        cfg.w_rec * rec
+        + cfg.w_end * end
+        + warm * (cfg.w_obs * obs + cfg.w_feas * feas + cfg.w_stl * stl + cfg.w_moe * terms["moe"])
+    )
+    return LossOutput(total, terms, rho)
+
+
+def schedule(epoch: float, cfg: TrainConfig) -> tuple[float, float]:
+    """``(ρ, r)`` at (fractional) ``epoch``: teacher forcing ``max(0, 1 − e/E)`` and the
+    secondary-weight factor rising linearly from ``r_min`` to 1 over ``E_warm`` epochs."""
+    tf = max(0.0, 1.0 - epoch / cfg.tf_decay_epochs)
+    if cfg.loss_warmup_epochs <= 0:
+        return tf, 1.0
+    frac = min(1.0, max(0.0, epoch / cfg.loss_warmup_epochs))
+    return tf, cfg.loss_warmup_min + (1.0 - cfg.loss_warmup_min) * frac

@@ -1,0 +1,253 @@
+"""S-MSP, the end-to-end structural-MoE STL planner, and its dense baseline (paper §V).
+
+``f_θ(images, φ, p0, R) → Ŷ_{1:T}``. The memory is
+``M0 = [V; L; c1, c2; CLS; S]`` (image latents, text tokens, pose/region context and the
+structural STL tokens, masked where padded); the decoder predicts one pose per step.
+
+Output parameterisation. Step ``t`` predicts a delta from the pose it was fed,
+``ŷ_t = ỹ_{t−1} ⊕ Δ_t``, in the world frame anchored at ``p0``. With the ``bounded`` head
+``Δxy = d_max·tanh(‖u‖)·u/‖u‖`` and ``Δψ = δ_max·tanh(u_ψ)`` using each task's limits, so a
+free-running rollout (inference, or teacher forcing 0) respects the step-length and heading
+limits by construction; the ``free`` head leaves deltas unbounded and relies on the
+feasibility loss. Yaw is wrapped to (−π, π].
+
+Scheduled sampling (§V-B). With probability ``ρ`` a step is fed the ground-truth pose,
+otherwise the model's own (detached) previous prediction; ``ρ = 1`` runs all steps in one
+teacher-forced pass, ``ρ < 1`` decodes step by step through the KV cache.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from models.config import ModelConfig
+from models.decoder import TrajectoryDecoder
+from models.encoders import (
+    ImageEncoder,
+    PoseRegionEncoder,
+    StructuralEncoder,
+    TextEncoder,
+    normalize_xy,
+)
+from models.moe import RoutingInfo, batch_buckets
+
+MODEL_NAMES = ("smsp", "baseline")
+
+
+def wrap_angle_torch(angle: Tensor) -> Tensor:
+    """Angles wrapped to (−π, π] (differentiable)."""
+    return torch.atan2(torch.sin(angle), torch.cos(angle))
+
+
+@dataclass
+class Memory:
+    """Encoded conditioning of a batch."""
+
+    tokens: Tensor  # [B, M, d] memory M0
+    mask: Tensor  # [B, M] True where a token is real
+    buckets: Tensor  # [B, T] routing bucket of each step
+    formula_embedding: Tensor  # [B, d] CLS output of the structural encoder
+
+
+@dataclass
+class ModelOutput:
+    """Predicted trajectory and the MoE routing records (empty for the baseline)."""
+
+    trajectory: Tensor  # [B, T, 3] poses t = 1..T in the world frame, yaw wrapped
+    routing: list[RoutingInfo]  # one record per MoE block, tokens flattened over (B, T)
+
+
+class SMSP(nn.Module):
+    """The S-MSP planner (``use_moe=True``) or the dense baseline (``use_moe=False``)."""
+
+    def __init__(self, cfg: ModelConfig, use_moe: bool = True) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.use_moe = use_moe and cfg.moe_layers > 0
+        self.image_encoder = ImageEncoder(cfg)
+        self.text_encoder = TextEncoder(cfg)
+        self.context_encoder = PoseRegionEncoder(cfg.d_model)
+        self.structural_encoder = StructuralEncoder(cfg)
+        self.memory_type = nn.Embedding(5, cfg.d_model)  # image / text / context / CLS / S
+        self.decoder = TrajectoryDecoder(cfg, self.use_moe)
+        self.head = nn.Linear(cfg.d_model, 3)
+        nn.init.zeros_(self.head.bias)
+        nn.init.normal_(self.head.weight, std=0.02)
+
+    # -- encoding ------------------------------------------------------------------------------
+
+    def encode(self, batch: Mapping[str, Any]) -> Memory:
+        """Run the four encoders and assemble ``M0`` with its padding mask and the buckets."""
+        horizon = int(batch.get("horizon", self.cfg.horizon))
+        if horizon != self.cfg.horizon:
+            raise ValueError(f"batch horizon {horizon} differs from the model's {self.cfg.horizon}")
+        device = self.head.weight.device
+        v = self.image_encoder(batch["images"])
+        text = self.text_encoder(list(batch["formula"]))
+        ctx = self.context_encoder(batch["start_pose"], batch["arena"], batch["limits"])
+        cls, s = self.structural_encoder(
+            batch["stl_ids"],
+            batch["stl_intervals"],
+            batch["stl_depth"],
+            batch["stl_arity"],
+            batch["stl_mask"],
+        )
+        parts = [v, text, ctx, cls[:, None]]
+        if self.cfg.struct_in_memory:
+            parts.append(s)
+        types = torch.cat(
+            [torch.full((p.shape[1],), i, dtype=torch.long) for i, p in enumerate(parts)]
+        ).to(device)
+        tokens = torch.cat(parts, dim=1) + self.memory_type(types)
+        b = tokens.shape[0]
+        ones = torch.ones(b, tokens.shape[1] - (s.shape[1] if self.cfg.struct_in_memory else 0))
+        mask = ones.to(device=device, dtype=torch.bool)
+        if self.cfg.struct_in_memory:
+            mask = torch.cat([mask, batch["stl_mask"].to(torch.bool)], dim=1)
+        buckets = batch_buckets(batch["stl_tokens"], horizon, self.cfg.num_bands).to(device)
+        return Memory(tokens, mask, buckets, cls)
+
+    # -- decoding ------------------------------------------------------------------------------
+
+    def _frames(self, poses: Tensor, arena: Tensor) -> Tensor:
+        yaw = poses[..., 2:3]
+        return torch.cat([normalize_xy(poses[..., :2], arena), yaw.cos(), yaw.sin()], dim=-1)
+
+    def _step_pose(self, prev: Tensor, raw: Tensor, limits: Tensor) -> Tensor:
+        """Pose ``prev ⊕ Δ(raw)`` for ``prev, raw [B, n, 3]``, ``limits [B, 3]``."""
+        d_max = limits[:, None, 0:1]
+        dpsi_max = limits[:, None, 1:2]
+        u = raw[..., :2]
+        if self.cfg.head == "bounded":
+            norm = torch.sqrt((u * u).sum(-1, keepdim=True) + 1e-12)
+            dxy = d_max * torch.tanh(norm) * u / norm
+            dpsi = dpsi_max * torch.tanh(raw[..., 2:3])
+        else:
+            dxy = d_max * u
+            dpsi = dpsi_max * raw[..., 2:3]
+        return torch.cat([prev[..., :2] + dxy, wrap_angle_torch(prev[..., 2:3] + dpsi)], dim=-1)
+
+    def forward(
+        self,
+        batch: Mapping[str, Any],
+        teacher_forcing: float = 1.0,
+        generator: torch.Generator | None = None,
+        memory: Memory | None = None,
+    ) -> ModelOutput:
+        """Training pass: predictions for ``t = 1..T`` with scheduled sampling at rate ρ."""
+        if not 0.0 <= teacher_forcing <= 1.0:
+            raise ValueError(f"teacher_forcing must be in [0, 1], got {teacher_forcing}")
+        mem = self.encode(batch) if memory is None else memory
+        if teacher_forcing >= 1.0:
+            return self._teacher_forced(batch, mem)
+        gt = batch["trajectory"]
+        if gt.shape[1] != self.cfg.horizon:
+            raise ValueError(f"trajectory has {gt.shape[1]} steps, expected {self.cfg.horizon}")
+        coins = torch.rand(gt.shape[:2], generator=generator, device="cpu").to(gt.device)
+        use_gt = coins < teacher_forcing
+        return self._autoregressive(batch, mem, gt, use_gt)
+
+    def _teacher_forced(self, batch: Mapping[str, Any], mem: Memory) -> ModelOutput:
+        gt = batch["trajectory"]
+        if gt.shape[1] != self.cfg.horizon:
+            raise ValueError(f"trajectory has {gt.shape[1]} steps, expected {self.cfg.horizon}")
+        prev = torch.cat([batch["start_pose"][:, None], gt[:, :-1]], dim=1)
+        x = self.decoder.embed(self._frames(prev, batch["arena"]), 0)
+        h, infos = self.decoder(x, mem.tokens, mem.mask, mem.buckets)
+        return ModelOutput(self._step_pose(prev, self.head(h), batch["limits"]), infos)
+
+    def _autoregressive(
+        self,
+        batch: Mapping[str, Any],
+        mem: Memory,
+        gt: Tensor | None,
+        use_gt: Tensor | None,
+    ) -> ModelOutput:
+        cache = self.decoder.init_cache(mem.tokens, mem.mask, mem.buckets)
+        prev = batch["start_pose"][:, None]
+        arena, limits = batch["arena"], batch["limits"]
+        out = []
+        for i in range(self.cfg.horizon):
+            x = self.decoder.embed(self._frames(prev, arena), i)
+            h = self.decoder.step(x, cache, mem.buckets[:, i])
+            pose = self._step_pose(prev, self.head(h), limits)
+            out.append(pose)
+            prev = pose.detach()
+            if gt is not None and use_gt is not None:
+                prev = torch.where(use_gt[:, i, None, None], gt[:, i : i + 1], prev)
+        routing = [
+            RoutingInfo(
+                torch.stack([r.probs for r in steps], 1).flatten(0, 1),
+                torch.stack([r.buckets for r in steps], 1).flatten(0, 1),
+                torch.stack([r.selected for r in steps], 1).flatten(0, 1),
+            )
+            for steps in cache.routing
+        ]
+        return ModelOutput(torch.cat(out, dim=1), routing)
+
+    def generate(self, batch: Mapping[str, Any], use_cache: bool = True) -> ModelOutput:
+        """Free-running rollout from ``p0`` (no gradient).
+
+        ``use_cache=False`` recomputes the whole prefix at every step, the way the authors'
+        code decodes; it gives the same trajectory and exists for comparison.
+        """
+        with torch.no_grad():
+            mem = self.encode(batch)
+            if use_cache:
+                return self._autoregressive(batch, mem, None, None)
+            poses = batch["start_pose"][:, None]
+            arena, limits = batch["arena"], batch["limits"]
+            infos: list[RoutingInfo] = []
+            for i in range(self.cfg.horizon):
+                x = self.decoder.embed(self._frames(poses, arena), 0)
+                h, infos = self.decoder(x, mem.tokens, mem.mask, mem.buckets)
+                nxt = self._step_pose(poses[:, i : i + 1], self.head(h[:, i : i + 1]), limits)
+                poses = torch.cat([poses, nxt], dim=1)
+            return ModelOutput(poses[:, 1:], infos)
+
+
+def build_model(name: str, config: ModelConfig, seed: int | None = 0) -> SMSP:
+    """``"smsp"`` (HKV-MoE decoder) or ``"baseline"`` (same model, dense FFNs).
+
+    Parameters are initialised from ``seed`` inside a forked RNG scope, so building a model
+    leaves the global torch RNG untouched; ``seed=None`` uses the current global RNG.
+    """
+    if name not in MODEL_NAMES:
+        raise ValueError(f"unknown model {name!r}; choose one of {MODEL_NAMES}")
+    if not isinstance(config, ModelConfig):
+        raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
+    scope = torch.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
+    with scope:
+        if seed is not None:
+            torch.manual_seed(seed)
+        return SMSP(config, use_moe=name == "smsp")
+
+
+def parameter_count(model: nn.Module) -> int:
+    """Number of trainable scalars."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def batch_to(batch: Mapping[str, Any], device: torch.device | str) -> dict[str, Any]:
+    """The batch with every tensor moved to ``device`` (lists and ints unchanged)."""
+    return {
+        k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()
+    }
+
+
+__all__ = [
+    "MODEL_NAMES",
+    "SMSP",
+    "Memory",
+    "ModelOutput",
+    "batch_to",
+    "build_model",
+    "parameter_count",
+    "wrap_angle_torch",
+]

@@ -1,0 +1,605 @@
+"""Training of S-MSP and the baseline on a WarehouseSTL corpus.
+
+:func:`train` builds the datasets (``train``, and ``val`` when the corpus has it), the model
+and AdamW with the paper's three parameter groups, and runs :class:`Trainer`. A run folder
+holds ``checkpoints/last.pt`` and ``best.pt`` (plain tensors and a JSON-able config, loaded
+with ``torch.load(weights_only=True)``, written atomically), ``metrics.csv`` (one row per
+logged step and per validation), ``config.json`` and, when the optional ``tensorboard``
+package is installed, TensorBoard event files.
+
+Reproducibility: parameters are initialised from the seed; shuffling uses a
+``DistributedSampler`` seeded per epoch; scheduled sampling draws from an explicit
+``torch.Generator``; dropout draws from the torch RNG inside a ``fork_rng`` scope seeded for
+the run. All three states are checkpointed, so ``resume`` continues exactly where the run
+stopped. Under ``torchrun`` (``WORLD_SIZE > 1``) the model is wrapped in DDP.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+
+from loaders.collate import collate_episodes
+from loaders.dataset import EpisodeDataset
+from models.config import RunConfig, get_config
+from models.losses import LossOutput, composite_loss, schedule
+from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
+
+CHECKPOINT_FORMAT = 1
+METRIC_FIELDS = (
+    "step",
+    "epoch",
+    "split",
+    "loss",
+    "rec",
+    "end",
+    "obs",
+    "feas",
+    "stl",
+    "moe",
+    "balance",
+    "entropy",
+    "rho",
+    "tf_prob",
+    "warm",
+    "lr",
+    "samples_per_s",
+)
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start or continue (bad data folder, mismatching checkpoint, ...)."""
+
+
+# -- optimiser -----------------------------------------------------------------------------------
+
+
+def parameter_groups(model: nn.Module, cfg: RunConfig) -> list[dict[str, Any]]:
+    """AdamW groups: decayed weights; norms/biases/embeddings without decay; router keys at
+    ``router_lr_mult × lr`` with a small decay."""
+    no_decay_ids = set()
+    for module in model.modules():
+        if isinstance(module, (nn.Embedding, nn.LayerNorm, nn.GroupNorm)):
+            no_decay_ids.update(id(p) for p in module.parameters(recurse=False))
+    decay, no_decay, router = [], [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        leaf = name.rsplit(".", 1)[-1]
+        if leaf == "expert_keys":
+            router.append(p)
+        elif id(p) in no_decay_ids or p.ndim <= 1 or leaf in ("latents", "cls"):
+            no_decay.append(p)
+        else:
+            decay.append(p)
+    t = cfg.train
+    groups = [
+        {"params": decay, "weight_decay": t.weight_decay, "lr": t.lr, "name": "decay"},
+        {"params": no_decay, "weight_decay": 0.0, "lr": t.lr, "name": "no_decay"},
+        {
+            "params": router,
+            "weight_decay": t.router_weight_decay,
+            "lr": t.lr * t.router_lr_mult,
+            "name": "router",
+        },
+    ]
+    return [g for g in groups if g["params"]]
+
+
+def make_optimizer(model: nn.Module, cfg: RunConfig) -> torch.optim.AdamW:
+    """AdamW over :func:`parameter_groups` with the configured betas."""
+    return torch.optim.AdamW(parameter_groups(model, cfg), betas=cfg.train.betas)
+
+
+class WarmupCosine:
+    """Learning-rate factor: linear warm-up, then cosine decay to 10 % at ``total`` steps."""
+
+    def __init__(self, warmup: int, total: int) -> None:
+        self.warmup = int(warmup)
+        self.total = max(int(total), 1)
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup:
+            return (step + 1) / self.warmup
+        span = max(self.total - self.warmup, 1)
+        frac = min(1.0, (step - self.warmup) / span)
+        return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+
+# -- checkpoints ---------------------------------------------------------------------------------
+
+
+def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> None:
+    """``torch.save`` to a temporary file in the same folder, then ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        torch.save(dict(state), tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> dict[str, Any]:
+    """A checkpoint dict, loaded with ``weights_only=True`` (it cannot run code)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrainingError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # unpickling errors of many kinds
+        raise TrainingError(f"cannot read checkpoint {path}: {exc}") from exc
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise TrainingError(f"{path} is not a format-{CHECKPOINT_FORMAT} S-MSP checkpoint")
+    return state
+
+
+def load_model(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> SMSP:
+    """The model stored in a checkpoint, in eval mode."""
+    state = load_checkpoint(path, device)
+    cfg = RunConfig.from_dict(state["config"])
+    model = build_model(state["model_name"], cfg.model, seed=None)
+    model.load_state_dict(state["model"])
+    return model.to(device).eval()
+
+
+# -- data ----------------------------------------------------------------------------------------
+
+
+class _SkipSampler(Sampler[int]):
+    """The indices of ``base`` after the first ``skip`` (to resume inside an epoch)."""
+
+    def __init__(self, base: Sampler[int], skip: int) -> None:
+        self.base, self.skip = base, skip
+
+    def __iter__(self) -> Iterator[int]:
+        it = iter(self.base)
+        for _ in range(self.skip):
+            next(it, None)
+        yield from it
+
+    def __len__(self) -> int:
+        return max(0, len(self.base) - self.skip)  # type: ignore[arg-type]
+
+
+def open_split(root: str | os.PathLike[str], split: str, cfg: RunConfig) -> Dataset | None:
+    """``loaders.EpisodeDataset`` of ``split`` at the model's image size, None when absent."""
+    if not (Path(root) / split).is_dir():
+        return None
+    return EpisodeDataset(root, split, image_size=cfg.model.image_size)
+
+
+# -- training ------------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    """Where a run ended."""
+
+    run_dir: Path  # the run folder
+    step: int  # optimiser steps done
+    last_loss: float  # training loss of the last step
+    best_metric: float  # best validation (or training) loss seen
+    history: list[dict[str, float]]  # the logged training rows
+
+
+def train_step(
+    model: nn.Module,
+    batch: Mapping[str, Any],
+    optimizer: torch.optim.Optimizer,
+    cfg: RunConfig,
+    tf_prob: float,
+    warm: float,
+    generator: torch.Generator,
+) -> LossOutput:
+    """One optimiser step on a collated batch (already on the model's device)."""
+    model.train()
+    out = model(batch, teacher_forcing=tf_prob, generator=generator)
+    core: SMSP = model.module if hasattr(model, "module") else model  # type: ignore[assignment]
+    loss = composite_loss(
+        out.trajectory, batch, out.routing, cfg.loss, core.cfg.num_buckets, warm=warm
+    )
+    if not torch.isfinite(loss.total):
+        raise TrainingError(f"non-finite loss {loss.total.item()} (terms {_floats(loss.terms)})")
+    optimizer.zero_grad(set_to_none=True)
+    loss.total.backward()
+    if cfg.train.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+    optimizer.step()
+    return loss
+
+
+def _floats(terms: Mapping[str, Tensor]) -> dict[str, float]:
+    return {k: float(v.detach()) for k, v in terms.items()}
+
+
+def _distributed() -> tuple[int, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _tensorboard(run_dir: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
+    except ImportError:
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+
+
+class Trainer:
+    """Runs optimisation, logging, validation and checkpointing of one model."""
+
+    def __init__(
+        self,
+        model_name: str,
+        config: RunConfig,
+        run_dir: str | os.PathLike[str],
+        device: str | torch.device = "cpu",
+        resume: bool = False,
+        progress: bool = True,
+    ) -> None:
+        if model_name not in MODEL_NAMES:
+            raise TrainingError(f"unknown model {model_name!r}; choose one of {MODEL_NAMES}")
+        self.run_dir = Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.rank, self.world, local = _distributed()
+        self.device = torch.device(device)
+        if self.world > 1:
+            import torch.distributed as dist
+
+            if not dist.is_initialized():
+                dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+            if self.device.type == "cuda":
+                self.device = torch.device("cuda", local)
+                torch.cuda.set_device(self.device)
+        state = None
+        if resume:
+            state = load_checkpoint(self.ckpt_dir / "last.pt", "cpu")
+            if state["model_name"] != model_name:
+                raise TrainingError(
+                    f"checkpoint holds model {state['model_name']!r}, not {model_name!r}"
+                )
+            saved = RunConfig.from_dict(state["config"])
+            ours = config.to_dict()
+            mine = saved.to_dict()
+            for key in ("max_steps", "num_workers"):  # may change between sessions
+                mine["train"][key] = ours["train"][key]
+            if mine != ours:
+                diff = [
+                    f"{sec}.{k}"
+                    for sec in ("model", "loss", "train")
+                    for k in ours[sec]
+                    if ours[sec][k] != mine[sec][k]
+                ]
+                raise TrainingError(f"--resume with a different configuration: {diff}")
+        self.cfg = config
+        self.model_name = model_name
+        self.progress = progress and self.rank == 0
+        self.model: nn.Module = build_model(model_name, config.model, seed=config.train.seed)
+        self.model.to(self.device)
+        self.optimizer = make_optimizer(self.model, config)
+        self.generator = torch.Generator().manual_seed(config.train.seed * 1000 + self.rank)
+        self.step = 0
+        self.best = math.inf
+        self.rng_state: dict[str, Any] | None = None
+        self._state = state
+
+    # -- checkpoint state ---------------------------------------------------------------------
+
+    def _core(self) -> SMSP:
+        return self.model.module if hasattr(self.model, "module") else self.model  # type: ignore
+
+    def _save(self, name: str, scheduler: Any) -> None:
+        if self.rank != 0:
+            return
+        rng = {"sampling": self.generator.get_state(), "torch": torch.get_rng_state()}
+        if torch.cuda.is_available() and self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        save_checkpoint(
+            self.ckpt_dir / name,
+            {
+                "format": CHECKPOINT_FORMAT,
+                "model_name": self.model_name,
+                "config": self.cfg.to_dict(),
+                "step": self.step,
+                "best": self.best,
+                "model": self._core().state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "rng": rng,
+            },
+        )
+
+    # -- loops --------------------------------------------------------------------------------
+
+    def fit(self, train_data: Dataset, val_data: Dataset | None = None) -> TrainResult:
+        """Train until ``max_steps`` (or ``epochs``) and return where the run ended."""
+        t = self.cfg.train
+        n = len(train_data)  # type: ignore[arg-type]
+        per_step = t.batch_size * self.world
+        steps_per_epoch = n // per_step
+        if steps_per_epoch < 1:
+            raise TrainingError(
+                f"{n} training episodes are fewer than one batch of {per_step} episodes"
+            )
+        # The learning-rate schedule spans the configured epochs; max_steps only stops early,
+        # so a run stopped and resumed follows the same schedule as one run straight through.
+        planned = t.epochs * steps_per_epoch
+        total = t.max_steps or planned
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, WarmupCosine(t.lr_warmup_steps, planned)
+        )
+        if self._state is not None:
+            self._core().load_state_dict(self._state["model"])
+            self.optimizer.load_state_dict(self._state["optimizer"])
+            scheduler.load_state_dict(self._state["scheduler"])
+            self.step = int(self._state["step"])
+            self.best = float(self._state["best"])
+            self.generator.set_state(self._state["rng"]["sampling"])
+            self.rng_state = self._state["rng"]
+        if self.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = DistributedDataParallel(self.model, device_ids=ids)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.rank == 0:
+            tmp = self.run_dir / ".config.json.tmp"
+            tmp.write_text(
+                json.dumps({"model_name": self.model_name, **self.cfg.to_dict()}, indent=2)
+            )
+            os.replace(tmp, self.run_dir / "config.json")
+        cuda = [self.device.index or 0] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=cuda):
+            torch.manual_seed(t.seed * 1000 + self.rank)
+            if self.rng_state is not None:
+                torch.set_rng_state(self.rng_state["torch"])
+                if "cuda" in self.rng_state and self.device.type == "cuda":
+                    torch.cuda.set_rng_state(self.rng_state["cuda"], self.device)
+            return self._loop(train_data, val_data, scheduler, steps_per_epoch, total)
+
+    def _loader(self, data: Dataset, epoch: int, skip: int, shuffle: bool) -> DataLoader:
+        t = self.cfg.train
+        sampler: Sampler[int] = DistributedSampler(
+            data, self.world, self.rank, shuffle=shuffle, seed=t.seed, drop_last=shuffle
+        )
+        sampler.set_epoch(epoch)  # type: ignore[attr-defined]
+        if skip:
+            sampler = _SkipSampler(sampler, skip * t.batch_size)
+        return DataLoader(
+            data,
+            batch_size=t.batch_size,
+            sampler=sampler,
+            collate_fn=collate_episodes,
+            num_workers=t.num_workers,
+            drop_last=shuffle,
+            pin_memory=self.device.type == "cuda",
+            persistent_workers=False,
+        )
+
+    def _loop(
+        self,
+        train_data: Dataset,
+        val_data: Dataset | None,
+        scheduler: Any,
+        steps_per_epoch: int,
+        total: int,
+    ) -> TrainResult:
+        t = self.cfg.train
+        metrics = _MetricsFile(self.run_dir / "metrics.csv") if self.rank == 0 else None
+        writer = _tensorboard(self.run_dir) if self.rank == 0 else None
+        history: list[dict[str, float]] = []
+        bar = _progress(total, self.step, self.progress)
+        last_loss = math.nan
+        window: list[float] = []
+        tic, seen = time.perf_counter(), 0
+        try:
+            while self.step < total:
+                epoch = self.step // steps_per_epoch
+                skip = self.step - epoch * steps_per_epoch
+                for raw in self._loader(train_data, epoch, skip, shuffle=True):
+                    if self.step >= total:
+                        break
+                    batch = batch_to(raw, self.device)
+                    tf_prob, warm = schedule(self.step / steps_per_epoch, t)
+                    loss = train_step(
+                        self.model, batch, self.optimizer, self.cfg, tf_prob, warm, self.generator
+                    )
+                    scheduler.step()
+                    self.step += 1
+                    seen += batch["trajectory"].shape[0] * self.world
+                    last_loss = float(loss.total.detach())
+                    window.append(last_loss)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{last_loss:.3f}")
+                    if self.step % t.log_every == 0 or self.step == total:
+                        rate = seen / max(time.perf_counter() - tic, 1e-9)
+                        row = self._row("train", loss, tf_prob, warm, rate, steps_per_epoch)
+                        history.append(row)
+                        if metrics is not None:
+                            metrics.write(row)
+                        if writer is not None:
+                            for key, value in row.items():
+                                if key not in ("step", "split", "epoch"):
+                                    writer.add_scalar(f"train/{key}", value, self.step)
+                        tic, seen = time.perf_counter(), 0
+                    end_of_epoch = self.step % steps_per_epoch == 0
+                    due = self.step % t.val_every == 0 if t.val_every else end_of_epoch
+                    if due or self.step == total:
+                        metric = self._validate(val_data, metrics, writer, steps_per_epoch)
+                        if metric is None:
+                            metric = sum(window) / len(window)
+                        window = []
+                        if metric < self.best:
+                            self.best = metric
+                            self._save("best.pt", scheduler)
+                        self._save("last.pt", scheduler)
+        finally:
+            if bar is not None:
+                bar.close()
+            if writer is not None:
+                writer.close()
+        return TrainResult(self.run_dir, self.step, last_loss, self.best, history)
+
+    def _row(
+        self,
+        split: str,
+        loss: LossOutput,
+        tf_prob: float,
+        warm: float,
+        rate: float,
+        steps_per_epoch: int,
+    ) -> dict[str, Any]:
+        terms = _floats(loss.terms)
+        row: dict[str, Any] = {
+            "step": self.step,
+            "epoch": round(self.step / steps_per_epoch, 4),
+            "split": split,
+            "loss": float(loss.total.detach()),
+            **{k: terms.get(k, 0.0) for k in ("rec", "end", "obs", "feas", "stl", "moe")},
+            "balance": terms.get("balance", 0.0),
+            "entropy": terms.get("entropy", 0.0),
+            "rho": float(loss.rho.detach().mean()),
+            "tf_prob": tf_prob,
+            "warm": warm,
+            "lr": self.optimizer.param_groups[0]["lr"],
+            "samples_per_s": rate,
+        }
+        return row
+
+    def _validate(
+        self, data: Dataset | None, metrics: Any, writer: Any, steps_per_epoch: int
+    ) -> float | None:
+        """Free-running validation loss (teacher forcing 0, full weights); None without data."""
+        if data is None:
+            return None
+        core = self._core()
+        core.eval()
+        totals: dict[str, float] = {}
+        count = 0
+        tic = time.perf_counter()
+        with torch.no_grad():
+            for i, raw in enumerate(self._loader(data, 0, 0, shuffle=False)):
+                if self.cfg.train.val_batches and i >= self.cfg.train.val_batches:
+                    break
+                batch = batch_to(raw, self.device)
+                out = core.generate(batch)
+                loss = composite_loss(
+                    out.trajectory, batch, out.routing, self.cfg.loss, core.cfg.num_buckets
+                )
+                b = batch["trajectory"].shape[0]
+                for key, value in {
+                    "loss": loss.total,
+                    **loss.terms,
+                    "rho": loss.rho.mean(),
+                }.items():
+                    totals[key] = totals.get(key, 0.0) + float(value) * b
+                count += b
+        core.train()
+        if count == 0:
+            return None
+        mean = {k: v / count for k, v in totals.items()}
+        row = {
+            "step": self.step,
+            "epoch": round(self.step / steps_per_epoch, 4),
+            "split": "val",
+            **{k: mean.get(k, 0.0) for k in METRIC_FIELDS if k in mean},
+            "tf_prob": 0.0,
+            "warm": 1.0,
+            "lr": self.optimizer.param_groups[0]["lr"],
+            "samples_per_s": count / max(time.perf_counter() - tic, 1e-9),
+        }
+        if metrics is not None:
+            metrics.write(row)
+        if writer is not None:
+            for key in ("loss", "stl", "obs", "rho"):
+                writer.add_scalar(f"val/{key}", mean.get(key, 0.0), self.step)
+        return mean["loss"]
+
+
+class _MetricsFile:
+    """``metrics.csv`` appended row by row (flushed), header written once."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        new = not path.exists() or path.stat().st_size == 0
+        self.fh = path.open("a", newline="")
+        self.writer = csv.DictWriter(self.fh, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        if new:
+            self.writer.writeheader()
+            self.fh.flush()
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        self.writer.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+        self.fh.flush()
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.fh.close()
+
+
+def _progress(total: int, initial: int, enabled: bool) -> Any:
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc="train", unit="step", file=sys.stderr)
+
+
+def train(
+    data_dir: str | os.PathLike[str],
+    model_name: str = "smsp",
+    config: RunConfig | str = "tiny",
+    run_dir: str | os.PathLike[str] | None = None,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+) -> TrainResult:
+    """Train ``model_name`` on the corpus at ``data_dir`` (its ``train`` and ``val`` splits)."""
+    cfg = get_config(config) if isinstance(config, str) else config
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise TrainingError(f"data folder {root} does not exist")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise TrainingError("--device cuda asked for, but torch sees no CUDA device")
+    train_data = open_split(root, "train", cfg)
+    if train_data is None:
+        raise TrainingError(f"{root} has no train split (expected {root / 'train'})")
+    val_data = open_split(root, "val", cfg)
+    out = Path(run_dir) if run_dir is not None else Path("runs") / f"{model_name}-{cfg.name}"
+    trainer = Trainer(model_name, cfg, out, device=device, resume=resume, progress=progress)
+    return trainer.fit(train_data, val_data)
+
+
+__all__: Sequence[str] = (
+    "TrainResult",
+    "Trainer",
+    "TrainingError",
+    "WarmupCosine",
+    "load_checkpoint",
+    "load_model",
+    "make_optimizer",
+    "open_split",
+    "parameter_groups",
+    "save_checkpoint",
+    "train",
+    "train_step",
+)

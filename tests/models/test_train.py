@@ -1,0 +1,138 @@
+"""Training: overfitting a handful of episodes, checkpoints, exact resume, CLI errors."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import pytest
+import torch
+from test_model import make_batch, make_items, small_config
+
+from models.cli import main
+from models.config import RunConfig, TrainConfig
+from models.losses import composite_loss
+from models.smsp import build_model
+from models.train import (
+    Trainer,
+    TrainingError,
+    load_checkpoint,
+    load_model,
+    make_optimizer,
+    save_checkpoint,
+    train_step,
+)
+
+torch.set_num_threads(1)
+
+
+def _rollout_loss(model, batch, cfg):
+    model.eval()
+    out = model.generate(batch)
+    loss = composite_loss(out.trajectory, batch, out.routing, cfg.loss, 7)
+    return loss.total.item(), loss.rho.mean().item()
+
+
+@pytest.mark.parametrize("name", ["smsp", "baseline"])
+def test_overfitting_four_episodes_lowers_loss_and_raises_robustness(name):
+    # Free-running training (teacher forcing 0, where the schedule ends): 30 steps, ~8 s.
+    cfg = RunConfig(model=small_config(), train=TrainConfig(lr=5e-3, grad_clip=1.0))
+    model = build_model(name, cfg.model, seed=0)
+    batch = make_batch(4, seed=7)
+    opt = make_optimizer(model, cfg)
+    gen = torch.Generator().manual_seed(0)
+    loss0, rho0 = _rollout_loss(model, batch, cfg)
+    for _ in range(30):
+        train_step(model, batch, opt, cfg, tf_prob=0.0, warm=1.0, generator=gen)
+    loss1, rho1 = _rollout_loss(model, batch, cfg)
+    assert loss1 < 0.3 * loss0, (loss0, loss1)
+    assert rho1 > rho0 + 1.0, (rho0, rho1)
+
+
+def _config(**train) -> RunConfig:
+    base = dict(
+        batch_size=2,
+        lr=1e-3,
+        epochs=3,
+        lr_warmup_steps=2,
+        tf_decay_epochs=1.0,  # teacher forcing below 1 after the first step: sequential decoding
+        loss_warmup_epochs=1.0,
+        log_every=1,
+        seed=3,
+    )
+    base.update(train)
+    return RunConfig(name="test", model=small_config(), train=TrainConfig(**base))
+
+
+def _params(model) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+def test_trainer_checkpoints_and_resumes_exactly(tmp_path):
+    items = make_items(6, seed=5)
+    val = make_items(2, seed=6)
+    straight = Trainer("smsp", _config(max_steps=5), tmp_path / "a", progress=False)
+    res_a = straight.fit(items, val)
+    assert res_a.step == 5
+
+    first = Trainer("smsp", _config(max_steps=2), tmp_path / "b", progress=False)
+    assert first.fit(items, val).step == 2
+    resumed = Trainer("smsp", _config(max_steps=5), tmp_path / "b", resume=True, progress=False)
+    res_b = resumed.fit(items, val)
+    assert res_b.step == 5
+    a, b = _params(straight.model), _params(resumed.model)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+    ckpt = load_checkpoint(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert ckpt["step"] == 5 and ckpt["model_name"] == "smsp"
+    assert RunConfig.from_dict(ckpt["config"]) == _config(max_steps=5)
+    assert (tmp_path / "b" / "checkpoints" / "best.pt").is_file()
+    model = load_model(tmp_path / "b" / "checkpoints" / "last.pt")
+    assert all(torch.equal(model.state_dict()[k], a[k]) for k in a)
+
+    with (tmp_path / "b" / "metrics.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    train_rows = [r for r in rows if r["split"] == "train"]
+    assert [int(r["step"]) for r in train_rows] == [1, 2, 3, 4, 5]
+    assert any(r["split"] == "val" for r in rows)
+    assert float(train_rows[0]["tf_prob"]) == 1.0 and float(train_rows[-1]["tf_prob"]) < 1.0
+    for key in ("loss", "rec", "stl", "obs", "feas", "moe", "lr", "samples_per_s", "rho"):
+        assert all(r[key] != "" for r in train_rows), key
+
+
+def test_resume_refuses_a_different_configuration(tmp_path):
+    items = make_items(4)
+    Trainer("smsp", _config(max_steps=1), tmp_path, progress=False).fit(items)
+    with pytest.raises(TrainingError, match="train.lr"):
+        Trainer("smsp", _config(max_steps=2, lr=5e-4), tmp_path, resume=True)
+    with pytest.raises(TrainingError, match="baseline"):
+        Trainer("baseline", _config(max_steps=2), tmp_path, resume=True)
+
+
+def test_checkpoints_cannot_run_code(tmp_path):
+    class Payload:
+        def __reduce__(self):
+            return (print, ("side effect",))
+
+    path = tmp_path / "evil.pt"
+    torch.save({"format": 1, "payload": Payload()}, path)
+    with pytest.raises(TrainingError, match="cannot read checkpoint"):
+        load_checkpoint(path)
+    save_checkpoint(tmp_path / "ok.pt", {"format": 1, "w": torch.ones(2)})
+    assert list(tmp_path.glob(".*tmp*")) == []
+    assert torch.equal(load_checkpoint(tmp_path / "ok.pt")["w"], torch.ones(2))
+
+
+def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
+    assert main(["train", "--data", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "does not exist" in err
+    (tmp_path / "corpus").mkdir()
+    assert main(["train", "--data", str(tmp_path / "corpus")]) == 2
+    assert "no train split" in capsys.readouterr().err
+
+
+def test_too_few_episodes_for_a_batch(tmp_path):
+    cfg = dataclasses.replace(_config(), train=TrainConfig(batch_size=8))
+    with pytest.raises(TrainingError, match="fewer than one batch"):
+        Trainer("baseline", cfg, tmp_path, progress=False).fit(make_items(3))
