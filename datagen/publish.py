@@ -441,7 +441,7 @@ def register_cli(subparsers: Any) -> None:
     pub.add_argument("--to", required=True, help="target folder, URL or hf://datasets/ORG/NAME")
     pub.add_argument("--no-verify", action="store_true", help="check sizes only, not SHA-256")
     pub.add_argument("--quiet", action="store_true", help="no progress bar")
-    pub.set_defaults(func=_cmd_publish)
+    pub.set_defaults(run=_cmd_publish)
 
     dl = subparsers.add_parser("download", help="download (or complete) a published corpus")
     dl.add_argument(
@@ -459,4 +459,4 @@ def register_cli(subparsers: Any) -> None:
     dl.add_argument("--workers", type=int, default=4, help="parallel transfers")
     dl.add_argument("--retries", type=int, default=3, help="tries per file after the first")
     dl.add_argument("--quiet", action="store_true", help="no progress bar")
-    dl.set_defaults(func=_cmd_download)
+    dl.set_defaults(run=_cmd_download)

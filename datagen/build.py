@@ -1,0 +1,427 @@
+"""The corpus builder: layouts, renders, tasks and experts into MCAP episodes (DESIGN §4).
+
+A build is split into *layout groups*: the episodes ``[g·E, (g+1)·E)`` of a split share the
+layout ``g`` and its static render. Groups are the unit of work handed to the executor
+(local processes or Ray); every episode is written atomically, so an interrupted build loses
+at most the episodes in flight, and a re-run resumes by skipping the episodes already on disk.
+The bytes of an episode depend only on (build seed, split, index) and the content config,
+never on the executor or the worker count.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import fcntl
+import hashlib
+import json
+import os
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from schemas import __version__ as GENERATOR_VERSION
+from schemas.manifest import FileEntry, Manifest, save_manifest, sha256_file
+from schemas.splits import SPLIT_NAMES, split_spec
+
+#: Episode counts per split of the published presets (all five subsets balanced).
+PRESETS: dict[str, dict[str, int]] = {
+    "v1": {"train": 8000, "val": 1000, "test": 1000, "ood1": 800, "ood2": 800, "ood3": 800},
+    "mini": {"train": 50, "val": 10, "test": 10, "ood1": 10, "ood2": 10, "ood3": 10},
+}
+LOCK_NAME = ".build.lock"
+
+
+class BuildError(RuntimeError):
+    """A build cannot start or cannot finish."""
+
+
+class Executor(enum.Enum):
+    """Where layout groups run."""
+
+    LOCAL = "local"  # a pool of local worker processes
+    RAY = "ray"  # tasks on a Ray cluster (a local instance by default)
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything a build needs; the content fields decide the bytes of every episode."""
+
+    out: Path = Path("corpus")  # corpus root folder
+    splits: tuple[str, ...] = SPLIT_NAMES  # splits to build
+    preset: str = "v1"  # episode counts per split (see PRESETS)
+    episodes: int | None = None  # override: this many episodes in each requested split
+    seed: int = 0  # build seed; every layout and episode seed derives from it
+    views: int = 4  # ceiling cameras per layout
+    height: int = 480  # image height in pixels
+    width: int = 720  # image width in pixels
+    frame_stride: int = 10  # the stream with the robot is logged every this many steps
+    episodes_per_layout: int = 8  # episodes sharing one layout and its static render
+    image_format: str = "jpeg"  # "jpeg" or "png" for the compressed images
+    jpeg_quality: int = 90  # JPEG quality 1..100
+    max_attempts: int = 25  # task draws per episode before the build gives up on it
+    workers: int = 1  # worker processes (local) or concurrent tasks (Ray)
+    executor: Executor = Executor.LOCAL  # local processes or Ray
+    address: str | None = None  # Ray cluster address; None starts a local instance
+    progress: bool = True  # show a progress bar
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r} (expected {', '.join(PRESETS)})")
+        for split in self.splits:
+            split_spec(split)
+        if not self.splits:
+            raise ValueError("no split to build")
+        if self.episodes is not None and self.episodes < 1:
+            raise ValueError("--episodes must be at least 1")
+        if self.seed < 0:
+            raise ValueError("--seed must be non-negative")
+        if not 1 <= self.views <= 16:
+            raise ValueError("--views must be in 1..16")
+        if not (32 <= self.height <= 4096 and 32 <= self.width <= 4096):
+            raise ValueError("image size must be within 32..4096 pixels")
+        if self.frame_stride < 1:
+            raise ValueError("--frame-stride must be at least 1")
+        if self.episodes_per_layout < 1:
+            raise ValueError("episodes per layout must be at least 1")
+        if self.image_format not in ("jpeg", "png"):
+            raise ValueError("image format must be 'jpeg' or 'png'")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError("JPEG quality must be in 1..100")
+        if self.workers < 1:
+            raise ValueError("--workers must be at least 1")
+        if self.max_attempts < 1:
+            raise ValueError("max attempts must be at least 1")
+
+    def count(self, split: str) -> int:
+        """Episodes to build in ``split``."""
+        return self.episodes if self.episodes is not None else PRESETS[self.preset][split]
+
+    def content(self) -> dict[str, Any]:
+        """The fields that decide episode bytes (hashed into ``config_hash``)."""
+        return {
+            "seed": self.seed,
+            "views": self.views,
+            "height": self.height,
+            "width": self.width,
+            "frame_stride": self.frame_stride,
+            "episodes_per_layout": self.episodes_per_layout,
+            "image_format": self.image_format,
+            "jpeg_quality": self.jpeg_quality,
+            "max_attempts": self.max_attempts,
+        }
+
+    @property
+    def config_hash(self) -> str:
+        text = json.dumps(
+            {"generator_version": GENERATOR_VERSION, **self.content()}, sort_keys=True
+        )
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def episode_id(split: str, index: int) -> str:
+    """``<split>_<index:06d>`` (DESIGN §4)."""
+    return f"{split}_{index:06d}"
+
+
+def episode_path(root: Path, split: str, index: int) -> Path:
+    return root / split / f"{episode_id(split, index)}.mcap"
+
+
+@dataclass(frozen=True)
+class GroupJob:
+    """One unit of work: the episodes of one layout of one split."""
+
+    split: str  # split name
+    group: int  # layout index within the split
+    indices: tuple[int, ...]  # episode indices still to build
+    content: dict[str, Any] = field(hash=False)  # BuildConfig.content()
+    config_hash: str = ""  # recorded in every episode
+    root: str = ""  # corpus root
+
+
+@dataclass
+class GroupResult:
+    """What a group produced."""
+
+    split: str
+    group: int
+    written: list[tuple[int, str, str]] = field(default_factory=list)  # (index, subset, sha256)
+    failed: list[tuple[int, str]] = field(default_factory=list)  # (index, last rejection reason)
+    rejections: Counter[str] = field(default_factory=Counter)  # rejected task draws by reason
+    stage_seconds: Counter[str] = field(default_factory=Counter)  # time per stage
+
+
+@dataclass
+class BuildReport:
+    """The outcome of :func:`build`."""
+
+    built: int = 0  # episodes written by this run
+    skipped: int = 0  # episodes already complete on disk
+    failed: list[str] = field(default_factory=list)  # episode ids given up on, with reasons
+    rejections: Counter[str] = field(default_factory=Counter)
+    stage_seconds: Counter[str] = field(default_factory=Counter)
+    seconds: float = 0.0
+    manifest: Path | None = None
+
+    @property
+    def episodes_per_second(self) -> float:
+        return self.built / self.seconds if self.seconds > 0 else 0.0
+
+
+@contextlib.contextmanager
+def build_lock(root: Path) -> Iterator[None]:
+    """Hold an exclusive lock on the corpus folder; refuse if another builder holds it."""
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_NAME
+    fh = open(path, "a+")  # noqa: SIM115 - the lock lives as long as the build
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise BuildError(f"another build is running on {root} (lock {path})") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        fh.close()
+
+
+def _remove_stale_temp_files(root: Path, splits: Sequence[str]) -> int:
+    removed = 0
+    for split in splits:
+        folder = root / split
+        if folder.is_dir():
+            for tmp in folder.glob(".*.tmp"):
+                tmp.unlink(missing_ok=True)
+                removed += 1
+    return removed
+
+
+def _existing_episode(path: Path, config_hash: str) -> str | None:
+    """The subset of a complete episode on disk built with ``config_hash``, else None."""
+    from schemas.episode import CorruptEpisodeError, read_metadata
+
+    if not path.is_file():
+        return None
+    try:
+        meta = read_metadata(path)
+    except (CorruptEpisodeError, OSError, ValueError):
+        return None
+    if meta.get("config_hash") != config_hash:
+        return None
+    return meta.get("subset", "")
+
+
+def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], dict[str, dict[int, str]], int]:
+    """Jobs for the episodes still missing, the complete ones per split, and the total count."""
+    jobs: list[GroupJob] = []
+    done: dict[str, dict[int, str]] = {}
+    total = 0
+    per_layout = config.episodes_per_layout
+    for split in config.splits:
+        n = config.count(split)
+        total += n
+        done[split] = {}
+        missing: dict[int, list[int]] = {}
+        for index in range(n):
+            subset = _existing_episode(episode_path(config.out, split, index), config.config_hash)
+            if subset is not None:
+                done[split][index] = subset
+            else:
+                missing.setdefault(index // per_layout, []).append(index)
+        for group, indices in sorted(missing.items()):
+            jobs.append(
+                GroupJob(
+                    split,
+                    group,
+                    tuple(indices),
+                    config.content(),
+                    config.config_hash,
+                    str(config.out),
+                )
+            )
+    return jobs, done, total
+
+
+def _run_local(jobs: Sequence[GroupJob], workers: int) -> Iterator[GroupResult]:
+    from datagen.episodes import run_group
+
+    if workers == 1:
+        for job in jobs:
+            yield run_group(job)
+        return
+    import multiprocessing as mp
+
+    # forkserver: pybullet and OMPL keep process-global state that must not be forked mid-use.
+    ctx = mp.get_context("forkserver")
+    with ctx.Pool(processes=workers, maxtasksperchild=64) as pool:
+        yield from pool.imap_unordered(run_group, jobs)
+
+
+def _run_ray(jobs: Sequence[GroupJob], workers: int, address: str | None) -> Iterator[GroupResult]:
+    try:
+        import ray
+    except ImportError:
+        raise BuildError("--executor ray needs Ray: pip install 'warehouse-stl[ray]'") from None
+    from datagen.episodes import run_group
+
+    started = False
+    if not ray.is_initialized():
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        if address:
+            kwargs["address"] = address
+        else:
+            kwargs["num_cpus"] = workers
+        ray.init(**kwargs)
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1)(run_group)
+        pending = [remote.remote(job) for job in jobs]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(ready[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> Path:
+    """Write ``manifest.json`` listing every episode of every split folder in the corpus.
+
+    ``hashes`` holds the digests already known from this run; other files are hashed here.
+    """
+    from schemas.episode import read_metadata
+
+    entries: list[FileEntry] = []
+    for split in SPLIT_NAMES:
+        folder = config.out / split
+        if not folder.is_dir():
+            continue
+        for path in sorted(folder.glob(f"{split}_*.mcap")):
+            index = int(path.stem.rsplit("_", 1)[1])
+            meta = read_metadata(path)
+            if meta.get("config_hash") != config.config_hash:
+                raise BuildError(f"{path} was built with another config; use a fresh --out")
+            digest = hashes.get((split, index)) or sha256_file(path)
+            entries.append(
+                FileEntry(
+                    path=f"{split}/{path.name}",
+                    bytes=path.stat().st_size,
+                    sha256=digest,
+                    split=split,
+                    subset=meta.get("subset", ""),
+                )
+            )
+    manifest = Manifest(
+        generator_version=GENERATOR_VERSION,
+        config={**config.content(), "config_hash": config.config_hash},
+        files=entries,
+    )
+    return save_manifest(config.out, manifest)
+
+
+def check_compatible(config: BuildConfig) -> None:
+    """Refuse to add to a corpus folder that was built with another content config."""
+    from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
+
+    if not (config.out / MANIFEST_NAME).exists():
+        return
+    try:
+        existing = load_manifest(config.out).config.get("config_hash")
+    except ManifestError as exc:
+        raise BuildError(f"{config.out}: {exc}") from None
+    if existing and existing != config.config_hash:
+        raise BuildError(
+            f"{config.out} holds a corpus built with another config (config_hash {existing}, "
+            f"this build {config.config_hash}); choose another --out"
+        )
+
+
+ProgressHook = Callable[[GroupResult], None]
+
+
+def build(config: BuildConfig, on_group: ProgressHook | None = None) -> BuildReport:
+    """Build (or resume) the requested splits of a corpus and write its manifest."""
+    report = BuildReport()
+    start = time.perf_counter()
+    with build_lock(config.out):
+        check_compatible(config)
+        _remove_stale_temp_files(config.out, config.splits)
+        jobs, done, total = plan_jobs(config)
+        report.skipped = sum(len(v) for v in done.values())
+        hashes: dict[tuple[str, int], str] = {}
+        bar = _progress_bar(config, total, report.skipped)
+        try:
+            results = (
+                _run_ray(jobs, config.workers, config.address)
+                if config.executor is Executor.RAY
+                else _run_local(jobs, config.workers)
+            )
+            for result in results:
+                for index, subset, digest in result.written:
+                    done[result.split][index] = subset
+                    hashes[(result.split, index)] = digest
+                report.built += len(result.written)
+                report.failed.extend(
+                    f"{episode_id(result.split, i)}: {why}" for i, why in result.failed
+                )
+                report.rejections.update(result.rejections)
+                report.stage_seconds.update(result.stage_seconds)
+                if bar is not None:
+                    bar.update(len(result.written) + len(result.failed))
+                    elapsed = time.perf_counter() - start
+                    bar.set_postfix(
+                        eps=f"{report.built / max(elapsed, 1e-9):.2f}/s",
+                        rejected=sum(report.rejections.values()),
+                        failed=len(report.failed),
+                    )
+                if on_group is not None:
+                    on_group(result)
+        finally:
+            if bar is not None:
+                bar.close()
+        report.manifest = write_manifest(config, hashes)
+    report.seconds = time.perf_counter() - start
+    return report
+
+
+def _progress_bar(config: BuildConfig, total: int, initial: int) -> Any:
+    if not config.progress:
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, initial=initial, unit="ep", desc="build", dynamic_ncols=True)
+
+
+def config_to_json(config: BuildConfig) -> dict[str, Any]:
+    """A JSON-able view of a config (for reports)."""
+    data = asdict(config)
+    data["out"] = str(config.out)
+    data["executor"] = config.executor.value
+    return data
+
+
+__all__ = [
+    "PRESETS",
+    "BuildConfig",
+    "BuildError",
+    "BuildReport",
+    "Executor",
+    "GroupJob",
+    "GroupResult",
+    "build",
+    "episode_id",
+    "episode_path",
+    "sha256_file",
+    "FileEntry",
+]

@@ -1,0 +1,195 @@
+"""Generation of one layout group: layout, static render, tasks, experts, stream, MCAP files.
+
+:func:`run_group` is what the builder's executors run; it only depends on its
+:class:`~datagen.build.GroupJob`, so it gives the same bytes in any process.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datagen.build import GroupJob, GroupResult, episode_id, episode_path
+from datagen.seeding import Purpose, derive_int, derive_rng
+from schemas import __version__ as GENERATOR_VERSION
+from schemas.episode import Camera, EncodedImage, Episode, StreamFrame, write_episode
+from schemas.geometry import wrap_angle
+from schemas.manifest import sha256_file
+from schemas.splits import split_spec
+from schemas.stl import SUBSETS
+
+#: Seconds per time step of every episode (DESIGN §2).
+DT = 1.0
+
+
+def subset_of(index: int) -> str:
+    """Subsets cycle with the episode index, so every split is balanced."""
+    return SUBSETS[index % len(SUBSETS)]
+
+
+def encode_image(rgb: np.ndarray, image_format: str, jpeg_quality: int) -> bytes:
+    """JPEG or PNG bytes of an RGB uint8 image (deterministic for the same pixels)."""
+    import cv2
+
+    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    if image_format == "jpeg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    else:
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError(f"could not encode a {image_format} image")
+    return buf.tobytes()
+
+
+def velocities(trajectory: np.ndarray, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
+    """Speed and turn rate per step (``v[0] = w[0] = 0``; ``v[t]`` covers step t−1 → t)."""
+    v = np.zeros(len(trajectory))
+    w = np.zeros(len(trajectory))
+    steps = np.diff(trajectory[:, :2], axis=0)
+    v[1:] = np.hypot(steps[:, 0], steps[:, 1]) / dt
+    w[1:] = wrap_angle(np.diff(trajectory[:, 2])) / dt
+    return v, w
+
+
+def _layout_config(content: dict[str, Any]) -> Any:
+    from datagen.layouts import LayoutConfig
+    from datagen.render import CameraRigConfig
+
+    rig = CameraRigConfig(
+        num_cameras=content["views"], width=content["width"], height=content["height"]
+    )
+    return LayoutConfig(cameras=rig)
+
+
+def _cameras(layout: Any) -> list[Camera]:
+    return [
+        Camera(
+            name=c.name,
+            width=c.width,
+            height=c.height,
+            K=c.K,
+            world_from_camera=c.world_from_camera,
+        )
+        for c in layout.cameras
+    ]
+
+
+def _stream_times(horizon: int, stride: int) -> Sequence[int]:
+    return range(stride, horizon + 1, stride)
+
+
+def run_group(job: GroupJob) -> GroupResult:
+    """Build and write the episodes ``job.indices`` of one layout of one split."""
+    from datagen.expert import planner_for
+    from datagen.layouts import generate_layout
+    from datagen.render import SceneRenderer
+    from datagen.templates import sample_task
+
+    content = job.content
+    spec = split_spec(job.split)
+    result = GroupResult(job.split, job.group)
+    stages = result.stage_seconds
+    root = Path(job.root)
+    fmt, quality = content["image_format"], content["jpeg_quality"]
+
+    t0 = time.perf_counter()
+    layout_seed = derive_int(content["seed"], job.split, Purpose.LAYOUT, job.group)
+    layout = generate_layout(spec.family, layout_seed, _layout_config(content))
+    stages["layout"] += time.perf_counter() - t0
+
+    with SceneRenderer(layout) as renderer:
+        t0 = time.perf_counter()
+        static = renderer.render_static()
+        stages["render"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        images = {
+            v.camera.name: EncodedImage(encode_image(v.rgb, fmt, quality), fmt) for v in static
+        }
+        cameras = _cameras(layout)
+        stages["encode"] += time.perf_counter() - t0
+
+        for index in job.indices:
+            subset = subset_of(index)
+            rng = derive_rng(content["seed"], job.split, Purpose.EPISODE, index)
+            expert, task, episode_seed = None, None, 0
+            t0 = time.perf_counter()
+            planner = None
+            last_reason = ""
+            for _ in range(content["max_attempts"]):
+                task = sample_task(spec.template_pool, subset, rng, layout)
+                episode_seed = int(rng.integers(0, 2**31))
+                if planner is None:
+                    planner = planner_for(layout, task.robot_radius)
+                expert = planner.plan(task, episode_seed)
+                if expert.accepted:
+                    break
+                result.rejections[expert.category or "unknown"] += 1
+                last_reason = expert.reason
+            stages["plan"] += time.perf_counter() - t0
+            if expert is None or task is None or not expert.accepted:
+                result.failed.append((index, last_reason or "no task drawn"))
+                continue
+            trajectory = np.asarray(expert.trajectory, dtype=np.float64)
+
+            t0 = time.perf_counter()
+            stream: list[StreamFrame] = []
+            for t in _stream_times(task.horizon, content["frame_stride"]):
+                for view in renderer.render_robot_frame(static, trajectory[t]):
+                    stream.append(
+                        StreamFrame(t, view.camera.name, encode_image(view.rgb, fmt, quality), fmt)
+                    )
+            stages["stream"] += time.perf_counter() - t0
+
+            t0 = time.perf_counter()
+            v, w = velocities(trajectory)
+            certificate = expert.certificate
+            assert certificate is not None
+            episode = Episode(
+                episode_id=episode_id(job.split, index),
+                split=job.split,
+                subset=subset,
+                layout_family=layout.family,
+                layout_id=layout.layout_id,
+                template_id=task.template_id,
+                formula=task.canonical,
+                seed=episode_seed,
+                generator_version=GENERATOR_VERSION,
+                config_hash=job.config_hash,
+                horizon=task.horizon,
+                dt=DT,
+                start_pose=tuple(trajectory[0]),
+                d_max=task.d_max,
+                dpsi_max=task.dpsi_max,
+                robot_radius=task.robot_radius,
+                arena=layout.arena,
+                obstacles=list(layout.obstacles),
+                regions=list(layout.regions),
+                cameras=cameras,
+                images=images,
+                stream=stream,
+                frame_stride=content["frame_stride"],
+                trajectory=trajectory,
+                v=v,
+                w=w,
+                certificate=_stable_certificate(certificate),
+            )
+            path = episode_path(root, job.split, index)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_episode(path, episode)
+            stages["write"] += time.perf_counter() - t0
+            result.written.append((index, subset, sha256_file(path)))
+    return result
+
+
+def _stable_certificate(cert: Any) -> Any:
+    """The certificate without wall-clock plan time, so that files are byte-identical.
+
+    Plan time depends on the machine; the builder reports it per stage instead.
+    """
+    from dataclasses import replace
+
+    return replace(cert, plan_time_s=0.0)

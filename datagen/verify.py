@@ -1,0 +1,266 @@
+"""``datagen verify``: check a corpus folder from scratch.
+
+Every file against the manifest (size, SHA-256, nothing missing or extra), every episode
+decoded, every certificate recomputed with the exact STL monitor and the swept collision
+check, every layout recognised by its family predicate, and the splits disjoint (no layout of
+another split in ``train``, no canonical formula of a test split in ``train``) and complete
+(contiguous indices, balanced subsets).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from schemas.manifest import ManifestError, load_manifest, resolve_inside, sha256_file
+from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, split_spec
+
+#: Stored and recomputed robustness may differ by float rounding only.
+ROBUSTNESS_TOLERANCE = 1e-9
+
+
+@dataclass
+class EpisodeSummary:
+    """What the cross-episode checks need from one file, plus its own problems."""
+
+    path: str
+    split: str = ""
+    subset: str = ""
+    layout_id: str = ""
+    formula: str = ""
+    template_id: str = ""
+    robustness: float = math.nan
+    path_length: float = math.nan
+    problems: list[str] = field(default_factory=list)
+
+
+@dataclass
+class VerifyReport:
+    """All problems found, and what was checked."""
+
+    root: Path
+    problems: list[str] = field(default_factory=list)
+    files_checked: int = 0
+    episodes_decoded: int = 0
+    counts: dict[str, Counter[str]] = field(default_factory=dict)  # split -> subset -> n
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def format(self) -> str:
+        """A readable report: a summary line, then one line per problem."""
+        head = (
+            f"{self.root}: {self.files_checked} files, {self.episodes_decoded} episodes decoded, "
+            f"{len(self.problems)} problem(s)"
+        )
+        return "\n".join([head, *(f"  - {p}" for p in self.problems)])
+
+
+def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
+    """Decode one episode and recompute everything that can be checked locally."""
+    from datagen.layouts import Layout, layout_family_of
+    from schemas import stl
+    from schemas.certify import certify
+    from schemas.episode import CorruptEpisodeError, read_episode
+
+    summary = EpisodeSummary(path=rel_path)
+    problems = summary.problems
+    path = Path(root) / rel_path
+    try:
+        ep = read_episode(path)
+    except CorruptEpisodeError as exc:
+        problems.append(str(exc))
+        return summary
+    summary.split, summary.subset = ep.split, ep.subset
+    summary.layout_id, summary.template_id = ep.layout_id, ep.template_id
+    folder, name = rel_path.split("/", 1)
+    if ep.split != folder:
+        problems.append(f"{rel_path}: episode of split {ep.split!r} stored under {folder!r}")
+    if f"{ep.episode_id}.mcap" != name:
+        problems.append(f"{rel_path}: episode_id {ep.episode_id!r} does not match the file name")
+    try:
+        formula = stl.parse(ep.formula, horizon=ep.horizon, regions=None)
+    except stl.StlSyntaxError as exc:
+        problems.append(f"{rel_path}: formula does not parse: {exc}")
+        return summary
+    summary.formula = str(stl.canonical(formula))
+    if summary.formula != ep.formula:
+        problems.append(f"{rel_path}: formula is not in canonical form: {ep.formula!r}")
+    if stl.classify_subset(formula) != ep.subset:
+        problems.append(
+            f"{rel_path}: subset {ep.subset!r} but the formula is {stl.classify_subset(formula)!r}"
+        )
+    spec = split_spec(ep.split)
+    pool = ep.template_id.split("/", 1)[0]
+    if pool != spec.template_pool:
+        problems.append(
+            f"{rel_path}: template {ep.template_id!r} is not from the {spec.template_pool!r} pool"
+        )
+    layout = Layout(
+        ep.layout_id, ep.layout_family, ep.arena, tuple(ep.obstacles), tuple(ep.regions)
+    )
+    try:
+        family = layout_family_of(layout)
+    except ValueError as exc:
+        family = f"none ({exc})"
+    if family != spec.family or ep.layout_family != spec.family:
+        problems.append(
+            f"{rel_path}: split {ep.split!r} needs family {spec.family!r}; recorded "
+            f"{ep.layout_family!r}, geometry says {family!r}"
+        )
+    traj = ep.trajectory
+    cert = certify(
+        traj,
+        formula,
+        ep.regions,
+        ep.obstacles,
+        ep.arena,
+        d_max=ep.d_max,
+        dpsi_max=ep.dpsi_max,
+        robot_radius=ep.robot_radius,
+    )
+    stored = ep.certificate
+    summary.robustness = cert.robustness
+    if not cert.expert_ok():
+        problems.append(
+            f"{rel_path}: expert fails its certificate (robustness {cert.robustness:.4f}, "
+            f"collision_free {cert.collision_free}, feasible {cert.feasible})"
+        )
+    if abs(stored.robustness - cert.robustness) > ROBUSTNESS_TOLERANCE or (
+        stored.stl_ok,
+        stored.collision_free,
+        stored.feasible,
+    ) != (cert.stl_ok, cert.collision_free, cert.feasible):
+        problems.append(
+            f"{rel_path}: stored certificate differs from the recomputed one "
+            f"(robustness {stored.robustness:.6f} vs {cert.robustness:.6f})"
+        )
+    if abs(traj[0, 0] - ep.start_pose[0]) + abs(traj[0, 1] - ep.start_pose[1]) > 1e-9:
+        problems.append(f"{rel_path}: expert does not start at the start pose")
+    diffs = traj[1:, :2] - traj[:-1, :2]
+    summary.path_length = float(sum(math.hypot(dx, dy) for dx, dy in diffs))
+    return summary
+
+
+def _files_problems(root: Path, workers: int) -> tuple[list[str], list[str], int]:
+    """Manifest-level problems, the episode paths to decode, and the files checked."""
+    problems: list[str] = []
+    try:
+        manifest = load_manifest(root)
+    except ManifestError as exc:
+        return [str(exc)], [], 0
+    listed = set()
+    episodes: list[str] = []
+    for entry in manifest.files:
+        listed.add(entry.path)
+        try:
+            local = resolve_inside(root, entry.path)
+        except ManifestError as exc:
+            problems.append(str(exc))
+            continue
+        if not local.is_file():
+            problems.append(f"{entry.path}: listed in the manifest but missing")
+            continue
+        size = local.stat().st_size
+        if size != entry.bytes:
+            problems.append(f"{entry.path}: {size} bytes, manifest says {entry.bytes}")
+            continue
+        if entry.path.endswith(".mcap"):
+            episodes.append(entry.path)
+    digests = _map(sha256_file, [root / p for p in episodes], workers)
+    by_path = dict(zip(episodes, digests, strict=True))
+    for entry in manifest.files:
+        digest = by_path.get(entry.path)
+        if digest is not None and digest != entry.sha256:
+            problems.append(f"{entry.path}: sha256 differs from the manifest (file changed)")
+    for split in SPLIT_NAMES:
+        for path in sorted((root / split).glob("*.mcap")) if (root / split).is_dir() else []:
+            rel = f"{split}/{path.name}"
+            if rel not in listed:
+                problems.append(f"{rel}: on disk but not in the manifest")
+    return problems, episodes, len(manifest.files)
+
+
+def _map(fn, items: list, workers: int) -> Iterator:  # type: ignore[no-untyped-def]
+    if workers <= 1 or len(items) < 2:
+        return map(fn, items)
+    pool = ProcessPoolExecutor(max_workers=workers)
+    try:
+        return iter(list(pool.map(fn, items, chunksize=4)))
+    finally:
+        pool.shutdown()
+
+
+def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> None:
+    layouts: dict[str, set[str]] = defaultdict(set)
+    formulas: dict[str, set[str]] = defaultdict(set)
+    indices: dict[str, list[int]] = defaultdict(list)
+    for s in summaries:
+        if not s.split:
+            continue
+        layouts[s.split].add(s.layout_id)
+        formulas[s.split].add(s.formula)
+        indices[s.split].append(int(Path(s.path).stem.rsplit("_", 1)[1]))
+        report.counts.setdefault(s.split, Counter())[s.subset] += 1
+    train_layouts, train_formulas = layouts.get("train", set()), formulas.get("train", set())
+    for split in layouts:
+        if split == "train":
+            continue
+        shared = layouts[split] & train_layouts
+        if shared:
+            report.problems.append(
+                f"split {split} shares {len(shared)} layout(s) with train, e.g. {min(shared)}"
+            )
+        if split in EVAL_SPLITS:
+            seen = formulas[split] & train_formulas
+            if seen:
+                report.problems.append(
+                    f"split {split} has {len(seen)} canonical formula(s) seen in train, "
+                    f"e.g. {min(seen)}"
+                )
+    for split, idx in indices.items():
+        missing = sorted(set(range(max(idx) + 1)) - set(idx))
+        if missing:
+            report.problems.append(
+                f"split {split} is incomplete: {len(missing)} missing index(es), first "
+                f"{split}_{missing[0]:06d}"
+            )
+        counts = report.counts[split]
+        if len(idx) >= 5 and (max(counts.values()) - min(counts.values()) > 1 or len(counts) < 5):
+            report.problems.append(f"split {split} subsets are unbalanced: {dict(counts)}")
+
+
+def verify_corpus(root: str | Path, *, workers: int = 1, progress: bool = False) -> VerifyReport:
+    """Verify a corpus folder; the report lists every problem found."""
+    root = Path(root)
+    report = VerifyReport(root=root)
+    if not root.is_dir():
+        report.problems.append(f"{root} is not a folder")
+        return report
+    file_problems, episodes, report.files_checked = _files_problems(root, workers)
+    report.problems.extend(file_problems)
+    results = _map(_check_one, [(str(root), p) for p in episodes], workers)
+    if progress:
+        try:
+            from tqdm import tqdm
+
+            results = tqdm(results, total=len(episodes), unit="ep", desc="verify")
+        except ImportError:
+            pass
+    summaries = []
+    for summary in results:
+        summaries.append(summary)
+        report.problems.extend(summary.problems)
+        if summary.split:
+            report.episodes_decoded += 1
+    _cross_checks(summaries, report)
+    return report
+
+
+def _check_one(args: tuple[str, str]) -> EpisodeSummary:
+    return _check_episode(*args)

@@ -1,0 +1,321 @@
+"""Rerun logging of episodes and trajectories, shared by ``datagen view`` and ``smsp rollout``.
+
+The 3-D scene (arena, obstacles as extruded footprints, coloured zones), each ceiling camera
+as a pinhole with its image, trajectories with a moving robot on the ``t`` time line, the
+formula and certificate as text, and the robustness of each subformula over time. Rerun is
+imported only when a function here is called (the ``viz`` extra).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from schemas import stl
+from schemas.episode import Episode
+from schemas.geometry import Arena, Obstacle, Region
+
+TIMELINE = "t"
+ROBOT_HEIGHT = 0.4
+_OBSTACLE_COLORS = {
+    "rack": (230, 120, 40),
+    "shelf": (80, 140, 220),
+    "pallet": (170, 120, 70),
+    "wall": (150, 150, 150),
+}
+
+
+def rerun_module() -> Any:
+    """The ``rerun`` module, with a clear error when the ``viz`` extra is missing."""
+    try:
+        import rerun as rr
+    except ImportError:
+        raise RuntimeError("viewing needs Rerun: pip install 'warehouse-stl[viz]'") from None
+    return rr
+
+
+def _prism(polygon: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and triangles of a polygon extruded from the floor to ``height`` (fan caps)."""
+    n = len(polygon)
+    bottom = np.column_stack([polygon, np.zeros(n)])
+    top = np.column_stack([polygon, np.full(n, height)])
+    verts = np.vstack([bottom, top])
+    tris = []
+    for i in range(n):
+        j = (i + 1) % n
+        tris += [(i, j, n + j), (i, n + j, n + i)]
+    for i in range(1, n - 1):
+        tris += [(0, i + 1, i), (n, n + i, n + i + 1)]
+    return verts, np.asarray(tris, dtype=np.uint32)
+
+
+def _flat(polygon: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
+    n = len(polygon)
+    verts = np.column_stack([polygon, np.full(n, z)])
+    tris = np.asarray([(0, i, i + 1) for i in range(1, n - 1)], dtype=np.uint32)
+    return verts, tris
+
+
+def _rgb(color: Sequence[float]) -> tuple[int, int, int]:
+    return tuple(int(round(255 * c)) for c in color[:3])  # type: ignore[return-value]
+
+
+def log_scene(
+    rr: Any, rec: Any, arena: Arena, obstacles: Sequence[Obstacle], regions: Sequence[Region]
+) -> None:
+    """Static 3-D scene under ``world``."""
+    rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True, recording=rec)
+    corners = [
+        (arena.x_min, arena.y_min, 0.0),
+        (arena.x_max, arena.y_min, 0.0),
+        (arena.x_max, arena.y_max, 0.0),
+        (arena.x_min, arena.y_max, 0.0),
+        (arena.x_min, arena.y_min, 0.0),
+    ]
+    rr.log(
+        "world/arena",
+        rr.LineStrips3D([corners], colors=[(200, 200, 200)]),
+        static=True,
+        recording=rec,
+    )
+    by_kind: dict[str, list[Obstacle]] = {}
+    for ob in obstacles:
+        by_kind.setdefault(ob.kind, []).append(ob)
+    for kind, items in by_kind.items():
+        verts, tris, offset = [], [], 0
+        for ob in items:
+            v, t = _prism(ob.polygon, ob.height)
+            verts.append(v)
+            tris.append(t + offset)
+            offset += len(v)
+        rr.log(
+            f"world/obstacles/{kind}",
+            rr.Mesh3D(
+                vertex_positions=np.vstack(verts),
+                triangle_indices=np.vstack(tris),
+                albedo_factor=_OBSTACLE_COLORS.get(kind, (180, 180, 180)),
+            ),
+            static=True,
+            recording=rec,
+        )
+    for region in regions:
+        poly = region.as_polygon()
+        v, t = _flat(poly, 0.02)
+        rgb = _rgb(region.color)
+        rr.log(
+            f"world/zones/{region.name}",
+            rr.Mesh3D(vertex_positions=v, triangle_indices=t, albedo_factor=rgb),
+            static=True,
+            recording=rec,
+        )
+        outline = np.vstack([v, v[:1]]) + [0, 0, 0.01]
+        rr.log(
+            f"world/zones/{region.name}/outline",
+            rr.LineStrips3D(
+                [outline], colors=[(20, 20, 20)], radii=0.03, labels=[region.name], show_labels=True
+            ),
+            static=True,
+            recording=rec,
+        )
+
+
+def _subformulas(formula: stl.Formula) -> list[stl.Formula]:
+    """The temporal subformulas (and the root when it has no temporal operator)."""
+    found: list[stl.Formula] = []
+
+    def walk(f: stl.Formula) -> None:
+        if isinstance(f, stl.Temporal):
+            found.append(f)
+        elif isinstance(f, stl.And | stl.Or):
+            for c in f.children:
+                walk(c)
+
+    walk(formula)
+    return found or [formula]
+
+
+def log_robustness(
+    rr: Any,
+    rec: Any,
+    formula: stl.Formula,
+    trajectory: np.ndarray,
+    regions: Sequence[Region],
+    prefix: str = "robustness",
+) -> None:
+    """Per subformula ``F[a,b] χ``/``G[a,b] χ``: ρ(χ, x, t) over t, and its window as text."""
+    signals = stl.predicate_signals(trajectory, regions)
+    horizon = len(trajectory) - 1
+    for sub in _subformulas(formula):
+        inner = sub.child if isinstance(sub, stl.Temporal) else sub
+        label = str(sub)
+        entity = f"{prefix}/{_entity_name(label)}"
+        rr.log(entity, rr.SeriesLines(names=[label]), static=True, recording=rec)
+        for t in range(horizon + 1):
+            rr.set_time(TIMELINE, sequence=t, recording=rec)
+            rr.log(entity, rr.Scalars([stl.robustness(inner, signals, t=t)]), recording=rec)
+    for name, mu in signals.items():
+        entity = f"predicates/{name}"
+        rr.log(entity, rr.SeriesLines(names=[f"μ {name}"]), static=True, recording=rec)
+        for t, value in enumerate(mu):
+            rr.set_time(TIMELINE, sequence=t, recording=rec)
+            rr.log(entity, rr.Scalars([float(value)]), recording=rec)
+
+
+def _entity_name(text: str) -> str:
+    keep = [c if c.isalnum() else "_" for c in text]
+    return "".join(keep).strip("_")[:80] or "formula"
+
+
+def log_trajectory(
+    rr: Any,
+    rec: Any,
+    trajectory: np.ndarray,
+    entity: str,
+    color: tuple[int, int, int],
+    *,
+    robot: bool = True,
+) -> None:
+    """A trajectory as a static path, and (optionally) a moving robot on the time line."""
+    path = np.column_stack([trajectory[:, :2], np.full(len(trajectory), 0.05)])
+    rr.log(
+        f"{entity}/path",
+        rr.LineStrips3D([path], colors=[color], radii=0.04),
+        static=True,
+        recording=rec,
+    )
+    rr.log(
+        f"{entity}/waypoints",
+        rr.Points3D(path, colors=[color], radii=0.06),
+        static=True,
+        recording=rec,
+    )
+    if not robot:
+        return
+    rr.log(
+        f"{entity}/robot/body",
+        rr.Cylinders3D(
+            lengths=[ROBOT_HEIGHT], radii=[0.3], centers=[(0, 0, ROBOT_HEIGHT / 2)], colors=[color]
+        ),
+        static=True,
+        recording=rec,
+    )
+    rr.log(
+        f"{entity}/robot/heading",
+        rr.Arrows3D(origins=[(0, 0, ROBOT_HEIGHT)], vectors=[(0.6, 0, 0)], colors=[(0, 0, 0)]),
+        static=True,
+        recording=rec,
+    )
+    for t, (x, y, yaw) in enumerate(trajectory):
+        rr.set_time(TIMELINE, sequence=t, recording=rec)
+        rr.log(
+            f"{entity}/robot",
+            rr.Transform3D(
+                translation=(x, y, 0.0),
+                rotation=rr.RotationAxisAngle(axis=(0, 0, 1), radians=float(yaw)),
+            ),
+            recording=rec,
+        )
+
+
+def log_cameras(rr: Any, rec: Any, episode: Episode) -> None:
+    """Each camera as a pinhole in the world with its t = 0 image and its stream."""
+    for cam in episode.cameras:
+        pose = np.asarray(cam.world_from_camera)
+        base = f"world/cameras/{cam.name}"
+        rr.log(
+            base,
+            rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]),
+            static=True,
+            recording=rec,
+        )
+        rr.log(
+            base,
+            rr.Pinhole(
+                image_from_camera=np.asarray(cam.K),
+                width=cam.width,
+                height=cam.height,
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=1.0,
+            ),
+            static=True,
+            recording=rec,
+        )
+        image = episode.images[cam.name]
+        rr.set_time(TIMELINE, sequence=0, recording=rec)
+        rr.log(
+            f"{base}/image",
+            rr.EncodedImage(contents=image.data, media_type=f"image/{image.format}"),
+            recording=rec,
+        )
+    for frame in episode.stream:
+        rr.set_time(TIMELINE, sequence=frame.t, recording=rec)
+        rr.log(
+            f"world/cameras/{frame.camera}/image",
+            rr.EncodedImage(contents=frame.data, media_type=f"image/{frame.format}"),
+            recording=rec,
+        )
+
+
+def task_markdown(episode: Episode) -> str:
+    c = episode.certificate
+    return "\n".join(
+        [
+            f"# {episode.episode_id}",
+            f"**formula** `{episode.formula}`",
+            "",
+            f"- split `{episode.split}`, subset `{episode.subset}`, "
+            f"template `{episode.template_id}`",
+            f"- layout `{episode.layout_id}` (family `{episode.layout_family}`)",
+            f"- start pose ({episode.start_pose[0]:.2f}, {episode.start_pose[1]:.2f}, "
+            f"{episode.start_pose[2]:.2f}), limits d_max {episode.d_max} m, "
+            f"δ_max {episode.dpsi_max} rad, radius {episode.robot_radius} m",
+            f"- certificate: robustness **{c.robustness:.3f}**, clearance {c.min_clearance:.3f} m, "
+            f"max step {c.max_step:.2f} m, max turn {c.max_turn:.2f} rad, planner `{c.planner}` "
+            f"({c.plan_time_s:.3f} s)",
+        ]
+    )
+
+
+def blueprint(episode: Episode) -> Any:
+    import rerun.blueprint as rrb
+
+    cams = [
+        rrb.Spatial2DView(origin=f"world/cameras/{c.name}", name=c.name) for c in episode.cameras
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="scene"),
+                rrb.TextDocumentView(origin="task", name="task"),
+                row_shares=[3, 1],
+            ),
+            rrb.Vertical(
+                rrb.Grid(*cams, name="cameras"),
+                rrb.TimeSeriesView(origin="robustness", name="robustness of subformulas"),
+                rrb.TimeSeriesView(origin="predicates", name="zone signed distance"),
+                row_shares=[3, 2, 2],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def log_episode(episode: Episode, rec: Any) -> None:
+    """Log everything of an episode into a recording stream."""
+    rr = rerun_module()
+    rr.send_blueprint(blueprint(episode), recording=rec)
+    log_scene(rr, rec, episode.arena, episode.obstacles, episode.regions)
+    log_cameras(rr, rec, episode)
+    trajectory = np.asarray(episode.trajectory)
+    log_trajectory(rr, rec, trajectory, "world/expert", (30, 90, 230))
+    rr.log(
+        "task",
+        rr.TextDocument(task_markdown(episode), media_type=rr.MediaType.MARKDOWN),
+        static=True,
+        recording=rec,
+    )
+    formula = stl.parse(episode.formula, horizon=episode.horizon, regions=None)
+    log_robustness(rr, rec, formula, trajectory, episode.regions)
