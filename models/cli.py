@@ -64,7 +64,20 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
-VERBS: list[Verb] = [("train", _add_train, _run_train)]
+def _add_eval(p: argparse.ArgumentParser) -> None:
+    from models.evaluate import add_eval_arguments
+
+    add_eval_arguments(p)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    """Success rates per split and subset (the paper's Table I)."""
+    from models.evaluate import run_eval
+
+    return run_eval(args)
+
+
+VERBS: list[Verb] = [("train", _add_train, _run_train), ("eval", _add_eval, _run_eval)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,602 @@
+"""Evaluation: the paper's success metric per split × subset (Table I), optionally after TSP.
+
+:func:`evaluate` runs a :class:`models.predictors.Predictor` over the episode files of the
+evaluation splits and scores every predicted trajectory ``[T+1, 3]`` with
+:func:`schemas.certify.certify`: a prediction succeeds iff its exact robustness is positive,
+the footprint disc swept along it is collision-free inside the arena and every step is
+within the task's limits (DESIGN §6). With a :class:`models.tsp.TspConfig` the repaired
+trajectories are scored too. :class:`EvalResult` holds the per-episode scores and writes
+``results.md`` (Table I), ``results.csv`` and ``results.json``; :func:`plot_comparison`
+draws runs side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from models.predictors import PREDICTORS, Predictor, make_predictor
+from models.tsp import TspConfig, TspTask, repair
+from schemas import stl
+from schemas.certify import Certificate, certify
+from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.splits import EVAL_SPLITS, split_index, split_spec
+
+#: Version of the ``results.json`` layout.
+RESULTS_FORMAT = 1
+#: Key of the whole split in every per-split table.
+ALL = "all"
+#: Table I columns: the five subsets and the whole of ``test``, then the OOD splits (All).
+TABLE_ID_SPLIT = "test"
+TABLE_OOD_SPLITS: tuple[tuple[str, str], ...] = (
+    ("ood1", "OOD-1 (All)"),
+    ("ood2", "OOD-2 (All)"),
+    ("ood3", "OOD-3 (All)"),
+)
+#: Rates reported per cell (fractions of episodes for which the check holds).
+RATES: tuple[str, ...] = ("success", "stl_ok", "collision_free", "feasible")
+#: TSP statistics reported per cell.
+TSP_STATS: tuple[str, ...] = ("triggered", "repaired", "mean_displacement", "max_displacement")
+
+
+class EvalError(ValueError):
+    """Evaluation input that cannot be used (missing folder, unknown split, bad prediction)."""
+
+
+@dataclass(frozen=True)
+class Score:
+    """The certificate verdicts of one trajectory."""
+
+    success: bool  # the paper's success: all three checks below
+    stl_ok: bool  # exact robustness > 0
+    collision_free: bool  # swept footprint clear of obstacles, inside the arena
+    feasible: bool  # every step within d_max and every turn within dpsi_max
+    robustness: float  # exact robustness (NaN for a non-finite prediction)
+
+    @classmethod
+    def of(cls, cert: Certificate) -> Score:
+        return cls(cert.success, cert.stl_ok, cert.collision_free, cert.feasible, cert.robustness)
+
+
+#: The score of a prediction with non-finite values: it fails every check.
+_NON_FINITE = Score(False, False, False, False, math.nan)
+
+
+@dataclass(frozen=True)
+class EpisodeScore:
+    """How one episode's prediction (and its TSP repair) scored."""
+
+    episode_id: str  # e.g. "test_000012"
+    split: str  # corpus split
+    subset: str  # STL subset (table column)
+    predicted: Score  # the raw prediction
+    repaired: Score | None = None  # after TSP (None without TSP)
+    tsp_triggered: int = 0  # times TSP's trigger fired
+    tsp_segments: int = 0  # segments TSP replaced
+    tsp_mean_displacement: float = 0.0  # mean over poses of the position change, metres
+    tsp_max_displacement: float = 0.0  # largest position change, metres
+
+
+def _pct(values: Sequence[bool]) -> float | None:
+    return None if not values else 100.0 * float(np.mean(values))
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    finite = [v for v in values if math.isfinite(v)]
+    return None if not finite else float(np.mean(finite))
+
+
+@dataclass
+class EvalResult:
+    """Per-episode scores of one predictor on some splits, and their tables."""
+
+    predictor: str  # method name (table row)
+    checkpoint: str  # checkpoint path ("" when none)
+    data_root: str  # corpus folder
+    splits: tuple[str, ...]  # evaluated splits, in order
+    scores: list[EpisodeScore] = field(default_factory=list)  # one per evaluated episode
+    tsp_config: dict[str, Any] | None = None  # TspConfig used (None without TSP)
+    seed: int = 0  # seed of the TSP generators
+
+    # -- aggregation ---------------------------------------------------------------------------
+
+    def _cells(self) -> Iterator[tuple[str, str, list[EpisodeScore]]]:
+        for split in self.splits:
+            in_split = [s for s in self.scores if s.split == split]
+            for subset in (*stl.SUBSETS, ALL):
+                yield split, subset, [s for s in in_split if subset in (ALL, s.subset)]
+
+    def _table(self, value: Any) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {split: {} for split in self.splits}
+        for split, subset, cell in self._cells():
+            out[split][subset] = value(cell)
+        return out
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        """Episodes per split × subset (and ``all``)."""
+        return self._table(len)
+
+    def rate(self, check: str, repaired: bool = False) -> dict[str, dict[str, float | None]]:
+        """Percent of episodes passing ``check`` (one of :data:`RATES`) per split × subset."""
+        if check not in RATES:
+            raise EvalError(f"unknown check {check!r} (expected one of {RATES})")
+        if repaired and self.tsp_config is None:
+            raise EvalError("this evaluation ran without TSP")
+
+        def value(cell: list[EpisodeScore]) -> float | None:
+            picked = [s.repaired if repaired else s.predicted for s in cell]
+            return _pct([getattr(p, check) for p in picked if p is not None])
+
+        return self._table(value)
+
+    @property
+    def success(self) -> dict[str, dict[str, float | None]]:
+        """Success rate in percent per split × subset (``None`` for an empty cell)."""
+        return self.rate("success")
+
+    def mean_robustness(self, repaired: bool = False) -> dict[str, dict[str, float | None]]:
+        """Mean exact robustness per split × subset."""
+
+        def value(cell: list[EpisodeScore]) -> float | None:
+            picked = [s.repaired if repaired else s.predicted for s in cell]
+            return _mean([p.robustness for p in picked if p is not None])
+
+        return self._table(value)
+
+    def tsp_stats(self) -> dict[str, dict[str, dict[str, float | None]]]:
+        """TSP trigger/repair rates (percent of episodes) and displacements per cell."""
+        if self.tsp_config is None:
+            raise EvalError("this evaluation ran without TSP")
+        stats: dict[str, Any] = {
+            "triggered": lambda c: _pct([s.tsp_triggered > 0 for s in c]),
+            "repaired": lambda c: _pct([s.tsp_segments > 0 for s in c]),
+            "mean_displacement": lambda c: _mean([s.tsp_mean_displacement for s in c]),
+            "max_displacement": lambda c: (
+                None if not c else float(max(s.tsp_max_displacement for s in c))
+            ),
+        }
+        return {name: self._table(fn) for name, fn in stats.items()}
+
+    # -- output --------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """The content of ``results.json``."""
+        out: dict[str, Any] = {
+            "format": RESULTS_FORMAT,
+            "predictor": self.predictor,
+            "checkpoint": self.checkpoint,
+            "data_root": self.data_root,
+            "splits": list(self.splits),
+            "subsets": list(stl.SUBSETS),
+            "seed": self.seed,
+            "n": self.counts(),
+        }
+        for check in RATES:
+            out[check] = self.rate(check)
+        out["mean_robustness"] = self.mean_robustness()
+        if self.tsp_config is None:
+            out["tsp"] = None
+        else:
+            tsp: dict[str, Any] = {"config": dict(self.tsp_config)}
+            for check in RATES:
+                tsp[check] = self.rate(check, repaired=True)
+            tsp["mean_robustness"] = self.mean_robustness(repaired=True)
+            tsp.update(self.tsp_stats())
+            out["tsp"] = tsp
+        out["episodes"] = [
+            {
+                k: v
+                for k, v in asdict(s).items()
+                if s.repaired is not None or not k.startswith("tsp")
+            }
+            for s in self.scores
+        ]
+        return out
+
+    def to_markdown(self) -> str:
+        """Table I (success in percent) and a table of the separate checks per split."""
+        lines = [_table_header(), _table_rule()]
+        lines.extend(_table_rows(self.to_dict()))
+        lines += ["", _details_header(self.tsp_config is not None)]
+        lines.extend(_details_rows(self.to_dict()))
+        return "\n".join(lines) + "\n"
+
+    def to_csv(self) -> str:
+        """One row per method × split × subset with every rate."""
+        buf = io.StringIO()
+        writer = csv.writer(buf, lineterminator="\n")
+        header = ["method", "split", "subset", "n", *RATES, "mean_robustness", *TSP_STATS]
+        writer.writerow(header)
+        data = self.to_dict()
+        runs = [(data["predictor"], data, None)]
+        if data["tsp"] is not None:
+            runs.append((f"{data['predictor']} + TSP", data["tsp"], data["tsp"]))
+        for method, source, tsp in runs:
+            for split in self.splits:
+                for subset in (*stl.SUBSETS, ALL):
+                    row = [method, split, subset, data["n"][split][subset]]
+                    row += [_fmt_csv(source[c][split][subset]) for c in RATES]
+                    row.append(_fmt_csv(source["mean_robustness"][split][subset]))
+                    row += [
+                        "" if tsp is None else _fmt_csv(tsp[s][split][subset]) for s in TSP_STATS
+                    ]
+                    writer.writerow(row)
+        return buf.getvalue()
+
+    def write(self, out_dir: str | os.PathLike[str]) -> dict[str, Path]:
+        """Write ``results.md``, ``results.csv`` and ``results.json`` into ``out_dir``."""
+        folder = Path(out_dir)
+        folder.mkdir(parents=True, exist_ok=True)
+        files = {
+            "md": (folder / "results.md", self.to_markdown()),
+            "csv": (folder / "results.csv", self.to_csv()),
+            "json": (folder / "results.json", json.dumps(self.to_dict(), indent=2) + "\n"),
+        }
+        for path, text in files.values():
+            _write_atomic(path, text.encode("utf-8"))
+        return {key: path for key, (path, _) in files.items()}
+
+
+# -- tables ------------------------------------------------------------------------------------
+
+
+def _columns() -> list[str]:
+    return [*stl.SUBSETS, "All (ID)", *(label for _, label in TABLE_OOD_SPLITS)]
+
+
+def _table_header() -> str:
+    return "| Method | " + " | ".join(_columns()) + " |"
+
+
+def _table_rule() -> str:
+    return "|---|" + "---:|" * len(_columns())
+
+
+def _fmt(value: float | None) -> str:
+    return "—" if value is None else f"{value:.2f}"
+
+
+def _fmt_csv(value: float | None) -> str:
+    return "" if value is None else f"{value:.6g}"
+
+
+def _row_values(success: Mapping[str, Mapping[str, float | None]]) -> list[float | None]:
+    test = success.get(TABLE_ID_SPLIT, {})
+    values = [test.get(s) for s in (*stl.SUBSETS, ALL)]
+    values += [success.get(split, {}).get(ALL) for split, _ in TABLE_OOD_SPLITS]
+    return values
+
+
+def _table_rows(data: Mapping[str, Any]) -> list[str]:
+    rows = [(data["predictor"], data["success"])]
+    if data.get("tsp"):
+        rows.append((f"{data['predictor']} + TSP", data["tsp"]["success"]))
+    return [
+        f"| {name} | " + " | ".join(_fmt(v) for v in _row_values(success)) + " |"
+        for name, success in rows
+    ]
+
+
+def _details_header(with_tsp: bool) -> str:
+    cols = ["Method", "Split", "n", "Success", "STL", "Collision-free", "Feasible", "Mean ρ"]
+    if with_tsp:
+        cols += ["TSP triggered", "TSP repaired", "Mean disp. (m)", "Max disp. (m)"]
+    return "| " + " | ".join(cols) + " |\n|---|---|" + "---:|" * (len(cols) - 2)
+
+
+def _details_rows(data: Mapping[str, Any]) -> list[str]:
+    runs = [(data["predictor"], data, False)]
+    if data.get("tsp"):
+        runs.append((f"{data['predictor']} + TSP", data["tsp"], True))
+    lines = []
+    for name, source, is_tsp in runs:
+        for split in data["splits"]:
+            cells = [name, split, str(data["n"][split][ALL])]
+            cells += [_fmt(source[c][split][ALL]) for c in RATES]
+            rho = source["mean_robustness"][split][ALL]
+            cells.append("—" if rho is None else f"{rho:.3f}")
+            if data.get("tsp"):
+                if is_tsp:
+                    tsp = data["tsp"]
+                    cells += [_fmt(tsp["triggered"][split][ALL]), _fmt(tsp["repaired"][split][ALL])]
+                    cells += [
+                        "—" if tsp[k][split][ALL] is None else f"{tsp[k][split][ALL]:.3f}"
+                        for k in ("mean_displacement", "max_displacement")
+                    ]
+                else:
+                    cells += [""] * 4
+            lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def markdown_table(results: Iterable[EvalResult | Mapping[str, Any]]) -> str:
+    """Table I with one or two rows (raw, + TSP) per run."""
+    lines = [_table_header(), _table_rule()]
+    for r in results:
+        lines.extend(_table_rows(r.to_dict() if isinstance(r, EvalResult) else r))
+    return "\n".join(lines) + "\n"
+
+
+# -- files -------------------------------------------------------------------------------------
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A ``results.json`` written by :meth:`EvalResult.write` (or its folder)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "results.json"
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise EvalError(f"no results file at {p}") from None
+    except json.JSONDecodeError as exc:
+        raise EvalError(f"{p} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict) or data.get("format") != RESULTS_FORMAT or "success" not in data:
+        raise EvalError(f"{p} is not a format-{RESULTS_FORMAT} results.json")
+    return data
+
+
+def plot_comparison(
+    results: Sequence[EvalResult | str | os.PathLike[str]], out_png: str | os.PathLike[str]
+) -> Path:
+    """A grouped bar chart of Table I's columns, one bar per run (and per run + TSP)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    if not results:
+        raise EvalError("plot_comparison needs at least one result")
+    series: list[tuple[str, list[float | None]]] = []
+    for r in results:
+        data = r.to_dict() if isinstance(r, EvalResult) else load_results(r)
+        series.append((data["predictor"], _row_values(data["success"])))
+        if data.get("tsp"):
+            series.append((f"{data['predictor']} + TSP", _row_values(data["tsp"]["success"])))
+    columns = _columns()
+    x = np.arange(len(columns))
+    width = 0.8 / len(series)
+    fig = Figure(figsize=(max(8.0, 1.1 * len(columns)), 4.5), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for i, (name, values) in enumerate(series):
+        heights = [np.nan if v is None else v for v in values]
+        ax.bar(x - 0.4 + width * (i + 0.5), heights, width, label=name)
+    ax.set_xticks(x, columns, rotation=20, ha="right")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    _write_atomic(out, buf.getvalue())
+    return out
+
+
+# -- evaluation --------------------------------------------------------------------------------
+
+
+def _episode_files(root: Path, split: str) -> list[Path]:
+    folder = root / split
+    files = sorted(folder.glob("*.mcap")) if folder.is_dir() else []
+    if not files:
+        raise EvalError(f"no episode files (*.mcap) in {folder}")
+    return files
+
+
+def _batches(paths: Sequence[Path], size: int) -> Iterator[tuple[int, list[Path]]]:
+    for start in range(0, len(paths), size):
+        yield start, list(paths[start : start + size])
+
+
+def _score(traj: np.ndarray, ep: Episode, formula: stl.Formula) -> Score:
+    if not np.all(np.isfinite(traj)):
+        return _NON_FINITE
+    cert = certify(
+        traj,
+        formula,
+        ep.regions,
+        ep.obstacles,
+        ep.arena,
+        d_max=ep.d_max,
+        dpsi_max=ep.dpsi_max,
+        robot_radius=ep.robot_radius,
+    )
+    return Score.of(cert)
+
+
+def evaluate(
+    predictor: Predictor,
+    data_root: str | os.PathLike[str],
+    splits: Sequence[str] = EVAL_SPLITS,
+    tsp: TspConfig | None = None,
+    limit: int | None = None,
+    progress: bool = True,
+    *,
+    batch_size: int = 8,
+    seed: int = 0,
+) -> EvalResult:
+    """Score ``predictor`` on the episodes of ``splits`` under ``data_root``.
+
+    ``limit`` keeps the first ``limit`` episode files (sorted by name) of each split. With
+    ``tsp`` every prediction is also repaired, episode ``i`` of a split with a generator
+    seeded by ``(seed, split, i)``, so results do not depend on batching.
+    """
+    root = Path(data_root)
+    if not root.is_dir():
+        raise EvalError(f"corpus folder does not exist: {root}")
+    if isinstance(splits, str):
+        splits = [s for s in splits.split(",") if s]
+    if not splits:
+        raise EvalError("no splits to evaluate")
+    for s in splits:
+        try:
+            split_spec(s)
+        except ValueError as exc:
+            raise EvalError(str(exc)) from None
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise EvalError(f"limit must be a positive integer, got {limit!r}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise EvalError(f"batch_size must be a positive integer, got {batch_size!r}")
+    if tsp is not None and not isinstance(tsp, TspConfig):
+        raise EvalError(f"tsp must be a TspConfig or None, got {type(tsp).__name__}")
+    files = {s: _episode_files(root, s)[:limit] for s in dict.fromkeys(splits)}
+    result = EvalResult(
+        predictor=predictor.name,
+        checkpoint=getattr(predictor, "checkpoint", "") or "",
+        data_root=str(root),
+        splits=tuple(files),
+        tsp_config=None if tsp is None else tsp.to_dict(),
+        seed=seed,
+    )
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(map(len, files.values())), desc="eval", unit="ep", file=sys.stderr)
+    try:
+        for split, paths in files.items():
+            for start, chunk in _batches(paths, batch_size):
+                result.scores.extend(_evaluate_batch(predictor, split, start, chunk, tsp, seed))
+                if bar is not None:
+                    bar.update(len(chunk))
+    finally:
+        if bar is not None:
+            bar.close()
+    return result
+
+
+def _evaluate_batch(
+    predictor: Predictor,
+    split: str,
+    start: int,
+    paths: list[Path],
+    tsp: TspConfig | None,
+    seed: int,
+) -> list[EpisodeScore]:
+    episodes = []
+    for p in paths:
+        try:
+            episodes.append(read_episode(p, stream=False))
+        except CorruptEpisodeError as exc:
+            raise EvalError(str(exc)) from None
+    # Episodes of one batch must share a horizon; split the batch where it changes.
+    out: list[EpisodeScore] = []
+    i = 0
+    while i < len(episodes):
+        j = i + 1
+        while j < len(episodes) and episodes[j].horizon == episodes[i].horizon:
+            j += 1
+        preds = np.asarray(predictor.predict(episodes[i:j], paths[i:j]), dtype=np.float64)
+        want = (j - i, episodes[i].horizon + 1, 3)
+        if preds.shape != want:
+            raise EvalError(f"{predictor.name} returned shape {preds.shape}, expected {want}")
+        for k, (ep, traj) in enumerate(zip(episodes[i:j], preds, strict=True)):
+            out.append(_evaluate_one(ep, traj, split, start + i + k, tsp, seed))
+        i = j
+    return out
+
+
+def _evaluate_one(
+    ep: Episode, traj: np.ndarray, split: str, index: int, tsp: TspConfig | None, seed: int
+) -> EpisodeScore:
+    if np.all(np.isfinite(traj[0])) and not np.allclose(traj[0], ep.start_pose, atol=1e-6):
+        raise EvalError(
+            f"{ep.episode_id}: predicted pose 0 {traj[0].tolist()} is not the start pose "
+            f"{list(ep.start_pose)}"
+        )
+    formula = stl.parse(ep.formula, horizon=ep.horizon, regions=None)
+    predicted = _score(traj, ep, formula)
+    if tsp is None:
+        return EpisodeScore(ep.episode_id, split, ep.subset, predicted)
+    if not np.all(np.isfinite(traj)):
+        return EpisodeScore(ep.episode_id, split, ep.subset, predicted, _NON_FINITE)
+    rng = np.random.default_rng([seed, split_index(split), index])
+    fixed = repair(traj, TspTask.from_episode(ep), rng, tsp)
+    return EpisodeScore(
+        ep.episode_id,
+        split,
+        ep.subset,
+        predicted,
+        _score(fixed.trajectory, ep, formula),
+        tsp_triggered=fixed.triggered,
+        tsp_segments=len(fixed.repaired),
+        tsp_mean_displacement=fixed.mean_displacement,
+        tsp_max_displacement=fixed.max_displacement,
+    )
+
+
+# -- command line ------------------------------------------------------------------------------
+
+
+def add_eval_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``smsp eval``."""
+    p.add_argument("--checkpoint", default=None, help="checkpoint of the model predictor")
+    p.add_argument("--data", required=True, help="corpus folder (<data>/<split>/*.mcap)")
+    p.add_argument(
+        "--splits", default=",".join(EVAL_SPLITS), help="comma-separated splits to evaluate"
+    )
+    p.add_argument("--tsp", action="store_true", help="also score TSP-repaired trajectories")
+    p.add_argument("--out", default=None, help="folder for results.md/.csv/.json")
+    p.add_argument("--predictor", choices=PREDICTORS, default="model", help="what to score")
+    p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (model predictor)")
+    p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
+    p.add_argument("--seed", type=int, default=0, help="seed of the TSP samplers")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Score a predictor on the evaluation splits (the paper's Table I)."""
+    if args.limit is not None and args.limit < 1:
+        raise EvalError(f"--limit must be a positive integer, got {args.limit}")
+    predictor = make_predictor(args.predictor, args.checkpoint, args.device)
+    splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+    result = evaluate(
+        predictor,
+        args.data,
+        splits=splits,
+        tsp=TspConfig() if args.tsp else None,
+        limit=args.limit,
+        progress=not args.no_progress,
+        batch_size=args.batch_size,
+        seed=args.seed,
+    )
+    print(result.to_markdown(), end="")
+    if args.out is not None:
+        written = result.write(args.out)
+        print(f"wrote {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
+def register_cli(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``eval`` verb to an ``argparse`` sub-parser set (sets ``func=run_eval``)."""
+    p = subparsers.add_parser("eval", help=(run_eval.__doc__ or "eval").splitlines()[0])
+    add_eval_arguments(p)
+    p.set_defaults(func=run_eval)
+    return p

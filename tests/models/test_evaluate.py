@@ -1,0 +1,305 @@
+"""The evaluator on real episode files written from hand-made layouts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from models.evaluate import (
+    ALL,
+    EvalError,
+    EvalResult,
+    evaluate,
+    load_results,
+    markdown_table,
+    plot_comparison,
+    register_cli,
+)
+from models.predictors import (
+    ExpertPredictor,
+    ModelPredictor,
+    PredictorError,
+    StandStillPredictor,
+    make_predictor,
+)
+from models.stl_torch import smooth_max
+from models.tsp import TspConfig
+from schemas import stl
+from schemas.certify import certify
+from schemas.episode import Camera, EncodedImage, Episode, write_episode
+from schemas.geometry import Arena, Obstacle, ObstacleField, Region
+
+ARENA = Arena()
+RACK = Obstacle.box("rack", (0.0, 0.0), (2.0, 1.0), 2.0)  # x in [-1, 1], y in [-0.5, 0.5]
+REGIONS = [
+    Region.circle("A", (-5.0, -5.0), 1.0),
+    Region.rect("B", (5.0, 0.0), (2.0, 2.0)),  # x in [4, 6], y in [-1, 1]
+    Region.circle("C", (-8.0, 8.0), 0.8, (0.0, 1.0, 0.0, 1.0)),
+    Region.rect("D", (8.0, -8.0), (1.5, 1.0), (0.0, 1.0, 0.0, 1.0)),
+]
+FORMULAS = (
+    "F[20,40](agent in B)",
+    "G[30,60](agent in B)",
+    "F[20,40](agent in B) and G[50,70](agent in B)",
+    "F[20,40](agent in A) or G[30,60](agent in B)",
+    "(F[20,40](agent in A) or G[30,60](agent in B)) and F[50,80](agent in B)",
+)
+
+
+def polyline(points: list[tuple[float, float]], steps: list[int], horizon: int = 80) -> np.ndarray:
+    """Poses along straight legs (``steps[i]`` equal steps on leg ``i``), then a dwell; yaw 0."""
+    xy = [points[0]]
+    for (ax, ay), (bx, by), n in zip(points[:-1], points[1:], steps, strict=True):
+        xy += [(ax + (bx - ax) * i / n, ay + (by - ay) * i / n) for i in range(1, n + 1)]
+    xy += [xy[-1]] * (horizon + 1 - len(xy))
+    arr = np.array(xy[: horizon + 1], dtype=np.float64)
+    return np.concatenate([arr, np.zeros((len(arr), 1))], axis=1)
+
+
+def _camera() -> Camera:
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    pose[:3, 3] = (0.0, 0.0, 12.0)
+    K = np.array([[20.0, 0.0, 16.0], [0.0, 20.0, 12.0], [0.0, 0.0, 1.0]])
+    return Camera("cam0", 32, 24, K, pose)
+
+
+def _png() -> EncodedImage:
+    ok, buf = cv2.imencode(".png", np.full((24, 32, 3), 120, dtype=np.uint8))
+    assert ok
+    return EncodedImage(buf.tobytes(), "png")
+
+
+def make_episode(split: str, index: int, formula: str, expert: np.ndarray) -> Episode:
+    phi = stl.parse(formula)
+    cert = certify(expert, phi, REGIONS, [RACK], ARENA, d_max=1.5, dpsi_max=0.6, robot_radius=0.3)
+    assert cert.expert_ok(), (formula, cert)
+    return Episode(
+        episode_id=f"{split}_{index:06d}", split=split, subset=stl.classify_subset(phi),
+        layout_family="id", layout_id=f"hand-{index}", template_id="t0", formula=str(phi),
+        seed=index, generator_version="test", config_hash="0", horizon=80, dt=1.0,
+        start_pose=tuple(expert[0]), d_max=1.5, dpsi_max=0.6, robot_radius=0.3, arena=ARENA,
+        obstacles=[RACK], regions=REGIONS, cameras=[_camera()], images={"cam0": _png()},
+        trajectory=expert, v=np.zeros(81), w=np.zeros(81), certificate=cert,
+    )  # fmt: skip
+
+
+def expert_to_b(start_x: float) -> np.ndarray:
+    """From (start_x, 3) east along y = 3, then south into B, dwelling at its centre."""
+    return polyline([(start_x, 3.0), (5.0, 3.0), (5.0, 0.0)], [math.ceil((5 - start_x) / 0.9), 4])
+
+
+@pytest.fixture()
+def corpus(tmp_path: Path) -> Path:
+    """``test``: one episode per subset plus one that starts in B; ``ood1``: one per subset."""
+    rng = np.random.default_rng(0)
+    for split in ("test", "ood1"):
+        (tmp_path / split).mkdir()
+        for i, formula in enumerate(FORMULAS):
+            ep = make_episode(split, i, formula, expert_to_b(float(rng.uniform(-8, -3))))
+            write_episode(tmp_path / split / f"{ep.episode_id}.mcap", ep)
+    still = np.tile([5.0, 0.0, 0.0], (81, 1))
+    ep = make_episode("test", 5, "G[0,80](agent in B)", still)
+    write_episode(tmp_path / "test" / f"{ep.episode_id}.mcap", ep)
+    return tmp_path
+
+
+class FixedPredictor:
+    """Predicts the same hand-made trajectory for every episode."""
+
+    checkpoint = ""
+
+    def __init__(self, name: str, trajectory: np.ndarray) -> None:
+        self.name = name
+        self.trajectory = trajectory
+
+    def predict(self, episodes, paths):
+        return np.stack([self.trajectory] * len(episodes))
+
+
+@pytest.fixture()
+def one_episode(tmp_path: Path) -> Path:
+    (tmp_path / "test").mkdir()
+    expert = polyline([(-4.0, 3.0), (5.0, 3.0), (5.0, 0.0)], [10, 4])
+    ep = make_episode("test", 0, "F[10,40](agent in B)", expert)
+    write_episode(tmp_path / "test" / "test_000000.mcap", ep)
+    return tmp_path
+
+
+def _single(root: Path, traj: np.ndarray):
+    result = evaluate(FixedPredictor("hand", traj), root, splits=["test"], progress=False)
+    (score,) = result.scores
+    return score.predicted
+
+
+def test_passing_trajectory_succeeds(one_episode):
+    s = _single(one_episode, polyline([(-4.0, 3.0), (5.0, 3.0), (5.0, 0.0)], [10, 4]))
+    assert s.success and s.stl_ok and s.collision_free and s.feasible
+    assert s.robustness == pytest.approx(1.0)
+
+
+def test_segment_clipping_a_rack_corner_fails_although_waypoints_are_clear(one_episode):
+    # (0.55, 1.1) and (1.6, 0.3) are 0.6 m from the rack, the segment between them 0.20 m
+    # from its corner (1, 0.5): less than the robot radius.
+    traj = polyline([(-4.0, 3.0), (0.55, 1.1), (1.6, 0.3), (5.0, 0.3)], [4, 1, 3])
+    assert ObstacleField([RACK]).clearance(traj[:, :2]).min() > 0.3
+    s = _single(one_episode, traj)
+    assert s.stl_ok and s.feasible
+    assert not s.collision_free and not s.success
+
+
+def test_five_cm_outside_the_zone_for_the_whole_window_fails(one_episode):
+    # B spans x in [4, 6]; the robot sits at x = 6.05 for all of F[10,40].
+    traj = polyline([(-4.0, 3.0), (6.05, 3.0), (6.05, 0.0)], [8, 3])
+    s = _single(one_episode, traj)
+    assert s.robustness == pytest.approx(-0.05, abs=1e-9)
+    assert s.collision_free and s.feasible and not s.stl_ok and not s.success
+    # The authors' surrogate (per-axis min, smooth max with k = 10) calls this a success.
+    x, y = traj[10:41, 0], traj[10:41, 1]
+    per_axis = np.minimum.reduce([x - 4.0, 6.0 - x, y + 1.0, 1.0 - y])
+    theirs = float(smooth_max(torch.from_numpy(per_axis), k=10.0))
+    assert theirs == pytest.approx(0.29, abs=0.01)
+
+
+def test_step_beyond_d_max_fails(one_episode):
+    traj = polyline([(-4.0, 3.0), (5.0, 3.0), (5.0, 0.0)], [5, 4])  # 1.8 m steps
+    s = _single(one_episode, traj)
+    assert s.stl_ok and s.collision_free and not s.feasible and not s.success
+
+
+def test_expert_scores_100_and_stand_still_only_where_the_start_satisfies(corpus):
+    expert = evaluate(ExpertPredictor(), corpus, splits=["test", "ood1"], progress=False)
+    for split in ("test", "ood1"):
+        for subset, value in expert.success[split].items():
+            assert value == 100.0, (split, subset)
+    still = evaluate(StandStillPredictor(), corpus, splits=["test", "ood1"], progress=False)
+    winners = [s.episode_id for s in still.scores if s.predicted.success]
+    assert winners == ["test_000005"]  # the episode that starts (and stays) in B
+    assert still.success["ood1"][ALL] == 0.0
+    assert still.success["test"][ALL] == pytest.approx(100.0 / 6)
+    assert all(s.predicted.collision_free and s.predicted.feasible for s in still.scores)
+
+
+def test_results_files_structure_and_plot(corpus, tmp_path):
+    result = evaluate(
+        StandStillPredictor(), corpus, splits=["test", "ood1"], tsp=TspConfig(M=16),
+        progress=False, limit=3,
+    )  # fmt: skip
+    paths = result.write(tmp_path / "out")
+    data = json.loads(paths["json"].read_text())
+    assert data == load_results(tmp_path / "out")
+    assert data["predictor"] == "Stand-still" and data["checkpoint"] == ""
+    assert data["splits"] == ["test", "ood1"]
+    for split in ("test", "ood1"):
+        assert set(data["success"][split]) == {*stl.SUBSETS, ALL}
+        assert data["n"][split][ALL] == 3
+        assert sum(data["n"][split][s] for s in stl.SUBSETS) == 3
+        for subset in stl.SUBSETS:
+            n, v = data["n"][split][subset], data["success"][split][subset]
+            assert (v is None) == (n == 0)
+    for key in ("stl_ok", "collision_free", "feasible", "mean_robustness"):
+        assert set(data[key]) == {"test", "ood1"}
+    tsp = data["tsp"]
+    assert tsp["config"]["M"] == 16
+    for key in ("success", "triggered", "repaired", "mean_displacement", "max_displacement"):
+        assert set(tsp[key]["test"]) == {*stl.SUBSETS, ALL}
+    assert tsp["triggered"]["test"][ALL] == 100.0  # standing still violates every formula
+    assert len(data["episodes"]) == 6
+    md = paths["md"].read_text()
+    assert md.splitlines()[0].startswith("| Method | single-F | single-G | only-AND")
+    assert "| Stand-still + TSP |" in md and "OOD-1 (All)" in md
+    rows = paths["csv"].read_text().splitlines()
+    assert rows[0].startswith("method,split,subset,n,success")
+    assert len(rows) == 1 + 2 * 2 * 6
+    png = plot_comparison([result, paths["json"]], tmp_path / "cmp.png")
+    assert png.read_bytes().startswith(b"\x89PNG")
+    assert cv2.imread(str(png)).shape[0] > 100
+    assert markdown_table([result, data]).count("Stand-still + TSP") == 2
+
+
+def test_tsp_never_lowers_success(corpus):
+    result = evaluate(
+        ExpertPredictor(), corpus, splits=["test"], tsp=TspConfig(M=16), progress=False
+    )
+    assert all(s.repaired.success and s.tsp_triggered == 0 for s in result.scores)
+    assert result.rate("success", repaired=True)["test"][ALL] == 100.0
+
+
+def test_bad_input_is_a_clear_error(corpus, tmp_path):
+    with pytest.raises(EvalError, match="does not exist"):
+        evaluate(ExpertPredictor(), tmp_path / "missing", progress=False)
+    with pytest.raises(EvalError, match="no episode files"):
+        evaluate(ExpertPredictor(), corpus, splits=["ood2"], progress=False)
+    with pytest.raises(EvalError, match="unknown split"):
+        evaluate(ExpertPredictor(), corpus, splits=["nope"], progress=False)
+    with pytest.raises(EvalError, match="limit"):
+        evaluate(ExpertPredictor(), corpus, splits=["test"], limit=0, progress=False)
+    shifted = FixedPredictor("shifted", np.zeros((81, 3)))
+    with pytest.raises(EvalError, match="not the start pose"):
+        evaluate(shifted, corpus, splits=["test"], progress=False)
+    short = FixedPredictor("short", np.zeros((40, 3)))
+    with pytest.raises(EvalError, match="shape"):
+        evaluate(short, corpus, splits=["test"], progress=False)
+    with pytest.raises(PredictorError, match="no checkpoint"):
+        ModelPredictor(tmp_path / "none.pt")
+    with pytest.raises(PredictorError, match="needs --checkpoint"):
+        make_predictor("model")
+    with pytest.raises(EvalError, match="results file"):
+        load_results(tmp_path / "none.json")
+
+
+def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
+    parser = argparse.ArgumentParser(prog="smsp")
+    register_cli(parser.add_subparsers(dest="verb"))
+    out = tmp_path / "cli"
+    args = parser.parse_args(
+        ["eval", "--data", str(corpus), "--predictor", "expert", "--splits", "test,ood1",
+         "--out", str(out), "--no-progress"]
+    )  # fmt: skip
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    assert "| Expert | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 | — | — |" in (
+        printed
+    )
+    assert (out / "results.json").is_file()
+    bad = parser.parse_args(
+        ["eval", "--data", str(corpus), "--predictor", "expert", "--limit", "0"]
+    )
+    with pytest.raises(EvalError, match="--limit"):
+        bad.func(bad)
+
+
+def test_eval_result_rejects_tsp_queries_without_tsp(corpus):
+    result = evaluate(ExpertPredictor(), corpus, splits=["ood1"], progress=False)
+    assert isinstance(result, EvalResult) and result.to_dict()["tsp"] is None
+    with pytest.raises(EvalError, match="without TSP"):
+        result.tsp_stats()
+
+
+@pytest.mark.filterwarnings("ignore:.*no manifest.json")
+def test_model_predictor_runs_a_real_checkpoint(one_episode, tmp_path):
+    from models.config import get_config
+    from models.smsp import build_model
+    from models.train import CHECKPOINT_FORMAT, save_checkpoint
+
+    cfg = get_config("tiny")
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "model_name": "baseline",
+        "config": cfg.to_dict(),
+        "model": build_model("baseline", cfg.model).state_dict(),
+    }
+    save_checkpoint(tmp_path / "ck.pt", state)
+    predictor = make_predictor("model", tmp_path / "ck.pt")
+    assert predictor.name == "Baseline" and predictor.checkpoint == str(tmp_path / "ck.pt")
+    result = evaluate(predictor, one_episode, splits=["test"], progress=False)
+    (score,) = result.scores
+    assert math.isfinite(score.predicted.robustness)
+    assert result.to_dict()["checkpoint"] == str(tmp_path / "ck.pt")
