@@ -20,10 +20,10 @@ from schemas.geometry import Arena, Obstacle, Region
 TIMELINE = "t"
 ROBOT_HEIGHT = 0.4
 _OBSTACLE_COLORS = {
-    "rack": (230, 120, 40),
-    "shelf": (80, 140, 220),
-    "pallet": (170, 120, 70),
-    "wall": (150, 150, 150),
+    "rack": (230, 120, 40, 170),
+    "shelf": (80, 140, 220, 170),
+    "pallet": (170, 120, 70, 200),
+    "wall": (150, 150, 150, 170),
 }
 
 
@@ -95,7 +95,7 @@ def log_scene(
             rr.Mesh3D(
                 vertex_positions=np.vstack(verts),
                 triangle_indices=np.vstack(tris),
-                albedo_factor=_OBSTACLE_COLORS.get(kind, (180, 180, 180)),
+                albedo_factor=_OBSTACLE_COLORS.get(kind, (180, 180, 180, 170)),
             ),
             static=True,
             recording=rec,
@@ -287,7 +287,15 @@ def blueprint(episode: Episode) -> Any:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="scene"),
+                rrb.Spatial3DView(
+                    origin="world",
+                    name="scene",
+                    eye_controls=rrb.EyeControls3D(
+                        position=(0.0, -14.0, 24.0),
+                        look_target=(0.0, 0.0, 0.0),
+                        eye_up=(0.0, 0.0, 1.0),
+                    ),
+                ),
                 rrb.TextDocumentView(origin="task", name="task"),
                 row_shares=[3, 1],
             ),
