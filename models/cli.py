@@ -31,7 +31,18 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last.pt"
     )
+    p.add_argument("--gamma", type=float, default=None, help="margin γ of the STL hinge")
+    p.add_argument("--stl-k", type=float, default=None, help="smooth robustness sharpness k")
+    p.add_argument("--image-size", type=_image_size, default=None, help="views resized to HxW")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW such as 96x144, got {text!r}") from None
+    return h, w
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -48,6 +59,10 @@ def _run_train(args: argparse.Namespace) -> int:
         "num_workers": args.num_workers,
     }
     cfg = cfg.replace(train={k: v for k, v in overrides.items() if v is not None})
+    loss = {"gamma": args.gamma, "stl_k": args.stl_k}
+    cfg = cfg.replace(loss={k: v for k, v in loss.items() if v is not None})
+    if args.image_size is not None:
+        cfg = cfg.replace(model={"image_size": args.image_size})
     result = train(
         args.data,
         model_name=args.model,

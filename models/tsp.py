@@ -330,12 +330,12 @@ class _Repairer:
         pos[0], depth[0], parent[0] = root, 0, -1
         size = 1
         pts = np.concatenate([root[None], anchors] + ([end[None]] if end is not None else []))
-        lo = np.maximum(
-            pts.min(axis=0) - cfg.box_margin, [self.task.arena.x_min, self.task.arena.y_min]
-        )
-        hi = np.minimum(
-            pts.max(axis=0) + cfg.box_margin, [self.task.arena.x_max, self.task.arena.y_max]
-        )
+        arena_lo = np.array([self.task.arena.x_min, self.task.arena.y_min])
+        arena_hi = np.array([self.task.arena.x_max, self.task.arena.y_max])
+        # A prediction may leave the arena altogether; the sampling box never does.
+        pts = np.clip(pts, arena_lo, arena_hi)
+        lo = np.maximum(pts.min(axis=0) - cfg.box_margin, arena_lo)
+        hi = np.minimum(pts.max(axis=0) + cfg.box_margin, arena_hi)
         drawn = 0
         while drawn < cfg.M:
             b = min(cfg.batch, cfg.M - drawn)

@@ -178,6 +178,17 @@ def test_same_seed_same_repair_and_rng_is_used():
     assert a.repaired == b.repaired
 
 
+def test_a_prediction_far_outside_the_arena_is_handled():
+    # An untrained model can predict poses tens of metres away; TSP must still run.
+    case, _ = perturbed_cases(seed=3, count=1)[0]
+    far = case["trajectory"].copy()
+    far[1:, 0] = 40.0
+    result = repair(far, case["task"], np.random.default_rng(0), TspConfig(max_repairs=2))
+    assert result.trajectory.shape == far.shape
+    assert np.all(np.isfinite(result.trajectory))
+    assert result.triggered >= 1
+
+
 def test_heading_spike_is_fixed_without_moving_positions():
     rng = np.random.default_rng(2)
     case = make_case(rng)
