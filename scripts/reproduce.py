@@ -1,0 +1,336 @@
+#!/usr/bin/env python3
+"""Reproduce the paper's tables: build a corpus, train S-MSP and the baseline, evaluate.
+
+    python scripts/reproduce.py --profile cpu            # this machine's scale (CPU)
+    python scripts/reproduce.py --profile paper --device cuda   # the published configuration
+
+Writes under ``results/<profile>/``: the corpus, one run folder per trained model, one eval
+folder per model (``results.json`` with and without TSP), ``table1.md`` (the paper's Table I),
+``table2.md`` (the γ / k / resolution ablations of Table II, All (ID) on val and test) and
+``comparison.png``. Every step resumes: re-running skips a built corpus, continues a training
+run from its last checkpoint and reuses finished evaluations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Profile:
+    """What a reproduction run builds and trains."""
+
+    corpus: list[str]  # extra `datagen build` arguments
+    model_config: str  # `smsp train --config`
+    epochs: int  # epochs of the main runs
+    batch_size: int  # episodes per step
+    ablation_epochs: int  # epochs of each ablation run (0: no ablations)
+    gammas: tuple[float, ...] = (0.0, 0.2, 1.0)  # Table IIa
+    ks: tuple[float, ...] = (10.0, 300.0, 10000.0)  # Table IIb
+    image_sizes: tuple[str, ...] = ()  # Table IIc (HxW); the first is the default
+    max_steps: int | None = None  # hard cap on optimiser steps (smoke runs)
+    eval_limit: int | None = None  # first N episodes per split
+    extra_train: list[str] = field(default_factory=list)
+
+
+PROFILES: dict[str, Profile] = {
+    "smoke": Profile(
+        corpus=[
+            "--episodes",
+            "5",
+            "--views",
+            "4",
+            "--height",
+            "96",
+            "--width",
+            "144",
+            "--frame-stride",
+            "40",
+            "--episodes-per-layout",
+            "5",
+        ],
+        model_config="tiny",
+        epochs=1,
+        batch_size=2,
+        ablation_epochs=1,
+        gammas=(0.0, 0.2),
+        ks=(10.0, 300.0),
+        image_sizes=("64x96", "96x144"),
+        max_steps=2,
+    ),
+    "cpu": Profile(
+        corpus=["--preset", "cpu"],
+        model_config="tiny",
+        epochs=12,
+        batch_size=16,
+        ablation_epochs=4,
+        image_sizes=("96x144", "64x96"),
+    ),
+    "paper": Profile(
+        corpus=["--preset", "v1"],
+        model_config="paper",
+        epochs=24,
+        batch_size=12,
+        ablation_epochs=24,
+        gammas=(0.0, 0.1, 0.2, 0.5, 0.8, 1.0),
+        ks=(1.0, 5.0, 10.0, 100.0, 1000.0, 10000.0),
+        image_sizes=("480x720", "320x480", "640x960"),
+    ),
+}
+
+
+def run(cmd: list[str], log: Path) -> None:
+    """Run one step, tee its output to ``log``, stop the reproduction if it fails."""
+    print(f"$ {' '.join(cmd)}", flush=True)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with open(log, "a", encoding="utf-8") as fh:
+        fh.write(f"$ {' '.join(cmd)}\n")
+        fh.flush()
+        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False)
+    print(
+        f"  -> exit {proc.returncode} in {time.perf_counter() - start:.0f} s (log {log})",
+        flush=True,
+    )
+    if proc.returncode != 0:
+        sys.exit(f"step failed: {' '.join(cmd)} (see {log})")
+
+
+def tool(name: str) -> str:
+    """The console script next to this interpreter (the project's venv)."""
+    local = Path(sys.executable).with_name(name)
+    return str(local) if local.exists() else (shutil.which(name) or name)
+
+
+def train(
+    profile: Profile,
+    corpus: Path,
+    out: Path,
+    model: str,
+    device: str,
+    log: Path,
+    epochs: int,
+    extra: list[str],
+) -> Path:
+    ckpt = out / "checkpoints" / "last.pt"
+    done = out / "DONE"
+    if not done.exists():
+        cmd = [
+            tool("smsp"),
+            "train",
+            "--model",
+            model,
+            "--data",
+            str(corpus),
+            "--config",
+            profile.model_config,
+            "--out",
+            str(out),
+            "--epochs",
+            str(epochs),
+            "--batch-size",
+            str(profile.batch_size),
+            "--device",
+            device,
+            "--no-progress",
+            *extra,
+            *profile.extra_train,
+        ]
+        if profile.max_steps is not None:
+            cmd += ["--max-steps", str(profile.max_steps)]
+        if ckpt.exists():
+            cmd.append("--resume")
+        run(cmd, log)
+        done.write_text("ok\n")
+    best = out / "checkpoints" / "best.pt"
+    return best if best.exists() else ckpt
+
+
+def evaluate(
+    profile: Profile,
+    corpus: Path,
+    out: Path,
+    log: Path,
+    predictor: str,
+    checkpoint: Path | None,
+    splits: str,
+    device: str,
+    tsp: bool,
+) -> dict:
+    results = out / "results.json"
+    if not results.exists():
+        cmd = [
+            tool("smsp"),
+            "eval",
+            "--predictor",
+            predictor,
+            "--data",
+            str(corpus),
+            "--splits",
+            splits,
+            "--out",
+            str(out),
+            "--device",
+            device,
+            "--no-progress",
+        ]
+        if checkpoint is not None:
+            cmd += ["--checkpoint", str(checkpoint)]
+        if tsp:
+            cmd.append("--tsp")
+        if profile.eval_limit is not None:
+            cmd += ["--limit", str(profile.eval_limit)]
+        run(cmd, log)
+    return json.loads(results.read_text())
+
+
+def ablation_table(title: str, rows: list[tuple[str, dict]]) -> list[str]:
+    lines = [f"**{title}**", "", "| setting | Val Acc. | Test Acc. |", "|---|---:|---:|"]
+    for name, data in rows:
+        val = data["success"].get("val", {}).get("all")
+        test = data["success"].get("test", {}).get("all")
+        lines.append(f"| {name} | {_pct(val)} | {_pct(test)} |")
+    return [*lines, ""]
+
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None else f"{v:.2f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="cpu")
+    parser.add_argument("--out", default=None, help="output folder (default results/<profile>)")
+    parser.add_argument("--device", default="cpu", help="training/eval device: cpu or cuda")
+    parser.add_argument(
+        "--workers", type=int, default=os.cpu_count() or 1, help="corpus build workers"
+    )
+    parser.add_argument("--no-ablations", action="store_true", help="skip Table II")
+    args = parser.parse_args(argv)
+    profile = PROFILES[args.profile]
+    out = Path(args.out or f"results/{args.profile}")
+    corpus, logs = out / "corpus", out / "logs"
+    started = time.perf_counter()
+
+    run(
+        [
+            tool("datagen"),
+            "build",
+            "--out",
+            str(corpus),
+            "--workers",
+            str(args.workers),
+            "--quiet",
+            *profile.corpus,
+        ],
+        logs / "build.log",
+    )
+    run([tool("datagen"), "verify", str(corpus), "--quiet"], logs / "verify.log")
+
+    evals = []
+    for predictor in ("expert", "stand-still"):
+        evals.append(
+            evaluate(
+                profile,
+                corpus,
+                out / "eval" / predictor,
+                logs / "eval.log",
+                predictor,
+                None,
+                "test,ood1,ood2,ood3",
+                args.device,
+                tsp=False,
+            )
+        )
+    for model in ("baseline", "smsp"):
+        ckpt = train(
+            profile,
+            corpus,
+            out / "runs" / model,
+            model,
+            args.device,
+            logs / f"train-{model}.log",
+            profile.epochs,
+            [],
+        )
+        data = evaluate(
+            profile,
+            corpus,
+            out / "eval" / model,
+            logs / "eval.log",
+            "model",
+            ckpt,
+            "test,ood1,ood2,ood3",
+            args.device,
+            tsp=True,
+        )
+        data["predictor"] = {"smsp": "S-MSP", "baseline": "Baseline (no-MoE)"}[model]
+        evals.append(data)
+
+    from models.evaluate import markdown_table, plot_comparison  # the project's own tables
+
+    table1 = markdown_table(evals)
+    (out / "table1.md").write_text(table1)
+    plot_comparison([str(out / "eval" / m) for m in ("baseline", "smsp")], out / "comparison.png")
+    print(table1)
+
+    if not args.no_ablations and profile.ablation_epochs > 0:
+        lines = [
+            "Ablations of S-MSP (All (ID) success rate, %), "
+            f"{profile.ablation_epochs} epochs each.",
+            "",
+        ]
+        groups = [
+            ("a) margin γ", [(f"γ = {g}", ["--gamma", str(g)]) for g in profile.gammas]),
+            ("b) sharpness k", [(f"k = {k:g}", ["--stl-k", str(k)]) for k in profile.ks]),
+            ("c) image resolution", [(f"{s}", ["--image-size", s]) for s in profile.image_sizes]),
+        ]
+        for title, settings in groups:
+            rows = []
+            for name, extra in settings:
+                tag = "ablation-" + "-".join(extra).replace("--", "").replace(".", "p")
+                ckpt = train(
+                    profile,
+                    corpus,
+                    out / "runs" / tag,
+                    "smsp",
+                    args.device,
+                    logs / f"train-{tag}.log",
+                    profile.ablation_epochs,
+                    extra,
+                )
+                rows.append(
+                    (
+                        name,
+                        evaluate(
+                            profile,
+                            corpus,
+                            out / "eval" / tag,
+                            logs / "eval.log",
+                            "model",
+                            ckpt,
+                            "val,test",
+                            args.device,
+                            tsp=False,
+                        ),
+                    )
+                )
+            lines += ablation_table(title, rows)
+        (out / "table2.md").write_text("\n".join(lines))
+        print("\n".join(lines))
+    print(
+        f"reproduction finished in {(time.perf_counter() - started) / 60:.1f} min; tables in {out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
