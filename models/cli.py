@@ -92,7 +92,24 @@ def _run_eval(args: argparse.Namespace) -> int:
     return run_eval(args)
 
 
-VERBS: list[Verb] = [("train", _add_train, _run_train), ("eval", _add_eval, _run_eval)]
+def _add_rollout(p: argparse.ArgumentParser) -> None:
+    from models.rollout import add_rollout_arguments
+
+    add_rollout_arguments(p)
+
+
+def _run_rollout(args: argparse.Namespace) -> int:
+    """One episode's expert, prediction and TSP repair in Rerun."""
+    from models.rollout import run_rollout
+
+    return run_rollout(args)
+
+
+VERBS: list[Verb] = [
+    ("train", _add_train, _run_train),
+    ("eval", _add_eval, _run_eval),
+    ("rollout", _add_rollout, _run_rollout),
+]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -143,6 +143,7 @@ def log_robustness(
     trajectory: np.ndarray,
     regions: Sequence[Region],
     prefix: str = "robustness",
+    predicates_prefix: str = "predicates",
 ) -> None:
     """Per subformula ``F[a,b] χ``/``G[a,b] χ``: ρ(χ, x, t) over t, and its window as text."""
     signals = stl.predicate_signals(trajectory, regions)
@@ -156,7 +157,7 @@ def log_robustness(
             rr.set_time(TIMELINE, sequence=t, recording=rec)
             rr.log(entity, rr.Scalars([stl.robustness(inner, signals, t=t)]), recording=rec)
     for name, mu in signals.items():
-        entity = f"predicates/{name}"
+        entity = f"{predicates_prefix}/{name}"
         rr.log(entity, rr.SeriesLines(names=[f"μ {name}"]), static=True, recording=rec)
         for t, value in enumerate(mu):
             rr.set_time(TIMELINE, sequence=t, recording=rec)
