@@ -31,6 +31,8 @@ from schemas.splits import SPLIT_NAMES, split_spec
 PRESETS: dict[str, dict[str, int]] = {
     "v1": {"train": 8000, "val": 1000, "test": 1000, "ood1": 800, "ood2": 800, "ood3": 800},
     "mini": {"train": 50, "val": 10, "test": 10, "ood1": 10, "ood2": 10, "ood3": 10},
+    # Sized for training and evaluating the tiny models on a CPU (scripts/reproduce.py).
+    "cpu": {"train": 400, "val": 50, "test": 100, "ood1": 50, "ood2": 50, "ood3": 50},
 }
 LOCK_NAME = ".build.lock"
 
@@ -195,13 +197,15 @@ def build_lock(root: Path) -> Iterator[None]:
 
 
 def _remove_stale_temp_files(root: Path, splits: Sequence[str]) -> int:
+    from schemas.manifest import MANIFEST_NAME
+
     removed = 0
-    for split in splits:
-        folder = root / split
-        if folder.is_dir():
-            for tmp in folder.glob(".*.tmp"):
-                tmp.unlink(missing_ok=True)
-                removed += 1
+    stale = [root.glob(f".{MANIFEST_NAME}.*.tmp")]
+    stale += [(root / split).glob(".*.tmp") for split in splits if (root / split).is_dir()]
+    for pattern in stale:
+        for tmp in list(pattern):
+            tmp.unlink(missing_ok=True)
+            removed += 1
     return removed
 
 
@@ -333,6 +337,7 @@ def check_compatible(config: BuildConfig) -> None:
     from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
 
     if not (config.out / MANIFEST_NAME).exists():
+        _check_episodes_compatible(config)
         return
     try:
         existing = load_manifest(config.out).config.get("config_hash")
@@ -343,6 +348,25 @@ def check_compatible(config: BuildConfig) -> None:
             f"{config.out} holds a corpus built with another config (config_hash {existing}, "
             f"this build {config.config_hash}); choose another --out"
         )
+
+
+def _check_episodes_compatible(config: BuildConfig) -> None:
+    """Without a manifest (an interrupted build), the episodes on disk decide the config."""
+    from schemas.episode import CorruptEpisodeError, read_metadata
+
+    for split in SPLIT_NAMES:
+        folder = config.out / split
+        for path in sorted(folder.glob(f"{split}_*.mcap")) if folder.is_dir() else []:
+            try:
+                existing = read_metadata(path).get("config_hash")
+            except (CorruptEpisodeError, OSError):
+                continue
+            if existing != config.config_hash:
+                raise BuildError(
+                    f"{path} was built with another config (config_hash {existing}, this "
+                    f"build {config.config_hash}); choose another --out"
+                )
+            break
 
 
 ProgressHook = Callable[[GroupResult], None]

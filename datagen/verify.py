@@ -76,9 +76,10 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     except CorruptEpisodeError as exc:
         problems.append(str(exc))
         return summary
-    summary.split, summary.subset = ep.split, ep.subset
-    summary.layout_id, summary.template_id = ep.layout_id, ep.template_id
     folder, name = rel_path.split("/", 1)
+    # The cross-split checks go by where the file lives: that is the split consumers load.
+    summary.split, summary.subset = folder, ep.subset
+    summary.layout_id, summary.template_id = ep.layout_id, ep.template_id
     if ep.split != folder:
         problems.append(f"{rel_path}: episode of split {ep.split!r} stored under {folder!r}")
     if f"{ep.episode_id}.mcap" != name:
@@ -236,12 +237,14 @@ def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> 
 
 
 def verify_corpus(root: str | Path, *, workers: int = 1, progress: bool = False) -> VerifyReport:
-    """Verify a corpus folder; the report lists every problem found."""
+    """Verify a corpus folder; the report lists every problem found.
+
+    Raises ``FileNotFoundError`` when ``root`` is not a folder (there is no corpus to report on).
+    """
     root = Path(root)
-    report = VerifyReport(root=root)
     if not root.is_dir():
-        report.problems.append(f"{root} is not a folder")
-        return report
+        raise FileNotFoundError(f"no corpus folder at {root}")
+    report = VerifyReport(root=root)
     file_problems, episodes, report.files_checked = _files_problems(root, workers)
     report.problems.extend(file_problems)
     results = _map(_check_one, [(str(root), p) for p in episodes], workers)

@@ -113,3 +113,6 @@ def test_write_atomic_leaves_no_temp_files(tmp_path):
     assert target.read_bytes() == b"hello"
     assert sha256_file(target) == hashlib.sha256(b"hello").hexdigest()
     assert os.listdir(target.parent) == ["f.bin"]
+    mask = os.umask(0)
+    os.umask(mask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask

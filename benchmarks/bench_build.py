@@ -1,0 +1,95 @@
+"""Corpus build throughput: episodes per second with 1 and 2 workers, and time per stage.
+
+Run: ``python benchmarks/bench_build.py [--episodes N] [--split S] [--workers 1,2]``. Builds
+the same episodes (default settings: 4 views of 480×720, a stream frame every 10 steps, 8
+episodes per layout) once per worker count, each in a fresh temporary folder, checks that
+every run wrote identical bytes, and prints markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+from datagen.build import BuildConfig, BuildReport, build
+from schemas.manifest import load_manifest
+
+STAGES = ("layout", "render", "plan", "stream", "encode", "write")
+#: Seconds to record one episode in a simulator running in real time (T = 80 steps of 1 s).
+REAL_TIME_EPISODE_S = 80.0
+TARGET_EPISODES_PER_S = 2.0
+
+
+def _run(out: Path, split: str, episodes: int, workers: int, seed: int) -> BuildReport:
+    config = BuildConfig(
+        out=out, splits=(split,), episodes=episodes, seed=seed, workers=workers, progress=False
+    )
+    return build(config)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--episodes", type=int, default=32, help="episodes per run")
+    ap.add_argument("--split", default="train", help="split to build")
+    ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    ap.add_argument("--seed", type=int, default=0, help="build seed")
+    args = ap.parse_args()
+    counts = [int(w) for w in args.workers.split(",")]
+
+    reports: dict[int, BuildReport] = {}
+    digests: dict[int, list[str]] = {}
+    with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
+        for workers in counts:
+            out = Path(tmp) / f"w{workers}"
+            reports[workers] = _run(out, args.split, args.episodes, workers, args.seed)
+            digests[workers] = [e.sha256 for e in load_manifest(out).files]
+    identical = all(d == digests[counts[0]] for d in digests.values())
+    for workers, report in reports.items():
+        if report.failed or report.built != args.episodes:
+            raise SystemExit(f"{workers} worker(s): built {report.built}, failed {report.failed}")
+
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(
+        f"{args.episodes} `{args.split}` episodes per run, default settings (4 views of "
+        f"480×720, stream every 10 steps, 8 episodes per layout); {os.cpu_count()} CPU cores, "
+        f"load average {load} after the runs; identical bytes across runs: "
+        f"{'yes' if identical else 'NO'}\n"
+    )
+    print("| workers | wall s | episodes/s | wall s/episode | vs. 1 worker | vs. real time |")
+    print("| ---: | ---: | ---: | ---: | ---: | ---: |")
+    base = reports[counts[0]].episodes_per_second
+    for workers, r in reports.items():
+        per_episode = r.seconds / r.built
+        print(
+            f"| {workers} | {r.seconds:.1f} | {r.episodes_per_second:.2f} | {per_episode:.3f} | "
+            f"{r.episodes_per_second / base:.2f}× | {REAL_TIME_EPISODE_S / per_episode:.0f}× |"
+        )
+
+    print("\nWorker time per stage, milliseconds per episode (summed over workers):\n")
+    print("| workers | " + " | ".join(STAGES) + " | total |")
+    print("| ---: | " + " | ".join("---:" for _ in STAGES) + " | ---: |")
+    for workers, r in reports.items():
+        cells = [1000 * r.stage_seconds[s] / r.built for s in STAGES]
+        print(f"| {workers} | " + " | ".join(f"{c:.0f}" for c in cells) + f" | {sum(cells):.0f} |")
+
+    if len(counts) > 1:
+        best = reports[max(counts)]
+        ratio = best.episodes_per_second / base
+        print(
+            f"\n{max(counts)} workers / {counts[0]} worker: {ratio:.2f}× episodes/s; "
+            f"target ≥ {TARGET_EPISODES_PER_S:.0f} episodes/s with 2 workers: "
+            f"{'met' if best.episodes_per_second >= TARGET_EPISODES_PER_S else 'NOT met'} "
+            f"({best.episodes_per_second:.2f})"
+        )
+    best = max(reports.values(), key=lambda r: r.episodes_per_second)
+    print(
+        f"Real-time recording takes ≥ {REAL_TIME_EPISODE_S:.0f} s per episode (T = 80 at "
+        f"dt = 1 s); the fastest run takes {best.seconds / best.built:.3f} s: "
+        f"{REAL_TIME_EPISODE_S * best.episodes_per_second:.0f}× faster."
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,148 @@
+"""``datagen verify``: a clean corpus passes; damaged, missing, extra, forged, leaked files fail."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datagen.verify import verify_corpus
+from schemas.episode import read_episode, write_episode
+from schemas.manifest import MANIFEST_NAME
+from schemas.splits import SPLIT_NAMES
+
+TARGET = "train/train_000003.mcap"
+
+
+def _problems_naming(report, rel: str) -> list[str]:
+    return [p for p in report.problems if rel in p]
+
+
+def test_a_clean_corpus_passes(kit, corpus: Path) -> None:
+    report = verify_corpus(corpus)
+    assert report.ok, report.format()
+    total = kit.episodes * len(SPLIT_NAMES)
+    assert report.files_checked == report.episodes_decoded == total
+    assert set(report.counts) == set(SPLIT_NAMES)
+    assert all(sum(c.values()) == kit.episodes for c in report.counts.values())
+    result = kit.cli("verify", str(corpus), "--workers", "2", "--quiet")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "0 problem(s)" in result.stdout
+
+
+def test_a_truncated_file_is_found(kit, corpus_copy: Path) -> None:
+    path = corpus_copy / TARGET
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    report = verify_corpus(corpus_copy)
+    assert _problems_naming(report, TARGET) and f"manifest says {len(data)}" in report.format()
+    result = kit.cli("verify", str(corpus_copy), "--workers", "1", "--quiet")
+    assert result.returncode == 1
+    assert TARGET in result.stdout
+
+
+def test_a_truncated_file_listed_with_its_new_size_does_not_decode(kit, corpus_copy: Path) -> None:
+    path = corpus_copy / TARGET
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - 100])
+    kit.refresh_entry(corpus_copy, TARGET)
+    report = verify_corpus(corpus_copy, workers=2)
+    found = _problems_naming(report, TARGET)
+    assert found and any("truncated" in p or "MCAP" in p for p in found), report.format()
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES) - 1
+
+
+def test_a_flipped_byte_is_found(kit, corpus_copy: Path) -> None:
+    path = corpus_copy / TARGET
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, TARGET)
+    assert any("sha256 differs" in p for p in found), report.format()
+    assert any("CRC" in p for p in found), report.format()  # the decoder sees it too
+    result = kit.cli("verify", str(corpus_copy), "--workers", "1", "--quiet")
+    assert result.returncode == 1
+    assert f"{TARGET}: sha256 differs" in result.stdout
+
+
+def test_a_missing_and_an_extra_file_are_found(corpus_copy: Path) -> None:
+    (corpus_copy / TARGET).unlink()
+    shutil.copy(corpus_copy / "val/val_000001.mcap", corpus_copy / "val/val_000099.mcap")
+    report = verify_corpus(corpus_copy)
+    assert f"{TARGET}: listed in the manifest but missing" in report.problems
+    assert "val/val_000099.mcap: on disk but not in the manifest" in report.problems
+    assert any(p.startswith("split train is incomplete") for p in report.problems)
+    assert not any("val" in p for p in report.problems[2:]), report.format()
+
+
+def test_a_gap_in_the_indices_is_found(kit, corpus_copy: Path) -> None:
+    (corpus_copy / "ood1/ood1_000002.mcap").unlink()
+    kit.drop_entry(corpus_copy, "ood1/ood1_000002.mcap")
+    report = verify_corpus(corpus_copy)
+    assert any("split ood1 is incomplete" in p and "ood1_000002" in p for p in report.problems)
+    assert any("split ood1 subsets are unbalanced" in p for p in report.problems)
+
+
+def test_a_tampered_certificate_is_found(kit, corpus_copy: Path) -> None:
+    path = corpus_copy / TARGET
+    episode = read_episode(path)
+    forged = replace(episode.certificate, robustness=episode.certificate.robustness + 0.5)
+    write_episode(path, replace(episode, certificate=forged))
+    kit.refresh_entry(corpus_copy, TARGET)  # a consistent manifest: only the contents are wrong
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, TARGET)
+    assert len(report.problems) == 1 and "stored certificate differs" in found[0], report.format()
+
+
+def test_a_tampered_trajectory_is_found(kit, corpus_copy: Path) -> None:
+    path = corpus_copy / TARGET
+    episode = read_episode(path)
+    trajectory = np.array(episode.trajectory)
+    trajectory[40, 0] += 2.0  # a 2 m jump: more than d_max, whatever the obstacles
+    write_episode(path, replace(episode, trajectory=trajectory))
+    kit.refresh_entry(corpus_copy, TARGET)
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, TARGET)
+    assert any("expert fails its certificate" in p and "feasible False" in p for p in found)
+    assert any("stored certificate differs" in p for p in found), report.format()
+
+
+def test_a_train_episode_copied_into_test_is_found(kit, corpus_copy: Path) -> None:
+    leaked = "test/test_000006.mcap"
+    shutil.copy(corpus_copy / "train/train_000000.mcap", corpus_copy / leaked)
+    subset = read_episode(corpus_copy / leaked, stream=False).subset
+    kit.refresh_entry(corpus_copy, leaked, subset=subset)
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, leaked)
+    assert any("episode of split 'train' stored under 'test'" in p for p in found)
+    assert any("does not match the file name" in p for p in found)
+    assert any(p.startswith("split test shares 1 layout(s) with train") for p in report.problems)
+    assert any("split test has 1 canonical formula(s) seen in train" in p for p in report.problems)
+
+
+def test_a_layout_of_the_wrong_family_is_found(kit, corpus_copy: Path) -> None:
+    # An ood2 episode relabelled as a test episode of the id family: the geometry gives it away.
+    moved = "test/test_000006.mcap"
+    episode = read_episode(corpus_copy / "ood2/ood2_000001.mcap")
+    relabelled = replace(episode, split="test", episode_id="test_000006", layout_family="id")
+    write_episode(corpus_copy / moved, relabelled)
+    kit.refresh_entry(corpus_copy, moved, subset=episode.subset)
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, moved)
+    assert len(found) == 1, report.format()
+    assert "needs family 'id'" in found[0] and "geometry says 'ood2'" in found[0]
+
+
+def test_a_damaged_manifest_is_reported(corpus_copy: Path) -> None:
+    (corpus_copy / MANIFEST_NAME).write_text("{ not json")
+    report = verify_corpus(corpus_copy)
+    assert not report.ok and "manifest is not valid JSON" in report.problems[0]
+
+
+def test_a_missing_folder_is_an_error(kit, tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="no corpus folder"):
+        verify_corpus(tmp_path / "absent")
