@@ -1,0 +1,203 @@
+"""Batching of :class:`loaders.dataset.EpisodeDataset` items into the models' input dict.
+
+``collate_episodes`` is the ``collate_fn`` to give a ``torch.utils.data.DataLoader``. The
+batch it returns is the input contract of :mod:`models`:
+
+============================  =====================  ============================================
+key                           type / shape           meaning
+============================  =====================  ============================================
+``images``                    uint8 ``[B,V,3,H,W]``  t = 0 camera views, RGB
+``K``                         float32 ``[B,V,3,3]``  intrinsics of the (resized) views
+``world_from_camera``         float32 ``[B,V,4,4]``  camera poses in the world frame
+``start_pose``                float32 ``[B,3]``      ``(x, y, yaw)`` at t = 0
+``trajectory``                float32 ``[B,T,3]``    expert poses at t = 1..T
+``arena``                     float32 ``[B,4]``      ``(x_min, y_min, x_max, y_max)``
+``limits``                    float32 ``[B,3]``      ``(d_max, dpsi_max, robot_radius)``
+``obstacles``                 float32 ``[B,O,P,2]``  footprint polygons, zero padded
+``obstacle_mask``             bool ``[B,O]``         real obstacles
+``vertex_mask``               bool ``[B,O,P]``       real vertices
+``stl_ids``                   int64 ``[B,L]``        ``schemas.stl.TOKEN_VOCAB`` ids, 0 = padding
+``stl_intervals``             float32 ``[B,L,2]``    ``(a, b) / horizon`` (0 for non-temporal)
+``stl_depth``                 int64 ``[B,L]``        AST depth of each token
+``stl_arity``                 int64 ``[B,L]``        children of each token
+``stl_mask``                  bool ``[B,L]``         real tokens
+``horizon``                   int                    T, equal for the whole batch
+``stream_images``             uint8 ``[B,S,V,3,H,W]`` only with ``frames="stream"``
+``stream_t``                  int64 ``[B,S]``        time step of each stream frame
+============================  =====================  ============================================
+
+Every other key becomes a list with one entry per item (``formula``, ``regions``,
+``stl_tokens``, ``subset``, ``episode_id``, ``split``, ``layout_id``, ``template_id``,
+``dt``, ...). ``TOKEN_VOCAB`` reserves id 0 for ``"<pad>"``, so token ids are used unshifted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch.utils.data import get_worker_info
+
+from schemas.stl import TOKEN_VOCAB, StlToken, token_id
+
+#: Keys stacked into one tensor (every item must give the same shape).
+STACKED_KEYS: tuple[str, ...] = (
+    "images",
+    "K",
+    "world_from_camera",
+    "start_pose",
+    "trajectory",
+    "arena",
+    "limits",
+    "stream_images",
+    "stream_t",
+)
+#: Keys built here from the items' padded fields and tokens.
+PADDED_KEYS: tuple[str, ...] = (
+    "obstacles",
+    "obstacle_mask",
+    "vertex_mask",
+    "stl_ids",
+    "stl_intervals",
+    "stl_depth",
+    "stl_arity",
+    "stl_mask",
+)
+PAD_ID = 0
+
+if TOKEN_VOCAB.get("<pad>") != PAD_ID or PAD_ID in [
+    v for k, v in TOKEN_VOCAB.items() if k != "<pad>"
+]:
+    raise ImportError("schemas.stl.TOKEN_VOCAB must reserve id 0 for '<pad>' alone")
+
+
+class CollateError(ValueError):
+    """Items that cannot be batched together (different shapes, horizons or missing keys)."""
+
+
+def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
+    """``torch.stack`` that copies with numpy (far faster for large uint8 batches on CPU).
+
+    In a ``DataLoader`` worker the batch is allocated in shared memory, so it reaches the
+    main process without another copy.
+    """
+    tensors = [v if isinstance(v, torch.Tensor) else torch.as_tensor(v) for v in values]
+    first = tensors[0]
+    shapes = {tuple(t.shape) for t in tensors}
+    dtypes = {t.dtype for t in tensors}
+    if len(shapes) > 1 or len(dtypes) > 1:
+        hint = " (give the dataset image_size and views)" if "images" in key else ""
+        raise CollateError(f"cannot stack {key!r}: items have shapes {sorted(shapes)}{hint}")
+    if first.device.type != "cpu" or any(t.requires_grad for t in tensors):
+        return torch.stack(tensors)
+    shape = (len(tensors), *first.shape)
+    batch = _consecutive_views(tensors, shape)
+    if batch is not None:
+        return batch
+    if get_worker_info() is not None:
+        storage = first._typed_storage()._new_shared(math.prod(shape), device=first.device)
+        out = first.new(storage).resize_(shape)
+    else:
+        out = torch.empty(shape, dtype=first.dtype)
+    if first.dtype is torch.bfloat16 or first.is_complex():
+        return torch.stack(tensors, out=out)
+    dest = out.numpy()
+    for i, t in enumerate(tensors):
+        dest[i] = t.numpy()
+    return out
+
+
+def _consecutive_views(tensors: Sequence[torch.Tensor], shape: tuple[int, ...]) -> Any:
+    """The batch tensor when ``tensors`` are consecutive slices of one (e.g. from
+    ``EpisodeDataset.__getitems__``), else None."""
+    first = tensors[0]
+    if not all(t.is_contiguous() for t in tensors):
+        return None
+    storage = first.untyped_storage()
+    ptr, n = storage.data_ptr(), first.numel()
+    start = first.storage_offset()
+    for i, t in enumerate(tensors):
+        if t.untyped_storage().data_ptr() != ptr or t.storage_offset() != start + i * n:
+            return None
+    return torch.empty(0, dtype=first.dtype).set_(storage, start, shape)
+
+
+def _pad_obstacles(items: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
+    batch = len(items)
+    n_obs = max(int(it["obstacles"].shape[0]) for it in items)
+    n_vert = max(int(it["obstacles"].shape[1]) for it in items)
+    obstacles = torch.zeros((batch, n_obs, n_vert, 2), dtype=torch.float32)
+    obstacle_mask = torch.zeros((batch, n_obs), dtype=torch.bool)
+    vertex_mask = torch.zeros((batch, n_obs, n_vert), dtype=torch.bool)
+    for i, it in enumerate(items):
+        o, p = int(it["obstacles"].shape[0]), int(it["obstacles"].shape[1])
+        obstacles[i, :o, :p] = torch.as_tensor(it["obstacles"], dtype=torch.float32)
+        obstacle_mask[i, :o] = torch.as_tensor(it["obstacle_mask"], dtype=torch.bool)
+        vertex_mask[i, :o, :p] = torch.as_tensor(it["vertex_mask"], dtype=torch.bool)
+    return {"obstacles": obstacles, "obstacle_mask": obstacle_mask, "vertex_mask": vertex_mask}
+
+
+def _pad_tokens(token_lists: Sequence[Sequence[StlToken]], horizon: int) -> dict[str, torch.Tensor]:
+    batch = len(token_lists)
+    length = max((len(t) for t in token_lists), default=0)
+    ids = torch.full((batch, length), PAD_ID, dtype=torch.int64)
+    intervals = torch.zeros((batch, length, 2), dtype=torch.float32)
+    depth = torch.zeros((batch, length), dtype=torch.int64)
+    arity = torch.zeros((batch, length), dtype=torch.int64)
+    mask = torch.zeros((batch, length), dtype=torch.bool)
+    scale = 1.0 / float(horizon) if horizon > 0 else 0.0
+    for i, tokens in enumerate(token_lists):
+        n = len(tokens)
+        if n == 0:
+            continue
+        ids[i, :n] = torch.tensor([token_id(t) for t in tokens], dtype=torch.int64)
+        intervals[i, :n] = torch.tensor([(t.a * scale, t.b * scale) for t in tokens])
+        depth[i, :n] = torch.tensor([t.depth for t in tokens], dtype=torch.int64)
+        arity[i, :n] = torch.tensor([t.arity for t in tokens], dtype=torch.int64)
+        mask[i, :n] = True
+    return {
+        "stl_ids": ids,
+        "stl_intervals": intervals,
+        "stl_depth": depth,
+        "stl_arity": arity,
+        "stl_mask": mask,
+    }
+
+
+def collate_episodes(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Batch dataset items: stack fixed-size tensors, pad obstacles and STL tokens.
+
+    Raises :class:`CollateError` for an empty batch, items of different horizons or
+    unstackable shapes (e.g. images of different sizes without ``image_size``).
+    """
+    if not items:
+        raise CollateError("cannot collate an empty batch")
+    keys = list(items[0].keys())
+    for it in items[1:]:
+        if set(it.keys()) != set(keys):
+            raise CollateError(
+                f"items have different keys: {sorted(set(keys) ^ set(it.keys()))} differ"
+            )
+    for needed in ("obstacles", "obstacle_mask", "vertex_mask", "stl_tokens", "horizon"):
+        if needed not in items[0]:
+            raise CollateError(f"items lack the key {needed!r}")
+    horizons = {int(it["horizon"]) for it in items}
+    if len(horizons) != 1:
+        raise CollateError(f"items have different horizons {sorted(horizons)}")
+    horizon = horizons.pop()
+
+    batch: dict[str, Any] = {}
+    for key in keys:
+        if key in PADDED_KEYS or key == "horizon":
+            continue
+        values = [it[key] for it in items]
+        if key in STACKED_KEYS or isinstance(values[0], torch.Tensor):
+            batch[key] = _stack(key, values)
+        else:
+            batch[key] = values
+    batch.update(_pad_obstacles(items))
+    batch.update(_pad_tokens([it["stl_tokens"] for it in items], horizon))
+    batch["horizon"] = horizon
+    return batch

@@ -1,0 +1,910 @@
+"""``EpisodeDataset``: a map-style torch dataset over the MCAP episodes of one corpus split.
+
+Reading is built for speed: an item reads only the chunks that hold the topics it needs (the
+t = 0 chunk holds the task, layout, cameras, static images and expert trajectory; stream
+images live in chunks of their own and are not touched with ``frames="static"``), decodes
+only the messages it uses, and decodes the selected views' JPEG/PNG images with
+``cv2.imdecode`` straight into one ``[V, 3, H, W]`` uint8 array. Chunk CRCs are checked.
+
+The dataset object holds only the file list and its options, so it pickles cheaply into
+``DataLoader`` workers (``num_workers > 0``, ``persistent_workers=True``); each worker opens
+files as it reads them.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import warnings
+import zlib
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from google.protobuf.message import DecodeError
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import ChunkIndex
+from torch.utils.data import DataLoader, Dataset, get_worker_info
+
+from loaders.cache import ImageCache, cache_key
+from schemas.episode import (
+    FORMAT_VERSION,
+    METADATA_NAME,
+    SUBSETS,
+    TOPIC_MAP,
+    TOPIC_TASK,
+    TOPIC_TF_STATIC,
+    TOPIC_TRAJECTORY,
+    CorruptEpisodeError,
+    camera_calibration_topic,
+    camera_image_topic,
+    read_metadata,
+)
+from schemas.geometry import Region, Shape
+from schemas.manifest import ManifestError, load_manifest, resolve_inside
+from schemas.proto import warehouse_stl_pb2 as pb
+from schemas.splits import split_spec
+from schemas.stl import StlToken
+
+try:
+    from zstandard import ZstdError
+except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without it
+    ZstdError = McapError  # type: ignore[assignment,misc]
+
+Item = dict[str, Any]
+FRAMES = ("static", "stream")
+ON_ERROR = ("raise", "skip")
+# Bumped whenever decoded pixels for the same options would change.
+_PIXEL_VERSION = 1
+_STATIC_TOPICS = (TOPIC_TASK, TOPIC_MAP, TOPIC_TF_STATIC, TOPIC_TRAJECTORY)
+_READ_ERRORS = (
+    McapError,
+    DecodeError,
+    ZstdError,
+    ValueError,
+    KeyError,
+    IndexError,
+    EOFError,
+    struct.error,
+    OverflowError,
+    OSError,
+)
+
+
+def _cv2() -> Any:
+    try:
+        import cv2
+    except ImportError:  # pragma: no cover - exercised only without opencv
+        raise ImportError(
+            "decoding episode images needs OpenCV: pip install opencv-python-headless"
+        ) from None
+    return cv2
+
+
+@dataclass(frozen=True)
+class EpisodeFile:
+    """One episode file of the dataset."""
+
+    path: str  # local path of the .mcap file
+    sha256: str  # hex digest from the manifest ("" when listed without one)
+    subset: str  # STL subset ("" when unknown)
+
+
+@dataclass
+class _FileIndex:
+    """Summary facts of one episode file: enough to find its messages without re-parsing."""
+
+    ident: tuple[int, int, int]  # (size, mtime_ns, inode) of the file they were read from
+    meta: dict[str, str]  # the ``episode`` metadata record
+    channels: dict[str, int]  # topic -> channel id
+    chunks: list[ChunkIndex]  # chunk index records, in file order
+
+
+@dataclass
+class _Raw:
+    """What one read of an episode file gives, before tensors are made."""
+
+    meta: dict[str, str]
+    task: pb.Task
+    layout: pb.Layout
+    cameras: list[str]  # selected camera names, in order
+    sizes: list[tuple[int, int]]  # native (height, width) per selected camera
+    K: np.ndarray  # [V, 3, 3] float64, native resolution
+    world_from_camera: np.ndarray  # [V, 4, 4] float64
+    poses: np.ndarray  # [T+1, 3] float64
+    static: dict[str, CompressedImage]  # t = 0 image per selected camera
+    stream: dict[int, dict[str, CompressedImage]]  # t -> camera -> image
+
+
+def _yaw(qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
+    """Yaw of pure z-rotations ``(0, 0, sin(ψ/2), cos(ψ/2))``, wrapped to (−π, π]."""
+    yaw = 2.0 * np.arctan2(qz, qw)
+    yaw = np.where(yaw > math.pi, yaw - 2.0 * math.pi, yaw)
+    return np.where(yaw <= -math.pi, yaw + 2.0 * math.pi, yaw)
+
+
+def _rotation(x: float, y: float, z: float, w: float) -> np.ndarray:
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not n > 0.0:
+        raise ValueError("camera rotation quaternion is zero")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _region(msg: pb.Region) -> Region:
+    c = msg.color
+    color = (c.r, c.g, c.b, c.a)
+    if msg.shape == Shape.CIRCLE:
+        return Region.circle(msg.name, (msg.center.x, msg.center.y), msg.radius, color)
+    if msg.shape == Shape.RECT:
+        return Region.rect(msg.name, (msg.center.x, msg.center.y), (msg.size.x, msg.size.y), color)
+    if msg.shape == Shape.POLYGON:
+        return Region.polygon(msg.name, [(p.x, p.y) for p in msg.polygon], color)
+    raise ValueError(f"region {msg.name!r} has unknown shape {msg.shape}")
+
+
+def _obstacles(layout: pb.Layout) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Footprints padded to ``[O, P, 2]`` with obstacle and vertex masks."""
+    polys = [[(p.x, p.y) for p in ob.polygon] for ob in layout.obstacles]
+    n_vert = max((len(p) for p in polys), default=0)
+    out = np.zeros((len(polys), n_vert, 2), dtype=np.float32)
+    vmask = np.zeros((len(polys), n_vert), dtype=bool)
+    for i, poly in enumerate(polys):
+        if poly:
+            out[i, : len(poly)] = poly
+            vmask[i, : len(poly)] = True
+    return (
+        torch.from_numpy(out),
+        torch.ones(len(polys), dtype=torch.bool),
+        torch.from_numpy(vmask),
+    )
+
+
+def _scaled_intrinsics(
+    K: np.ndarray, sizes: Sequence[tuple[int, int]], hw: tuple[int, int]
+) -> np.ndarray:
+    """Intrinsics of views resized to ``hw``, pixel centres at integer coordinates."""
+    out = K.copy()
+    for v, (h, w) in enumerate(sizes):
+        sx, sy = hw[1] / w, hw[0] / h
+        out[v, 0, 0] *= sx
+        out[v, 0, 1] *= sx
+        out[v, 0, 2] = (K[v, 0, 2] + 0.5) * sx - 0.5
+        out[v, 1, 1] *= sy
+        out[v, 1, 2] = (K[v, 1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+# MCAP records read directly (https://mcap.dev/spec): opcode u8, length u64, then fields.
+_OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX = 0x06, 0x05, 0x07
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, records length
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log/publish time
+
+
+def _chunk_records(blob: bytes, uncompressed_size: int) -> bytes:
+    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob``."""
+    op, _, _, _, size, crc = _CHUNK_HEAD.unpack_from(blob, 0)
+    if op != _OP_CHUNK or size != uncompressed_size:
+        raise ValueError("chunk index does not point at a chunk")
+    at = _CHUNK_HEAD.size
+    (n,) = _U32.unpack_from(blob, at)
+    compression = blob[at + 4 : at + 4 + n].decode()
+    at += 4 + n
+    (n,) = _U64.unpack_from(blob, at)
+    data = blob[at + 8 : at + 8 + n]
+    if len(data) != n:
+        raise EOFError("chunk records are truncated")
+    if compression == "zstd":
+        import zstandard
+
+        records = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    elif compression == "lz4":
+        import lz4.frame
+
+        records = lz4.frame.decompress(data)
+    elif compression == "":
+        records = data
+    else:
+        raise ValueError(f"unsupported chunk compression {compression!r}")
+    if len(records) != size:
+        raise ValueError(f"chunk decompressed to {len(records)} bytes, expected {size}")
+    if crc != 0 and zlib.crc32(records) != crc:
+        raise ValueError("chunk CRC mismatch")
+    return records
+
+
+def _message_index(blob: bytes, at: int, channel: int) -> list[tuple[int, int]]:
+    """``(log_time, offset)`` pairs of the MessageIndex record at ``blob[at:]``."""
+    op, _, cid, n = _INDEX_HEAD.unpack_from(blob, at)
+    if op != _OP_MESSAGE_INDEX or cid != channel or n % 16:
+        raise ValueError(f"bad message index record for channel {channel}")
+    pairs = np.frombuffer(blob, dtype="<u8", count=n // 8, offset=at + _INDEX_HEAD.size)
+    return [(int(t), int(o)) for t, o in pairs.reshape(-1, 2)]
+
+
+def _message_at(records: bytes, at: int) -> tuple[int, int, bytes]:
+    """``(channel id, log time, data)`` of the Message record at ``records[at:]``."""
+    op, length, cid, _, log_time, _ = _MESSAGE_HEAD.unpack_from(records, at)
+    end = at + 9 + length
+    if op != _OP_MESSAGE or end > len(records) or length < 22:
+        raise ValueError(f"no message record at chunk offset {at}")
+    return cid, log_time, records[at + _MESSAGE_HEAD.size : end]
+
+
+# (messages, cached pixels, cached stream times, cache key)
+_Fetched = tuple[_Raw, np.ndarray | None, np.ndarray | None, str | None]
+
+
+def _new_batch(shape: tuple[int, ...]) -> torch.Tensor:
+    """An uninitialised uint8 tensor, in shared memory inside a ``DataLoader`` worker."""
+    if get_worker_info() is None:
+        # numpy asks the kernel for transparent huge pages on large arrays: far fewer page
+        # faults while the batch is written than with torch.empty.
+        return torch.from_numpy(np.empty(shape, dtype=np.uint8))
+    storage = torch.UntypedStorage._new_shared(math.prod(shape))
+    return torch.empty(0, dtype=torch.uint8).set_(storage, 0, shape)
+
+
+class EpisodeDataset(Dataset):
+    """The episodes of one split of a WarehouseSTL corpus, one item per episode.
+
+    ``root`` is the corpus folder (``<root>/manifest.json``, ``<root>/<split>/*.mcap``);
+    without a manifest the split folder is globbed (with a warning). ``subsets`` keeps only
+    episodes of those STL subsets. ``views`` picks cameras: a list of names (in that order)
+    or a count (the first ``n`` cameras of each file). ``image_size=(H, W)`` resizes every
+    view with ``cv2.INTER_AREA`` and scales ``K`` to match. ``frames="stream"`` adds the
+    stream frames as ``stream_images [S, V, 3, H, W]`` and ``stream_t [S]``.
+    ``transform`` is applied to each item dict. ``on_error="skip"`` replaces an unreadable
+    episode by the next readable one (index order, wrapping; a warning names the file);
+    ``"raise"`` raises :class:`schemas.episode.CorruptEpisodeError`. ``cache`` is None,
+    ``"memory"`` or a folder for decoded images (see :mod:`loaders.cache`).
+
+    An item is a dict: ``images`` uint8 ``[V, 3, H, W]`` (RGB, t = 0), ``K`` ``[V, 3, 3]``,
+    ``world_from_camera`` ``[V, 4, 4]``, ``start_pose`` ``[3]``, ``trajectory`` ``[T, 3]``
+    (t = 1..T), ``arena`` ``[4]`` (x_min, y_min, x_max, y_max), ``limits`` ``[3]`` (d_max,
+    dpsi_max, robot_radius), ``obstacles`` ``[O, P, 2]`` with ``obstacle_mask [O]`` and
+    ``vertex_mask [O, P]`` (float32 / bool tensors), and ``formula``, ``stl_tokens``,
+    ``regions``, ``cameras``, ``subset``, ``episode_id``, ``split``, ``layout_id``,
+    ``template_id``, ``horizon``, ``dt``.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        split: str,
+        subsets: Sequence[str] | None = None,
+        views: Sequence[str] | int | None = None,
+        image_size: tuple[int, int] | None = None,
+        frames: str = "static",
+        transform: Callable[[Item], Item] | None = None,
+        on_error: str = "raise",
+        cache: str | os.PathLike[str] | None = None,
+    ) -> None:
+        split_spec(split)
+        if subsets is not None:
+            subsets = [subsets] if isinstance(subsets, str) else list(subsets)
+            unknown = sorted(set(subsets) - set(SUBSETS))
+            if unknown or not subsets:
+                raise ValueError(f"unknown subsets {unknown} (expected some of {SUBSETS})")
+        if isinstance(views, bool) or (isinstance(views, int) and views < 1):
+            raise ValueError(f"views must be a positive count or camera names, got {views!r}")
+        if views is not None and not isinstance(views, int):
+            views = [views] if isinstance(views, str) else list(views)
+            if not views or not all(isinstance(v, str) and v for v in views):
+                raise ValueError(f"views must be a positive count or camera names, got {views!r}")
+            if len(set(views)) != len(views):
+                raise ValueError(f"views names a camera twice: {views}")
+        if image_size is not None:
+            if len(image_size) != 2 or not all(
+                isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s > 0
+                for s in image_size
+            ):
+                raise ValueError(f"image_size must be (height, width) > 0, got {image_size!r}")
+            image_size = (int(image_size[0]), int(image_size[1]))
+        if frames not in FRAMES:
+            raise ValueError(f"frames must be one of {FRAMES}, got {frames!r}")
+        if on_error not in ON_ERROR:
+            raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
+        if transform is not None and not callable(transform):
+            raise ValueError("transform must be callable")
+
+        self.root = Path(root).expanduser()
+        self.split = split
+        self.subsets = None if subsets is None else tuple(subsets)
+        self.views = views
+        self.image_size = image_size
+        self.frames = frames
+        self.transform = transform
+        self.on_error = on_error
+        self.cache = None if cache is None else ImageCache(cache)
+        self.files: list[EpisodeFile] = self._list_files()
+        if not self.files:
+            which = f" of subsets {list(self.subsets)}" if self.subsets else ""
+            raise ValueError(f"no episodes{which} in split {split!r} of {self.root}")
+        self._bad: set[int] = set()
+        self._indexes: dict[str, _FileIndex] = {}
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Workers rebuild file indexes lazily; only the file list and options travel.
+        state = self.__dict__.copy()
+        state["_indexes"] = {}
+        return state
+
+    # ------------------------------------------------------------------ listing
+
+    def _list_files(self) -> list[EpisodeFile]:
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"corpus folder does not exist: {self.root}")
+        try:
+            manifest = load_manifest(self.root)
+        except ManifestError as exc:
+            if (self.root / "manifest.json").exists():
+                raise
+            warnings.warn(
+                f"{self.root}: {exc}; listing {self.split}/*.mcap instead",
+                stacklevel=3,
+            )
+            return self._glob_files()
+        if self.split not in manifest.splits:
+            raise ValueError(
+                f"split {self.split!r} is not in {self.root / 'manifest.json'} "
+                f"(has {', '.join(sorted(manifest.splits)) or 'none'})"
+            )
+        out = []
+        for entry in manifest.select([self.split]):
+            if not entry.path.endswith(".mcap"):
+                continue
+            if self.subsets is not None and entry.subset not in self.subsets:
+                continue
+            out.append(
+                EpisodeFile(str(resolve_inside(self.root, entry.path)), entry.sha256, entry.subset)
+            )
+        return out
+
+    def _glob_files(self) -> list[EpisodeFile]:
+        paths = sorted((self.root / self.split).glob("*.mcap"))
+        out = []
+        for path in paths:
+            subset = ""
+            if self.subsets is not None:
+                try:
+                    subset = read_metadata(path)["subset"]
+                except CorruptEpisodeError as exc:
+                    if self.on_error == "raise":
+                        raise
+                    warnings.warn(f"skipping unreadable episode {exc}", stacklevel=4)
+                    continue
+                if subset not in self.subsets:
+                    continue
+            out.append(EpisodeFile(str(path), "", subset))
+        return out
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_source(
+        cls,
+        source: str,
+        split: str = "train",
+        root: str | os.PathLike[str] | None = None,
+        *,
+        workers: int = 4,
+        progress: bool = True,
+        **kwargs: Any,
+    ) -> EpisodeDataset:
+        """Download ``split`` from ``source`` into ``root`` (verified, resumable), then open it.
+
+        ``source`` is anything :func:`loaders.download.download` accepts (URL, folder,
+        ``hf://datasets/ORG/NAME``); files already present and intact are not fetched again.
+        ``root`` defaults to a folder named after the source. ``kwargs`` go to the dataset.
+        """
+        from loaders.download import default_target, download
+
+        split_spec(split)
+        target = Path(root) if root is not None else Path(default_target(source))
+        download(source, to=target, splits=[split], workers=workers, progress=progress)
+        return cls(target, split, **kwargs)
+
+    # ------------------------------------------------------------------ access
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, index: int) -> Item:
+        for i in self._candidates(index):
+            try:
+                item = self.load(i)
+            except CorruptEpisodeError as exc:
+                if self.on_error == "raise":
+                    raise
+                self._skip(i, exc)
+                continue
+            return self.transform(item) if self.transform is not None else item
+        raise CorruptEpisodeError(
+            self.root / self.split, f"no readable episode among {len(self.files)}"
+        )
+
+    def _candidates(self, index: int) -> Iterator[int]:
+        n = len(self.files)
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"dataset index must be an int, got {type(index).__name__}")
+        if not -n <= index < n:
+            raise IndexError(f"index {index} out of range for {n} episodes")
+        start = int(index) % n
+        for k in range(n):
+            i = (start + k) % n
+            if i not in self._bad:
+                yield i
+
+    def __getitems__(self, indices: Sequence[int]) -> list[Item]:
+        """A batch of items whose ``images`` are decoded straight into one batch tensor.
+
+        ``collate_episodes`` recognises the consecutive views and returns that tensor without
+        copying; in a ``DataLoader`` worker it lives in shared memory, so the pixels are
+        written once on their way to the main process.
+        """
+        fetched = [self._fetch_readable(i) for i in indices]
+        shapes = {self._image_shape(i, parts) for i, parts in fetched}
+        batch = _new_batch((len(fetched), *shapes.pop())) if len(shapes) == 1 else None
+        items = []
+        for k, (i, parts) in enumerate(fetched):
+            out = None if batch is None else batch[k]
+            try:
+                item = self._finish(i, parts, out)
+            except CorruptEpisodeError as exc:
+                if self.on_error == "raise":
+                    raise
+                self._skip(i, exc)
+                item = self._load_readable(i)
+                if out is not None and item["images"].shape == out.shape:
+                    out.copy_(item["images"])
+                    item["images"] = out
+            items.append(self.transform(item) if self.transform is not None else item)
+        return items
+
+    def _skip(self, index: int, exc: CorruptEpisodeError) -> None:
+        self._bad.add(index)
+        why = f"skipping episode {index} ({exc}); using the next readable one"
+        warnings.warn(why, stacklevel=4)
+
+    def _fetch_readable(self, index: int) -> tuple[int, _Fetched]:
+        for i in self._candidates(index):
+            try:
+                return i, self._fetch(i)
+            except CorruptEpisodeError as exc:
+                if self.on_error == "raise":
+                    raise
+                self._skip(i, exc)
+        raise CorruptEpisodeError(
+            self.root / self.split, f"no readable episode among {len(self.files)}"
+        )
+
+    def _load_readable(self, index: int) -> Item:
+        for i in self._candidates(index):
+            try:
+                return self.load(i)
+            except CorruptEpisodeError as exc:
+                self._skip(i, exc)
+        raise CorruptEpisodeError(
+            self.root / self.split, f"no readable episode among {len(self.files)}"
+        )
+
+    def _image_shape(self, index: int, parts: _Fetched) -> tuple[int, ...]:
+        raw, cached, _, _ = parts
+        if cached is not None:
+            return tuple(cached.shape[1:] if self.frames == "stream" else cached.shape)
+        try:
+            return (len(raw.cameras), 3, *self._out_size(raw.sizes))
+        except ValueError:
+            return (index,)  # unbatchable: never equal to another item's shape
+
+    def load(self, index: int) -> Item:
+        """Item ``index`` without skipping or transform; ``CorruptEpisodeError`` if unreadable."""
+        return self._finish(index, self._fetch(index), None)
+
+    def _fetch(self, index: int) -> _Fetched:
+        """The file's messages (and cached pixels, when the cache has them)."""
+        f = self.files[index]
+        key = None
+        cached: np.ndarray | None = None
+        cached_t: np.ndarray | None = None
+        if self.cache is not None:
+            try:
+                digest = self.cache.file_digest(f.path, f.sha256)
+            except OSError as exc:
+                raise CorruptEpisodeError(f.path, f"cannot read: {exc}") from exc
+            key = cache_key(digest, self._pixel_options())
+            cached = self.cache.get(key)
+            if cached is not None and self.frames == "stream":
+                cached_t = self.cache.get(key + "-t")
+                if cached_t is None:
+                    cached = None
+        raw = self._read(f.path, images=cached is None)
+        return raw, cached, cached_t, key
+
+    def _finish(self, index: int, parts: _Fetched, out: torch.Tensor | None) -> Item:
+        """Decode the fetched episode into an item (its images into ``out`` when given)."""
+        raw, cached, cached_t, key = parts
+        try:
+            item = self._item(raw, cached, cached_t, None if out is None else out.numpy())
+        except (ValueError, KeyError) as exc:
+            raise CorruptEpisodeError(self.files[index].path, str(exc)) from exc
+        if out is not None:
+            item["images"] = out
+        if key is not None and cached is None:
+            assert self.cache is not None
+            if self.frames == "stream":
+                self.cache.put(
+                    key, torch.cat([item["images"][None], item["stream_images"]]).numpy()
+                )
+                self.cache.put(key + "-t", item["stream_t"].numpy())
+            else:
+                self.cache.put(key, item["images"].numpy().copy())
+        return item
+
+    def poses(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(start_pose [3], trajectory [T, 3])`` in float64 without reading any image."""
+        f = self.files[index]
+        raw = self._read(f.path, images=False)
+        sp = raw.task.start_pose
+        return np.array([sp.x, sp.y, sp.yaw]), raw.poses[1:].copy()
+
+    def _pixel_options(self) -> dict[str, Any]:
+        return {
+            "version": _PIXEL_VERSION,
+            "views": self.views,
+            "image_size": self.image_size,
+            "frames": self.frames,
+        }
+
+    # ------------------------------------------------------------------ reading
+
+    def _read(self, path: str, *, images: bool) -> _Raw:
+        try:
+            with open(path, "rb") as fh:
+                return self._read_open(fh, path, images=images)
+        except CorruptEpisodeError:
+            raise
+        except _READ_ERRORS as exc:
+            raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
+
+    def _select_cameras(self, names: list[str]) -> list[str]:
+        if self.views is None:
+            return names
+        if isinstance(self.views, int):
+            if self.views > len(names):
+                raise ValueError(f"asked for {self.views} views, the episode has {len(names)}")
+            return names[: self.views]
+        missing = [v for v in self.views if v not in names]
+        if missing:
+            raise ValueError(f"no camera {missing} in the episode (cameras: {names})")
+        return list(self.views)
+
+    def _file_index(self, fh: Any, path: str) -> _FileIndex:
+        """The summary facts of one file, parsed once per process and file version."""
+        st = os.fstat(fh.fileno())
+        ident = (st.st_size, st.st_mtime_ns, st.st_ino)
+        hit = self._indexes.get(path)
+        if hit is not None and hit.ident == ident:
+            return hit
+        reader = SeekingReader(fh, validate_crcs=True)
+        summary = reader.get_summary()
+        if summary is None or not summary.chunk_indexes:
+            raise ValueError("the file has no summary or chunk index")
+        records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
+        if len(records) != 1:
+            raise ValueError(f"expected one {METADATA_NAME!r} metadata record")
+        meta = dict(records[0].metadata)
+        if meta.get("format_version") != str(FORMAT_VERSION):
+            raise ValueError(f"unsupported format_version {meta.get('format_version')!r}")
+        for key in ("horizon", "dt", "formula", "subset", "episode_id", "split", "layout_id"):
+            if key not in meta:
+                raise ValueError(f"metadata record lacks {key!r}")
+        channels = {c.topic: c.id for c in summary.channels.values() if c.schema_id != 0}
+        index = _FileIndex(ident, meta, channels, list(summary.chunk_indexes))
+        self._indexes[path] = index
+        return index
+
+    @staticmethod
+    def _messages(
+        fh: Any, index: _FileIndex, topics: Sequence[str], *, static: bool
+    ) -> Iterator[tuple[str, int, bytes]]:
+        """``(topic, log_time, data)`` of ``topics`` at log time 0 (``static``) or after it.
+
+        Only chunks whose index lists one of the channels in that time range are read; each
+        is decompressed and CRC-checked once, and its message index gives the offsets of the
+        wanted messages, so no other record of the chunk is parsed.
+        """
+        ids = {index.channels[t]: t for t in topics if t in index.channels}
+        for ci in index.chunks:
+            if static and ci.message_start_time > 0:
+                continue
+            if not static and ci.message_end_time < 1:
+                continue
+            offsets = {c: o for c, o in ci.message_index_offsets.items() if c in ids}
+            if not offsets:
+                continue
+            fh.seek(ci.chunk_start_offset)
+            blob = fh.read(ci.chunk_length + ci.message_index_length)
+            if len(blob) != ci.chunk_length + ci.message_index_length:
+                raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
+            records = _chunk_records(blob, ci.uncompressed_size)
+            for cid, offset in offsets.items():
+                for log_time, at in _message_index(blob, offset - ci.chunk_start_offset, cid):
+                    if (log_time == 0) != static:
+                        continue
+                    channel, stored_time, data = _message_at(records, at)
+                    if channel != cid or stored_time != log_time:
+                        raise ValueError(f"message index of {ids[cid]} points at another record")
+                    yield ids[cid], log_time, data
+
+    def _read_open(self, fh: Any, path: str, *, images: bool) -> _Raw:
+        index = self._file_index(fh, path)
+        meta = index.meta
+        topics = index.channels
+        static_topics = [t for t in _STATIC_TOPICS if t in topics]
+        if len(static_topics) != len(_STATIC_TOPICS):
+            missing = sorted(set(_STATIC_TOPICS) - set(topics))
+            raise ValueError(f"missing topics {missing}")
+        calib_topics = sorted(t for t in topics if t.endswith("/calibration"))
+        image_topics = sorted(t for t in topics if t.endswith("/image"))
+
+        msgs: dict[str, Any] = {}
+        calibs: dict[str, CameraCalibration] = {}
+        static: dict[str, CompressedImage] = {}
+        wanted = [*static_topics, *calib_topics, *(image_topics if images else [])]
+        for topic, _, data in self._messages(fh, index, wanted, static=True):
+            if topic == TOPIC_TASK:
+                msgs[topic] = pb.Task.FromString(data)
+            elif topic == TOPIC_MAP:
+                msgs[topic] = pb.Layout.FromString(data)
+            elif topic == TOPIC_TF_STATIC:
+                msgs[topic] = FrameTransforms.FromString(data)
+            elif topic == TOPIC_TRAJECTORY:
+                msgs[topic] = PosesInFrame.FromString(data)
+            elif topic.endswith("/calibration"):
+                calibs[topic] = CameraCalibration.FromString(data)
+            else:
+                static[topic] = CompressedImage.FromString(data)
+        for topic in static_topics:
+            if topic not in msgs:
+                raise ValueError(f"no message on {topic} at t=0")
+        task: pb.Task = msgs[TOPIC_TASK]
+        tf_static: FrameTransforms = msgs[TOPIC_TF_STATIC]
+        horizon = int(meta["horizon"])
+        if task.horizon != horizon or task.formula != meta["formula"]:
+            raise ValueError("/task disagrees with the metadata record")
+
+        names = [tf.child_frame_id for tf in tf_static.transforms]
+        cameras = self._select_cameras(names)
+        by_name = {tf.child_frame_id: tf for tf in tf_static.transforms}
+        V = len(cameras)
+        K = np.zeros((V, 3, 3))
+        pose = np.zeros((V, 4, 4))
+        sizes = []
+        for v, name in enumerate(cameras):
+            calib = calibs.get(camera_calibration_topic(name))
+            if calib is None or len(calib.K) != 9:
+                raise ValueError(f"camera {name} has no calibration")
+            K[v] = np.asarray(calib.K).reshape(3, 3)
+            sizes.append((int(calib.height), int(calib.width)))
+            tf = by_name[name]
+            r = tf.rotation
+            pose[v, :3, :3] = _rotation(r.x, r.y, r.z, r.w)
+            pose[v, :3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
+            pose[v, 3, 3] = 1.0
+
+        traj: PosesInFrame = msgs[TOPIC_TRAJECTORY]
+        if len(traj.poses) != horizon + 1:
+            raise ValueError(f"{TOPIC_TRAJECTORY} has {len(traj.poses)} poses, need {horizon + 1}")
+        q = np.array(
+            [(p.position.x, p.position.y, p.orientation.z, p.orientation.w) for p in traj.poses]
+        )
+        poses = np.stack([q[:, 0], q[:, 1], _yaw(q[:, 2], q[:, 3])], axis=-1)
+
+        static_sel: dict[str, CompressedImage] = {}
+        stream: dict[int, dict[str, CompressedImage]] = {}
+        if images:
+            for name in cameras:
+                img = static.get(camera_image_topic(name))
+                if img is None:
+                    raise ValueError(f"camera {name} has no image at t=0")
+                static_sel[name] = img
+            if self.frames == "stream":
+                dt_ns = float(meta["dt"]) * 1e9
+                sel_topics = {camera_image_topic(n): n for n in cameras}
+                for topic, log_time, data in self._messages(
+                    fh, index, list(sel_topics), static=False
+                ):
+                    t = round(log_time / dt_ns)
+                    stream.setdefault(t, {})[sel_topics[topic]] = CompressedImage.FromString(data)
+        return _Raw(
+            meta=dict(meta),
+            task=task,
+            layout=msgs[TOPIC_MAP],
+            cameras=cameras,
+            sizes=sizes,
+            K=K,
+            world_from_camera=pose,
+            poses=poses,
+            static=static_sel,
+            stream=stream,
+        )
+
+    # ------------------------------------------------------------------ decoding
+
+    def _out_size(self, sizes: Sequence[tuple[int, int]]) -> tuple[int, int]:
+        if self.image_size is not None:
+            return self.image_size
+        if len(set(sizes)) != 1:
+            raise ValueError(f"views have different sizes {sorted(set(sizes))}; set image_size")
+        return sizes[0]
+
+    def _decode_views(
+        self,
+        images: Sequence[CompressedImage],
+        sizes: Sequence[tuple[int, int]],
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Decode (and resize) views into one RGB ``[V, 3, H, W]`` uint8 array (``out``)."""
+        cv2 = _cv2()
+        H, W = self._out_size(sizes)
+        if out is None:
+            out = np.empty((len(images), 3, H, W), dtype=np.uint8)
+        elif out.shape != (len(images), 3, H, W):
+            raise ValueError(f"batch slot {out.shape} does not fit {(len(images), 3, H, W)}")
+        for v, img in enumerate(images):
+            try:
+                pixels = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR_RGB)
+            except cv2.error as exc:
+                why = f"image of view {v} ({img.format}) does not decode: {exc}"
+                raise ValueError(why) from exc
+            if pixels is None:
+                raise ValueError(f"image of view {v} ({img.format}) does not decode")
+            if pixels.shape[:2] != sizes[v]:
+                raise ValueError(
+                    f"image of view {v} is {pixels.shape[1]}x{pixels.shape[0]}, calibration "
+                    f"says {sizes[v][1]}x{sizes[v][0]}"
+                )
+            if pixels.shape[:2] != (H, W):
+                pixels = cv2.resize(pixels, (W, H), interpolation=cv2.INTER_AREA)
+            cv2.split(pixels, [out[v, 0], out[v, 1], out[v, 2]])
+        return out
+
+    def _item(
+        self,
+        raw: _Raw,
+        cached: np.ndarray | None,
+        cached_t: np.ndarray | None,
+        out: np.ndarray | None = None,
+    ) -> Item:
+        task, layout, meta = raw.task, raw.layout, raw.meta
+        stream_images: np.ndarray | None = None
+        stream_t: np.ndarray | None = None
+        if cached is not None:
+            if self.frames == "stream":
+                images, stream_images, stream_t = cached[0], cached[1:], cached_t
+            else:
+                images = cached
+            if out is not None:
+                out[...] = images
+                images = out
+        else:
+            images = self._decode_views([raw.static[n] for n in raw.cameras], raw.sizes, out)
+            if self.frames == "stream":
+                times = sorted(raw.stream)
+                stream_t = np.array(times, dtype=np.int64)
+                frames = []
+                for t in times:
+                    missing = [n for n in raw.cameras if n not in raw.stream[t]]
+                    if missing:
+                        raise ValueError(f"stream frame t={t} lacks cameras {missing}")
+                    frames.append(
+                        self._decode_views([raw.stream[t][n] for n in raw.cameras], raw.sizes)
+                    )
+                H, W = self._out_size(raw.sizes)
+                stream_images = (
+                    np.stack(frames)
+                    if frames
+                    else np.zeros((0, len(raw.cameras), 3, H, W), dtype=np.uint8)
+                )
+        hw = self._out_size(raw.sizes)
+        K = _scaled_intrinsics(raw.K, raw.sizes, hw) if self.image_size is not None else raw.K
+        obstacles, obstacle_mask, vertex_mask = _obstacles(layout)
+        sp = task.start_pose
+        a = layout.arena
+        item: Item = {
+            "images": torch.from_numpy(images),
+            "K": torch.from_numpy(K.astype(np.float32)),
+            "world_from_camera": torch.from_numpy(raw.world_from_camera.astype(np.float32)),
+            "start_pose": torch.tensor([sp.x, sp.y, sp.yaw], dtype=torch.float32),
+            "trajectory": torch.from_numpy(raw.poses[1:].astype(np.float32)),
+            "arena": torch.tensor([a.x_min, a.y_min, a.x_max, a.y_max], dtype=torch.float32),
+            "limits": torch.tensor(
+                [task.d_max, task.dpsi_max, task.robot_radius], dtype=torch.float32
+            ),
+            "obstacles": obstacles,
+            "obstacle_mask": obstacle_mask,
+            "vertex_mask": vertex_mask,
+            "formula": task.formula,
+            "stl_tokens": [
+                StlToken(n.op, n.a, n.b, n.region, n.depth, n.arity) for n in task.nodes
+            ],
+            "regions": [_region(r) for r in layout.regions],
+            "cameras": list(raw.cameras),
+            "subset": meta["subset"],
+            "episode_id": meta["episode_id"],
+            "split": meta["split"],
+            "layout_id": meta["layout_id"],
+            "template_id": meta["template_id"],
+            "horizon": int(meta["horizon"]),
+            "dt": float(meta["dt"]),
+        }
+        if self.frames == "stream":
+            assert stream_images is not None and stream_t is not None
+            item["stream_images"] = torch.from_numpy(stream_images)
+            item["stream_t"] = torch.from_numpy(stream_t)
+        return item
+
+    def __repr__(self) -> str:
+        return (
+            f"EpisodeDataset({str(self.root)!r}, split={self.split!r}, episodes={len(self)}, "
+            f"views={self.views!r}, image_size={self.image_size!r}, frames={self.frames!r})"
+        )
+
+
+def make_loader(
+    dataset: Dataset,
+    batch_size: int = 8,
+    *,
+    shuffle: bool = False,
+    num_workers: int = 0,
+    seed: int = 0,
+    persistent_workers: bool | None = None,
+    drop_last: bool = False,
+    **kwargs: Any,
+) -> DataLoader:
+    """A ``DataLoader`` batching with :func:`loaders.collate.collate_episodes`.
+
+    Shuffling draws from a ``torch.Generator`` seeded with ``seed``, so the batch order is
+    reproducible. Workers persist across epochs by default when ``num_workers > 0``.
+    """
+    from loaders.collate import collate_episodes
+
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if num_workers < 0:
+        raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    generator = torch.Generator()
+    generator.manual_seed(int(seed))
+    if persistent_workers is None:
+        persistent_workers = num_workers > 0
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        collate_fn=collate_episodes,
+        generator=generator,
+        persistent_workers=persistent_workers,
+        drop_last=drop_last,
+        **kwargs,
+    )

@@ -1,0 +1,435 @@
+"""EpisodeDataset, collate_episodes, the image cache and normalisation over real MCAP files."""
+
+from __future__ import annotations
+
+import pickle
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from loaders import (
+    EpisodeDataset,
+    ImagesToFloat,
+    NormalizePoses,
+    collate_episodes,
+    compute_normalization,
+    make_loader,
+)
+from loaders.cache import ImageCache
+from loaders.collate import CollateError
+from schemas import stl
+from schemas.episode import CorruptEpisodeError, read_episode
+from schemas.manifest import load_manifest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _decode(data: bytes) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).transpose(2, 0, 1))
+
+
+def _assert_items_equal(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], torch.Tensor):
+            assert a[key].dtype == b[key].dtype, key
+            assert torch.equal(a[key], b[key]), key
+        else:
+            assert a[key] == b[key], key
+
+
+# ----------------------------------------------------------------------------- items
+
+
+def test_items_equal_read_episode(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train")
+    assert len(ds) == 10
+    for i, f in enumerate(ds.files):
+        ep = read_episode(f.path, stream=False)
+        item = ds[i]
+        V = len(ep.cameras)
+        assert item["images"].dtype == torch.uint8
+        assert item["images"].shape == (V, 3, 96, 144)
+        for v, cam in enumerate(ep.cameras):
+            assert np.array_equal(item["images"][v].numpy(), _decode(ep.images[cam.name].data))
+            assert torch.equal(item["K"][v], torch.tensor(cam.K, dtype=torch.float32))
+            assert torch.allclose(
+                item["world_from_camera"][v],
+                torch.tensor(cam.world_from_camera, dtype=torch.float32),
+                atol=1e-6,
+            )
+        assert item["cameras"] == [c.name for c in ep.cameras]
+        start = torch.tensor(ep.start_pose, dtype=torch.float32)
+        assert torch.equal(item["start_pose"], start)
+        assert torch.equal(start, torch.tensor(ep.trajectory[0], dtype=torch.float32))
+        expert = torch.tensor(ep.trajectory[1:], dtype=torch.float32)
+        assert item["trajectory"].shape == (ep.horizon, 3)
+        assert torch.equal(item["trajectory"][:, :2], expert[:, :2])
+        assert torch.allclose(item["trajectory"][:, 2], expert[:, 2], atol=1e-6, rtol=0)
+        assert item["formula"] == ep.formula
+        assert item["stl_tokens"] == stl.structural_tokens(stl.parse(ep.formula))
+        assert item["regions"] == ep.regions
+        assert len(item["obstacles"]) == len(ep.obstacles)
+        for o, ob in enumerate(ep.obstacles):
+            n = len(ob.vertices)
+            assert torch.equal(item["obstacles"][o, :n], torch.tensor(ob.polygon).float())
+            assert item["vertex_mask"][o].sum() == n
+            assert not item["obstacles"][o, n:].any()
+        assert item["obstacle_mask"].all()
+        a = ep.arena
+        assert item["arena"].tolist() == pytest.approx([a.x_min, a.y_min, a.x_max, a.y_max])
+        limits = [ep.d_max, ep.dpsi_max, ep.robot_radius]
+        assert torch.equal(item["limits"], torch.tensor(limits, dtype=torch.float32))
+        for key in ("subset", "episode_id", "split", "layout_id", "template_id", "horizon"):
+            assert item[key] == getattr(ep, key), key
+
+
+def test_views_by_name_and_count(corpus: Path) -> None:
+    full = EpisodeDataset(corpus, "train")[0]
+    by_name = EpisodeDataset(corpus, "train", views=["cam2", "cam0"])[0]
+    assert by_name["cameras"] == ["cam2", "cam0"]
+    assert torch.equal(by_name["images"], full["images"][[2, 0]])
+    assert torch.equal(by_name["K"], full["K"][[2, 0]])
+    assert torch.equal(by_name["world_from_camera"], full["world_from_camera"][[2, 0]])
+    by_count = EpisodeDataset(corpus, "train", views=3)[0]
+    assert by_count["cameras"] == ["cam0", "cam1", "cam2"]
+    assert torch.equal(by_count["images"], full["images"][:3])
+    with pytest.raises(CorruptEpisodeError, match="cam9"):
+        EpisodeDataset(corpus, "train", views=["cam9"])[0]
+
+
+def test_resize_matches_inter_area_and_scales_intrinsics(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train", image_size=(48, 60))
+    item = ds[1]
+    ep = read_episode(ds.files[1].path, stream=False)
+    assert item["images"].shape == (4, 3, 48, 60)
+    for v, cam in enumerate(ep.cameras):
+        rgb = _decode(ep.images[cam.name].data).transpose(1, 2, 0)
+        want = cv2.resize(rgb, (60, 48), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
+        assert np.array_equal(item["images"][v].numpy(), want)
+        # A world point projects to the same place in the resized image.
+        p_world = np.array([1.0, 2.0, 0.0, 1.0])
+        p_cam = np.linalg.inv(cam.world_from_camera) @ p_world
+        u, w_, z = cam.K @ p_cam[:3]
+        u0, v0 = u / z, w_ / z
+        uk, vk, zk = item["K"][v].double().numpy() @ p_cam[:3]
+        assert uk / zk == pytest.approx((u0 + 0.5) * 60 / 144 - 0.5, abs=1e-4)
+        assert vk / zk == pytest.approx((v0 + 0.5) * 48 / 96 - 0.5, abs=1e-4)
+
+
+def test_stream_frames(corpus: Path) -> None:
+    static = EpisodeDataset(corpus, "val")
+    ds = EpisodeDataset(corpus, "val", frames="stream", views=["cam1", "cam3"])
+    assert "stream_images" not in static[0]
+    for i, f in enumerate(ds.files):
+        ep = read_episode(f.path)
+        item = ds[i]
+        times = sorted({fr.t for fr in ep.stream})
+        assert item["stream_t"].tolist() == times == [20, 40, 60, 80]
+        assert item["stream_images"].shape == (4, 2, 3, 96, 144)
+        for s, t in enumerate(times):
+            frames = {fr.camera: fr for fr in ep.stream if fr.t == t}
+            for v, name in enumerate(["cam1", "cam3"]):
+                got = item["stream_images"][s, v].numpy()
+                assert np.array_equal(got, _decode(frames[name].data))
+        assert torch.equal(item["images"], static[i]["images"][[1, 3]])
+
+
+# ----------------------------------------------------------------------------- listing
+
+
+def test_subsets_filter_uses_manifest(corpus: Path) -> None:
+    manifest = load_manifest(corpus)
+    want = sorted(e.path for e in manifest.select(["train"]) if e.subset in ("only-AND", "and-or"))
+    ds = EpisodeDataset(corpus, "train", subsets=["only-AND", "and-or"])
+    assert len(ds) == len(want) > 0
+    assert sorted(Path(f.path).relative_to(corpus).as_posix() for f in ds.files) == want
+    assert {ds[i]["subset"] for i in range(len(ds))} == {"only-AND", "and-or"}
+    with pytest.raises(ValueError, match="unknown subsets"):
+        EpisodeDataset(corpus, "train", subsets=["only-NOT"])
+
+
+def test_without_manifest_globs_with_a_warning(corpus: Path, tmp_path: Path) -> None:
+    root = tmp_path / "bare"
+    shutil.copytree(corpus / "train", root / "train")
+    with pytest.warns(UserWarning, match="manifest"):
+        ds = EpisodeDataset(root, "train", subsets=["single-G"])
+    assert len(ds) == 2
+    assert all(ds[i]["subset"] == "single-G" for i in range(len(ds)))
+    with pytest.warns(UserWarning), pytest.raises(ValueError, match="no episodes"):
+        EpisodeDataset(root, "val")
+
+
+def test_bad_arguments(corpus: Path) -> None:
+    with pytest.raises(ValueError, match="frames"):
+        EpisodeDataset(corpus, "train", frames="video")
+    with pytest.raises(ValueError, match="on_error"):
+        EpisodeDataset(corpus, "train", on_error="ignore")
+    with pytest.raises(ValueError, match="image_size"):
+        EpisodeDataset(corpus, "train", image_size=(0, 10))
+    with pytest.raises(ValueError, match="views"):
+        EpisodeDataset(corpus, "train", views=0)
+    with pytest.raises(ValueError, match="unknown split"):
+        EpisodeDataset(corpus, "training")
+    with pytest.raises(ValueError, match="not in"):
+        EpisodeDataset(corpus, "ood2")
+    with pytest.raises(FileNotFoundError):
+        EpisodeDataset(corpus / "nowhere", "train")
+    ds = EpisodeDataset(corpus, "train")
+    with pytest.raises(IndexError):
+        ds[len(ds)]
+    assert ds[-1]["episode_id"] == ds[len(ds) - 1]["episode_id"]
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def test_corrupt_file_raise_names_the_file(corrupt_corpus: Path) -> None:
+    ds = EpisodeDataset(corrupt_corpus, "train")
+    with pytest.raises(CorruptEpisodeError, match="train_000002.mcap"):
+        ds[2]
+    ds[3]  # the others still read
+
+
+def test_corrupt_file_skip_takes_the_next_valid(corrupt_corpus: Path) -> None:
+    ds = EpisodeDataset(corrupt_corpus, "train", on_error="skip")
+    with pytest.warns(UserWarning, match="train_000002.mcap"):
+        item = ds[2]
+    assert item["episode_id"] == "train_000003"
+    _assert_items_equal(item, ds[3])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert ds[2]["episode_id"] == "train_000003"  # remembered: no second warning
+
+
+def test_missing_file_is_an_episode_error(corpus: Path, tmp_path: Path) -> None:
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    (root / "train" / "train_000009.mcap").unlink()
+    with pytest.raises(CorruptEpisodeError, match="train_000009"):
+        EpisodeDataset(root, "train")[9]
+    with pytest.warns(UserWarning):
+        assert EpisodeDataset(root, "train", on_error="skip")[9]["episode_id"] == "train_000000"
+
+
+# ----------------------------------------------------------------------------- workers
+
+
+def test_dataloader_workers_match_in_process(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train", image_size=(48, 72))
+    blob = pickle.dumps(ds)
+    ds[0]
+    assert len(pickle.dumps(ds)) == len(blob) < 8000  # nothing decoded travels to workers
+    want = [collate_episodes([ds[i] for i in range(b, min(b + 4, 10))]) for b in (0, 4, 8)]
+    loader = make_loader(ds, batch_size=4, num_workers=2, persistent_workers=True)
+    for _epoch in range(2):
+        got = list(loader)
+        assert len(got) == 3
+        for g, w in zip(got, want, strict=True):
+            assert g["episode_id"] == w["episode_id"]
+            for key in ("images", "trajectory", "obstacles", "stl_ids", "K"):
+                assert torch.equal(g[key], w[key]), key
+
+
+def test_shuffled_loader_is_reproducible(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train", views=1, image_size=(24, 36))
+    order = [b["episode_id"] for b in make_loader(ds, batch_size=3, shuffle=True, seed=7)]
+    again = [b["episode_id"] for b in make_loader(ds, batch_size=3, shuffle=True, seed=7)]
+    other = [b["episode_id"] for b in make_loader(ds, batch_size=3, shuffle=True, seed=8)]
+    assert order == again != other
+
+
+# ----------------------------------------------------------------------------- cache
+
+
+def test_memory_cache_is_used_on_the_second_epoch(corpus: Path) -> None:
+    plain = EpisodeDataset(corpus, "train", image_size=(48, 72))
+    ds = EpisodeDataset(corpus, "train", image_size=(48, 72), cache="memory")
+    first = [ds[i] for i in range(len(ds))]
+    assert (ds.cache.hits, ds.cache.misses) == (0, 10)
+    second = [ds[i] for i in range(len(ds))]
+    assert (ds.cache.hits, ds.cache.misses) == (10, 10)
+    for a, b, c in zip(first, second, [plain[i] for i in range(10)], strict=True):
+        _assert_items_equal(a, b)
+        _assert_items_equal(a, c)
+
+
+def test_folder_cache_is_shared_keyed_and_really_read(corpus: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "cache"
+    ds = EpisodeDataset(corpus, "val", frames="stream", cache=folder)
+    first = [ds[i] for i in range(len(ds))]
+    assert len(ImageCache(folder)) == 2 * len(ds)  # images and stream times per episode
+    assert not list(folder.rglob("*.tmp"))
+    again = EpisodeDataset(corpus, "val", frames="stream", cache=folder)
+    for i, item in enumerate(first):
+        _assert_items_equal(item, again[i])
+    assert (again.cache.hits, again.cache.misses) == (2 * len(ds), 0)
+    # Other options are other entries.
+    resized = EpisodeDataset(corpus, "val", image_size=(24, 36), cache=folder)
+    resized[0]
+    assert resized.cache.misses == 1
+    # The entry really feeds the item: overwrite it and the item changes.
+    entry = sorted(folder.rglob("*.npy"), key=lambda p: p.stat().st_mtime_ns)[-1]
+    np.save(entry, np.zeros_like(np.load(entry)))
+    fresh = EpisodeDataset(corpus, "val", image_size=(24, 36), cache=folder)
+    assert not fresh[0]["images"].any()
+    # A damaged entry is a miss and is rewritten.
+    entry.write_bytes(b"not an array")
+    repaired = EpisodeDataset(corpus, "val", image_size=(24, 36), cache=folder)
+    _assert_items_equal(repaired[0], EpisodeDataset(corpus, "val", image_size=(24, 36))[0])
+    assert repaired.cache.misses == 1
+
+
+# ----------------------------------------------------------------------------- collate
+
+
+def test_collate_shapes_and_padding(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train", image_size=(48, 72))
+    items = [ds[i] for i in (0, 1, 2, 4)]
+    batch = collate_episodes(items)
+    B = len(items)
+    assert batch["images"].shape == (B, 4, 3, 48, 72) and batch["images"].dtype == torch.uint8
+    assert batch["start_pose"].shape == (B, 3)
+    assert batch["trajectory"].shape == (B, 80, 3)
+    assert batch["arena"].shape == (B, 4) and batch["limits"].shape == (B, 3)
+    assert batch["K"].shape == (B, 4, 3, 3) and batch["world_from_camera"].shape == (B, 4, 4, 4)
+    assert batch["horizon"] == 80
+    n_obs = [len(it["obstacles"]) for it in items]
+    assert len(set(n_obs)) > 1  # the batch really needs padding
+    O_max = max(n_obs)
+    assert batch["obstacles"].shape == (B, O_max, 6, 2)
+    assert batch["obstacle_mask"].sum(dim=1).tolist() == n_obs
+    for b, it in enumerate(items):
+        o, p = it["obstacles"].shape[:2]
+        assert torch.equal(batch["obstacles"][b, :o, :p], it["obstacles"])
+        assert torch.equal(batch["vertex_mask"][b, :o, :p], it["vertex_mask"])
+        assert not batch["vertex_mask"][b, o:].any() and not batch["obstacles"][b, o:].any()
+    lengths = [len(it["stl_tokens"]) for it in items]
+    L = max(lengths)
+    assert len(set(lengths)) > 1
+    for key, dtype in [("stl_ids", torch.int64), ("stl_depth", torch.int64),
+                       ("stl_arity", torch.int64), ("stl_mask", torch.bool)]:  # fmt: skip
+        assert batch[key].shape == (B, L) and batch[key].dtype == dtype, key
+    assert batch["stl_intervals"].shape == (B, L, 2)
+    assert batch["stl_mask"].sum(dim=1).tolist() == lengths
+    for b, it in enumerate(items):
+        toks = it["stl_tokens"]
+        n = len(toks)
+        assert batch["stl_ids"][b, :n].tolist() == [stl.token_id(t) for t in toks]
+        assert (batch["stl_ids"][b, n:] == 0).all() and (batch["stl_ids"][b, :n] > 0).all()
+        want = torch.tensor([[t.a / 80, t.b / 80] for t in toks], dtype=torch.float32)
+        assert torch.equal(batch["stl_intervals"][b, :n], want)
+        assert batch["stl_depth"][b, :n].tolist() == [t.depth for t in toks]
+        assert batch["stl_arity"][b, :n].tolist() == [t.arity for t in toks]
+    for key in ("formula", "regions", "stl_tokens", "subset", "episode_id", "split"):
+        assert batch[key] == [it[key] for it in items], key
+
+
+def test_collate_refuses_mixed_sizes(corpus: Path) -> None:
+    small = EpisodeDataset(corpus, "train", image_size=(24, 36))[0]
+    big = EpisodeDataset(corpus, "train")[1]
+    with pytest.raises(CollateError, match="image_size"):
+        collate_episodes([small, big])
+    with pytest.raises(CollateError, match="empty"):
+        collate_episodes([])
+
+
+# ----------------------------------------------------------------------------- download
+
+
+def test_from_source_downloads_the_split(corpus: Path, tmp_path: Path) -> None:
+    root = tmp_path / "downloaded"
+    ds = EpisodeDataset.from_source(str(corpus), split="val", root=root, progress=False)
+    assert sorted(p.name for p in (root / "val").iterdir()) == [
+        "val_000000.mcap",
+        "val_000001.mcap",
+        "val_000002.mcap",
+    ]
+    assert not (root / "train").exists()
+    ref = EpisodeDataset(corpus, "val")
+    for i in range(len(ds)):
+        _assert_items_equal(ds[i], ref[i])
+    with pytest.raises(ValueError, match="unknown split"):
+        EpisodeDataset.from_source(str(corpus), split="nope", root=root)
+
+
+def test_download_imports_without_torch() -> None:
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import loaders, loaders.download\n"
+        "assert callable(loaders.download.download)\n"
+        "print('ok')"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "ok"
+
+
+# ----------------------------------------------------------------------------- stats, transforms
+
+
+def test_compute_normalization_matches_numpy(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train")
+    eps = [read_episode(f.path, stream=False) for f in ds.files]
+    stats = compute_normalization([ds, EpisodeDataset(corpus, "val")])
+    assert sorted(stats) == ["train", "val"]
+    norm = stats["train"]
+    assert norm.episodes == 10
+    starts = np.array([e.start_pose for e in eps])
+    trajs = np.concatenate([e.trajectory[1:] for e in eps])
+    assert norm.start_mean == pytest.approx(starts.mean(0), abs=1e-9)
+    assert norm.start_std == pytest.approx(starts.std(0), abs=1e-9)
+    assert norm.trajectory_mean == pytest.approx(trajs.mean(0), abs=1e-9)
+    assert norm.trajectory_std == pytest.approx(trajs.std(0), abs=1e-9)
+    sub = torch.utils.data.Subset(ds, [0, 1])
+    assert compute_normalization(sub)["train"].start_mean == pytest.approx(starts[:2].mean(0))
+
+
+def test_transforms(corpus: Path) -> None:
+    norm = compute_normalization(EpisodeDataset(corpus, "train"))["train"]
+    tf = NormalizePoses(norm)
+    ds = EpisodeDataset(corpus, "train", transform=tf)
+    plain = EpisodeDataset(corpus, "train")[0]
+    item = ds[0]
+    assert torch.equal(item["trajectory_raw"], plain["trajectory"])
+    assert torch.allclose(tf.inverse(item["trajectory"]), plain["trajectory"], atol=1e-5)
+    assert torch.allclose(tf.inverse(item["start_pose"], "start_pose"), plain["start_pose"])
+    stacked = torch.stack([ds[i]["trajectory"] for i in range(len(ds))]).reshape(-1, 3)
+    assert torch.allclose(stacked.mean(0), torch.zeros(3), atol=1e-4)
+    assert torch.allclose(stacked.std(0, unbiased=False), torch.ones(3), atol=1e-4)
+    f = ImagesToFloat(mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))(dict(plain))
+    assert f["images"].dtype == torch.float32
+    want = (plain["images"].float() / 255 - 0.5) / 0.5
+    assert torch.allclose(f["images"], want, atol=1e-6)
+    with pytest.raises(ValueError, match="std"):
+        ImagesToFloat(std=(1.0, 0.0, 1.0))
+
+
+def test_batched_fetch_decodes_into_one_tensor(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train")
+    items = ds.__getitems__([4, 0, 7])
+    batch = collate_episodes(items)
+    assert batch["images"].data_ptr() == items[0]["images"].data_ptr()  # no copy
+    assert torch.equal(batch["images"], torch.stack([ds[i]["images"] for i in (4, 0, 7)]))
+    assert batch["episode_id"] == ["train_000004", "train_000000", "train_000007"]
+    copied = collate_episodes([ds[4], ds[0]])
+    assert copied["images"].data_ptr() != ds[4]["images"].data_ptr()
+
+
+def test_batched_fetch_skips_like_single_items(corrupt_corpus: Path) -> None:
+    ds = EpisodeDataset(corrupt_corpus, "train", on_error="skip")
+    with pytest.warns(UserWarning, match="train_000002.mcap"):
+        items = ds.__getitems__([1, 2, 3])
+    assert [it["episode_id"] for it in items] == ["train_000001", "train_000003", "train_000003"]
+    assert torch.equal(items[1]["images"], items[2]["images"])
+    with pytest.raises(CorruptEpisodeError, match="train_000002.mcap"):
+        EpisodeDataset(corrupt_corpus, "train").__getitems__([1, 2])
