@@ -34,7 +34,7 @@ def statistics_markdown(info: CorpusInfo, recipe: str | None = None) -> str:
         f"stream every {config.get('frame_stride')} steps, "
         f"{config.get('episodes_per_layout')} episodes per layout.",
         "",
-        info.to_markdown(),
+        info.to_markdown(name=info.root.name),
     ]
     return "\n".join(lines)
 

@@ -27,7 +27,6 @@ class SplitStats:
     templates: set[str] = field(default_factory=set)
     robustness: list[float] = field(default_factory=list)
     path_length: list[float] = field(default_factory=list)
-    plan_time_s: list[float] = field(default_factory=list)
 
 
 @dataclass
@@ -47,10 +46,13 @@ class CorpusInfo:
     def total_bytes(self) -> int:
         return sum(s.bytes for s in self.splits.values())
 
-    def to_markdown(self) -> str:
-        """Tables of counts per split × subset and of the per-split statistics."""
+    def to_markdown(self, name: str | None = None) -> str:
+        """Tables of counts per split × subset and of the per-split statistics.
+
+        ``name`` replaces the corpus folder in the heading line.
+        """
         lines = [
-            f"Corpus `{self.root}`: {self.total_episodes} episodes, "
+            f"Corpus `{name or self.root}`: {self.total_episodes} episodes, "
             f"{_human_bytes(self.total_bytes)}, generator {self.generator_version}, "
             f"config {self.config.get('config_hash', '?')}",
             "",
@@ -65,17 +67,13 @@ class CorpusInfo:
             )
         lines += [
             "",
-            "| split | robustness min | median | max | path length median (m) | p95 | "
-            "plan time median (s) |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| split | robustness min | median | max | path length median (m) | p95 |",
+            "| --- | ---: | ---: | ---: | ---: | ---: |",
         ]
         for name, s in self.splits.items():
-            r, p, t = (
-                np.asarray(v, dtype=float) for v in (s.robustness, s.path_length, s.plan_time_s)
-            )
+            r, p = (np.asarray(v, dtype=float) for v in (s.robustness, s.path_length))
             lines.append(
-                f"| {name} | {_q(r, 0)} | {_q(r, 50)} | {_q(r, 100)} | {_q(p, 50)} | "
-                f"{_q(p, 95)} | {_q(t, 50, 3)} |"
+                f"| {name} | {_q(r, 0)} | {_q(r, 50)} | {_q(r, 100)} | {_q(p, 50)} | {_q(p, 95)} |"
             )
         return "\n".join(lines)
 
@@ -98,12 +96,11 @@ class CorpusInfo:
                 "templates": len(s.templates),
                 "robustness": _summary(s.robustness),
                 "path_length_m": _summary(s.path_length),
-                "plan_time_s": _summary(s.plan_time_s),
             }
         return out
 
 
-def _q(values: np.ndarray, q: float, digits: int = 2) -> str:
+def _q(values: np.ndarray, q: float, digits: int = 2) -> str:  # noqa: D103
     return "–" if values.size == 0 else f"{np.percentile(values, q):.{digits}f}"
 
 
@@ -154,7 +151,6 @@ def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
         s.formulas.add(ep.formula)
         s.templates.add(ep.template_id)
         s.robustness.append(ep.certificate.robustness)
-        s.plan_time_s.append(ep.certificate.plan_time_s)
         steps = np.diff(np.asarray(ep.trajectory)[:, :2], axis=0)
         s.path_length.append(float(np.hypot(steps[:, 0], steps[:, 1]).sum()))
     ordered = {name: splits[name] for name in SPLIT_NAMES if name in splits}
