@@ -108,8 +108,14 @@ def check_corpus_files(root: str | os.PathLike[str], *, hashes: bool = True) -> 
     return problems
 
 
-def _checked_manifest(root: Path, verify: bool) -> Manifest:
-    problems = check_corpus_files(root, hashes=verify)
+def _checked_manifest(root: Path, verify: bool, deep: bool) -> Manifest:
+    if verify and deep:
+        from datagen.verify import verify_corpus
+
+        load_manifest(root)  # a missing or unsafe manifest is reported as such
+        problems = verify_corpus(root, workers=os.cpu_count() or 1).problems
+    else:
+        problems = check_corpus_files(root, hashes=verify)
     if problems:
         shown = "; ".join(problems[:_MAX_PROBLEMS_SHOWN])
         more = len(problems) - _MAX_PROBLEMS_SHOWN
@@ -368,19 +374,22 @@ def publish(
     to: str,
     *,
     verify: bool = True,
+    deep: bool = True,
     token: str | None = None,
     progress: bool = True,
 ) -> PublishReport:
     """Publish the corpus at ``root`` to a folder, ``file://``, an fsspec URL or ``hf://``.
 
-    ``verify`` checks every file's SHA-256 first (sizes are always checked); ``token`` is the
+    ``verify`` checks every file's SHA-256 first (sizes are always checked); with ``deep`` it
+    runs the whole of ``datagen verify`` (episodes decoded, certificates and splits re-checked)
+    — use ``deep=False`` for a folder of files that are not episodes; ``token`` is the
     Hugging Face token (default: the logged-in one). Re-running finishes an interrupted publish.
     """
     started = time.monotonic()
     base = Path(root).expanduser()
     if not isinstance(to, str) or not to.strip():
         raise PublishError(f"publish target must be a non-empty string, got {to!r}")
-    manifest = _checked_manifest(base, verify)
+    manifest = _checked_manifest(base, verify, deep)
     items = _published_files(base, manifest)
     if to.startswith("hf://"):
         sent = _publish_to_hf(base, manifest, to, token)
@@ -407,7 +416,13 @@ _CLI_ERRORS = (PublishError, ManifestError, DownloadError, OSError, ValueError)
 
 def _cmd_publish(args: argparse.Namespace) -> int:
     try:
-        report = publish(args.dir, args.to, verify=not args.no_verify, progress=not args.quiet)
+        report = publish(
+            args.dir,
+            args.to,
+            verify=not args.no_verify,
+            deep=not args.files_only,
+            progress=not args.quiet,
+        )
     except _CLI_ERRORS as exc:
         print(f"datagen publish: error: {exc}", file=sys.stderr)
         return 2
@@ -440,6 +455,11 @@ def register_cli(subparsers: Any) -> None:
     pub.add_argument("dir", type=Path, help="corpus folder (holds manifest.json)")
     pub.add_argument("--to", required=True, help="target folder, URL or hf://datasets/ORG/NAME")
     pub.add_argument("--no-verify", action="store_true", help="check sizes only, not SHA-256")
+    pub.add_argument(
+        "--files-only",
+        action="store_true",
+        help="check files against the manifest only, not episodes, certificates and splits",
+    )
     pub.add_argument("--quiet", action="store_true", help="no progress bar")
     pub.set_defaults(run=_cmd_publish)
 

@@ -31,6 +31,7 @@ from schemas.manifest import (
     ManifestError,
     load_manifest,
     save_manifest,
+    sha256_file,
 )
 from schemas.transfer import download
 
@@ -143,7 +144,7 @@ def test_corpus_with_problems_is_not_published(corpus, tmp_path):
     (root / manifest.files[0].path).write_bytes(bytes(data))
     target = tmp_path / "public"
     with pytest.raises(PublishError, match="1 problem") as info:
-        publish(root, str(target), progress=False)
+        publish(root, str(target), progress=False, deep=False)
     assert info.value.problems == [f"{manifest.files[0].path}: sha256 differs from the manifest"]
     assert "\n" not in str(info.value)
     assert not target.exists()
@@ -152,7 +153,7 @@ def test_corpus_with_problems_is_not_published(corpus, tmp_path):
 def test_publish_to_a_folder_then_download_back(corpus, tmp_path):
     root, manifest = corpus
     target = tmp_path / "public"
-    report = publish(root, str(target), progress=False)
+    report = publish(root, str(target), progress=False, deep=False)
     assert report.files == len(manifest.files) + 2  # episodes, card, manifest
     assert report.uploaded == report.files and report.skipped == 0
     assert (target / CARD_NAME).read_text() == CARD
@@ -163,7 +164,7 @@ def test_publish_to_a_folder_then_download_back(corpus, tmp_path):
     download(str(target), back, progress=False)
     _same_files(root, back, manifest)
 
-    again = publish(root, target.as_uri(), progress=False)
+    again = publish(root, target.as_uri(), progress=False, deep=False)
     assert again.uploaded == 0 and again.skipped == again.files and again.bytes_uploaded == 0
 
 
@@ -175,11 +176,11 @@ def test_interrupted_folder_publish_finishes_on_rerun(corpus, tmp_path):
     blocker = target / manifest.files[k].path  # a folder where the k-th file must go
     blocker.mkdir(parents=True)
     with pytest.raises(OSError):
-        publish(root, str(target), progress=False)
+        publish(root, str(target), progress=False, deep=False)
     assert not (target / MANIFEST_NAME).exists(), "the manifest must come last"
     assert all((target / e.path).is_file() for e in manifest.files[:k])
     blocker.rmdir()
-    report = publish(root, str(target), progress=False)
+    report = publish(root, str(target), progress=False, deep=False)
     assert report.skipped == k and report.uploaded == report.files - k
     back = tmp_path / "back"
     download(str(target), back, progress=False)
@@ -190,7 +191,7 @@ def test_publish_to_memory_then_download_back_over_http(
     corpus, tmp_path, memory_url, http_over_memory
 ):
     root, manifest = corpus
-    report = publish(root, memory_url, progress=False)
+    report = publish(root, memory_url, progress=False, deep=False)
     assert report.uploaded == len(manifest.files) + 2
     fs = fsspec.filesystem("memory")
     base = memory_url.removeprefix("memory://")
@@ -204,7 +205,7 @@ def test_publish_to_memory_then_download_back_over_http(
     # Same size but other content remotely: the cheap hash catches it and it is sent again.
     victim = f"{base}/{manifest.files[0].path}"
     fs.pipe_file(victim, b"\0" * manifest.files[0].bytes)
-    again = publish(root, memory_url, progress=False)
+    again = publish(root, memory_url, progress=False, deep=False)
     assert again.uploaded == 1 and again.skipped == again.files - 1
     assert fs.cat_file(victim) == (root / manifest.files[0].path).read_bytes()
 
@@ -232,12 +233,12 @@ def test_interrupted_fsspec_publish_finishes_on_rerun(corpus, memory_url):
     url = memory_url.replace("memory://", "flakymem://")
     FlakyMemoryFileSystem.puts_left = 2
     with pytest.raises(ConnectionError):
-        publish(root, url, progress=False)
+        publish(root, url, progress=False, deep=False)
     fs = fsspec.filesystem("memory")
     base = memory_url.removeprefix("memory://")
     assert not fs.exists(f"{base}/{MANIFEST_NAME}")
     FlakyMemoryFileSystem.puts_left = 100
-    report = publish(root, url, progress=False)
+    report = publish(root, url, progress=False, deep=False)
     assert report.skipped == 2 and report.uploaded == report.files - 2
     for e in manifest.files:
         assert fs.cat_file(f"{base}/{e.path}") == (root / e.path).read_bytes()
@@ -275,7 +276,7 @@ def test_hub_targets_are_validated_before_any_network(corpus):
     assert parse_hf_target("hf://datasets/org/name@v1") == ("org/name", "v1")
     for bad in ["hf://datasets/org", "hf://models/org/name", "hf://datasets/o/n/extra"]:
         with pytest.raises(PublishError, match="expected hf://datasets/ORG/NAME"):
-            publish(root, bad, progress=False)
+            publish(root, bad, progress=False, deep=False)
     assert not (root / ".hf-staging").exists()
 
 
@@ -287,7 +288,7 @@ def test_link_in_the_target_folder_is_refused(corpus, tmp_path):
     target.mkdir()
     (target / "train").symlink_to(outside, target_is_directory=True)
     with pytest.raises(ManifestError, match="link"):
-        publish(root, str(target), progress=False)
+        publish(root, str(target), progress=False, deep=False)
     assert not list(outside.iterdir())
 
 
@@ -300,14 +301,14 @@ def _cli() -> argparse.ArgumentParser:
 def test_cli_publish_and_download(corpus, tmp_path, capsys):
     root, manifest = corpus
     target = tmp_path / "public"
-    args = _cli().parse_args(["publish", str(root), "--to", str(target), "--quiet"])
-    assert args.func(args) == 0
+    args = _cli().parse_args(["publish", str(root), "--to", str(target), "--quiet", "--files-only"])
+    assert args.run(args) == 0
     assert capsys.readouterr().out.startswith(f"published {len(manifest.files) + 2} files")
 
     back = tmp_path / "back"
     argv = ["download", str(target), "--split", "ood1", "--to", str(back), "--workers", "2"]
     args = _cli().parse_args([*argv, "--quiet"])
-    assert args.func(args) == 0
+    assert args.run(args) == 0
     out = capsys.readouterr().out
     assert out.count("\n") == 1 and "2 downloaded" in out
     assert sorted(p.name for p in (back / "ood1").iterdir()) == [
@@ -315,12 +316,12 @@ def test_cli_publish_and_download(corpus, tmp_path, capsys):
     ]
 
     args = _cli().parse_args(["download", str(target), "--split", "nope", "--to", str(back)])
-    assert args.func(args) == 2
+    assert args.run(args) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "nope" in err and "ood1, train" in err
 
     args = _cli().parse_args(["publish", str(tmp_path / "nothing"), "--to", str(target)])
-    assert args.func(args) == 2
+    assert args.run(args) == 2
     assert "no manifest.json" in capsys.readouterr().err
 
 
@@ -328,3 +329,48 @@ def test_cli_download_defaults_to_the_published_corpus():
     args = _cli().parse_args(["download"])
     assert args.source == "hf://datasets/warehouse-stl/warehouse-stl-v1"
     assert args.splits is None and args.workers == 4
+
+
+def test_a_real_corpus_published_then_downloaded_over_http_verifies(built, tmp_path):
+    """Deep verification before publishing, then a download that verifies with equal hashes."""
+    import functools
+    import threading
+    from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+    from datagen.verify import verify_corpus
+
+    root, _ = built
+    site = tmp_path / "site"
+    report = publish(root, str(site), progress=False)
+    assert report.files == len(load_manifest(root).files) + 1 + (root / CARD_NAME).is_file()
+    handler = functools.partial(SimpleHTTPRequestHandler, directory=str(site))
+    server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}"
+        got = download(url, tmp_path / "down", workers=2, progress=False)
+    finally:
+        server.shutdown()
+    assert not got.failed
+    assert verify_corpus(tmp_path / "down").ok
+    ours = {e.path: e.sha256 for e in load_manifest(root).files}
+    theirs = {e.path: e.sha256 for e in load_manifest(tmp_path / "down").files}
+    assert ours == theirs
+    for path, digest in ours.items():
+        assert sha256_file(tmp_path / "down" / path) == digest
+
+
+def test_deep_verification_refuses_a_train_episode_copied_into_test(built, kit, tmp_path):
+    """Files that match their manifest but break the splits are not published."""
+    import shutil
+
+    root = tmp_path / "corpus"
+    shutil.copytree(built[0], root)
+    target = root / "test" / "test_000000.mcap"
+    shutil.copyfile(root / "train" / "train_000000.mcap", target)
+    kit.refresh_entry(root, "test/test_000000.mcap")
+    assert publish(root, str(tmp_path / "ok"), progress=False, deep=False).files > 0
+    with pytest.raises(PublishError, match="problem"):
+        publish(root, str(tmp_path / "site"), progress=False)
+    assert not (tmp_path / "site" / "manifest.json").exists()
