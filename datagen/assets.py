@@ -9,7 +9,6 @@ layout's ``style.texture_seed`` so that a layout always looks the same.
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -19,6 +18,7 @@ import numpy as np
 import trimesh
 
 from schemas.geometry import Arena, Obstacle, Region, Shape
+from schemas.manifest import write_atomic
 
 if TYPE_CHECKING:
     from datagen.layouts import Layout, Style
@@ -308,19 +308,6 @@ def scene_parts(layout: Layout) -> list[Part]:
     return parts
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file next to ``path``, then rename it into place."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def export_glb(layout: Layout, path: str | os.PathLike[str]) -> Path:
     """Write the static scene of ``layout`` as a binary glTF file (atomically)."""
     out = Path(path)
@@ -340,5 +327,5 @@ def export_glb(layout: Layout, path: str | os.PathLike[str]) -> Path:
                 mesh, vertex_colors=np.tile(rgba, (len(mesh.vertices), 1))
             )
         scene.add_geometry(mesh, node_name=f"{part.name}_{i}", geom_name=f"{part.name}_{i}")
-    atomic_write_bytes(out, scene.export(file_type="glb"))
+    write_atomic(out, scene.export(file_type="glb"))
     return out

@@ -25,6 +25,7 @@ import numpy as np
 import trimesh
 
 from datagen import assets
+from schemas.manifest import write_atomic
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -613,5 +614,5 @@ def write_png(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError(f"could not encode {out} as PNG")
-    assets.atomic_write_bytes(out, buf.tobytes())
+    write_atomic(out, buf.tobytes())
     return out

@@ -19,7 +19,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,6 +31,7 @@ from models.tsp import TspConfig, TspTask, repair
 from schemas import stl
 from schemas.certify import Certificate, certify
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.manifest import write_atomic
 from schemas.splits import EVAL_SPLITS, split_index, split_spec
 
 #: Version of the ``results.json`` layout.
@@ -245,7 +245,7 @@ class EvalResult:
             "json": (folder / "results.json", json.dumps(self.to_dict(), indent=2) + "\n"),
         }
         for path, text in files.values():
-            _write_atomic(path, text.encode("utf-8"))
+            write_atomic(path, text.encode("utf-8"))
         return {key: path for key, (path, _) in files.items()}
 
 
@@ -332,18 +332,6 @@ def markdown_table(results: Iterable[EvalResult | Mapping[str, Any]]) -> str:
 # -- files -------------------------------------------------------------------------------------
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:
     """A ``results.json`` written by :meth:`EvalResult.write` (or its folder)."""
     p = Path(path)
@@ -394,7 +382,7 @@ def plot_comparison(
     out.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    _write_atomic(out, buf.getvalue())
+    write_atomic(out, buf.getvalue())
     return out
 
 
