@@ -65,7 +65,6 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     """Decode one episode and recompute everything that can be checked locally."""
     from datagen.layouts import Layout, layout_family_of
     from schemas import stl
-    from schemas.certify import certify
     from schemas.episode import CorruptEpisodeError, read_episode
 
     summary = EpisodeSummary(path=rel_path)
@@ -115,16 +114,7 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
             f"{ep.layout_family!r}, geometry says {family!r}"
         )
     traj = ep.trajectory
-    cert = certify(
-        traj,
-        formula,
-        ep.regions,
-        ep.obstacles,
-        ep.arena,
-        d_max=ep.d_max,
-        dpsi_max=ep.dpsi_max,
-        robot_radius=ep.robot_radius,
-    )
+    cert = ep.certify(traj, formula)
     stored = ep.certificate
     summary.robustness = cert.robustness
     if not cert.expert_ok():

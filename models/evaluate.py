@@ -29,7 +29,7 @@ import numpy as np
 from models.predictors import PREDICTORS, Predictor, make_predictor
 from models.tsp import TspConfig, TspTask, repair
 from schemas import stl
-from schemas.certify import Certificate, certify
+from schemas.certify import Certificate
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.manifest import write_atomic
 from schemas.splits import EVAL_SPLITS, split_index, split_spec
@@ -405,16 +405,7 @@ def _batches(paths: Sequence[Path], size: int) -> Iterator[tuple[int, list[Path]
 def _score(traj: np.ndarray, ep: Episode, formula: stl.Formula) -> Score:
     if not np.all(np.isfinite(traj)):
         return _NON_FINITE
-    cert = certify(
-        traj,
-        formula,
-        ep.regions,
-        ep.obstacles,
-        ep.arena,
-        d_max=ep.d_max,
-        dpsi_max=ep.dpsi_max,
-        robot_radius=ep.robot_radius,
-    )
+    cert = ep.certify(traj, formula)
     return Score.of(cert)
 
 

@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from models.moe import FREE_BUCKET, RoutingInfo, batch_buckets
 from schemas import stl
-from schemas.certify import Certificate, certify
+from schemas.certify import Certificate
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.viz import (
     TIMELINE,
@@ -156,16 +156,7 @@ def _poses(trajectory: ArrayLike, episode: Episode, what: str) -> FloatArray:
 
 
 def _certificate(traj: FloatArray, episode: Episode, formula: stl.Formula) -> Certificate:
-    return certify(
-        traj,
-        formula,
-        episode.regions,
-        episode.obstacles,
-        episode.arena,
-        d_max=episode.d_max,
-        dpsi_max=episode.dpsi_max,
-        robot_radius=episode.robot_radius,
-    )
+    return episode.certify(traj, formula)
 
 
 def _yes(flag: bool) -> str:

@@ -51,7 +51,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from numpy.typing import ArrayLike, NDArray
 
 from schemas import __version__, stl
-from schemas.certify import Certificate
+from schemas.certify import Certificate, certify
 from schemas.geometry import Arena, Obstacle, Region, Shape
 from schemas.proto import warehouse_stl_pb2 as pb
 
@@ -411,6 +411,24 @@ class Episode:
         return _equal(self, other)
 
     __hash__ = None  # type: ignore[assignment]
+
+    def certify(
+        self, trajectory: ArrayLike | None = None, formula: stl.Formula | None = None
+    ) -> Certificate:
+        """Exact checks of ``trajectory`` ``[T+1, 3]`` (default: the stored expert) against
+        this episode's formula, obstacles, arena and limits (DESIGN §5, §6)."""
+        return certify(
+            self.trajectory if trajectory is None else trajectory,
+            formula
+            if formula is not None
+            else stl.parse(self.formula, horizon=self.horizon, regions=None),
+            self.regions,
+            self.obstacles,
+            self.arena,
+            d_max=self.d_max,
+            dpsi_max=self.dpsi_max,
+            robot_radius=self.robot_radius,
+        )
 
     def validate(self) -> None:
         """Check every field (and normalise arrays); raises ``ValueError`` naming the problem."""
