@@ -1,16 +1,37 @@
 """Loader throughput and size: MCAP episodes vs the authors' per-sample files, side by side.
 
-On the same episodes, in one run, with interleaved rounds (the best round of each counts,
-which filters out noise from other processes on the machine):
+On the same episodes, in one run, with interleaved rounds (the best round of each row counts,
+which filters out noise from other processes on the machine), at two output sizes: the
+stored resolution ("full") and the training resolution (``--train-size``, 96x144 as in the
+tiny config). Every row produces the same model input at that size: uint8 RGB
+``[B, V, 3, H, W]`` batches plus poses.
 
-- the decode limit: ``cv2.imdecode`` of each sample's V images from bytes in memory, no
-  container, no tensors (1 thread; and 2 threads, the fair mate of 2 workers);
-- ``EpisodeDataset`` + ``collate_episodes`` through a ``DataLoader`` with 0 and 2 workers;
-- the authors' format: per sample one ``.npy`` image per view (their sample has one 480x720
-  top-down image; here each of our V views becomes one ``.npy`` so both sides carry the same
-  pixels), ``meta.json`` and ``trajectory.csv``, read into the same tensors;
-- both formats "cold": every file evicted from the page cache (``posix_fadvise``) before
-  each pass, as when a corpus is larger than memory.
+Throughput table, one row per method and size; columns:
+
+- ``samples/s``: episodes per second of wall time, best round;
+- ``CPU ms/sample``: CPU time of this process per episode (rows with workers do their work
+  in other processes, so they have none);
+- ``vs decode limit``: the decode limit's time over this row's time, in %. The limit is
+  ``cv2.imdecode`` of each sample's V images from bytes already in memory in a tight loop, no
+  container, no tensors, with the best method for the size (full: plain decoding; training
+  size: reduced-scale JPEG decoding where the size allows it, then ``INTER_AREA`` resize).
+  0-worker rows compare CPU time with the 1-thread limit (robust to load) and wall time;
+  2-worker rows compare wall time with the limit run by 2 threads;
+- ``vs authors``: the authors' format time over ours (>1: ours is faster), wall (and CPU).
+
+Methods: ``decode limit`` (1 and 2 threads); ``EpisodeDataset`` + ``collate_episodes``
+through a ``DataLoader`` with 0 and 2 workers; the authors' format: per sample one ``.npy``
+image per view (their sample has one 480x720 top-down image; each of our V views becomes
+one ``.npy`` so both sides carry the same pixels), ``meta.json`` and ``trajectory.csv``, read
+into the same tensors (at the training size each image is resized with ``INTER_AREA``);
+``cold``: every file of that format evicted from the page cache (``posix_fadvise``) before
+each pass, as when a corpus is larger than memory; ``memory cache, epoch >= 2``:
+``EpisodeDataset(cache="memory")`` after a first epoch filled the cache (each worker keeps
+its own), the realistic comparison for multi-epoch training, against the authors' format
+(which has no cache) read the same epoch.
+
+Disk table: bytes of the MCAP episodes (a) rewritten with their static t = 0 views only,
+the content of the authors' sample, like for like, and (b) as stored, with stream frames.
 
 Episodes come from ``--corpus`` (e.g. ``datagen build --preset mini``) or are synthesised
 with the real episode writer: 4 views of 480x720 JPEG of a projected warehouse layout.
@@ -22,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import sys
@@ -39,8 +61,19 @@ from torch.utils.data import DataLoader, Dataset
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from loaders.dataset import EpisodeDataset, make_loader  # noqa: E402
-from schemas.episode import read_episode  # noqa: E402
+from loaders.dataset import (  # noqa: E402
+    EpisodeDataset,
+    jpeg_size,
+    make_loader,
+    reduction_factor,
+)
+from schemas.episode import read_episode, write_episode  # noqa: E402
+
+_REDUCED = {
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+}
 
 
 def synthesise(root: Path, episodes: int, seed: int, stream_stride: int) -> Path:
@@ -84,8 +117,9 @@ def to_authors_format(ds: EpisodeDataset, out: Path) -> list[Path]:
 class AuthorsFormat(Dataset):
     """Reads the per-sample folders into the same tensors as ``EpisodeDataset``."""
 
-    def __init__(self, folders: list[Path]) -> None:
+    def __init__(self, folders: list[Path], size: tuple[int, int] | None = None) -> None:
         self.folders = [str(f) for f in folders]
+        self.size = size
 
     def __len__(self) -> int:
         return len(self.folders)
@@ -94,6 +128,9 @@ class AuthorsFormat(Dataset):
         d = self.folders[i]
         meta = json.loads(Path(d, "meta.json").read_text())
         views = [np.load(os.path.join(d, f"image_{v}.npy")) for v in range(meta["views"])]
+        if self.size is not None:
+            h, w = self.size
+            views = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in views]
         images = np.ascontiguousarray(np.stack(views).transpose(0, 3, 1, 2))
         with open(os.path.join(d, "trajectory.csv"), newline="") as fh:
             rows = list(csv.reader(fh))[1:]
@@ -129,12 +166,57 @@ def tree_files(root: Path) -> list[Path]:
     return [p for p in root.rglob("*") if p.is_file()]
 
 
+def static_only_bytes(paths: list[Path], out: Path) -> int:
+    """Bytes of the episodes rewritten without their stream frames (t = 0 views only)."""
+    out.mkdir(parents=True, exist_ok=True)
+    total = 0
+    for p in paths:
+        ep = read_episode(p)
+        target = out / p.name
+        write_episode(target, dataclasses.replace(ep, stream=[]))
+        total += target.stat().st_size
+    return total
+
+
+def decoder(size: tuple[int, int] | None) -> Callable[[np.ndarray], np.ndarray]:
+    """The fastest decoding of one encoded view to ``size`` (None: stored size)."""
+
+    def decode(buf: np.ndarray) -> np.ndarray:
+        if size is None:
+            return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        stored = jpeg_size(buf.data)
+        factor = 1 if stored is None else reduction_factor(stored, size)
+        img = cv2.imdecode(buf, _REDUCED[factor] if factor > 1 else cv2.IMREAD_COLOR)
+        if img.shape[:2] != size:
+            img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_AREA)
+        return img
+
+    return decode
+
+
+def loader_pass(loader: DataLoader) -> Callable[[], None]:
+    def run() -> None:
+        for _ in loader:
+            pass
+
+    return run
+
+
+def cold(run: Callable[[], None], files: list[Path]) -> Callable[[], None]:
+    def go() -> None:
+        evict(files)
+        run()
+
+    return go
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--corpus", type=Path, default=None, help="existing corpus root")
     parser.add_argument("--split", default="train")
-    parser.add_argument("--episodes", type=int, default=40, help="episodes to synthesise/use")
+    parser.add_argument("--episodes", type=int, default=32, help="episodes to synthesise/use")
     parser.add_argument("--stream-stride", type=int, default=0, help="synthetic stream frames")
+    parser.add_argument("--train-size", type=int, nargs=2, default=(96, 144), metavar=("H", "W"))
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
@@ -142,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     # Collation runs single-threaded, as it does in DataLoader workers (torch.stack of uint8
     # with several intra-op threads is several times slower on small machines).
     torch.set_num_threads(1)
+    load_before = os.getloadavg()
+    t_start = time.perf_counter()
 
     with tempfile.TemporaryDirectory(prefix="bench_loader_") as tmp:
         work = Path(tmp)
@@ -153,126 +237,129 @@ def main(argv: list[str] | None = None) -> int:
         else:
             root = args.corpus
             source = f"corpus {root} (split {args.split})"
-        ds = EpisodeDataset(root, args.split)
-        if args.corpus is not None and len(ds) > args.episodes:
-            ds.files = ds.files[: args.episodes]
-        n = len(ds)
-        folders = to_authors_format(ds, work / "authors")
-        authors = AuthorsFormat(folders)
-        mcap_files = [Path(f.path) for f in ds.files]
+        full = EpisodeDataset(root, args.split)
+        if len(full) > args.episodes:
+            full.files = full.files[: args.episodes]
+        n = len(full)
+        train_hw = (int(args.train_size[0]), int(args.train_size[1]))
+        small = EpisodeDataset(root, args.split, image_size=train_hw)
+        small.files = list(full.files)
+        mcap_files = [Path(f.path) for f in full.files]
+        folders = to_authors_format(full, work / "authors")
         authors_files = tree_files(work / "authors")
         mcap_bytes = sum(p.stat().st_size for p in mcap_files)
+        static_bytes = static_only_bytes(mcap_files, work / "static")
         authors_bytes = sum(p.stat().st_size for p in authors_files)
-        sample = ds[0]
-        V, _, H, W = sample["images"].shape
-        stream_frames = sum(len(read_episode(p).stream) for p in mcap_files[:1])
+        V, _, H, W = full[0]["images"].shape
+        stream_frames = len({fr.t for fr in read_episode(mcap_files[0]).stream})
+        factor = reduction_factor((H, W), train_hw)
 
         encoded = []
         for p in mcap_files:
             images = read_episode(p, stream=False).images.values()
             encoded.append([np.frombuffer(im.data, np.uint8) for im in images])
-
-        def decode_limit() -> None:
-            for views in encoded:
-                for buf in views:
-                    cv2.imdecode(buf, cv2.IMREAD_COLOR)
-
         pool = ThreadPoolExecutor(2)
 
-        def decode_limit_2threads() -> None:
+        def limit(size: tuple[int, int] | None, threads: int) -> Callable[[], None]:
+            decode = decoder(size)
+
             def one(views: list[np.ndarray]) -> None:
                 for buf in views:
-                    cv2.imdecode(buf, cv2.IMREAD_COLOR)
+                    decode(buf)
 
-            list(pool.map(one, encoded))
-
-        def loader_pass(loader: DataLoader) -> Callable[[], None]:
             def run() -> None:
-                for _ in loader:
-                    pass
+                if threads == 1:
+                    for views in encoded:
+                        one(views)
+                else:
+                    list(pool.map(one, encoded))
 
             return run
 
         bs = args.batch_size
-        ours0 = make_loader(ds, batch_size=bs)
-        ours2 = make_loader(ds, batch_size=bs, num_workers=2, persistent_workers=True)
-        theirs0 = DataLoader(authors, batch_size=bs, collate_fn=authors_collate)
-        theirs2 = DataLoader(
-            authors,
-            batch_size=bs,
-            collate_fn=authors_collate,
-            num_workers=2,
-            persistent_workers=True,
-        )
-
-        def cold(run: Callable[[], None], files: list[Path]) -> Callable[[], None]:
-            def go() -> None:
-                evict(files)
-                run()
-
-            return go
-
-        methods: dict[str, Callable[[], None]] = {
-            "decode limit (cv2.imdecode, 1 thread)": decode_limit,
-            "decode limit (cv2.imdecode, 2 threads)": decode_limit_2threads,
-            "EpisodeDataset, 0 workers": loader_pass(ours0),
-            "EpisodeDataset, 2 workers": loader_pass(ours2),
-            "authors' format, 0 workers": loader_pass(theirs0),
-            "authors' format, 2 workers": loader_pass(theirs2),
-            "EpisodeDataset, 0 workers, cold": cold(loader_pass(ours0), mcap_files),
-            "authors' format, 0 workers, cold": cold(loader_pass(theirs0), authors_files),
-        }
-        for run in methods.values():  # warm-up: workers started, files in the page cache
+        sizes = {"full": None, "train": train_hw}
+        label = {"full": f"{H}x{W}", "train": f"{train_hw[0]}x{train_hw[1]}"}
+        methods: dict[tuple[str, str], Callable[[], None]] = {}
+        loaders: list[DataLoader] = []
+        for key, size in sizes.items():
+            ours = full if size is None else small
+            cached = EpisodeDataset(root, args.split, image_size=size, cache="memory")
+            cached.files = list(full.files)
+            theirs = AuthorsFormat(folders, size)
+            two = {"num_workers": 2, "persistent_workers": True}
+            o0, o2 = make_loader(ours, bs), make_loader(ours, bs, **two)
+            c0, c2 = make_loader(cached, bs), make_loader(cached, bs, **two)
+            t0 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate)
+            t2 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate, **two)
+            loaders += [o2, c2, t2]
+            methods[key, "decode limit, 1 thread"] = limit(size, 1)
+            methods[key, "decode limit, 2 threads"] = limit(size, 2)
+            methods[key, "EpisodeDataset, 0 workers"] = loader_pass(o0)
+            methods[key, "EpisodeDataset, 2 workers"] = loader_pass(o2)
+            methods[key, "authors' format, 0 workers"] = loader_pass(t0)
+            methods[key, "authors' format, 2 workers"] = loader_pass(t2)
+            methods[key, "EpisodeDataset, 0 workers, cold"] = cold(loader_pass(o0), mcap_files)
+            methods[key, "authors' format, 0 workers, cold"] = cold(loader_pass(t0), authors_files)
+            methods[key, "EpisodeDataset, memory cache, epoch >= 2, 0 workers"] = loader_pass(c0)
+            methods[key, "EpisodeDataset, memory cache, epoch >= 2, 2 workers"] = loader_pass(c2)
+        for run in methods.values():  # warm-up: workers started, caches and page cache filled
             run()
-        wall = {name: float("inf") for name in methods}
-        cpu = {name: float("inf") for name in methods}
+        wall = dict.fromkeys(methods, float("inf"))
+        cpu = dict.fromkeys(methods, float("inf"))
         for _ in range(args.rounds):
             for name, run in methods.items():
-                c0, t0 = time.process_time(), time.perf_counter()
+                c0_, t0_ = time.process_time(), time.perf_counter()
                 run()
-                wall[name] = min(wall[name], time.perf_counter() - t0)
-                cpu[name] = min(cpu[name], time.process_time() - c0)
+                wall[name] = min(wall[name], time.perf_counter() - t0_)
+                cpu[name] = min(cpu[name], time.process_time() - c0_)
         pool.shutdown()
-        del ours2, theirs2
+        del loaders
 
-    # Worker processes' CPU time is not in process_time(): those rows compare wall time.
-    in_process = {name: "2 workers" not in name for name in methods}
-    limit1, limit2 = (
-        "decode limit (cv2.imdecode, 1 thread)",
-        "decode limit (cv2.imdecode, 2 threads)",
-    )
     print(
-        f"\nsource: {source}; {n} episodes, {V} views {H}x{W}, batch {bs}, stream frames "
-        f"per file: {stream_frames}; best of {args.rounds} interleaved rounds; "
-        f"{os.cpu_count()} CPUs\n"
+        f"\nsource: {source}; {n} episodes, {V} views {H}x{W} (training size "
+        f"{train_hw[0]}x{train_hw[1]}: JPEG decoded at 1/{factor} scale), batch {bs}, stream "
+        f"frames per file: {stream_frames}; best of {args.rounds} interleaved rounds; "
+        f"{os.cpu_count()} CPUs; load average before {load_before[0]:.2f}, after "
+        f"{os.getloadavg()[0]:.2f}; {time.perf_counter() - t_start:.0f} s\n"
     )
-    print("| method | samples/s (wall) | CPU ms/sample | vs decode limit | vs authors' format |")
-    print("| --- | ---: | ---: | ---: | ---: |")
-    for name in methods:
-        rate = n / wall[name]
-        cpu_ms = f"{1e3 * cpu[name] / n:.2f}" if in_process[name] else "(workers)"
+    print("| size | method | samples/s | CPU ms/sample | vs decode limit | vs authors' format |")
+    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    for key, name in methods:
+        in_process = "2 workers" not in name
+        lim1, lim2 = (key, "decode limit, 1 thread"), (key, "decode limit, 2 threads")
+        rate = n / wall[key, name]
+        cpu_ms = f"{1e3 * cpu[key, name] / n:.2f}" if in_process else "(workers)"
         if name.startswith("decode"):
-            vs_limit = "100%" if name == limit1 else f"{100 * cpu[limit1] / cpu[name]:.0f}% (CPU)"
+            vs_limit = "100%" if "1 thread" in name else ""
         elif "cold" in name:
-            vs_limit = f"{100 * wall[limit1] / wall[name]:.0f}% (wall)"
-        elif in_process[name]:
-            vs_limit = f"{100 * cpu[limit1] / cpu[name]:.0f}% (CPU)"
+            vs_limit = f"{100 * wall[lim1] / wall[key, name]:.0f}% wall"
+        elif in_process:
+            vs_limit = (
+                f"{100 * cpu[lim1] / cpu[key, name]:.0f}% CPU, "
+                f"{100 * wall[lim1] / wall[key, name]:.0f}% wall"
+            )
         else:
-            vs_limit = f"{100 * wall[limit2] / wall[name]:.0f}% (wall, 2 threads)"
+            vs_limit = f"{100 * wall[lim2] / wall[key, name]:.0f}% wall (2 threads)"
         vs_other = ""
         if name.startswith("EpisodeDataset"):
-            other = name.replace("EpisodeDataset", "authors' format")
-            vs_other = f"{wall[other] / wall[name]:.2f}x (wall)"
-            if in_process[name] and "cold" not in name:
-                vs_other += f", {cpu[other] / cpu[name]:.2f}x (CPU)"
-        print(f"| {name} | {rate:.1f} | {cpu_ms} | {vs_limit} | {vs_other} |")
+            other = (key, name.replace("EpisodeDataset", "authors' format"))
+            if "cache" in name:
+                other = (key, f"authors' format, {name.rsplit(', ', 1)[1]}")
+            vs_other = f"{wall[other] / wall[key, name]:.2f}x wall"
+            if in_process and "cold" not in name:
+                vs_other += f", {cpu[other] / cpu[key, name]:.2f}x CPU"
+        print(f"| {label[key]} | {name} | {rate:.1f} | {cpu_ms} | {vs_limit} | {vs_other} |")
     print()
-    print("| format | bytes on disk | bytes/sample | ratio |")
+    print("| content | MCAP bytes/sample | authors' format bytes/sample | authors / MCAP |")
     print("| --- | ---: | ---: | ---: |")
-    print(f"| MCAP episodes | {mcap_bytes:,} | {mcap_bytes // n:,} | 1.00 |")
+    per = authors_bytes // n
     print(
-        f"| authors' format (.npy per view + meta.json + trajectory.csv) | {authors_bytes:,} | "
-        f"{authors_bytes // n:,} | {authors_bytes / mcap_bytes:.2f}x larger |"
+        f"| static t = 0 views only (like for like) | {static_bytes // n:,} | {per:,} | "
+        f"{authors_bytes / static_bytes:.2f}x |"
+    )
+    print(
+        f"| whole MCAP file, {stream_frames} stream frames x {V} views too (authors' sample "
+        f"has none) | {mcap_bytes // n:,} | {per:,} | {authors_bytes / mcap_bytes:.2f}x |"
     )
     return 0
 

@@ -16,17 +16,17 @@ from __future__ import annotations
 import math
 import os
 import struct
+import threading
 import warnings
 import zlib
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from google.protobuf.message import DecodeError
@@ -64,7 +64,7 @@ Item = dict[str, Any]
 FRAMES = ("static", "stream")
 ON_ERROR = ("raise", "skip")
 # Bumped whenever decoded pixels for the same options would change.
-_PIXEL_VERSION = 1
+_PIXEL_VERSION = 2
 _STATIC_TOPICS = (TOPIC_TASK, TOPIC_MAP, TOPIC_TF_STATIC, TOPIC_TRAJECTORY)
 _READ_ERRORS = (
     McapError,
@@ -121,8 +121,8 @@ class _Raw:
     K: np.ndarray  # [V, 3, 3] float64, native resolution
     world_from_camera: np.ndarray  # [V, 4, 4] float64
     poses: np.ndarray  # [T+1, 3] float64
-    static: dict[str, CompressedImage]  # t = 0 image per selected camera
-    stream: dict[int, dict[str, CompressedImage]]  # t -> camera -> image
+    static: dict[str, _Image]  # t = 0 image per selected camera
+    stream: dict[int, dict[str, _Image]]  # t -> camera -> image
 
 
 def _yaw(qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
@@ -190,6 +190,56 @@ def _scaled_intrinsics(
     return out
 
 
+#: Reduced-size decoding factors of libjpeg's DCT scaling, largest first.
+REDUCTION_FACTORS = (8, 4, 2)
+# JPEG start-of-frame markers (baseline, progressive, lossless, ...): 0xC0..0xCF but not
+# DHT (0xC4), JPG (0xC8) and DAC (0xCC).
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+_BE16 = struct.Struct(">H")
+
+
+def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
+    """``(height, width)`` from the frame header of JPEG ``data``; None for other formats."""
+    if bytes(data[:3]) != b"\xff\xd8\xff":
+        return None
+    at, n = 2, len(data)
+    while at + 9 <= n:
+        if data[at] != 0xFF:
+            return None
+        marker = data[at + 1]
+        if marker == 0xFF:  # fill byte
+            at += 1
+            continue
+        if marker in _SOF_MARKERS:
+            (h,) = _BE16.unpack_from(data, at + 5)
+            (w,) = _BE16.unpack_from(data, at + 7)
+            return (h, w) if h > 0 and w > 0 else None
+        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
+            return None
+        (length,) = _BE16.unpack_from(data, at + 2)
+        at += 2 + length
+    return None
+
+
+def reduction_factor(stored: tuple[int, int], size: tuple[int, int]) -> int:
+    """The largest of :data:`REDUCTION_FACTORS` by which a ``stored`` (H, W) JPEG may be
+    decoded before the area resize to ``size``: the reduced image must still be at least
+    ``size`` in both dimensions. 1 when none fits (no reduced decoding)."""
+    for f in REDUCTION_FACTORS:
+        if size[0] * f <= stored[0] and size[1] * f <= stored[1]:
+            return f
+    return 1
+
+
+def _reduced_flags(cv2: Any, factor: int) -> int:
+    reduced = {
+        2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+        4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+        8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
+    }
+    return int(reduced[factor] | cv2.IMREAD_COLOR_RGB)
+
+
 # MCAP records read directly (https://mcap.dev/spec): opcode u8, length u64, then fields.
 _OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX = 0x06, 0x05, 0x07
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
@@ -197,6 +247,19 @@ _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, records length
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log/publish time
+
+
+_LOCAL = threading.local()
+
+
+def _zstd() -> Any:
+    """This thread's zstd decompressor (a context is costly to create once per chunk)."""
+    dctx = getattr(_LOCAL, "zstd", None)
+    if dctx is None:
+        import zstandard
+
+        dctx = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return dctx
 
 
 def _chunk_records(blob: bytes, uncompressed_size: int) -> bytes:
@@ -209,13 +272,11 @@ def _chunk_records(blob: bytes, uncompressed_size: int) -> bytes:
     compression = blob[at + 4 : at + 4 + n].decode()
     at += 4 + n
     (n,) = _U64.unpack_from(blob, at)
-    data = blob[at + 8 : at + 8 + n]
+    data = memoryview(blob)[at + 8 : at + 8 + n]
     if len(data) != n:
         raise EOFError("chunk records are truncated")
     if compression == "zstd":
-        import zstandard
-
-        records = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        records = _zstd().decompress(data, max_output_size=size)
     elif compression == "lz4":
         import lz4.frame
 
@@ -240,13 +301,65 @@ def _message_index(blob: bytes, at: int, channel: int) -> list[tuple[int, int]]:
     return [(int(t), int(o)) for t, o in pairs.reshape(-1, 2)]
 
 
-def _message_at(records: bytes, at: int) -> tuple[int, int, bytes]:
-    """``(channel id, log time, data)`` of the Message record at ``records[at:]``."""
+def _message_at(records: memoryview, at: int) -> tuple[int, int, memoryview]:
+    """``(channel id, log time, data)`` of the Message record at ``records[at:]`` (no copy)."""
     op, length, cid, _, log_time, _ = _MESSAGE_HEAD.unpack_from(records, at)
     end = at + 9 + length
     if op != _OP_MESSAGE or end > len(records) or length < 22:
         raise ValueError(f"no message record at chunk offset {at}")
     return cid, log_time, records[at + _MESSAGE_HEAD.size : end]
+
+
+class _Image(NamedTuple):
+    """The fields of a ``foxglove.CompressedImage`` that decoding needs, sharing the chunk's
+    buffer instead of copying the image bytes."""
+
+    format: str
+    data: memoryview
+
+
+def _varint(buf: memoryview, at: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if at >= len(buf) or shift > 63:
+            raise ValueError("truncated or overlong protobuf varint")
+        byte = buf[at]
+        at += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, at
+        shift += 7
+
+
+def _compressed_image(buf: memoryview) -> _Image:
+    """``format`` and ``data`` of a serialised ``foxglove.CompressedImage`` (fields 3 and 2),
+    read from the protobuf wire format; other fields are skipped."""
+    fmt = ""
+    data = buf[0:0]
+    at, n = 0, len(buf)
+    while at < n:
+        key, at = _varint(buf, at)
+        field, wire = key >> 3, key & 7
+        if wire == 2:
+            size, at = _varint(buf, at)
+            if at + size > n:
+                raise ValueError("truncated CompressedImage field")
+            if field == 2:
+                data = buf[at : at + size]
+            elif field == 3:
+                fmt = bytes(buf[at : at + size]).decode()
+            at += size
+        elif wire == 0:
+            _, at = _varint(buf, at)
+        elif wire == 1:
+            at += 8
+        elif wire == 5:
+            at += 4
+        else:
+            raise ValueError(f"CompressedImage has a field of wire type {wire}")
+    if at != n:
+        raise ValueError("truncated CompressedImage message")
+    return _Image(fmt, data)
 
 
 # (messages, cached pixels, cached stream times, cache key)
@@ -270,7 +383,11 @@ class EpisodeDataset(Dataset):
     without a manifest the split folder is globbed (with a warning). ``subsets`` keeps only
     episodes of those STL subsets. ``views`` picks cameras: a list of names (in that order)
     or a count (the first ``n`` cameras of each file). ``image_size=(H, W)`` resizes every
-    view with ``cv2.INTER_AREA`` and scales ``K`` to match. ``frames="stream"`` adds the
+    view with ``cv2.INTER_AREA`` and scales ``K`` to match; with ``reduced_decode`` (the
+    default) a JPEG view at least 2, 4 or 8 times larger than ``image_size`` in both
+    dimensions is first decoded at that reduced scale by libjpeg (DCT scaling, about twice as
+    fast), within about one grey level on average of full decoding + ``INTER_AREA``;
+    ``reduced_decode=False`` gives exactly the latter. ``frames="stream"`` adds the
     stream frames as ``stream_images [S, V, 3, H, W]`` and ``stream_t [S]``.
     ``transform`` is applied to each item dict. ``on_error="skip"`` replaces an unreadable
     episode by the next readable one (index order, wrapping; a warning names the file);
@@ -297,6 +414,7 @@ class EpisodeDataset(Dataset):
         transform: Callable[[Item], Item] | None = None,
         on_error: str = "raise",
         cache: str | os.PathLike[str] | None = None,
+        reduced_decode: bool = True,
     ) -> None:
         split_spec(split)
         if subsets is not None:
@@ -325,6 +443,8 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
         if transform is not None and not callable(transform):
             raise ValueError("transform must be callable")
+        if not isinstance(reduced_decode, bool):
+            raise ValueError(f"reduced_decode must be True or False, got {reduced_decode!r}")
 
         self.root = Path(root).expanduser()
         self.split = split
@@ -334,6 +454,7 @@ class EpisodeDataset(Dataset):
         self.frames = frames
         self.transform = transform
         self.on_error = on_error
+        self.reduced_decode = reduced_decode
         self.cache = None if cache is None else ImageCache(cache)
         self.files: list[EpisodeFile] = self._list_files()
         if not self.files:
@@ -573,6 +694,7 @@ class EpisodeDataset(Dataset):
             "views": self.views,
             "image_size": self.image_size,
             "frames": self.frames,
+            "reduced_decode": self.reduced_decode,
         }
 
     # ------------------------------------------------------------------ reading
@@ -626,7 +748,7 @@ class EpisodeDataset(Dataset):
     @staticmethod
     def _messages(
         fh: Any, index: _FileIndex, topics: Sequence[str], *, static: bool
-    ) -> Iterator[tuple[str, int, bytes]]:
+    ) -> Iterator[tuple[str, int, memoryview]]:
         """``(topic, log_time, data)`` of ``topics`` at log time 0 (``static``) or after it.
 
         Only chunks whose index lists one of the channels in that time range are read; each
@@ -646,7 +768,7 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length + ci.message_index_length)
             if len(blob) != ci.chunk_length + ci.message_index_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = _chunk_records(blob, ci.uncompressed_size)
+            records = memoryview(_chunk_records(blob, ci.uncompressed_size))
             for cid, offset in offsets.items():
                 for log_time, at in _message_index(blob, offset - ci.chunk_start_offset, cid):
                     if (log_time == 0) != static:
@@ -669,7 +791,7 @@ class EpisodeDataset(Dataset):
 
         msgs: dict[str, Any] = {}
         calibs: dict[str, CameraCalibration] = {}
-        static: dict[str, CompressedImage] = {}
+        static: dict[str, _Image] = {}
         wanted = [*static_topics, *calib_topics, *(image_topics if images else [])]
         for topic, _, data in self._messages(fh, index, wanted, static=True):
             if topic == TOPIC_TASK:
@@ -683,7 +805,7 @@ class EpisodeDataset(Dataset):
             elif topic.endswith("/calibration"):
                 calibs[topic] = CameraCalibration.FromString(data)
             else:
-                static[topic] = CompressedImage.FromString(data)
+                static[topic] = _compressed_image(data)
         for topic in static_topics:
             if topic not in msgs:
                 raise ValueError(f"no message on {topic} at t=0")
@@ -720,8 +842,8 @@ class EpisodeDataset(Dataset):
         )
         poses = np.stack([q[:, 0], q[:, 1], _yaw(q[:, 2], q[:, 3])], axis=-1)
 
-        static_sel: dict[str, CompressedImage] = {}
-        stream: dict[int, dict[str, CompressedImage]] = {}
+        static_sel: dict[str, _Image] = {}
+        stream: dict[int, dict[str, _Image]] = {}
         if images:
             for name in cameras:
                 img = static.get(camera_image_topic(name))
@@ -735,7 +857,7 @@ class EpisodeDataset(Dataset):
                     fh, index, list(sel_topics), static=False
                 ):
                     t = round(log_time / dt_ns)
-                    stream.setdefault(t, {})[sel_topics[topic]] = CompressedImage.FromString(data)
+                    stream.setdefault(t, {})[sel_topics[topic]] = _compressed_image(data)
         return _Raw(
             meta=dict(meta),
             task=task,
@@ -760,7 +882,7 @@ class EpisodeDataset(Dataset):
 
     def _decode_views(
         self,
-        images: Sequence[CompressedImage],
+        images: Sequence[_Image],
         sizes: Sequence[tuple[int, int]],
         out: np.ndarray | None = None,
     ) -> np.ndarray:
@@ -772,20 +894,34 @@ class EpisodeDataset(Dataset):
         elif out.shape != (len(images), 3, H, W):
             raise ValueError(f"batch slot {out.shape} does not fit {(len(images), 3, H, W)}")
         for v, img in enumerate(images):
+            data = img.data
+            factor = 1
+            if self.reduced_decode and sizes[v] != (H, W):
+                stored = jpeg_size(data)
+                if stored is not None:
+                    if stored != sizes[v]:
+                        raise ValueError(
+                            f"image of view {v} is {stored[1]}x{stored[0]}, calibration "
+                            f"says {sizes[v][1]}x{sizes[v][0]}"
+                        )
+                    factor = reduction_factor(stored, (H, W))
+            flags = cv2.IMREAD_COLOR_RGB if factor == 1 else _reduced_flags(cv2, factor)
             try:
-                pixels = cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR_RGB)
+                pixels = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
             except cv2.error as exc:
                 why = f"image of view {v} ({img.format}) does not decode: {exc}"
                 raise ValueError(why) from exc
             if pixels is None:
                 raise ValueError(f"image of view {v} ({img.format}) does not decode")
-            if pixels.shape[:2] != sizes[v]:
+            h, w = sizes[v]
+            if pixels.shape[:2] != (-(-h // factor), -(-w // factor)) or pixels.ndim != 3:
                 raise ValueError(
-                    f"image of view {v} is {pixels.shape[1]}x{pixels.shape[0]}, calibration "
-                    f"says {sizes[v][1]}x{sizes[v][0]}"
+                    f"image of view {v} is {pixels.shape[1] * factor}x"
+                    f"{pixels.shape[0] * factor}, calibration says {w}x{h}"
                 )
             if pixels.shape[:2] != (H, W):
                 pixels = cv2.resize(pixels, (W, H), interpolation=cv2.INTER_AREA)
+            # The channel split is the HWC -> CHW transposition, written straight into ``out``.
             cv2.split(pixels, [out[v, 0], out[v, 1], out[v, 2]])
         return out
 

@@ -24,6 +24,7 @@ from loaders import (
 )
 from loaders.cache import ImageCache
 from loaders.collate import CollateError
+from loaders.dataset import jpeg_size, reduction_factor
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, read_episode
 from schemas.manifest import load_manifest
@@ -107,7 +108,7 @@ def test_views_by_name_and_count(corpus: Path) -> None:
 
 
 def test_resize_matches_inter_area_and_scales_intrinsics(corpus: Path) -> None:
-    ds = EpisodeDataset(corpus, "train", image_size=(48, 60))
+    ds = EpisodeDataset(corpus, "train", image_size=(48, 60), reduced_decode=False)
     item = ds[1]
     ep = read_episode(ds.files[1].path, stream=False)
     assert item["images"].shape == (4, 3, 48, 60)
@@ -123,6 +124,46 @@ def test_resize_matches_inter_area_and_scales_intrinsics(corpus: Path) -> None:
         uk, vk, zk = item["K"][v].double().numpy() @ p_cam[:3]
         assert uk / zk == pytest.approx((u0 + 0.5) * 60 / 144 - 0.5, abs=1e-4)
         assert vk / zk == pytest.approx((v0 + 0.5) * 48 / 96 - 0.5, abs=1e-4)
+
+
+def test_reduced_decoding_is_close_to_full_decode_and_area_resize(corpus: Path) -> None:
+    # 96x144 JPEGs: 48x72 and 40x60 take the 1/2 scale, 24x36 the 1/4, 12x18 the 1/8.
+    for size in ((48, 72), (40, 60), (24, 36), (12, 18)):
+        fast = EpisodeDataset(corpus, "train", image_size=size)
+        exact = EpisodeDataset(corpus, "train", image_size=size, reduced_decode=False)
+        for i in (0, 3):
+            a, b = fast[i]["images"].numpy(), exact[i]["images"].numpy()
+            assert a.shape == b.shape == (4, 3, *size)
+            diff = np.abs(a.astype(np.int16) - b.astype(np.int16))
+            assert diff.mean() <= 2.0, (size, diff.mean())
+            assert not np.array_equal(a, b)  # the reduced path really ran
+            assert torch.equal(fast[i]["K"], exact[i]["K"])
+
+
+def test_reduced_decoding_only_for_jpeg_at_fitting_sizes(corpus: Path) -> None:
+    assert reduction_factor((96, 144), (48, 72)) == 2
+    assert reduction_factor((96, 144), (49, 72)) == 1  # not 2x smaller in height
+    assert reduction_factor((96, 144), (48, 73)) == 1
+    assert reduction_factor((480, 720), (96, 144)) == 4
+    assert reduction_factor((480, 720), (60, 90)) == 8
+    assert reduction_factor((96, 144), (96, 144)) == 1
+    ep = read_episode(EpisodeDataset(corpus, "train").files[0].path, stream=False)
+    jpeg = ep.images["cam0"].data
+    assert jpeg_size(jpeg) == (96, 144)
+    png = read_episode(EpisodeDataset(corpus, "val").files[0].path, stream=False)
+    assert jpeg_size(png.images["cam0"].data) is None
+    assert jpeg_size(b"\xff\xd8\xff") is None  # truncated header
+    # Sizes that do not fit a factor decode in full: identical to the exact path.
+    for size in ((60, 90), (96, 144)):
+        fast = EpisodeDataset(corpus, "train", image_size=size)[2]["images"]
+        exact = EpisodeDataset(corpus, "train", image_size=size, reduced_decode=False)[2]
+        assert torch.equal(fast, exact["images"])
+    # PNG views never take the reduced path, even where the size would allow it.
+    fast = EpisodeDataset(corpus, "val", image_size=(24, 36))[0]["images"]
+    exact = EpisodeDataset(corpus, "val", image_size=(24, 36), reduced_decode=False)[0]
+    assert torch.equal(fast, exact["images"])
+    with pytest.raises(ValueError, match="reduced_decode"):
+        EpisodeDataset(corpus, "train", reduced_decode="yes")  # type: ignore[arg-type]
 
 
 def test_stream_frames(corpus: Path) -> None:
