@@ -5,13 +5,17 @@ included) at batch 1 and 16, the S-MSP / baseline ratio, the uncached decoding t
 (whole prefix and memory re-encoded every step) at batch 1, and training samples/s with
 teacher forcing 1 (one parallel pass) and 0 (step-by-step). Runs in well under a minute::
 
-    python benchmarks/bench_models.py [--threads 1] [--device cpu] [--repeats 5]
+    python benchmarks/bench_models.py [--threads 1] [--device cpu] [--repeats 7]
+
+The machine may be shared: every row is the median of repeats interleaved between the two
+models, and the load average is printed with the table.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 
@@ -78,15 +82,31 @@ def _time(fn, device: torch.device) -> float:
     return time.perf_counter() - tic
 
 
+def _interleaved(fns: dict[str, object], repeats: int, device: torch.device) -> dict[str, float]:
+    """Median seconds of each function, the repeats interleaved so that all see the same load."""
+    times: dict[str, list[float]] = {n: [] for n in fns}
+    for _ in range(repeats):
+        for n, fn in fns.items():
+            times[n].append(_time(fn, device))
+    return {n: statistics.median(t) for n, t in times.items()}
+
+
+def _load() -> str:
+    return ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--repeats", type=int, default=5, help="timed repeats (median reported)")
+    ap.add_argument("--repeats", type=int, default=7, help="timed repeats (median reported)")
     args = ap.parse_args()
+    if args.repeats < 1:
+        raise SystemExit("--repeats must be at least 1")
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     cfg = get_config("tiny")
+    load_before = _load()
     models = {n: build_model(n, cfg.model, seed=0).to(device).eval() for n in ("smsp", "baseline")}
     rows: dict[str, dict[str, float]] = {n: {} for n in models}
 
@@ -94,38 +114,39 @@ def main() -> None:
         batch = batch_to(synthetic_batch(bs, cfg.model.image_size), device)
         for m in models.values():  # warm-up
             m.generate(batch)
-        times: dict[str, list[float]] = {n: [] for n in models}
-        for _ in range(args.repeats):  # interleaved so that both see the same machine load
-            for n, m in models.items():
-                times[n].append(_time(lambda m=m, b=batch: m.generate(b), device))
-        for n in models:
-            rows[n][f"ms/traj b={bs}"] = 1e3 * statistics.median(times[n]) / bs
+        fns = {n: (lambda m=m, b=batch: m.generate(b)) for n, m in models.items()}
+        for n, t in _interleaved(fns, args.repeats, device).items():
+            rows[n][f"ms/traj b={bs}"] = 1e3 * t / bs
 
     batch = batch_to(synthetic_batch(1, cfg.model.image_size), device)
-    for n, m in models.items():
-        t = [_time(lambda m=m: m.generate(batch, use_cache=False), device) for _ in range(2)]
-        rows[n]["ms/traj uncached b=1"] = 1e3 * min(t)
+    fns = {n: (lambda m=m: m.generate(batch, use_cache=False)) for n, m in models.items()}
+    for n, t in _interleaved(fns, max(1, args.repeats // 3), device).items():
+        rows[n]["ms/traj uncached b=1"] = 1e3 * t
 
     bs = cfg.train.batch_size
     batch = batch_to(synthetic_batch(bs, cfg.model.image_size, seed=1), device)
-    for n in models:
-        model = build_model(n, cfg.model, seed=0).to(device)
-        opt = make_optimizer(model, cfg)
-        gen = torch.Generator().manual_seed(0)
-        for tf, label in ((1.0, "train samples/s tf=1"), (0.0, "train samples/s tf=0")):
-            train_step(model, batch, opt, cfg, tf, 1.0, gen)  # warm-up
+    trained = {n: build_model(n, cfg.model, seed=0).to(device) for n in models}
+    opts = {n: make_optimizer(m, cfg) for n, m in trained.items()}
+    gens = {n: torch.Generator().manual_seed(0) for n in models}
+    for tf, label in ((1.0, "train samples/s tf=1"), (0.0, "train samples/s tf=0")):
 
-            def step(model=model, opt=opt, tf=tf, gen=gen, b=batch):
-                train_step(model, b, opt, cfg, tf, 1.0, gen)
+        def step(n: str, tf: float = tf) -> None:
+            train_step(trained[n], batch, opts[n], cfg, tf, 1.0, gens[n])
 
-            t = [_time(step, device) for _ in range(3)]
-            rows[n][label] = bs / statistics.median(t)
-        rows[n]["parameters (M)"] = parameter_count(model) / 1e6
+        for n in models:  # warm-up
+            step(n)
+        fns = {n: (lambda n=n: step(n)) for n in models}
+        for n, t in _interleaved(fns, max(1, args.repeats // 2), device).items():
+            rows[n][label] = bs / t
+    for n, m in trained.items():
+        rows[n]["parameters (M)"] = parameter_count(m) / 1e6
 
     cols = list(rows["smsp"])
     print(
         f"device {device}, threads {args.threads}, tiny config "
-        f"(d={cfg.model.d_model}, views 4×{cfg.model.image_size}, T={cfg.model.horizon})\n"
+        f"(d={cfg.model.d_model}, views 4×{cfg.model.image_size}, T={cfg.model.horizon}); "
+        f"medians of {args.repeats} interleaved repeats (fewer for the slow rows)\n"
+        f"load average (1, 5, 15 min) before: {load_before}; after: {_load()}\n"
     )
     print("| metric | S-MSP | baseline | S-MSP / baseline |")
     print("| --- | ---: | ---: | ---: |")

@@ -11,7 +11,7 @@ costs one token's work instead of re-encoding the whole memory and prefix.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -108,10 +108,11 @@ class DecoderBlock(nn.Module):
         x = x + self.drop(self.cross_attn.attend(self.norm_cross(x), *mem_kv, mask=mem_mask))
         return self._ffn(x, buckets)
 
-    def step(
-        self, x: Tensor, cache: _BlockCache, mem_mask: Tensor, buckets: Tensor, index: int
-    ) -> tuple[Tensor, RoutingInfo | None]:
-        """One step ``x [B, 1, d]`` at position ``index``, appending to the self-attention cache."""
+    def step(self, x: Tensor, cache: _BlockCache, mem_mask: Tensor | None, index: int) -> Tensor:
+        """One step ``x [B, 1, d]`` at position ``index``, appending to the self-attention cache.
+
+        ``mem_mask`` is the additive ``[B, 1, 1, M]`` float mask of the memory (None: no padding).
+        """
         hs = self.norm_self(x)
         k, v = self.self_attn.keys_values(hs)
         if cache.inplace:
@@ -121,14 +122,14 @@ class DecoderBlock(nn.Module):
             cache.k = torch.cat([cache.k[:, :, :index], k], dim=2)
             cache.v = torch.cat([cache.v[:, :, :index], v], dim=2)
         k_all, v_all = cache.k[:, :, : index + 1], cache.v[:, :, : index + 1]
-        x = x + self.drop(self.self_attn.attend(hs, k_all, v_all))
-        x = x + self.drop(
-            self.cross_attn.attend(self.norm_cross(x), cache.mem_k, cache.mem_v, mask=mem_mask)
-        )
-        if cache.plan is not None:
-            out, info = self.ffn.step(self.norm_ffn(x)[:, 0], cache.plan, index)
-            return x + self.drop(out[:, None]), info
-        return self._ffn(x, buckets)
+        drop = self.training and self.drop.p > 0
+        out = self.self_attn.attend(hs, k_all, v_all)
+        x = x + (self.drop(out) if drop else out)
+        out = self.cross_attn.attend(self.norm_cross(x), cache.mem_k, cache.mem_v, mask=mem_mask)
+        x = x + (self.drop(out) if drop else out)
+        h = self.norm_ffn(x)[:, 0]
+        out = self.ffn.step(h, cache.plan, index) if cache.plan is not None else self.ffn.step(h)
+        return x + (self.drop(out) if drop else out)[:, None]
 
 
 @dataclass
@@ -138,7 +139,7 @@ class _BlockCache:
     mem_k: Tensor  # [B, h, M, dh] cross-attention keys of the memory (computed once)
     mem_v: Tensor  # [B, h, M, dh]
     inplace: bool  # preallocated buffers written in place (no autograd), else grown
-    plan: StepPlan | None = None  # fused one-token MoE tensors (MoE blocks with scalar α)
+    plan: StepPlan | None = None  # fused one-token MoE tensors and routing (MoE blocks)
 
 
 @dataclass
@@ -146,9 +147,8 @@ class DecoderCache:
     """Per-block caches of one decoding run and the number of steps decoded so far."""
 
     blocks: list[_BlockCache]
-    mem_mask: Tensor  # [B, 1, 1, M] True where the memory token is real
+    mem_mask: Tensor | None  # [B, 1, 1, M] additive: 0 for real memory tokens, −inf for padding
     length: int = 0
-    routing: list[list[RoutingInfo]] = field(default_factory=list)  # per MoE block, per step
 
 
 class TrajectoryDecoder(nn.Module):
@@ -203,19 +203,28 @@ class TrajectoryDecoder(nn.Module):
             buf = memory.new_zeros(b, self.num_heads, self.horizon if inplace else 0, dh)
             plan = block.ffn.prepare(buckets) if block.is_moe else None
             blocks.append(_BlockCache(buf, buf.clone(), mk, mv, inplace, plan))
-        n_moe = sum(blk.is_moe for blk in self.blocks)
-        return DecoderCache(blocks, self._mask(mem_mask), 0, [[] for _ in range(n_moe)])
+        # An additive float mask spares attention a conversion at every step; None if unpadded.
+        mask = None
+        if not bool(mem_mask.all()):
+            mask = torch.zeros(mem_mask.shape, dtype=memory.dtype, device=memory.device)
+            mask = self._mask(mask.masked_fill(~mem_mask, float("-inf")))
+        return DecoderCache(blocks, mask, 0)
 
-    def step(self, x: Tensor, cache: DecoderCache, buckets: Tensor) -> Tensor:
-        """Decode the next step from its query token ``x [B, 1, d]``; ``buckets [B]``."""
+    def step(self, x: Tensor, cache: DecoderCache) -> Tensor:
+        """Decode the next step from its query token ``x [B, 1, d]``."""
         index = cache.length
         if index >= self.horizon:
             raise ValueError(f"cache is full: {self.horizon} steps already decoded")
-        j = 0
         for block, bc in zip(self.blocks, cache.blocks, strict=True):
-            x, info = block.step(x, bc, cache.mem_mask, buckets[:, None], index)
-            if info is not None:
-                cache.routing[j].append(info)
-                j += 1
+            x = block.step(x, bc, cache.mem_mask, index)
         cache.length = index + 1
         return self.norm(x)
+
+    def routing(self, cache: DecoderCache) -> list[RoutingInfo]:
+        """Routing of the steps decoded so far, one record per MoE block, tokens flattened
+        over ``(B, steps)``."""
+        return [
+            block.ffn.routing(bc.plan)
+            for block, bc in zip(self.blocks, cache.blocks, strict=True)
+            if bc.plan is not None
+        ]

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -29,6 +29,9 @@ from torch import Tensor, nn
 from schemas.stl import StlToken
 
 FREE_BUCKET = 0
+# From this many tokens on, a full-sequence pass groups the tokens by bucket and runs only each
+# bucket's experts; below it one fused pass over all experts costs less (measured on CPU).
+GROUPED_MIN_TOKENS = 128
 
 
 def compute_buckets(stl_tokens: Sequence[StlToken], horizon: int, num_bands: int) -> Tensor:
@@ -75,6 +78,13 @@ class DenseFFN(nn.Module):
 
     def forward(self, h: Tensor) -> Tensor:
         return self.fc2(self.dropout(F.gelu(self.fc1(h))))
+
+    def step(self, h: Tensor) -> Tensor:
+        """:meth:`forward` on one token per sample ``h [B, d]``, without module-call overhead."""
+        hidden = F.gelu(torch.addmm(self.fc1.bias, h, self.fc1.weight.T))
+        if self.training and self.dropout.p > 0:
+            hidden = self.dropout(hidden)
+        return torch.addmm(self.fc2.bias, hidden, self.fc2.weight.T)
 
 
 @dataclass
@@ -133,8 +143,9 @@ class HKVMoE(nn.Module):
         """The blend gate α ∈ (0, 1), ``[1]`` or ``[d]``."""
         return torch.sigmoid(self.alpha_logit)
 
-    def route(self, h: Tensor, buckets: Tensor) -> tuple[Tensor, RoutingInfo]:
-        """Dense ``[N, E]`` mixture weights (zero outside the top-k of each token's bucket)."""
+    def _gates(self, h: Tensor, buckets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Gate distribution ``[N, E']`` over each token's bucket, the chosen slots ``[N, k]``
+        and the mixture weights ``[N, E']`` (the gates, zero outside the top-k)."""
         q = self.router_query(h)  # [N, dk]
         keys = self.expert_keys[buckets]  # [N, E', dk]
         logits = torch.einsum("nk,nek->ne", q, keys) / (
@@ -143,11 +154,14 @@ class HKVMoE(nn.Module):
         probs = logits.softmax(-1)
         if self.top_k == self.experts_per_bucket:
             selected = torch.arange(self.top_k, device=h.device).expand(h.shape[0], -1)
-            weights_in_bucket = probs
-        else:
-            selected = probs.topk(self.top_k, dim=-1).indices
-            keep = torch.zeros_like(probs).scatter_(-1, selected, 1.0)
-            weights_in_bucket = probs * keep
+            return probs, selected, probs
+        selected = probs.topk(self.top_k, dim=-1).indices
+        keep = torch.zeros_like(probs).scatter_(-1, selected, 1.0)
+        return probs, selected, probs * keep
+
+    def route(self, h: Tensor, buckets: Tensor) -> tuple[Tensor, RoutingInfo]:
+        """Dense ``[N, E]`` mixture weights (zero outside the top-k of each token's bucket)."""
+        probs, selected, weights_in_bucket = self._gates(h, buckets)
         n = self.num_buckets * self.experts_per_bucket
         cols = buckets[:, None] * self.experts_per_bucket + torch.arange(
             self.experts_per_bucket, device=h.device
@@ -159,68 +173,168 @@ class HKVMoE(nn.Module):
         """``h [..., d]`` with ``buckets [...]`` → (``[..., d]``, routing of the flat tokens)."""
         shape = h.shape
         x = h.reshape(-1, shape[-1])
-        weights, info = self.route(x, buckets.reshape(-1))
-        n = weights.shape[1]
-        hidden = F.gelu(torch.addmm(self.b1, x, self.w1)).view(-1, n, self.ffn_dim)
-        hidden = self.dropout(hidden) * weights[:, :, None]
-        moe = torch.addmm(weights @ self.b2, hidden.reshape(x.shape[0], -1), self.w2.flatten(0, 1))
+        flat = buckets.reshape(-1)
+        if x.shape[0] < GROUPED_MIN_TOKENS:
+            weights, info = self.route(x, flat)
+            moe = self._mix_all(x, weights)
+        else:
+            probs, selected, weights_in_bucket = self._gates(x, flat)
+            info = RoutingInfo(probs, flat, selected)
+            moe = self._mix_grouped(x, flat, weights_in_bucket)
         out = self.shared(x) + self.alpha * moe
         return out.view(shape), info
 
-    def prepare(self, buckets: Tensor) -> StepPlan | None:
-        """A :class:`StepPlan` for the buckets ``[B, T]`` of a run (None for channel-wise α,
-        which :meth:`forward` handles)."""
-        if self.alpha_logit.numel() != 1:
-            return None
-        scale = 1.0 / (math.sqrt(self.router_dim) * self.temperature)
-        folded = torch.einsum("kd,bek->bde", self.router_query.weight, self.expert_keys) * scale
-        n, e = self.num_buckets * self.experts_per_bucket, self.experts_per_bucket
-        cols = 1 + buckets[..., None] * e + torch.arange(e, device=buckets.device)  # [B, T, E']
-        spread = F.one_hot(cols, 1 + n).to(folded.dtype) * self.alpha
-        unit = torch.zeros(1 + n, dtype=folded.dtype, device=folded.device)
-        unit[0] = 1.0
-        sh = self.shared
-        return StepPlan(
-            router=folded[buckets],
-            spread=spread,
-            buckets=buckets,
-            unit=unit,
-            w1=torch.cat([sh.fc1.weight.T, self.w1], dim=1),
-            b1=torch.cat([sh.fc1.bias, self.b1]),
-            w2=torch.cat([sh.fc2.weight.T, self.w2.flatten(0, 1)], dim=0),
-            b2=torch.cat([sh.fc2.bias[None], self.b2], dim=0),
-        )
+    def _mix_all(self, x: Tensor, weights: Tensor) -> Tensor:
+        """Expert mixture ``[N, d]`` running every expert on every token (dense weights)."""
+        n = weights.shape[1]
+        hidden = F.gelu(torch.addmm(self.b1, x, self.w1)).view(-1, n, self.ffn_dim)
+        hidden = self.dropout(hidden) * weights[:, :, None]
+        return torch.addmm(weights @ self.b2, hidden.reshape(x.shape[0], -1), self.w2.flatten(0, 1))
 
-    def step(self, h: Tensor, plan: StepPlan, index: int) -> tuple[Tensor, RoutingInfo]:
+    def _mix_grouped(self, x: Tensor, buckets: Tensor, weights: Tensor) -> Tensor:
+        """Expert mixture ``[N, d]`` with the tokens grouped by bucket, each group running only
+        its bucket's ``E'`` experts (in-bucket weights ``[N, E']``)."""
+        e, f = self.experts_per_bucket, self.ffn_dim
+        order = torch.argsort(buckets, stable=True)
+        counts = torch.bincount(buckets, minlength=self.num_buckets).tolist()
+        xs, ws = x[order], weights[order]
+        parts, start = [], 0
+        for u, count in enumerate(counts):
+            if count == 0:
+                continue
+            cols, rows = slice(u * e * f, (u + 1) * e * f), slice(u * e, (u + 1) * e)
+            xu, wu = xs[start : start + count], ws[start : start + count]
+            hidden = F.gelu(torch.addmm(self.b1[cols], xu, self.w1[:, cols])).view(count, e, f)
+            hidden = self.dropout(hidden) * wu[:, :, None]
+            bias = wu @ self.b2[rows]
+            parts.append(torch.addmm(bias, hidden.view(count, -1), self.w2[rows].flatten(0, 1)))
+            start += count
+        return torch.empty_like(x).index_copy(0, order, torch.cat(parts))
+
+    def prepare(self, buckets: Tensor) -> StepPlan:
+        """A :class:`StepPlan` for the buckets ``[B, T]`` of a run, built before decoding.
+
+        Every step only needs the experts of the buckets present in the batch at that step, a
+        set ``U`` (usually one or two buckets). For each distinct ``U`` of the run the shared
+        FFN, ``U``'s experts and ``U``'s router (``W_qᵀ K_bᵀ``, folded) are fused into one
+        first-layer matmul and one second-layer matmul, with α folded into the expert rows;
+        where a step mixes buckets, each row's first-layer bias masks the other buckets' router
+        logits with −inf.
+        """
+        if buckets.ndim != 2:
+            raise ValueError(f"buckets must be [B, T], got shape {tuple(buckets.shape)}")
+        e, f, nb = self.experts_per_bucket, self.ffn_dim, self.num_buckets
+        d = self.w1.shape[0]
+        dev = buckets.device
+        scale = 1.0 / (math.sqrt(self.router_dim) * self.temperature)
+        router = torch.einsum("kd,bek->dbe", self.router_query.weight, self.expert_keys) * scale
+        sh = self.shared
+        fc1_t, fc2_t, alpha = sh.fc1.weight.T, sh.fc2.weight.T, self.alpha
+        # Views indexed by bucket: [d, bucket, E'·f], [bucket, E'·f], [bucket, E'·f, d] and
+        # [bucket, E', d], the last two with α folded in.
+        w1, b1 = self.w1.view(d, nb, e * f), self.b1.view(nb, e * f)
+        w2, b2 = (self.w2 * alpha).view(nb, e * f, d), (self.b2 * alpha).view(nb, e, d)
+        zeros = self.b1.new_zeros(nb * e)
+        fused: dict[tuple[int, ...], _FusedFFN] = {}
+        rows: dict[tuple[int, ...], tuple[Tensor, Tensor | None]] = {}
+        steps: list[_FusedFFN] = []
+        first_bias: list[Tensor] = []
+        gather: list[Tensor | None] = []
+        for column in buckets.detach().T.tolist():  # [T][B]
+            col = tuple(column)
+            key = tuple(sorted(set(col)))
+            if key not in fused:
+                fused[key] = _FusedFFN(
+                    w1=torch.cat(
+                        [fc1_t, *(w1[:, u] for u in key), *(router[:, u] for u in key)], 1
+                    ),
+                    b1=torch.cat([sh.fc1.bias, *(b1[u] for u in key), zeros[: len(key) * e]]),
+                    w2=torch.cat([fc2_t, *(w2[u] for u in key)]),
+                    b2_shared=sh.fc2.bias,
+                    b2=torch.cat([b2[u] for u in key]),
+                    n_hidden=(1 + len(key) * e) * f,
+                )
+            if col not in rows:
+                fw = fused[key]
+                if len(key) == 1:
+                    rows[col] = (fw.b1, None)
+                else:
+                    # −inf on the router logits of the other buckets of U: one softmax over all
+                    # of U's logits then gives each row the gates of its own bucket, else 0.
+                    pos = [key.index(u) for u in col]
+                    block = torch.tensor(
+                        [[0.0 if p == q else -math.inf for q in pos] for p in range(len(key))],
+                        dtype=fw.b1.dtype,
+                        device=dev,
+                    ).T.repeat_interleave(e, dim=1)
+                    bias = fw.b1.expand(len(col), -1).clone()
+                    bias[:, fw.n_hidden :] = block
+                    rows[col] = (
+                        bias,  # [B, (1+|U|E')·f + |U|E'] first-layer bias with the mask
+                        torch.tensor([[p * e + j for j in range(e)] for p in pos], device=dev),
+                    )
+            steps.append(fused[key])
+            first_bias.append(rows[col][0])
+            gather.append(rows[col][1])
+        return StepPlan(steps, first_bias, gather, buckets)
+
+    def step(self, h: Tensor, plan: StepPlan, index: int) -> Tensor:
         """The layer for one token per sample, ``h [B, d]`` at step ``index``; equals
-        :meth:`forward` on those tokens."""
-        probs = torch.bmm(h[:, None], plan.router[:, index]).softmax(-1)  # [B, 1, E']
-        if self.top_k < self.experts_per_bucket:
-            selected = probs[:, 0].topk(self.top_k, dim=-1).indices
-            mix = probs * torch.zeros_like(probs[:, 0]).scatter_(-1, selected, 1.0)[:, None]
+        :meth:`forward` on those tokens. The step's routing is recorded in ``plan``."""
+        fw = plan.steps[index]
+        b, e = h.shape[0], self.experts_per_bucket
+        z = torch.addmm(plan.first_bias[index], h, fw.w1)
+        mix = z[:, fw.n_hidden :].softmax(-1)  # [B, |U|E'], zero outside the row's bucket
+        gather = plan.gather[index]
+        row = mix if gather is None else mix.gather(1, gather)
+        plan.probs.append(row)
+        if self.top_k < e:
+            selected = row.topk(self.top_k, dim=-1).indices
+            plan.selected.append(selected)
+            mix = mix * torch.zeros_like(mix).scatter_(-1, mix.topk(self.top_k).indices, 1.0)
+        hidden = F.gelu(z[:, : fw.n_hidden]).view(b, -1, self.ffn_dim)
+        if self.training and self.dropout.p > 0:
+            hidden = self.dropout(hidden)
+        if torch.is_grad_enabled():
+            hidden = hidden * F.pad(mix, (1, 0), value=1.0)[:, :, None]
         else:
-            selected = torch.arange(self.top_k, device=h.device).expand(h.shape[0], -1)
-            mix = probs
-        s = torch.baddbmm(plan.unit, mix, plan.spread[:, index])[:, 0]  # [B, 1+E]
-        hidden = F.gelu(torch.addmm(plan.b1, h, plan.w1)).view(h.shape[0], -1, self.ffn_dim)
-        hidden = self.dropout(hidden) * s[:, :, None]
-        out = torch.addmm(s @ plan.b2, hidden.flatten(1), plan.w2)
-        return out, RoutingInfo(probs[:, 0], plan.buckets[:, index], selected)
+            hidden[:, 1:].mul_(mix[:, :, None])
+        bias = torch.addmm(fw.b2_shared, mix, fw.b2)
+        return torch.addmm(bias, hidden.view(b, -1), fw.w2)
+
+    def routing(self, plan: StepPlan) -> RoutingInfo:
+        """Routing of the steps decoded with ``plan``, tokens flattened over ``(B, steps)``."""
+        probs = torch.stack(plan.probs, 1).flatten(0, 1)
+        if plan.selected:
+            selected = torch.stack(plan.selected, 1).flatten(0, 1)
+        else:
+            selected = torch.arange(self.top_k, device=probs.device).expand(probs.shape[0], -1)
+        buckets = plan.buckets[:, : len(plan.probs)].flatten()
+        return RoutingInfo(probs, buckets, selected)
+
+
+@dataclass
+class _FusedFFN:
+    """The shared FFN, the experts of a bucket set ``U`` and their router in two matmuls."""
+
+    w1: Tensor  # [d, (1+|U|E')·f + |U|E'] shared fc1 | U's expert fc1 | folded router of U
+    b1: Tensor  # [(1+|U|E')·f + |U|E'] (zero for the router columns)
+    w2: Tensor  # [(1+|U|E')·f, d] shared fc2 then α · U's expert fc2
+    b2_shared: Tensor  # [d]
+    b2: Tensor  # [|U|E', d] α · U's expert biases
+    n_hidden: int  # (1+|U|E')·f, where the router logits start
 
 
 @dataclass
 class StepPlan:
-    """Tensors of one decoding run for :meth:`HKVMoE.step`: the router folded per step,
-    the dense and expert FFNs fused into two matmuls, α folded into the mixture weights."""
+    """Tensors of one decoding run for :meth:`HKVMoE.step`, and its routing so far."""
 
-    router: Tensor  # [B, T, d, E'] W_qᵀ K_bᵀ / (√d_k·τ) of each step's bucket
-    spread: Tensor  # [B, T, E', 1+E] α at (slot, 1 + global expert column), else 0
+    steps: list[_FusedFFN]  # per step, the fused FFN of the buckets present at that step
+    first_bias: list[Tensor]  # per step first-layer bias, [B, ·] masking other buckets if |U| > 1
+    gather: list[Tensor | None]  # per step [B, E'] columns of each row's bucket (None: |U| = 1)
     buckets: Tensor  # [B, T]
-    unit: Tensor  # [1+E] one-hot of the shared path
-    w1: Tensor  # [d, (1+E)·f] shared fc1 then every expert's first layer
-    b1: Tensor  # [(1+E)·f]
-    w2: Tensor  # [(1+E)·f, d]
-    b2: Tensor  # [1+E, d] shared fc2 bias then expert biases
+    probs: list[Tensor] = field(default_factory=list)  # per decoded step [B, E'] gates
+    selected: list[Tensor] = field(default_factory=list)  # per step [B, k] (top-k < E' only)
 
 
 def moe_regularizers(infos: Sequence[RoutingInfo], num_buckets: int) -> dict[str, Tensor]:

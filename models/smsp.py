@@ -175,21 +175,13 @@ class SMSP(nn.Module):
         out = []
         for i in range(self.cfg.horizon):
             x = self.decoder.embed(self._frames(prev, arena), i)
-            h = self.decoder.step(x, cache, mem.buckets[:, i])
+            h = self.decoder.step(x, cache)
             pose = self._step_pose(prev, self.head(h), limits)
             out.append(pose)
             prev = pose.detach()
             if gt is not None and use_gt is not None:
                 prev = torch.where(use_gt[:, i, None, None], gt[:, i : i + 1], prev)
-        routing = [
-            RoutingInfo(
-                torch.stack([r.probs for r in steps], 1).flatten(0, 1),
-                torch.stack([r.buckets for r in steps], 1).flatten(0, 1),
-                torch.stack([r.selected for r in steps], 1).flatten(0, 1),
-            )
-            for steps in cache.routing
-        ]
-        return ModelOutput(torch.cat(out, dim=1), routing)
+        return ModelOutput(torch.cat(out, dim=1), self.decoder.routing(cache))
 
     def generate(self, batch: Mapping[str, Any], use_cache: bool = True) -> ModelOutput:
         """Free-running rollout from ``p0`` (no gradient).

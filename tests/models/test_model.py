@@ -215,6 +215,17 @@ def test_cached_decoding_equals_full_decoding(models, name):
     assert torch.allclose(cached, naive, atol=1e-4)
 
 
+@pytest.mark.parametrize("name", ["smsp", "baseline"])
+def test_cached_decoding_of_an_unpadded_batch_equals_full_decoding(models, name):
+    batch = make_batch(2, seed=5, formulas=(FORMULAS[0],))  # same formula: no memory padding
+    assert batch["stl_mask"].all()
+    cached = models[name].generate(batch, use_cache=True)
+    naive = models[name].generate(batch, use_cache=False)
+    assert torch.allclose(cached.trajectory, naive.trajectory, atol=1e-4)
+    for a, b in zip(cached.routing, naive.routing, strict=True):
+        assert torch.equal(a.buckets, b.buckets) and torch.allclose(a.probs, b.probs, atol=1e-5)
+
+
 def test_rollout_is_feasible_by_construction_and_yaw_wrapped(models):
     model = models["smsp"]
     batch = make_batch(2, seed=3)
@@ -278,6 +289,66 @@ def test_moe_routes_only_inside_the_bucket():
     assert moe.alpha.item() == pytest.approx(1 / (1 + math.exp(4)), rel=1e-5)
     reg = moe_regularizers([info], 7)
     assert reg["balance"].item() >= -1e-6 and 0 <= reg["entropy"].item() <= 1
+
+
+@pytest.mark.parametrize("top_k", [1, 2])
+def test_moe_long_sequences_grouped_by_bucket_equal_short_chunks(top_k):
+    from models.moe import GROUPED_MIN_TOKENS
+
+    gen = torch.Generator().manual_seed(4)
+    moe = HKVMoE(16, 24, 7, 2, top_k, 8, alpha_init=0.0)
+    n = 3 * GROUPED_MIN_TOKENS
+    buckets = torch.randint(0, 7, (3, n // 3), generator=gen)
+    buckets[buckets == 4] = 5  # one bucket has no token
+    h = torch.randn(3, n // 3, 16, generator=gen, requires_grad=True)
+    long, info = moe(h, buckets)  # one pass over every token: grouped by bucket
+    chunks = [moe(h[:, i : i + 16], buckets[:, i : i + 16]) for i in range(0, n // 3, 16)]
+    short = torch.cat([c[0] for c in chunks], dim=1)  # short passes: every expert, masked
+    assert torch.allclose(long, short, atol=1e-5)
+    probs = torch.cat([c[1].probs.view(3, -1, 2) for c in chunks], 1).flatten(0, 1)
+    assert torch.allclose(info.probs, probs, atol=1e-6)
+    params = [h, *moe.parameters()]
+    g_long = torch.autograd.grad((long * long).sum(), params)
+    g_short = torch.autograd.grad((short * short).sum(), params)
+    for a, b in zip(g_long, g_short, strict=True):
+        assert torch.allclose(a, b, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("experts", "top_k", "alpha_mode"), [(2, 2, "scalar"), (3, 2, "scalar"), (3, 1, "channel")]
+)
+def test_moe_step_plan_equals_forward_with_mixed_buckets(experts, top_k, alpha_mode):
+    gen = torch.Generator().manual_seed(3)
+    moe = HKVMoE(16, 24, 7, experts, top_k, 8, alpha_mode=alpha_mode, alpha_init=0.5)
+    with torch.no_grad():
+        moe.b1.normal_(generator=gen)  # distinct biases so that a wrong expert cannot pass
+        moe.alpha_logit.normal_(generator=gen)
+    # Rows share a bucket at some steps and mix up to five buckets at others.
+    buckets = torch.randint(0, 7, (5, 12), generator=gen)
+    buckets[:, :3] = 2
+    buckets[:2, 3:6] = 0
+    h = torch.randn(5, 12, 16, generator=gen, requires_grad=True)
+    for grad in (False, True):
+        with torch.set_grad_enabled(grad):
+            plan = moe.prepare(buckets)
+            stepped = torch.stack([moe.step(h[:, t], plan, t) for t in range(12)], dim=1)
+            ref, info = moe(h, buckets)
+            assert torch.allclose(stepped, ref, atol=1e-5)
+            routed = moe.routing(plan)
+            assert torch.equal(routed.buckets, info.buckets)
+            assert torch.allclose(routed.probs, info.probs, atol=1e-6)
+            assert torch.equal(routed.selected.sort(-1).values, info.selected.sort(-1).values)
+    # Gradients through the plan (scheduled-sampling training) equal those of forward.
+    params = [h, *moe.parameters()]
+    loss = (stepped * torch.linspace(-1, 1, 16)).sum() + routed.probs.pow(2).sum()
+    g_step = torch.autograd.grad(loss, params, allow_unused=True)
+    ref_loss = (ref * torch.linspace(-1, 1, 16)).sum() + info.probs.pow(2).sum()
+    g_ref = torch.autograd.grad(ref_loss, params, allow_unused=True)
+    for a, b in zip(g_step, g_ref, strict=True):
+        assert (a is None) == (b is None)
+        assert a is None or torch.allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="buckets"):
+        moe.prepare(buckets[0])
 
 
 def test_moe_regularizers_vanish_for_uniform_gates():
