@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
@@ -514,6 +515,16 @@ class Trainer:
                     totals[key] = totals.get(key, 0.0) + float(value) * b
                 count += b
         core.train()
+        if self.world > 1:  # every rank saw its own shard: sum over ranks so all agree on best
+            keys = sorted(totals)
+            packed = torch.tensor(
+                [totals[k] for k in keys] + [float(count)],
+                dtype=torch.float64,
+                device=self.device if self.device.type == "cuda" else "cpu",
+            )
+            torch.distributed.all_reduce(packed)
+            totals = dict(zip(keys, packed[:-1].tolist(), strict=True))
+            count = int(packed[-1].item())
         if count == 0:
             return None
         mean = {k: v / count for k, v in totals.items()}

@@ -136,3 +136,76 @@ def test_too_few_episodes_for_a_batch(tmp_path):
     cfg = dataclasses.replace(_config(), train=TrainConfig(batch_size=8))
     with pytest.raises(TrainingError, match="fewer than one batch"):
         Trainer("baseline", cfg, tmp_path, progress=False).fit(make_items(3))
+
+
+def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
+    """Two gloo processes train one model: the same checkpoint, the same best validation loss."""
+    import os
+    import re
+    import subprocess
+    import sys
+
+    corpus = tmp_path / "corpus"
+    build = [
+        sys.executable,
+        "-m",
+        "datagen.cli",
+        "build",
+        "--out",
+        str(corpus),
+        "--quiet",
+        "--episodes",
+        "4",
+        "--views",
+        "4",
+        "--height",
+        "96",
+        "--width",
+        "144",
+        "--frame-stride",
+        "40",
+        "--episodes-per-layout",
+        "4",
+        "--workers",
+        "1",
+    ]
+    for split in ("train", "val"):
+        subprocess.run([*build, "--split", split], check=True, capture_output=True, timeout=300)
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node=2",
+            "-m",
+            "models.cli",
+            "train",
+            "--model",
+            "smsp",
+            "--data",
+            str(corpus),
+            "--out",
+            str(run_dir),
+            "--max-steps",
+            "2",
+            "--batch-size",
+            "1",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    best = re.findall(r"best ([0-9.]+)", proc.stdout)
+    assert len(best) == 2 and best[0] == best[1]
+    with (run_dir / "metrics.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["step"]) for r in rows if r["split"] == "train"][-1] == 2
+    assert any(r["split"] == "val" for r in rows)
+    assert load_checkpoint(run_dir / "checkpoints" / "last.pt")["step"] == 2
