@@ -296,7 +296,15 @@ def main(argv: list[str] | None = None) -> int:
         for title, settings in groups:
             rows = []
             for name, extra in settings:
-                tag = "ablation-" + "-".join(extra).replace("--", "").replace(".", "p")
+                # The default setting of each factor is the same run: train it once.
+                is_default = extra in (
+                    ["--gamma", "0.2"],
+                    ["--stl-k", "300.0"],
+                    ["--image-size", profile.image_sizes[0]],
+                )
+                tag = "ablation-" + (
+                    "default" if is_default else "-".join(extra).replace("--", "").replace(".", "p")
+                )
                 ckpt = train(
                     profile,
                     corpus,
