@@ -37,6 +37,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
@@ -126,43 +127,54 @@ def _consecutive_views(tensors: Sequence[torch.Tensor], shape: tuple[int, ...]) 
 
 def _pad_obstacles(items: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
     batch = len(items)
-    n_obs = max(int(it["obstacles"].shape[0]) for it in items)
-    n_vert = max(int(it["obstacles"].shape[1]) for it in items)
-    obstacles = torch.zeros((batch, n_obs, n_vert, 2), dtype=torch.float32)
-    obstacle_mask = torch.zeros((batch, n_obs), dtype=torch.bool)
-    vertex_mask = torch.zeros((batch, n_obs, n_vert), dtype=torch.bool)
-    for i, it in enumerate(items):
-        o, p = int(it["obstacles"].shape[0]), int(it["obstacles"].shape[1])
-        obstacles[i, :o, :p] = torch.as_tensor(it["obstacles"], dtype=torch.float32)
-        obstacle_mask[i, :o] = torch.as_tensor(it["obstacle_mask"], dtype=torch.bool)
-        vertex_mask[i, :o, :p] = torch.as_tensor(it["vertex_mask"], dtype=torch.bool)
-    return {"obstacles": obstacles, "obstacle_mask": obstacle_mask, "vertex_mask": vertex_mask}
+    parts = [
+        (
+            np.asarray(it["obstacles"], dtype=np.float32),
+            np.asarray(it["obstacle_mask"], dtype=bool),
+            np.asarray(it["vertex_mask"], dtype=bool),
+        )
+        for it in items
+    ]
+    n_obs = max(o.shape[0] for o, _, _ in parts)
+    n_vert = max(o.shape[1] for o, _, _ in parts)
+    obstacles = np.zeros((batch, n_obs, n_vert, 2), dtype=np.float32)
+    obstacle_mask = np.zeros((batch, n_obs), dtype=bool)
+    vertex_mask = np.zeros((batch, n_obs, n_vert), dtype=bool)
+    for i, (o, om, vm) in enumerate(parts):
+        n, p = o.shape[:2]
+        obstacles[i, :n, :p] = o
+        obstacle_mask[i, :n] = om
+        vertex_mask[i, :n, :p] = vm
+    return {
+        "obstacles": torch.from_numpy(obstacles),
+        "obstacle_mask": torch.from_numpy(obstacle_mask),
+        "vertex_mask": torch.from_numpy(vertex_mask),
+    }
 
 
 def _pad_tokens(token_lists: Sequence[Sequence[StlToken]], horizon: int) -> dict[str, torch.Tensor]:
     batch = len(token_lists)
-    length = max((len(t) for t in token_lists), default=0)
-    ids = torch.full((batch, length), PAD_ID, dtype=torch.int64)
-    intervals = torch.zeros((batch, length, 2), dtype=torch.float32)
-    depth = torch.zeros((batch, length), dtype=torch.int64)
-    arity = torch.zeros((batch, length), dtype=torch.int64)
-    mask = torch.zeros((batch, length), dtype=torch.bool)
+    lengths = np.array([len(t) for t in token_lists], dtype=np.int64)
+    length = int(lengths.max(initial=0))
+    mask = np.arange(length) < lengths[:, None]
     scale = 1.0 / float(horizon) if horizon > 0 else 0.0
-    for i, tokens in enumerate(token_lists):
-        n = len(tokens)
-        if n == 0:
-            continue
-        ids[i, :n] = torch.tensor([token_id(t) for t in tokens], dtype=torch.int64)
-        intervals[i, :n] = torch.tensor([(t.a * scale, t.b * scale) for t in tokens])
-        depth[i, :n] = torch.tensor([t.depth for t in tokens], dtype=torch.int64)
-        arity[i, :n] = torch.tensor([t.arity for t in tokens], dtype=torch.int64)
-        mask[i, :n] = True
+    # All tokens of the batch in one pass, scattered into the padded rows by ``mask``.
+    flat = [t for tokens in token_lists for t in tokens]
+    ids = np.full((batch, length), PAD_ID, dtype=np.int64)
+    intervals = np.zeros((batch, length, 2), dtype=np.float32)
+    depth = np.zeros((batch, length), dtype=np.int64)
+    arity = np.zeros((batch, length), dtype=np.int64)
+    if flat:
+        ids[mask] = [token_id(t) for t in flat]
+        intervals[mask] = np.array([(t.a, t.b) for t in flat], dtype=np.float64) * scale
+        depth[mask] = [t.depth for t in flat]
+        arity[mask] = [t.arity for t in flat]
     return {
-        "stl_ids": ids,
-        "stl_intervals": intervals,
-        "stl_depth": depth,
-        "stl_arity": arity,
-        "stl_mask": mask,
+        "stl_ids": torch.from_numpy(ids),
+        "stl_intervals": torch.from_numpy(intervals),
+        "stl_depth": torch.from_numpy(depth),
+        "stl_arity": torch.from_numpy(arity),
+        "stl_mask": torch.from_numpy(mask),
     }
 
 

@@ -4,7 +4,14 @@ Reading is built for speed: an item reads only the chunks that hold the topics i
 t = 0 chunk holds the task, layout, cameras, static images and expert trajectory; stream
 images live in chunks of their own and are not touched with ``frames="static"``), decodes
 only the messages it uses, and decodes the selected views' JPEG/PNG images with
-``cv2.imdecode`` straight into one ``[V, 3, H, W]`` uint8 array. Chunk CRCs are checked.
+``cv2.imdecode`` straight into one ``[V, 3, H, W]`` uint8 array. The CRC of every chunk read
+is checked.
+
+Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
+t = 0 messages other than images (the last :data:`HEAD_CACHE_FILES` files), so a later read
+of the file only decompresses and checks the chunk of the images it decodes (and reads
+nothing when the image cache has them). Batches loaded in the main process reuse a few
+batch buffers, and decompressed chunks reuse a few buffers, once nothing uses them any more.
 
 The dataset object holds only the file list and its options, so it pickles cheaply into
 ``DataLoader`` workers (``num_workers > 0``, ``persistent_workers=True``); each worker opens
@@ -18,7 +25,9 @@ import os
 import struct
 import threading
 import warnings
+import weakref
 import zlib
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,6 +118,22 @@ class _FileIndex:
     chunks: list[ChunkIndex]  # chunk index records, in file order
 
 
+@dataclass(frozen=True)
+class _Head:
+    """The parsed t = 0 messages of one episode file other than images (read-only arrays)."""
+
+    ident: tuple[int, int, int]  # (size, mtime_ns, inode) of the file they were read from
+    task: pb.Task
+    layout: pb.Layout
+    cameras: tuple[str, ...]  # selected camera names, in order
+    sizes: tuple[tuple[int, int], ...]  # native (height, width) per selected camera
+    K: np.ndarray  # [V, 3, 3] float64, native resolution
+    world_from_camera: np.ndarray  # [V, 4, 4] float64
+    poses: np.ndarray  # [T+1, 3] float64
+    arrays: dict[str, np.ndarray]  # item fields copied into tensors (see _item_fields)
+    values: dict[str, Any]  # immutable item fields (see _item_fields)
+
+
 @dataclass
 class _Raw:
     """What one read of an episode file gives, before tensors are made."""
@@ -121,6 +146,8 @@ class _Raw:
     K: np.ndarray  # [V, 3, 3] float64, native resolution
     world_from_camera: np.ndarray  # [V, 4, 4] float64
     poses: np.ndarray  # [T+1, 3] float64
+    arrays: dict[str, np.ndarray]  # read-only item fields, shared by every read of the file
+    values: dict[str, Any]  # immutable item fields
     static: dict[str, _Image]  # t = 0 image per selected camera
     stream: dict[int, dict[str, _Image]]  # t -> camera -> image
 
@@ -158,7 +185,7 @@ def _region(msg: pb.Region) -> Region:
     raise ValueError(f"region {msg.name!r} has unknown shape {msg.shape}")
 
 
-def _obstacles(layout: pb.Layout) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _obstacles(layout: pb.Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Footprints padded to ``[O, P, 2]`` with obstacle and vertex masks."""
     polys = [[(p.x, p.y) for p in ob.polygon] for ob in layout.obstacles]
     n_vert = max((len(p) for p in polys), default=0)
@@ -168,11 +195,36 @@ def _obstacles(layout: pb.Layout) -> tuple[torch.Tensor, torch.Tensor, torch.Ten
         if poly:
             out[i, : len(poly)] = poly
             vmask[i, : len(poly)] = True
-    return (
-        torch.from_numpy(out),
-        torch.ones(len(polys), dtype=torch.bool),
-        torch.from_numpy(vmask),
-    )
+    return out, np.ones(len(polys), dtype=bool), vmask
+
+
+def _item_fields(
+    task: pb.Task, layout: pb.Layout, world_from_camera: np.ndarray, poses: np.ndarray
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """An episode's item fields that no option changes: read-only arrays (copied into each
+    item's tensors) and immutable values (tuples of frozen objects)."""
+    obstacles, obstacle_mask, vertex_mask = _obstacles(layout)
+    sp, a = task.start_pose, layout.arena
+    arrays = {
+        "world_from_camera": world_from_camera.astype(np.float32),
+        "start_pose": np.array([sp.x, sp.y, sp.yaw], dtype=np.float32),
+        "trajectory": poses[1:].astype(np.float32),
+        "arena": np.array([a.x_min, a.y_min, a.x_max, a.y_max], dtype=np.float32),
+        "limits": np.array([task.d_max, task.dpsi_max, task.robot_radius], dtype=np.float32),
+        "obstacles": obstacles,
+        "obstacle_mask": obstacle_mask,
+        "vertex_mask": vertex_mask,
+    }
+    for arr in arrays.values():
+        arr.setflags(write=False)
+    values = {
+        "formula": task.formula,
+        "stl_tokens": tuple(
+            StlToken(n.op, n.a, n.b, n.region, n.depth, n.arity) for n in task.nodes
+        ),
+        "regions": tuple(_region(r) for r in layout.regions),
+    }
+    return arrays, values
 
 
 def _scaled_intrinsics(
@@ -250,6 +302,10 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, l
 
 
 _LOCAL = threading.local()
+_CACHE_LOCK = threading.Lock()
+#: Episode files whose parsed t = 0 messages (task, layout, calibration, trajectory) each
+#: process keeps, least recently used dropped first; a few KiB per file.
+HEAD_CACHE_FILES = 4096
 
 
 def _zstd() -> Any:
@@ -262,8 +318,9 @@ def _zstd() -> Any:
     return dctx
 
 
-def _chunk_records(blob: bytes, uncompressed_size: int) -> bytes:
-    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob``."""
+def _chunk_records(blob: bytes, uncompressed_size: int, pool: _BufferPool) -> memoryview:
+    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob``
+    (zstd chunks are decompressed into a buffer from ``pool``)."""
     op, _, _, _, size, crc = _CHUNK_HEAD.unpack_from(blob, 0)
     if op != _OP_CHUNK or size != uncompressed_size:
         raise ValueError("chunk index does not point at a chunk")
@@ -276,11 +333,20 @@ def _chunk_records(blob: bytes, uncompressed_size: int) -> bytes:
     if len(data) != n:
         raise EOFError("chunk records are truncated")
     if compression == "zstd":
-        records = _zstd().decompress(data, max_output_size=size)
+        records = memoryview(pool.get((size,), slack=0.25))
+        with _zstd().stream_reader(data, closefd=False) as reader:
+            got = 0
+            while got < size:
+                k = reader.readinto(records[got:])
+                if not k:
+                    break
+                got += k
+            if got != size or reader.read(1):
+                raise ValueError(f"chunk does not decompress to {size} bytes")
     elif compression == "lz4":
         import lz4.frame
 
-        records = lz4.frame.decompress(data)
+        records = memoryview(lz4.frame.decompress(data))
     elif compression == "":
         records = data
     else:
@@ -366,12 +432,63 @@ def _compressed_image(buf: memoryview) -> _Image:
 _Fetched = tuple[_Raw, np.ndarray | None, np.ndarray | None, str | None]
 
 
-def _new_batch(shape: tuple[int, ...]) -> torch.Tensor:
-    """An uninitialised uint8 tensor, in shared memory inside a ``DataLoader`` worker."""
-    if get_worker_info() is None:
-        # numpy asks the kernel for transparent huge pages on large arrays: far fewer page
-        # faults while the batch is written than with torch.empty.
-        return torch.from_numpy(np.empty(shape, dtype=np.uint8))
+#: Batch buffers an ``EpisodeDataset`` reuses when loading in the main process (0 workers):
+#: one batch is built while the caller still holds the previous one.
+BATCH_POOL_SIZE = 3
+#: Buffers for decompressed chunks a dataset reuses per process: a batch holds the t = 0
+#: chunk of each of its episodes until its images are decoded.
+RECORDS_POOL_SIZE = 32
+
+
+class _BufferPool:
+    """Reusable uint8 buffers, each lent out as a fresh numpy view of which only a weak
+    reference is kept.
+
+    Whatever uses the memory (``torch.from_numpy``, a ``memoryview`` and its slices) holds
+    the view for as long as it lives, so a buffer is lent again only once nothing uses it:
+    memory a caller still holds is never overwritten. Reuse saves the page faults (and the
+    kernel's zeroing) of fresh buffers.
+    """
+
+    def __init__(self, size: int) -> None:
+        self.size = size  # most buffers kept
+        self.buffers: list[tuple[np.ndarray, weakref.ref[np.ndarray]]] = []
+        self.lock = threading.Lock()
+
+    def __reduce__(self) -> tuple[type[_BufferPool], tuple[int]]:
+        return (_BufferPool, (self.size,))  # buffers stay in the process that made them
+
+    def get(self, shape: tuple[int, ...], slack: float = 0.0) -> np.ndarray:
+        """An uninitialised uint8 array of ``shape``. With ``slack`` > 0 it may be the start
+        of a larger buffer, and a new buffer gets that much spare room so that slightly larger
+        requests fit it later; with 0 its buffer is exactly its size (a tensor's storage is
+        what ``torch.save`` writes)."""
+        n = math.prod(shape)
+        with self.lock:
+            free = [i for i, (_, lent) in enumerate(self.buffers) if lent() is None]
+            fits = [
+                i
+                for i in free
+                if (self.buffers[i][0].size >= n if slack > 0 else self.buffers[i][0].size == n)
+            ]
+            if fits:
+                i = min(fits, key=lambda i: self.buffers[i][0].size)
+                buf = self.buffers.pop(i)[0]
+            else:
+                if free:  # the smallest free buffer is too small: replace it
+                    del self.buffers[min(free, key=lambda i: self.buffers[i][0].size)]
+                # numpy asks the kernel for transparent huge pages on large arrays: far fewer
+                # page faults while the batch is written than with torch.empty.
+                buf = np.empty(n + int(n * slack), dtype=np.uint8)
+                if len(self.buffers) >= self.size:
+                    return buf[:n].reshape(shape)
+            view = buf[:n].reshape(shape)
+            self.buffers.append((buf, weakref.ref(view)))
+            return view
+
+
+def _new_shared_batch(shape: tuple[int, ...]) -> torch.Tensor:
+    """An uninitialised uint8 tensor in shared memory (inside a ``DataLoader`` worker)."""
     storage = torch.UntypedStorage._new_shared(math.prod(shape))
     return torch.empty(0, dtype=torch.uint8).set_(storage, 0, shape)
 
@@ -462,11 +579,15 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"no episodes{which} in split {split!r} of {self.root}")
         self._bad: set[int] = set()
         self._indexes: dict[str, _FileIndex] = {}
+        self._heads: OrderedDict[str, _Head] = OrderedDict()
+        self._pool = _BufferPool(BATCH_POOL_SIZE)
+        self._records = _BufferPool(RECORDS_POOL_SIZE)
 
     def __getstate__(self) -> dict[str, Any]:
         # Workers rebuild file indexes lazily; only the file list and options travel.
         state = self.__dict__.copy()
         state["_indexes"] = {}
+        state["_heads"] = OrderedDict()
         return state
 
     # ------------------------------------------------------------------ listing
@@ -584,7 +705,7 @@ class EpisodeDataset(Dataset):
         """
         fetched = [self._fetch_readable(i) for i in indices]
         shapes = {self._image_shape(i, parts) for i, parts in fetched}
-        batch = _new_batch((len(fetched), *shapes.pop())) if len(shapes) == 1 else None
+        batch = self._new_batch((len(fetched), *shapes.pop())) if len(shapes) == 1 else None
         items = []
         for k, (i, parts) in enumerate(fetched):
             out = None if batch is None else batch[k]
@@ -600,6 +721,13 @@ class EpisodeDataset(Dataset):
                     item["images"] = out
             items.append(self.transform(item) if self.transform is not None else item)
         return items
+
+    def _new_batch(self, shape: tuple[int, ...]) -> torch.Tensor:
+        """An uninitialised uint8 batch tensor: in shared memory inside a ``DataLoader``
+        worker, else a pooled buffer no live tensor uses."""
+        if get_worker_info() is not None:
+            return _new_shared_batch(shape)
+        return torch.from_numpy(self._pool.get(shape))
 
     def _skip(self, index: int, exc: CorruptEpisodeError) -> None:
         self._bad.add(index)
@@ -745,9 +873,8 @@ class EpisodeDataset(Dataset):
         self._indexes[path] = index
         return index
 
-    @staticmethod
     def _messages(
-        fh: Any, index: _FileIndex, topics: Sequence[str], *, static: bool
+        self, fh: Any, index: _FileIndex, topics: Sequence[str], *, static: bool
     ) -> Iterator[tuple[str, int, memoryview]]:
         """``(topic, log_time, data)`` of ``topics`` at log time 0 (``static``) or after it.
 
@@ -768,7 +895,7 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length + ci.message_index_length)
             if len(blob) != ci.chunk_length + ci.message_index_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = memoryview(_chunk_records(blob, ci.uncompressed_size))
+            records = _chunk_records(blob, ci.uncompressed_size, self._records)
             for cid, offset in offsets.items():
                 for log_time, at in _message_index(blob, offset - ci.chunk_start_offset, cid):
                     if (log_time == 0) != static:
@@ -778,8 +905,23 @@ class EpisodeDataset(Dataset):
                         raise ValueError(f"message index of {ids[cid]} points at another record")
                     yield ids[cid], log_time, data
 
-    def _read_open(self, fh: Any, path: str, *, images: bool) -> _Raw:
-        index = self._file_index(fh, path)
+    def _head(self, fh: Any, path: str, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
+        """The file's parsed t = 0 messages (cached per process and file version), and the
+        t = 0 images of all cameras when they had to be read for it (empty on a cache hit)."""
+        with _CACHE_LOCK:
+            head = self._heads.get(path)
+            if head is not None and head.ident == index.ident:
+                self._heads.move_to_end(path)
+                return head, {}
+        head, static = self._parse_head(fh, index)
+        with _CACHE_LOCK:
+            self._heads[path] = head
+            self._heads.move_to_end(path)
+            while len(self._heads) > HEAD_CACHE_FILES:
+                self._heads.popitem(last=False)
+        return head, static
+
+    def _parse_head(self, fh: Any, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
         meta = index.meta
         topics = index.channels
         static_topics = [t for t in _STATIC_TOPICS if t in topics]
@@ -792,7 +934,7 @@ class EpisodeDataset(Dataset):
         msgs: dict[str, Any] = {}
         calibs: dict[str, CameraCalibration] = {}
         static: dict[str, _Image] = {}
-        wanted = [*static_topics, *calib_topics, *(image_topics if images else [])]
+        wanted = [*static_topics, *calib_topics, *image_topics]
         for topic, _, data in self._messages(fh, index, wanted, static=True):
             if topic == TOPIC_TASK:
                 msgs[topic] = pb.Task.FromString(data)
@@ -841,10 +983,35 @@ class EpisodeDataset(Dataset):
             [(p.position.x, p.position.y, p.orientation.z, p.orientation.w) for p in traj.poses]
         )
         poses = np.stack([q[:, 0], q[:, 1], _yaw(q[:, 2], q[:, 3])], axis=-1)
+        for arr in (K, pose, poses):
+            arr.setflags(write=False)  # shared by every item of this file
+        arrays, values = _item_fields(task, msgs[TOPIC_MAP], pose, poses)
+        head = _Head(
+            ident=index.ident,
+            task=task,
+            layout=msgs[TOPIC_MAP],
+            cameras=tuple(cameras),
+            sizes=tuple(sizes),
+            K=K,
+            world_from_camera=pose,
+            poses=poses,
+            arrays=arrays,
+            values=values,
+        )
+        return head, static
 
+    def _read_open(self, fh: Any, path: str, *, images: bool) -> _Raw:
+        index = self._file_index(fh, path)
+        meta = index.meta
+        head, static = self._head(fh, path, index)
+        cameras = list(head.cameras)
         static_sel: dict[str, _Image] = {}
         stream: dict[int, dict[str, _Image]] = {}
         if images:
+            if not static:  # the head came from the cache: read (and check) the image chunk
+                sel = [camera_image_topic(n) for n in cameras]
+                for topic, _, data in self._messages(fh, index, sel, static=True):
+                    static[topic] = _compressed_image(data)
             for name in cameras:
                 img = static.get(camera_image_topic(name))
                 if img is None:
@@ -860,13 +1027,15 @@ class EpisodeDataset(Dataset):
                     stream.setdefault(t, {})[sel_topics[topic]] = _compressed_image(data)
         return _Raw(
             meta=dict(meta),
-            task=task,
-            layout=msgs[TOPIC_MAP],
+            task=head.task,
+            layout=head.layout,
             cameras=cameras,
-            sizes=sizes,
-            K=K,
-            world_from_camera=pose,
-            poses=poses,
+            sizes=list(head.sizes),
+            K=head.K,
+            world_from_camera=head.world_from_camera,
+            poses=head.poses,
+            arrays=head.arrays,
+            values=head.values,
             static=static_sel,
             stream=stream,
         )
@@ -932,7 +1101,7 @@ class EpisodeDataset(Dataset):
         cached_t: np.ndarray | None,
         out: np.ndarray | None = None,
     ) -> Item:
-        task, layout, meta = raw.task, raw.layout, raw.meta
+        meta = raw.meta
         stream_images: np.ndarray | None = None
         stream_t: np.ndarray | None = None
         if cached is not None:
@@ -964,36 +1133,28 @@ class EpisodeDataset(Dataset):
                 )
         hw = self._out_size(raw.sizes)
         K = _scaled_intrinsics(raw.K, raw.sizes, hw) if self.image_size is not None else raw.K
-        obstacles, obstacle_mask, vertex_mask = _obstacles(layout)
-        sp = task.start_pose
-        a = layout.arena
         item: Item = {
             "images": torch.from_numpy(images),
             "K": torch.from_numpy(K.astype(np.float32)),
-            "world_from_camera": torch.from_numpy(raw.world_from_camera.astype(np.float32)),
-            "start_pose": torch.tensor([sp.x, sp.y, sp.yaw], dtype=torch.float32),
-            "trajectory": torch.from_numpy(raw.poses[1:].astype(np.float32)),
-            "arena": torch.tensor([a.x_min, a.y_min, a.x_max, a.y_max], dtype=torch.float32),
-            "limits": torch.tensor(
-                [task.d_max, task.dpsi_max, task.robot_radius], dtype=torch.float32
-            ),
-            "obstacles": obstacles,
-            "obstacle_mask": obstacle_mask,
-            "vertex_mask": vertex_mask,
-            "formula": task.formula,
-            "stl_tokens": [
-                StlToken(n.op, n.a, n.b, n.region, n.depth, n.arity) for n in task.nodes
-            ],
-            "regions": [_region(r) for r in layout.regions],
-            "cameras": list(raw.cameras),
-            "subset": meta["subset"],
-            "episode_id": meta["episode_id"],
-            "split": meta["split"],
-            "layout_id": meta["layout_id"],
-            "template_id": meta["template_id"],
-            "horizon": int(meta["horizon"]),
-            "dt": float(meta["dt"]),
         }
+        for key, arr in raw.arrays.items():
+            item[key] = torch.from_numpy(arr.copy())
+        values = raw.values
+        item.update(
+            formula=values["formula"],
+            stl_tokens=list(values["stl_tokens"]),
+            regions=list(values["regions"]),
+        )
+        item.update(
+            cameras=list(raw.cameras),
+            subset=meta["subset"],
+            episode_id=meta["episode_id"],
+            split=meta["split"],
+            layout_id=meta["layout_id"],
+            template_id=meta["template_id"],
+            horizon=int(meta["horizon"]),
+            dt=float(meta["dt"]),
+        )
         if self.frames == "stream":
             assert stream_images is not None and stream_t is not None
             item["stream_images"] = torch.from_numpy(stream_images)

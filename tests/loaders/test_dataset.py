@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pickle
 import shutil
 import subprocess
@@ -474,3 +475,125 @@ def test_batched_fetch_skips_like_single_items(corrupt_corpus: Path) -> None:
     assert torch.equal(items[1]["images"], items[2]["images"])
     with pytest.raises(CorruptEpisodeError, match="train_000002.mcap"):
         EpisodeDataset(corrupt_corpus, "train").__getitems__([1, 2])
+
+
+# ----------------------------------------------------------------------------- reuse
+
+
+def test_batch_buffers_are_reused_but_never_overwrite_a_held_batch(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train")
+    loader = make_loader(ds, batch_size=2)
+    want = [b["images"].clone() for b in loader]
+    held = []  # a whole batch, one image of a batch (a view), a numpy view of one
+    seen = set()
+    for epoch in range(3):
+        for k, batch in enumerate(loader):
+            images = batch["images"]
+            assert torch.equal(images, want[k])
+            seen.add(images.data_ptr())
+            if epoch == 0 and k == 0:
+                held.append(batch)
+            elif epoch == 0 and k == 1:
+                held.append(images[1])
+            elif epoch == 1 and k == 2:
+                held.append(images.numpy()[0])
+            del batch, images
+    assert torch.equal(held[0]["images"], want[0])
+    assert torch.equal(held[1], want[1][1])
+    assert np.array_equal(held[2], want[2][0].numpy())
+    # The held batches keep their buffers; the other batches share the few that are free.
+    assert len(seen) <= 3 + 2
+    live = {held[0]["images"].data_ptr(), held[1].data_ptr()}
+    later = [b["images"].data_ptr() for b in loader]
+    assert not live & set(later)
+
+
+def test_buffer_pool_lends_memory_again_only_once_unused() -> None:
+    from loaders.dataset import _BufferPool
+
+    pool = _BufferPool(2)
+    a = pool.get((4, 5))
+    a[...] = 7
+    mv = memoryview(a)[1:2]  # a slice keeps the lent memory in use
+    del a
+    b = pool.get((20,))
+    assert b.ctypes.data != np.frombuffer(mv, np.uint8).ctypes.data
+    del mv
+    c = pool.get((3, 6), slack=0.5)  # fits the first buffer, now free
+    assert c.shape == (3, 6) and c.base is not None and c.base.size == 20
+    t = torch.from_numpy(pool.get((10,)))  # both buffers lent: a fresh one, not pooled
+    assert t.data_ptr() not in (b.ctypes.data, c.ctypes.data)
+    assert len(pool.buffers) == 2
+    del t, c
+    exact = pool.get((4, 4))  # without slack only a buffer of exactly that size is reused
+    assert exact.base is not None and exact.base.size == 16
+    assert len(pickle.dumps(pool)) < 200  # buffers stay in the process
+
+
+def test_items_of_one_file_do_not_share_mutable_state(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train")
+    first = ds[3]
+    first["trajectory"] += 1.0
+    first["obstacles"].zero_()
+    first["stl_tokens"].clear()
+    first["regions"].append("x")
+    again = ds[3]
+    ep = read_episode(ds.files[3].path, stream=False)
+    assert torch.equal(again["trajectory"], torch.tensor(ep.trajectory[1:], dtype=torch.float32))
+    assert again["obstacles"].abs().sum() > 0
+    assert again["stl_tokens"] == stl.structural_tokens(stl.parse(ep.formula))
+    assert again["regions"] == ep.regions
+    start, traj = ds.poses(3)
+    want = traj.copy()
+    traj += 1.0
+    assert np.array_equal(ds.poses(3)[1], want)
+
+
+def test_changed_file_is_read_again_and_crcs_are_checked_on_cached_reads(
+    corpus: Path, tmp_path: Path
+) -> None:
+    root = tmp_path / "copy"
+    shutil.copytree(corpus, root)
+    ds = EpisodeDataset(root, "train")
+    assert ds[0]["episode_id"] == "train_000000"
+    shutil.copyfile(root / "train" / "train_000001.mcap", root / "train" / "train_000000.mcap")
+    _assert_items_equal(ds[0], ds[1])
+    # Damage image bytes in place and keep size, inode and mtime: the parsed t = 0 messages
+    # stay cached, the chunk CRC still catches the damage.
+    path = root / "train" / "train_000002.mcap"
+    ds[2]
+    st = path.stat()
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 3
+    data[middle : middle + 64] = bytes(64)
+    with open(path, "r+b") as fh:
+        fh.write(data)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert path.stat().st_ino == st.st_ino and path.stat().st_mtime_ns == st.st_mtime_ns
+    with pytest.raises(CorruptEpisodeError, match="train_000002.mcap.*CRC"):
+        ds[2]
+
+
+def test_parsed_messages_cache_is_bounded(corpus: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import loaders.dataset as dataset
+
+    monkeypatch.setattr(dataset, "HEAD_CACHE_FILES", 3)
+    ds = EpisodeDataset(corpus, "train")
+    want = [ds[i] for i in range(len(ds))]
+    assert list(ds._heads) == [f.path for f in ds.files[-3:]]
+    for i in (0, 9, 5):
+        _assert_items_equal(ds[i], want[i])
+    assert list(ds._heads) == [ds.files[i].path for i in (0, 9, 5)]
+
+
+def test_decompressed_chunks_in_use_are_not_reused(corpus: Path) -> None:
+    ds = EpisodeDataset(corpus, "train")
+    paths = [f.path for f in ds.files]
+    held = [ds._read(p, images=True) for p in paths]  # image bytes point into the chunks
+    for _ in range(2):
+        again = [ds._read(p, images=True) for p in reversed(paths)]
+    del again
+    for p, raw in zip(paths, held, strict=True):
+        ep = read_episode(p, stream=False)
+        for name in raw.cameras:
+            assert bytes(raw.static[name].data) == ep.images[name].data
