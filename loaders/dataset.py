@@ -11,7 +11,9 @@ Each process keeps, per file version (size, mtime, inode), the file's summary an
 t = 0 messages other than images (the last :data:`HEAD_CACHE_FILES` files), so a later read
 of the file only decompresses and checks the chunk of the images it decodes (and reads
 nothing when the image cache has them). Batches loaded in the main process reuse a few
-batch buffers, and decompressed chunks reuse a few buffers, once nothing uses them any more.
+batch buffers, and decompressed chunks reuse a few buffers, once nothing uses them any more;
+a forked ``DataLoader`` worker starts with empty pools, and writes each batch into shared
+memory whose pages are faulted in with one call.
 
 The dataset object holds only the file list and its options, so it pickles cheaply into
 ``DataLoader`` workers (``num_workers > 0``, ``persistent_workers=True``); each worker opens
@@ -454,6 +456,13 @@ class _BufferPool:
         self.size = size  # most buffers kept
         self.buffers: list[tuple[np.ndarray, weakref.ref[np.ndarray]]] = []
         self.lock = threading.Lock()
+        _POOLS.add(self)
+
+    def _after_fork(self) -> None:
+        # A forked process (a DataLoader worker) starts with no buffers and a fresh lock: a
+        # lock another thread of the parent held at the fork would never be released.
+        self.buffers = []
+        self.lock = threading.Lock()
 
     def __reduce__(self) -> tuple[type[_BufferPool], tuple[int]]:
         return (_BufferPool, (self.size,))  # buffers stay in the process that made them
@@ -487,9 +496,54 @@ class _BufferPool:
             return view
 
 
+# madvise(2) advice that faults a whole range in with one call (Linux >= 5.14).
+_MADV_POPULATE_WRITE = 23
+_PAGE = 4096
+
+
+def _madvise() -> Any:
+    """libc's ``madvise`` (None where there is none); looked up once per process."""
+    fn = getattr(_LOCAL, "madvise", False)
+    if fn is False:
+        import ctypes
+
+        try:
+            fn = ctypes.CDLL(None, use_errno=True).madvise
+            fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+            fn.restype = ctypes.c_int
+        except (OSError, AttributeError):
+            fn = None
+        _LOCAL.madvise = fn
+    return fn
+
+
+_POOLS: weakref.WeakSet[_BufferPool] = weakref.WeakSet()
+
+
+def _reset_pools_after_fork() -> None:
+    for pool in list(_POOLS):
+        pool._after_fork()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_reset_pools_after_fork)
+
+
 def _new_shared_batch(shape: tuple[int, ...]) -> torch.Tensor:
-    """An uninitialised uint8 tensor in shared memory (inside a ``DataLoader`` worker)."""
-    storage = torch.UntypedStorage._new_shared(math.prod(shape))
+    """An uninitialised uint8 tensor in shared memory (inside a ``DataLoader`` worker).
+
+    Shared memory has no transparent huge pages, so writing a fresh 33 MB batch would take
+    one page fault per 4 KiB page, as much time as decoding a third of the batch; its pages
+    are faulted in up front with one ``MADV_POPULATE_WRITE`` call instead (a no-op on
+    kernels without it).
+    """
+    n = math.prod(shape)
+    storage = torch.UntypedStorage._new_shared(n)
+    madvise = _madvise()
+    if madvise is not None and n >= 16 * _PAGE:
+        ptr = storage.data_ptr()
+        start = ptr - ptr % _PAGE
+        madvise(start, ptr + n - start, _MADV_POPULATE_WRITE)  # failure only costs speed
     return torch.empty(0, dtype=torch.uint8).set_(storage, 0, shape)
 
 

@@ -7,6 +7,7 @@ import pickle
 import shutil
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -597,3 +598,83 @@ def test_decompressed_chunks_in_use_are_not_reused(corpus: Path) -> None:
         ep = read_episode(p, stream=False)
         for name in raw.cameras:
             assert bytes(raw.static[name].data) == ep.images[name].data
+
+
+def _resident_pages(ptr: int, size: int) -> tuple[int, int]:
+    """(resident, total) pages of ``[ptr, ptr + size)`` by ``mincore(2)``."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
+    page = os.sysconf("SC_PAGE_SIZE")
+    start = ptr - ptr % page
+    n = -(-(ptr + size - start) // page)
+    vec = (ctypes.c_ubyte * n)()
+    assert libc.mincore(start, n * page, vec) == 0, ctypes.get_errno()
+    return sum(b & 1 for b in vec), n
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="shared memory via memfd")
+def test_worker_batches_are_shared_and_faulted_in_up_front(corpus: Path) -> None:
+    from loaders.dataset import _new_shared_batch
+
+    shape = (2, 4, 3, 96, 144)
+    batch = _new_shared_batch(shape)
+    assert batch.is_shared() and batch.shape == shape and batch.dtype == torch.uint8
+    resident, total = _resident_pages(batch.data_ptr(), batch.numel())
+    assert resident == total  # no page faults left for the decoder to take
+    batch.fill_(5)
+    assert int(batch.sum()) == 5 * batch.numel()
+    # Full-size batches (the pre-faulted path) reach the main process intact.
+    ds = EpisodeDataset(corpus, "train")
+    want = collate_episodes([ds[i] for i in range(4)])
+    got = next(iter(make_loader(ds, batch_size=4, num_workers=1)))
+    assert got["images"].numel() * got["images"].element_size() > 16 * 4096
+    assert torch.equal(got["images"], want["images"])
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_buffer_pools_start_empty_and_unlocked_after_fork() -> None:
+    import threading
+
+    from loaders.dataset import _BufferPool
+
+    pool = _BufferPool(2)
+    kept = pool.get((64,))
+    kept[...] = 1
+    del kept
+    assert len(pool.buffers) == 1
+    held, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with pool.lock:  # another thread is inside the pool while the process forks
+            held.set()
+            release.wait(10)
+
+    thread = threading.Thread(target=hold)
+    thread.start()
+    held.wait(10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # fork with threads running
+        pid = os.fork()
+    if pid == 0:  # child: must neither hang on the lock nor reuse the parent's buffers
+        code = 1
+        try:
+            fresh = pool.get((64,))
+            code = 0 if len(pool.buffers) == 1 and fresh.base is pool.buffers[0][0] else 2
+        finally:
+            os._exit(code)
+    release.set()
+    thread.join()
+    deadline = time.monotonic() + 20
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked process hung on the pool's lock")
+        time.sleep(0.01)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert len(pool.buffers) == 1  # the parent's pool is untouched
