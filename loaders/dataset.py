@@ -40,7 +40,6 @@ import torch
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
-from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import ChunkIndex
@@ -50,6 +49,7 @@ from loaders.cache import ImageCache, cache_key
 from schemas.episode import (
     FORMAT_VERSION,
     METADATA_NAME,
+    PARSE_ERRORS,
     SUBSETS,
     TOPIC_MAP,
     TOPIC_TASK,
@@ -77,18 +77,7 @@ ON_ERROR = ("raise", "skip")
 # Bumped whenever decoded pixels for the same options would change.
 _PIXEL_VERSION = 2
 _STATIC_TOPICS = (TOPIC_TASK, TOPIC_MAP, TOPIC_TF_STATIC, TOPIC_TRAJECTORY)
-_READ_ERRORS = (
-    McapError,
-    DecodeError,
-    ZstdError,
-    ValueError,
-    KeyError,
-    IndexError,
-    EOFError,
-    struct.error,
-    OverflowError,
-    OSError,
-)
+_READ_ERRORS = (*PARSE_ERRORS, OSError)
 
 
 def _cv2() -> Any:

@@ -919,7 +919,8 @@ def _sync_folder(folder: Path) -> None:
 
 # --------------------------------------------------------------------------- reading
 
-_PARSE_ERRORS = (
+#: Exceptions that reading a damaged episode file can raise from the mcap/protobuf layers.
+PARSE_ERRORS = (
     McapError,
     DecodeError,
     ZstdError,
@@ -1014,7 +1015,7 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
             _check_summary(f, size)
             f.seek(0)
             return _episode_metadata(SeekingReader(f, validate_crcs=True))
-    except _PARSE_ERRORS as exc:
+    except PARSE_ERRORS as exc:
         raise CorruptEpisodeError(path, str(exc)) from exc
 
 
@@ -1219,5 +1220,5 @@ def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episod
                     static = reader.iter_messages(topics=sorted(images), ending_before=1)
                     _decode(static, msgs)
             return _build(msgs, meta, stream)
-    except _PARSE_ERRORS as exc:
+    except PARSE_ERRORS as exc:
         raise CorruptEpisodeError(path, str(exc)) from exc
