@@ -662,7 +662,14 @@ def generate_layout(
         layout = _draw_once(family, layout_id, arena, cfg, rng)
         if layout is not None:
             return layout
-    raise LayoutError(f"no valid {family} layout in {cfg.max_attempts} attempts ({layout_id})")
+    hint = (
+        f"; {cfg.cameras.num_cameras} ceiling camera(s) rarely cover the whole floor, use 4 or more"
+        if cfg.cameras.num_cameras < 4
+        else ""
+    )
+    raise LayoutError(
+        f"no valid {family} layout in {cfg.max_attempts} attempts ({layout_id}){hint}"
+    )
 
 
 def _draw_once(

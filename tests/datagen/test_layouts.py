@@ -150,3 +150,12 @@ def test_free_grid_respects_radius() -> None:
     clearance = ObstacleField(lay.obstacles).clearance(pts)
     assert clearance.min() > 0.3 - 0.03
     assert lay.arena.signed_distance(pts).min() > 0.3 - 0.03
+
+
+def test_too_few_cameras_fail_with_a_hint():
+    from datagen.layouts import LayoutConfig, LayoutError, generate_layout
+    from datagen.render import CameraRigConfig
+
+    cfg = LayoutConfig(max_attempts=5, cameras=CameraRigConfig(num_cameras=1))
+    with pytest.raises(LayoutError, match="use 4 or more"):
+        generate_layout("id", 0, cfg)
