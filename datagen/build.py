@@ -19,7 +19,7 @@ import os
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -151,7 +151,7 @@ class GroupResult:
 
     split: str
     group: int
-    written: list[tuple[int, str, str]] = field(default_factory=list)  # (index, subset, sha256)
+    written: list[tuple[int, str]] = field(default_factory=list)  # (index, sha256)
     failed: list[tuple[int, str]] = field(default_factory=list)  # (index, last rejection reason)
     rejections: Counter[str] = field(default_factory=Counter)  # rejected task draws by reason
     stage_seconds: Counter[str] = field(default_factory=Counter)  # time per stage
@@ -209,36 +209,31 @@ def _remove_stale_temp_files(root: Path, splits: Sequence[str]) -> int:
     return removed
 
 
-def _existing_episode(path: Path, config_hash: str) -> str | None:
-    """The subset of a complete episode on disk built with ``config_hash``, else None."""
+def _is_complete(path: Path, config_hash: str) -> bool:
+    """Whether a complete episode built with ``config_hash`` is on disk at ``path``."""
     from schemas.episode import CorruptEpisodeError, read_metadata
 
     if not path.is_file():
-        return None
+        return False
     try:
-        meta = read_metadata(path)
+        return read_metadata(path).get("config_hash") == config_hash
     except (CorruptEpisodeError, OSError, ValueError):
-        return None
-    if meta.get("config_hash") != config_hash:
-        return None
-    return meta.get("subset", "")
+        return False
 
 
-def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], dict[str, dict[int, str]], int]:
-    """Jobs for the episodes still missing, the complete ones per split, and the total count."""
+def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], int, int]:
+    """Jobs for the episodes still missing, the number already complete, and the total count."""
     jobs: list[GroupJob] = []
-    done: dict[str, dict[int, str]] = {}
+    complete = 0
     total = 0
     per_layout = config.episodes_per_layout
     for split in config.splits:
         n = config.count(split)
         total += n
-        done[split] = {}
         missing: dict[int, list[int]] = {}
         for index in range(n):
-            subset = _existing_episode(episode_path(config.out, split, index), config.config_hash)
-            if subset is not None:
-                done[split][index] = subset
+            if _is_complete(episode_path(config.out, split, index), config.config_hash):
+                complete += 1
             else:
                 missing.setdefault(index // per_layout, []).append(index)
         for group, indices in sorted(missing.items()):
@@ -252,7 +247,7 @@ def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], dict[str, dict[int, 
                     str(config.out),
                 )
             )
-    return jobs, done, total
+    return jobs, complete, total
 
 
 def _run_local(jobs: Sequence[GroupJob], workers: int) -> Iterator[GroupResult]:
@@ -379,8 +374,7 @@ def build(config: BuildConfig, on_group: ProgressHook | None = None) -> BuildRep
     with build_lock(config.out):
         check_compatible(config)
         _remove_stale_temp_files(config.out, config.splits)
-        jobs, done, total = plan_jobs(config)
-        report.skipped = sum(len(v) for v in done.values())
+        jobs, report.skipped, total = plan_jobs(config)
         hashes: dict[tuple[str, int], str] = {}
         bar = _progress_bar(config, total, report.skipped)
         try:
@@ -390,8 +384,7 @@ def build(config: BuildConfig, on_group: ProgressHook | None = None) -> BuildRep
                 else _run_local(jobs, config.workers)
             )
             for result in results:
-                for index, subset, digest in result.written:
-                    done[result.split][index] = subset
+                for index, digest in result.written:
                     hashes[(result.split, index)] = digest
                 report.built += len(result.written)
                 report.failed.extend(
@@ -427,14 +420,6 @@ def _progress_bar(config: BuildConfig, total: int, initial: int) -> Any:
     return tqdm(total=total, initial=initial, unit="ep", desc="build", dynamic_ncols=True)
 
 
-def config_to_json(config: BuildConfig) -> dict[str, Any]:
-    """A JSON-able view of a config (for reports)."""
-    data = asdict(config)
-    data["out"] = str(config.out)
-    data["executor"] = config.executor.value
-    return data
-
-
 __all__ = [
     "PRESETS",
     "BuildConfig",
@@ -446,6 +431,4 @@ __all__ = [
     "build",
     "episode_id",
     "episode_path",
-    "sha256_file",
-    "FileEntry",
 ]

@@ -87,7 +87,7 @@ def run_group(job: GroupJob) -> GroupResult:
     from datagen.expert import planner_for
     from datagen.layouts import generate_layout
     from datagen.render import SceneRenderer
-    from datagen.templates import sample_task
+    from datagen.templates import DEFAULT_ROBOT_RADIUS, sample_task
 
     content = job.content
     spec = split_spec(job.split)
@@ -111,19 +111,17 @@ def run_group(job: GroupJob) -> GroupResult:
         }
         cameras = _cameras(layout)
         stages["encode"] += time.perf_counter() - t0
+        planner = planner_for(layout, DEFAULT_ROBOT_RADIUS)  # one roadmap for the layout
 
         for index in job.indices:
             subset = subset_of(index)
             rng = derive_rng(content["seed"], job.split, Purpose.EPISODE, index)
             expert, task, episode_seed = None, None, 0
             t0 = time.perf_counter()
-            planner = None
             last_reason = ""
             for _ in range(content["max_attempts"]):
                 task = sample_task(spec.template_pool, subset, rng, layout)
                 episode_seed = int(rng.integers(0, 2**31))
-                if planner is None:
-                    planner = planner_for(layout, task.robot_radius)
                 expert = planner.plan(task, episode_seed)
                 if expert.accepted:
                     break
@@ -181,7 +179,7 @@ def run_group(job: GroupJob) -> GroupResult:
             path.parent.mkdir(parents=True, exist_ok=True)
             write_episode(path, episode)
             stages["write"] += time.perf_counter() - t0
-            result.written.append((index, subset, sha256_file(path)))
+            result.written.append((index, sha256_file(path)))
     return result
 
 

@@ -178,13 +178,12 @@ def _files_problems(root: Path, workers: int) -> tuple[list[str], list[str], int
 
 
 def _map(fn, items: list, workers: int) -> Iterator:  # type: ignore[no-untyped-def]
+    """``map`` over a process pool, yielding results in order as they arrive."""
     if workers <= 1 or len(items) < 2:
-        return map(fn, items)
-    pool = ProcessPoolExecutor(max_workers=workers)
-    try:
-        return iter(list(pool.map(fn, items, chunksize=4)))
-    finally:
-        pool.shutdown()
+        yield from map(fn, items)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        yield from pool.map(fn, items, chunksize=4)
 
 
 def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> None:

@@ -26,6 +26,14 @@ _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
+def pre_norm_encoder(d: int, heads: int, dropout: float, layers: int) -> nn.TransformerEncoder:
+    """A stack of pre-norm GELU transformer encoder layers (FFN width 2·d, batch first)."""
+    layer = nn.TransformerEncoderLayer(
+        d, heads, 2 * d, dropout, activation="gelu", batch_first=True, norm_first=True
+    )
+    return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+
+
 class BackboneUnavailableError(RuntimeError):
     """An optional pretrained backbone was asked for but cannot be built here."""
 
@@ -239,16 +247,7 @@ class TextEncoder(nn.Module):
             width = d
             self.embed = nn.Embedding(257, d, padding_idx=0)
             self.cls = nn.Parameter(torch.zeros(1, 1, d))
-            layer = nn.TransformerEncoderLayer(
-                d,
-                cfg.num_heads,
-                2 * d,
-                cfg.dropout,
-                activation="gelu",
-                batch_first=True,
-                norm_first=True,
-            )
-            self.encoder = nn.TransformerEncoder(layer, cfg.text_layers, enable_nested_tensor=False)
+            self.encoder = pre_norm_encoder(d, cfg.num_heads, cfg.dropout, cfg.text_layers)
             self.norm = nn.LayerNorm(d)
             self.register_buffer("pos", sinusoidal_1d(torch.arange(self.max_len + 1), d), False)
         self.proj = nn.Linear(width, cfg.text_tokens * d)
@@ -309,16 +308,7 @@ class StructuralEncoder(nn.Module):
         self.arity = nn.Embedding(cfg.max_arity, d)
         self.cls = nn.Parameter(torch.zeros(1, 1, d))
         self.max_depth, self.max_arity = cfg.max_depth, cfg.max_arity
-        layer = nn.TransformerEncoderLayer(
-            d,
-            cfg.num_heads,
-            2 * d,
-            cfg.dropout,
-            activation="gelu",
-            batch_first=True,
-            norm_first=True,
-        )
-        self.encoder = nn.TransformerEncoder(layer, cfg.struct_layers, enable_nested_tensor=False)
+        self.encoder = pre_norm_encoder(d, cfg.num_heads, cfg.dropout, cfg.struct_layers)
         self.norm = nn.LayerNorm(d)
 
     def forward(

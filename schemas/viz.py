@@ -122,18 +122,8 @@ def log_scene(
 
 
 def _subformulas(formula: stl.Formula) -> list[stl.Formula]:
-    """The temporal subformulas (and the root when it has no temporal operator)."""
-    found: list[stl.Formula] = []
-
-    def walk(f: stl.Formula) -> None:
-        if isinstance(f, stl.Temporal):
-            found.append(f)
-        elif isinstance(f, stl.And | stl.Or):
-            for c in f.children:
-                walk(c)
-
-    walk(formula)
-    return found or [formula]
+    """The temporal subformulas in preorder (the root when it has no temporal operator)."""
+    return [f for f in formula.walk() if isinstance(f, stl.Temporal)] or [formula]
 
 
 def log_robustness(
