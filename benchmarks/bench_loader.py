@@ -12,18 +12,21 @@ Throughput table, one row per method and size; columns:
 - ``CPU ms/sample``: CPU time of this process per episode (rows with workers do their work
   in other processes, so they have none);
 - ``vs decode limit``: the decode limit's time over this row's time, in %. The limit is
-  ``cv2.imdecode`` of each sample's V images from bytes already in memory in a tight loop, no
+  libjpeg-turbo (``simplejpeg``, the fastest decoder measured here, into one reused buffer)
+  decoding each sample's V images from bytes already in memory in a tight loop, no
   container, no tensors, with the best method for the size (full: plain decoding; training
   size: reduced-scale JPEG decoding where the size allows it, then ``INTER_AREA`` resize).
+  ``cv2.imdecode`` of the same bytes (a fresh output array per image) is shown for reference.
   0-worker rows compare CPU time with the 1-thread limit (robust to load) and wall time;
   2-worker rows compare wall time with the limit run by 2 threads;
 - ``vs authors``: the authors' format time over ours (>1: ours is faster), wall (and CPU).
 
-Methods: ``decode limit`` (1 and 2 threads); ``EpisodeDataset`` + ``collate_episodes``
-through a ``DataLoader`` with 0 and 2 workers; the authors' format: per sample one ``.npy``
-image per view (their sample has one 480x720 top-down image; each of our V views becomes
-one ``.npy`` so both sides carry the same pixels), ``meta.json`` and ``trajectory.csv``, read
-into the same tensors (at the training size each image is resized with ``INTER_AREA``);
+Methods: ``decode limit`` (1 and 2 threads) and its ``cv2.imdecode`` reference;
+``EpisodeDataset`` + ``collate_episodes`` through a ``DataLoader`` with 0 and 2 workers;
+the authors' format: per sample one ``.npy`` image per view (their sample has one 480x720
+top-down image; each of our V views becomes one ``.npy`` so both sides carry the same
+pixels), ``meta.json`` and ``trajectory.csv``, read into the same tensors (at the training
+size each image is resized with ``INTER_AREA``);
 ``cold``: every file of that format evicted from the page cache (``posix_fadvise``) before
 each pass, as when a corpus is larger than memory; ``memory cache, epoch >= 2``:
 ``EpisodeDataset(cache="memory")`` after a first epoch filled the cache (each worker keeps
@@ -48,6 +51,7 @@ import json
 import os
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
@@ -55,6 +59,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import simplejpeg
 import torch
 from torch.utils.data import DataLoader, Dataset
 
@@ -74,6 +79,14 @@ _REDUCED = {
     4: cv2.IMREAD_REDUCED_COLOR_4,
     8: cv2.IMREAD_REDUCED_COLOR_8,
 }
+
+
+def render_corpus(root: Path, episodes: int, seed: int) -> Path:
+    """A real corpus: ``datagen build`` of ``episodes`` train episodes (pybullet renders)."""
+    from datagen.build import BuildConfig, build
+
+    build(BuildConfig(out=root, splits=("train",), episodes=episodes, seed=seed, progress=False))
+    return root
 
 
 def synthesise(root: Path, episodes: int, seed: int, stream_stride: int) -> Path:
@@ -115,11 +128,15 @@ def to_authors_format(ds: EpisodeDataset, out: Path) -> list[Path]:
 
 
 class AuthorsFormat(Dataset):
-    """Reads the per-sample folders into the same tensors as ``EpisodeDataset``."""
+    """Reads the per-sample folders into the same tensors as ``EpisodeDataset`` (images in
+    the same memory layout: channels-last unless ``channels_last=False``)."""
 
-    def __init__(self, folders: list[Path], size: tuple[int, int] | None = None) -> None:
+    def __init__(
+        self, folders: list[Path], size: tuple[int, int] | None = None, channels_last: bool = True
+    ) -> None:
         self.folders = [str(f) for f in folders]
         self.size = size
+        self.channels_last = channels_last
 
     def __len__(self) -> int:
         return len(self.folders)
@@ -131,12 +148,14 @@ class AuthorsFormat(Dataset):
         if self.size is not None:
             h, w = self.size
             views = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in views]
-        images = np.ascontiguousarray(np.stack(views).transpose(0, 3, 1, 2))
+        hwc = np.stack(views)
+        images = hwc if self.channels_last else np.ascontiguousarray(hwc.transpose(0, 3, 1, 2))
         with open(os.path.join(d, "trajectory.csv"), newline="") as fh:
             rows = list(csv.reader(fh))[1:]
         traj = np.array([[float(r[1]), float(r[2]), float(r[3])] for r in rows], np.float32)
         return {
-            "images": torch.from_numpy(images),
+            "images": torch.from_numpy(images),  # [V, H, W, 3] when channels-last
+            "channels_last": self.channels_last,
             "start_pose": torch.tensor(meta["start_pose"], dtype=torch.float32),
             "trajectory": torch.from_numpy(traj[1:]),
             "formula": meta["formula"],
@@ -144,8 +163,9 @@ class AuthorsFormat(Dataset):
 
 
 def authors_collate(items: list[dict]) -> dict:
+    images = torch.stack([it["images"] for it in items])
     return {
-        "images": torch.stack([it["images"] for it in items]),
+        "images": images.permute(0, 1, 4, 2, 3) if items[0]["channels_last"] else images,
         "start_pose": torch.stack([it["start_pose"] for it in items]),
         "trajectory": torch.stack([it["trajectory"] for it in items]),
         "formula": [it["formula"] for it in items],
@@ -178,16 +198,26 @@ def static_only_bytes(paths: list[Path], out: Path) -> int:
     return total
 
 
-def decoder(size: tuple[int, int] | None) -> Callable[[np.ndarray], np.ndarray]:
-    """The fastest decoding of one encoded view to ``size`` (None: stored size)."""
+def decoder(size: tuple[int, int] | None, library: str) -> Callable[[np.ndarray], np.ndarray]:
+    """The fastest decoding of one encoded view to ``size`` (None: stored size) with
+    ``library``: ``simplejpeg`` into a reused buffer, or ``cv2.imdecode``."""
+    scratch = np.empty(0, np.uint8)
 
     def decode(buf: np.ndarray) -> np.ndarray:
-        if size is None:
-            return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        nonlocal scratch
         stored = jpeg_size(buf.data)
-        factor = 1 if stored is None else reduction_factor(stored, size)
-        img = cv2.imdecode(buf, _REDUCED[factor] if factor > 1 else cv2.IMREAD_COLOR)
-        if img.shape[:2] != size:
+        assert stored is not None, "the benchmark's episodes hold JPEGs"
+        factor = 1 if size is None else reduction_factor(stored, size)
+        if library == "cv2":
+            img = cv2.imdecode(buf, _REDUCED[factor] if factor > 1 else cv2.IMREAD_COLOR)
+        else:
+            h, w = -(-stored[0] // factor), -(-stored[1] // factor)
+            if scratch.size != h * w * 3:
+                scratch = np.empty((h, w, 3), np.uint8)
+            img = simplejpeg.decode_jpeg(
+                buf, "RGB", min_height=h, min_width=w, min_factor=factor, buffer=scratch
+            )
+        if size is not None and img.shape[:2] != size:
             img = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_AREA)
         return img
 
@@ -213,6 +243,16 @@ def cold(run: Callable[[], None], files: list[Path]) -> Callable[[], None]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--corpus", type=Path, default=None, help="existing corpus root")
+    parser.add_argument(
+        "--synthetic",
+        action="store_true",
+        help="without --corpus: synthetic projected-layout images instead of a datagen build",
+    )
+    parser.add_argument(
+        "--channels-first",
+        action="store_true",
+        help="contiguous [V, 3, H, W] images on both sides instead of channels-last",
+    )
     parser.add_argument("--split", default="train")
     parser.add_argument("--episodes", type=int, default=32, help="episodes to synthesise/use")
     parser.add_argument("--stream-stride", type=int, default=0, help="synthetic stream frames")
@@ -229,20 +269,25 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="bench_loader_") as tmp:
         work = Path(tmp)
-        if args.corpus is None:
-            t0 = time.perf_counter()
+        t0 = time.perf_counter()
+        if args.corpus is None and args.synthetic:
             root = synthesise(work / "corpus", args.episodes, args.seed, args.stream_stride)
             print(f"synthesised {args.episodes} episodes in {time.perf_counter() - t0:.1f} s")
             source = "synthetic (real writer), 4 views 480x720 JPEG q90"
+        elif args.corpus is None:
+            root = render_corpus(work / "corpus", args.episodes, args.seed)
+            print(f"built {args.episodes} episodes in {time.perf_counter() - t0:.1f} s")
+            source = "datagen build (pybullet renders, 4 views 480x720 JPEG q90)"
         else:
             root = args.corpus
             source = f"corpus {root} (split {args.split})"
-        full = EpisodeDataset(root, args.split)
+        channels_last = not args.channels_first
+        full = EpisodeDataset(root, args.split, channels_last=channels_last)
         if len(full) > args.episodes:
             full.files = full.files[: args.episodes]
         n = len(full)
         train_hw = (int(args.train_size[0]), int(args.train_size[1]))
-        small = EpisodeDataset(root, args.split, image_size=train_hw)
+        small = EpisodeDataset(root, args.split, image_size=train_hw, channels_last=channels_last)
         small.files = list(full.files)
         mcap_files = [Path(f.path) for f in full.files]
         folders = to_authors_format(full, work / "authors")
@@ -260,12 +305,16 @@ def main(argv: list[str] | None = None) -> int:
             encoded.append([np.frombuffer(im.data, np.uint8) for im in images])
         pool = ThreadPoolExecutor(2)
 
-        def limit(size: tuple[int, int] | None, threads: int) -> Callable[[], None]:
-            decode = decoder(size)
+        def limit(
+            size: tuple[int, int] | None, threads: int, library: str = "simplejpeg"
+        ) -> Callable[[], None]:
+            decoders = threading.local()  # one scratch buffer per thread
 
             def one(views: list[np.ndarray]) -> None:
+                if not hasattr(decoders, "decode"):
+                    decoders.decode = decoder(size, library)
                 for buf in views:
-                    decode(buf)
+                    decoders.decode(buf)
 
             def run() -> None:
                 if threads == 1:
@@ -283,17 +332,25 @@ def main(argv: list[str] | None = None) -> int:
         loaders: list[DataLoader] = []
         for key, size in sizes.items():
             ours = full if size is None else small
-            cached = EpisodeDataset(root, args.split, image_size=size, cache="memory")
+            cached = EpisodeDataset(
+                root, args.split, image_size=size, cache="memory", channels_last=channels_last
+            )
             cached.files = list(full.files)
-            theirs = AuthorsFormat(folders, size)
+            theirs = AuthorsFormat(folders, size, channels_last)
             two = {"num_workers": 2, "persistent_workers": True}
             o0, o2 = make_loader(ours, bs), make_loader(ours, bs, **two)
             c0, c2 = make_loader(cached, bs), make_loader(cached, bs, **two)
             t0 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate)
             t2 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate, **two)
             loaders += [o2, c2, t2]
+            # Both sides hand the model the same tensors: same pixels at the stored size (close
+            # ones at the training size, where ours decode at a reduced DCT scale), same layout.
+            mine, other = next(iter(o0))["images"], next(iter(t0))["images"]
+            assert mine.shape == other.shape and mine.stride() == other.stride(), key
+            assert size is not None or torch.equal(mine, other), "pixels differ at full size"
             methods[key, "decode limit, 1 thread"] = limit(size, 1)
             methods[key, "decode limit, 2 threads"] = limit(size, 2)
+            methods[key, "cv2.imdecode, 1 thread (reference)"] = limit(size, 1, "cv2")
             methods[key, "EpisodeDataset, 0 workers"] = loader_pass(o0)
             methods[key, "EpisodeDataset, 2 workers"] = loader_pass(o2)
             methods[key, "authors' format, 0 workers"] = loader_pass(t0)
@@ -318,7 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"\nsource: {source}; {n} episodes, {V} views {H}x{W} (training size "
         f"{train_hw[0]}x{train_hw[1]}: JPEG decoded at 1/{factor} scale), batch {bs}, stream "
-        f"frames per file: {stream_frames}; best of {args.rounds} interleaved rounds; "
+        f"frames per file: {stream_frames}; images {'channels-last' if channels_last else 'CHW'}; "
+        f"best of {args.rounds} interleaved rounds; "
         f"{os.cpu_count()} CPUs; load average before {load_before[0]:.2f}, after "
         f"{os.getloadavg()[0]:.2f}; {time.perf_counter() - t_start:.0f} s\n"
     )

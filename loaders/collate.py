@@ -6,7 +6,8 @@ batch it returns is the input contract of :mod:`models`:
 ============================  =====================  ============================================
 key                           type / shape           meaning
 ============================  =====================  ============================================
-``images``                    uint8 ``[B,V,3,H,W]``  t = 0 camera views, RGB
+``images``                    uint8 ``[B,V,3,H,W]``  t = 0 camera views, RGB (channels-last in
+                                                     memory unless the dataset says otherwise)
 ``K``                         float32 ``[B,V,3,3]``  intrinsics of the (resized) views
 ``world_from_camera``         float32 ``[B,V,4,4]``  camera poses in the world frame
 ``start_pose``                float32 ``[B,3]``      ``(x, y, yaw)`` at t = 0
@@ -41,6 +42,7 @@ import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
+from loaders.shm import INLINE_MAX_BYTES, WORKER_BLOCKS, WorkerBatch, memory_order
 from schemas.stl import TOKEN_VOCAB, StlToken, token_id
 
 #: Keys stacked into one tensor (every item must give the same shape).
@@ -67,6 +69,8 @@ PADDED_KEYS: tuple[str, ...] = (
     "stl_mask",
 )
 PAD_ID = 0
+#: Batches up to this size are stacked by ``torch.stack`` (its fixed cost is the lowest).
+SMALL_STACK_BYTES = 64 * 1024
 
 if TOKEN_VOCAB.get("<pad>") != PAD_ID or PAD_ID in [
     v for k, v in TOKEN_VOCAB.items() if k != "<pad>"
@@ -79,10 +83,11 @@ class CollateError(ValueError):
 
 
 def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
-    """``torch.stack`` that copies with numpy (far faster for large uint8 batches on CPU).
+    """``torch.stack`` that copies with numpy (far faster for large uint8 batches on CPU) and
+    keeps the items' memory layout (channels-last images stay channels-last).
 
-    In a ``DataLoader`` worker the batch is allocated in shared memory, so it reaches the
-    main process without another copy.
+    In a ``DataLoader`` worker a large batch is allocated in a reusable shared-memory block
+    (:mod:`loaders.shm`), so it reaches the main process without another copy.
     """
     tensors = [v if isinstance(v, torch.Tensor) else torch.as_tensor(v) for v in values]
     first = tensors[0]
@@ -91,38 +96,54 @@ def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
     if len(shapes) > 1 or len(dtypes) > 1:
         hint = " (give the dataset image_size and views)" if "images" in key else ""
         raise CollateError(f"cannot stack {key!r}: items have shapes {sorted(shapes)}{hint}")
-    if first.device.type != "cpu" or any(t.requires_grad for t in tensors):
+    if (
+        first.device.type != "cpu"
+        or first.nbytes * len(tensors) <= SMALL_STACK_BYTES
+        or any(t.requires_grad for t in tensors)
+    ):
         return torch.stack(tensors)
-    shape = (len(tensors), *first.shape)
-    batch = _consecutive_views(tensors, shape)
+    batch = _consecutive_views(tensors)
     if batch is not None:
         return batch
-    if get_worker_info() is not None:
-        storage = first._typed_storage()._new_shared(math.prod(shape), device=first.device)
-        out = first.new(storage).resize_(shape)
+    order = memory_order(first) if len({t.stride() for t in tensors}) == 1 else None
+    if order is None:
+        order = list(range(first.ndim))
+    physical = (len(tensors), *(first.shape[d] for d in order))
+    nbytes = math.prod(physical) * first.element_size()
+    if get_worker_info() is not None and nbytes > INLINE_MAX_BYTES:
+        storage = WORKER_BLOCKS.tensor(physical, first.dtype)
     else:
-        out = torch.empty(shape, dtype=first.dtype)
+        storage = torch.empty(physical, dtype=first.dtype)
+    # ``storage`` holds the items in their own memory order; ``out`` is the logical view.
+    out = storage.permute(0, *(1 + order.index(d) for d in range(first.ndim)))
     if first.dtype is torch.bfloat16 or first.is_complex():
-        return torch.stack(tensors, out=out)
+        for i, t in enumerate(tensors):
+            out[i].copy_(t)
+        return out
     dest = out.numpy()
     for i, t in enumerate(tensors):
         dest[i] = t.numpy()
     return out
 
 
-def _consecutive_views(tensors: Sequence[torch.Tensor], shape: tuple[int, ...]) -> Any:
-    """The batch tensor when ``tensors`` are consecutive slices of one (e.g. from
-    ``EpisodeDataset.__getitems__``), else None."""
+def _consecutive_views(tensors: Sequence[torch.Tensor]) -> torch.Tensor | None:
+    """The batch tensor when ``tensors`` are consecutive, equally laid out, dense slices of
+    one storage (e.g. from ``EpisodeDataset.__getitems__``), else None."""
     first = tensors[0]
-    if not all(t.is_contiguous() for t in tensors):
+    if memory_order(first) is None:
         return None
     storage = first.untyped_storage()
-    ptr, n = storage.data_ptr(), first.numel()
+    ptr, n, strides = storage.data_ptr(), first.numel(), first.stride()
     start = first.storage_offset()
     for i, t in enumerate(tensors):
-        if t.untyped_storage().data_ptr() != ptr or t.storage_offset() != start + i * n:
+        if (
+            t.untyped_storage().data_ptr() != ptr
+            or t.storage_offset() != start + i * n
+            or t.stride() != strides
+        ):
             return None
-    return torch.empty(0, dtype=first.dtype).set_(storage, start, shape)
+    shape = (len(tensors), *first.shape)
+    return torch.empty(0, dtype=first.dtype).set_(storage, start, shape, (n, *strides))
 
 
 def _pad_obstacles(items: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
@@ -212,4 +233,4 @@ def collate_episodes(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     batch.update(_pad_obstacles(items))
     batch.update(_pad_tokens([it["stl_tokens"] for it in items], horizon))
     batch["horizon"] = horizon
-    return batch
+    return WorkerBatch(batch) if get_worker_info() is not None else batch

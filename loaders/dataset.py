@@ -3,17 +3,19 @@
 Reading is built for speed: an item reads only the chunks that hold the topics it needs (the
 t = 0 chunk holds the task, layout, cameras, static images and expert trajectory; stream
 images live in chunks of their own and are not touched with ``frames="static"``), decodes
-only the messages it uses, and decodes the selected views' JPEG/PNG images with
-``cv2.imdecode`` straight into one ``[V, 3, H, W]`` uint8 array. The CRC of every chunk read
-is checked.
+only the messages it uses, and decodes the selected views' JPEGs with libjpeg-turbo
+(``simplejpeg``; at a reduced DCT scale when a smaller ``image_size`` allows) into a reused
+buffer, then splits the channels straight into one ``[V, 3, H, W]`` uint8 array. The CRC of
+every chunk read is checked.
 
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
 t = 0 messages other than images (the last :data:`HEAD_CACHE_FILES` files), so a later read
 of the file only decompresses and checks the chunk of the images it decodes (and reads
 nothing when the image cache has them). Batches loaded in the main process reuse a few
 batch buffers, and decompressed chunks reuse a few buffers, once nothing uses them any more;
-a forked ``DataLoader`` worker starts with empty pools, and writes each batch into shared
-memory whose pages are faulted in with one call.
+a forked ``DataLoader`` worker starts with empty pools, and writes each batch into one of a
+few shared-memory blocks it reuses once the main process has released them
+(:mod:`loaders.shm`).
 
 The dataset object holds only the file list and its options, so it pickles cheaply into
 ``DataLoader`` workers (``num_workers > 0``, ``persistent_workers=True``); each worker opens
@@ -46,6 +48,7 @@ from mcap.records import ChunkIndex
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from loaders.cache import ImageCache, cache_key
+from loaders.shm import WORKER_BLOCKS
 from schemas.episode import (
     FORMAT_VERSION,
     METADATA_NAME,
@@ -274,13 +277,78 @@ def reduction_factor(stored: tuple[int, int], size: tuple[int, int]) -> int:
     return 1
 
 
-def _reduced_flags(cv2: Any, factor: int) -> int:
-    reduced = {
-        2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
-        4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
-        8: cv2.IMREAD_REDUCED_GRAYSCALE_8,
-    }
-    return int(reduced[factor] | cv2.IMREAD_COLOR_RGB)
+def _simplejpeg() -> Any:
+    try:
+        import simplejpeg
+    except ImportError:  # pragma: no cover - exercised only without simplejpeg
+        raise ImportError(
+            "decoding episode JPEGs needs simplejpeg: pip install simplejpeg"
+        ) from None
+    return simplejpeg
+
+
+def decode_rgb(
+    data: bytes | memoryview,
+    factor: int = 1,
+    *,
+    out: np.ndarray | None = None,
+    stored: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """RGB ``[h, w, 3]`` uint8 pixels of one encoded image; a JPEG is decoded at ``1/factor``
+    scale (a DCT-domain reduction: ``h = ceil(height / factor)``).
+
+    JPEGs are decoded by libjpeg-turbo through ``simplejpeg``, into ``out`` when given (a
+    C-contiguous array of exactly the decoded shape), else into a buffer this thread reuses
+    (valid until its next call): the same pixels as ``cv2.imdecode``, without a fresh output
+    array (and its page faults) per image. ``stored`` is the JPEG's ``(height, width)`` when
+    the caller already has it. Other formats (PNG) go through ``cv2.imdecode`` at full size.
+    Raises ``ValueError`` for data that does not decode.
+    """
+    if stored is None:
+        stored = jpeg_size(data)
+    if stored is not None:
+        h, w = -(-stored[0] // factor), -(-stored[1] // factor)
+        if out is None:
+            out = _scratch((h, w, 3))
+        elif out.shape != (h, w, 3) or not out.flags.c_contiguous:
+            raise ValueError(f"output {out.shape} does not fit the decoded {(h, w, 3)}")
+        return _simplejpeg().decode_jpeg(
+            data, "RGB", min_height=h, min_width=w, min_factor=factor, buffer=out
+        )
+    if factor != 1:
+        raise ValueError("reduced decoding needs a JPEG")
+    cv2 = _cv2()
+    try:
+        pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+    except cv2.error as exc:
+        raise ValueError(str(exc)) from exc
+    if pixels is None or pixels.ndim != 3:
+        raise ValueError("not a decodable image")
+    if out is not None:
+        if out.shape != pixels.shape:
+            raise ValueError(f"output {out.shape} does not fit the decoded {pixels.shape}")
+        out[...] = pixels
+        return out
+    return pixels
+
+
+#: Decoded-image shapes whose scratch buffer each thread keeps.
+SCRATCH_SHAPES = 4
+
+
+def _scratch(shape: tuple[int, int, int]) -> np.ndarray:
+    """This thread's reusable decode buffer of ``shape`` (a forked child gets a copy)."""
+    buffers: OrderedDict[tuple[int, int, int], np.ndarray] | None = getattr(_LOCAL, "scratch", None)
+    if buffers is None:
+        buffers = _LOCAL.scratch = OrderedDict()
+    buf = buffers.get(shape)
+    if buf is None:
+        buf = buffers[shape] = np.empty(shape, dtype=np.uint8)
+        if len(buffers) > SCRATCH_SHAPES:
+            buffers.popitem(last=False)
+    else:
+        buffers.move_to_end(shape)
+    return buf
 
 
 # MCAP records read directly (https://mcap.dev/spec): opcode u8, length u64, then fields.
@@ -485,27 +553,6 @@ class _BufferPool:
             return view
 
 
-# madvise(2) advice that faults a whole range in with one call (Linux >= 5.14).
-_MADV_POPULATE_WRITE = 23
-_PAGE = 4096
-
-
-def _madvise() -> Any:
-    """libc's ``madvise`` (None where there is none); looked up once per process."""
-    fn = getattr(_LOCAL, "madvise", False)
-    if fn is False:
-        import ctypes
-
-        try:
-            fn = ctypes.CDLL(None, use_errno=True).madvise
-            fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-            fn.restype = ctypes.c_int
-        except (OSError, AttributeError):
-            fn = None
-        _LOCAL.madvise = fn
-    return fn
-
-
 _POOLS: weakref.WeakSet[_BufferPool] = weakref.WeakSet()
 
 
@@ -516,24 +563,6 @@ def _reset_pools_after_fork() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_reset_pools_after_fork)
-
-
-def _new_shared_batch(shape: tuple[int, ...]) -> torch.Tensor:
-    """An uninitialised uint8 tensor in shared memory (inside a ``DataLoader`` worker).
-
-    Shared memory has no transparent huge pages, so writing a fresh 33 MB batch would take
-    one page fault per 4 KiB page, as much time as decoding a third of the batch; its pages
-    are faulted in up front with one ``MADV_POPULATE_WRITE`` call instead (a no-op on
-    kernels without it).
-    """
-    n = math.prod(shape)
-    storage = torch.UntypedStorage._new_shared(n)
-    madvise = _madvise()
-    if madvise is not None and n >= 16 * _PAGE:
-        ptr = storage.data_ptr()
-        start = ptr - ptr % _PAGE
-        madvise(start, ptr + n - start, _MADV_POPULATE_WRITE)  # failure only costs speed
-    return torch.empty(0, dtype=torch.uint8).set_(storage, 0, shape)
 
 
 class EpisodeDataset(Dataset):
@@ -553,6 +582,11 @@ class EpisodeDataset(Dataset):
     episode by the next readable one (index order, wrapping; a warning names the file);
     ``"raise"`` raises :class:`schemas.episode.CorruptEpisodeError`. ``cache`` is None,
     ``"memory"`` or a folder for decoded images (see :mod:`loaders.cache`).
+    ``channels_last`` (the default) lays image tensors out channels-last in memory, as
+    ``torch.channels_last`` does: the shape stays ``[..., 3, H, W]`` and
+    ``images.permute(0, 2, 3, 1)`` is a free HWC view. JPEGs then decode straight into the
+    batch, and convolutions take that layout as it is; ``channels_last=False`` gives
+    contiguous ``[..., 3, H, W]`` tensors (the channels split at decode time).
 
     An item is a dict: ``images`` uint8 ``[V, 3, H, W]`` (RGB, t = 0), ``K`` ``[V, 3, 3]``,
     ``world_from_camera`` ``[V, 4, 4]``, ``start_pose`` ``[3]``, ``trajectory`` ``[T, 3]``
@@ -575,6 +609,7 @@ class EpisodeDataset(Dataset):
         on_error: str = "raise",
         cache: str | os.PathLike[str] | None = None,
         reduced_decode: bool = True,
+        channels_last: bool = True,
     ) -> None:
         split_spec(split)
         if subsets is not None:
@@ -605,6 +640,8 @@ class EpisodeDataset(Dataset):
             raise ValueError("transform must be callable")
         if not isinstance(reduced_decode, bool):
             raise ValueError(f"reduced_decode must be True or False, got {reduced_decode!r}")
+        if not isinstance(channels_last, bool):
+            raise ValueError(f"channels_last must be True or False, got {channels_last!r}")
 
         self.root = Path(root).expanduser()
         self.split = split
@@ -615,6 +652,7 @@ class EpisodeDataset(Dataset):
         self.transform = transform
         self.on_error = on_error
         self.reduced_decode = reduced_decode
+        self.channels_last = channels_last
         self.cache = None if cache is None else ImageCache(cache)
         self.files: list[EpisodeFile] = self._list_files()
         if not self.files:
@@ -746,12 +784,16 @@ class EpisodeDataset(Dataset):
         copying; in a ``DataLoader`` worker it lives in shared memory, so the pixels are
         written once on their way to the main process.
         """
-        fetched = [self._fetch_readable(i) for i in indices]
-        shapes = {self._image_shape(i, parts) for i, parts in fetched}
-        batch = self._new_batch((len(fetched), *shapes.pop())) if len(shapes) == 1 else None
+        batch: torch.Tensor | None = None
         items = []
-        for k, (i, parts) in enumerate(fetched):
-            out = None if batch is None else batch[k]
+        for k, index in enumerate(indices):
+            # Each episode is decoded right after it is read, while its chunk is in cache;
+            # the batch takes the first item's image shape (a later misfit gets its own).
+            i, parts = self._fetch_readable(index)
+            shape = self._image_shape(parts)
+            if k == 0 and shape is not None:
+                batch = self._new_batch((len(indices), *shape))
+            out = batch[k] if batch is not None and tuple(batch.shape[1:]) == shape else None
             try:
                 item = self._finish(i, parts, out)
             except CorruptEpisodeError as exc:
@@ -759,17 +801,17 @@ class EpisodeDataset(Dataset):
                     raise
                 self._skip(i, exc)
                 item = self._load_readable(i)
-                if out is not None and item["images"].shape == out.shape:
-                    out.copy_(item["images"])
-                    item["images"] = out
+                if out is not None and self._in_memory_order(item["images"]).shape == out.shape:
+                    out.copy_(self._in_memory_order(item["images"]))
+                    item["images"] = self._image_tensor(out)
             items.append(self.transform(item) if self.transform is not None else item)
         return items
 
     def _new_batch(self, shape: tuple[int, ...]) -> torch.Tensor:
-        """An uninitialised uint8 batch tensor: in shared memory inside a ``DataLoader``
-        worker, else a pooled buffer no live tensor uses."""
+        """An uninitialised uint8 batch tensor: in a reusable shared-memory block inside a
+        ``DataLoader`` worker, else a pooled buffer no live tensor uses."""
         if get_worker_info() is not None:
-            return _new_shared_batch(shape)
+            return WORKER_BLOCKS.tensor(shape)
         return torch.from_numpy(self._pool.get(shape))
 
     def _skip(self, index: int, exc: CorruptEpisodeError) -> None:
@@ -799,14 +841,18 @@ class EpisodeDataset(Dataset):
             self.root / self.split, f"no readable episode among {len(self.files)}"
         )
 
-    def _image_shape(self, index: int, parts: _Fetched) -> tuple[int, ...]:
+    def _image_shape(self, parts: _Fetched) -> tuple[int, ...] | None:
+        """The item's images array as laid out in memory (None: views of different sizes)."""
         raw, cached, _, _ = parts
         if cached is not None:
             return tuple(cached.shape[1:] if self.frames == "stream" else cached.shape)
         try:
-            return (len(raw.cameras), 3, *self._out_size(raw.sizes))
+            H, W = self._out_size(raw.sizes)
+            return (
+                (len(raw.cameras), H, W, 3) if self.channels_last else (len(raw.cameras), 3, H, W)
+            )
         except ValueError:
-            return (index,)  # unbatchable: never equal to another item's shape
+            return None
 
     def load(self, index: int) -> Item:
         """Item ``index`` without skipping or transform; ``CorruptEpisodeError`` if unreadable."""
@@ -840,17 +886,33 @@ class EpisodeDataset(Dataset):
         except (ValueError, KeyError) as exc:
             raise CorruptEpisodeError(self.files[index].path, str(exc)) from exc
         if out is not None:
-            item["images"] = out
+            item["images"] = self._image_tensor(out)
         if key is not None and cached is None:
             assert self.cache is not None
+            images = self._in_memory_order(item["images"]).numpy()
             if self.frames == "stream":
-                self.cache.put(
-                    key, torch.cat([item["images"][None], item["stream_images"]]).numpy()
-                )
+                stream = self._in_memory_order(item["stream_images"]).numpy()
+                self.cache.put(key, np.concatenate([images[None], stream]))
                 self.cache.put(key + "-t", item["stream_t"].numpy())
             else:
-                self.cache.put(key, item["images"].numpy().copy())
+                self.cache.put(key, images.copy())
         return item
+
+    def _image_tensor(self, array: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Images as laid out in memory (``[..., H, W, 3]`` when channels-last) as the
+        ``[..., 3, H, W]`` tensor of an item, without copying."""
+        t = torch.from_numpy(array) if isinstance(array, np.ndarray) else array
+        if not self.channels_last:
+            return t
+        n = t.ndim
+        return t.permute(*range(n - 3), n - 1, n - 3, n - 2)
+
+    def _in_memory_order(self, images: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`_image_tensor` (a view; contiguous for dataset tensors)."""
+        if not self.channels_last:
+            return images
+        n = images.ndim
+        return images.permute(*range(n - 3), n - 2, n - 1, n - 3)
 
     def poses(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """``(start_pose [3], trajectory [T, 3])`` in float64 without reading any image."""
@@ -866,6 +928,7 @@ class EpisodeDataset(Dataset):
             "image_size": self.image_size,
             "frames": self.frames,
             "reduced_decode": self.reduced_decode,
+            "channels_last": self.channels_last,
         }
 
     # ------------------------------------------------------------------ reading
@@ -1098,39 +1161,42 @@ class EpisodeDataset(Dataset):
         sizes: Sequence[tuple[int, int]],
         out: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Decode (and resize) views into one RGB ``[V, 3, H, W]`` uint8 array (``out``)."""
+        """Decode (and resize) views into one RGB uint8 array (``out``), ``[V, H, W, 3]``
+        when channels-last, else ``[V, 3, H, W]``."""
         cv2 = _cv2()
         H, W = self._out_size(sizes)
+        shape = (len(images), H, W, 3) if self.channels_last else (len(images), 3, H, W)
         if out is None:
-            out = np.empty((len(images), 3, H, W), dtype=np.uint8)
-        elif out.shape != (len(images), 3, H, W):
-            raise ValueError(f"batch slot {out.shape} does not fit {(len(images), 3, H, W)}")
+            out = np.empty(shape, dtype=np.uint8)
+        elif out.shape != shape:
+            raise ValueError(f"batch slot {out.shape} does not fit {shape}")
         for v, img in enumerate(images):
-            data = img.data
+            h, w = sizes[v]
+            stored = jpeg_size(img.data)
+            if stored is not None and stored != (h, w):
+                raise ValueError(
+                    f"image of view {v} is {stored[1]}x{stored[0]}, calibration says {w}x{h}"
+                )
             factor = 1
-            if self.reduced_decode and sizes[v] != (H, W):
-                stored = jpeg_size(data)
-                if stored is not None:
-                    if stored != sizes[v]:
-                        raise ValueError(
-                            f"image of view {v} is {stored[1]}x{stored[0]}, calibration "
-                            f"says {sizes[v][1]}x{sizes[v][0]}"
-                        )
-                    factor = reduction_factor(stored, (H, W))
-            flags = cv2.IMREAD_COLOR_RGB if factor == 1 else _reduced_flags(cv2, factor)
+            if stored is not None and self.reduced_decode and (h, w) != (H, W):
+                factor = reduction_factor(stored, (H, W))
+            decoded = (-(-h // factor), -(-w // factor))
+            direct = self.channels_last and decoded == (H, W)
             try:
-                pixels = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-            except cv2.error as exc:
+                pixels = decode_rgb(img.data, factor, out=out[v] if direct else None, stored=stored)
+            except ValueError as exc:
                 why = f"image of view {v} ({img.format}) does not decode: {exc}"
                 raise ValueError(why) from exc
-            if pixels is None:
-                raise ValueError(f"image of view {v} ({img.format}) does not decode")
-            h, w = sizes[v]
-            if pixels.shape[:2] != (-(-h // factor), -(-w // factor)) or pixels.ndim != 3:
+            if pixels.shape[:2] != decoded:
                 raise ValueError(
                     f"image of view {v} is {pixels.shape[1] * factor}x"
                     f"{pixels.shape[0] * factor}, calibration says {w}x{h}"
                 )
+            if direct:
+                continue
+            if self.channels_last:
+                cv2.resize(pixels, (W, H), dst=out[v], interpolation=cv2.INTER_AREA)
+                continue
             if pixels.shape[:2] != (H, W):
                 pixels = cv2.resize(pixels, (W, H), interpolation=cv2.INTER_AREA)
             # The channel split is the HWC -> CHW transposition, written straight into ``out``.
@@ -1169,15 +1235,12 @@ class EpisodeDataset(Dataset):
                         self._decode_views([raw.stream[t][n] for n in raw.cameras], raw.sizes)
                     )
                 H, W = self._out_size(raw.sizes)
-                stream_images = (
-                    np.stack(frames)
-                    if frames
-                    else np.zeros((0, len(raw.cameras), 3, H, W), dtype=np.uint8)
-                )
+                empty = (0, len(raw.cameras), *((H, W, 3) if self.channels_last else (3, H, W)))
+                stream_images = np.stack(frames) if frames else np.zeros(empty, dtype=np.uint8)
         hw = self._out_size(raw.sizes)
         K = _scaled_intrinsics(raw.K, raw.sizes, hw) if self.image_size is not None else raw.K
         item: Item = {
-            "images": torch.from_numpy(images),
+            "images": self._image_tensor(images),
             "K": torch.from_numpy(K.astype(np.float32)),
         }
         for key, arr in raw.arrays.items():
@@ -1200,7 +1263,7 @@ class EpisodeDataset(Dataset):
         )
         if self.frames == "stream":
             assert stream_images is not None and stream_t is not None
-            item["stream_images"] = torch.from_numpy(stream_images)
+            item["stream_images"] = self._image_tensor(stream_images)
             item["stream_t"] = torch.from_numpy(stream_t)
         return item
 

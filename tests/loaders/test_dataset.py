@@ -616,10 +616,10 @@ def _resident_pages(ptr: int, size: int) -> tuple[int, int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="shared memory via memfd")
 def test_worker_batches_are_shared_and_faulted_in_up_front(corpus: Path) -> None:
-    from loaders.dataset import _new_shared_batch
+    from loaders.shm import WORKER_BLOCKS
 
     shape = (2, 4, 3, 96, 144)
-    batch = _new_shared_batch(shape)
+    batch = WORKER_BLOCKS.tensor(shape)
     assert batch.is_shared() and batch.shape == shape and batch.dtype == torch.uint8
     resident, total = _resident_pages(batch.data_ptr(), batch.numel())
     assert resident == total  # no page faults left for the decoder to take
