@@ -30,7 +30,6 @@ import struct
 import threading
 import warnings
 import weakref
-import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -68,6 +67,11 @@ from schemas.manifest import ManifestError, load_manifest, resolve_inside
 from schemas.proto import warehouse_stl_pb2 as pb
 from schemas.splits import split_spec
 from schemas.stl import StlToken
+
+try:  # ISA-L's CRC-32 (the zlib polynomial) is an order of magnitude faster than zlib's
+    from isal.isal_zlib import crc32
+except ImportError:  # pragma: no cover - exercised only without isal
+    from zlib import crc32
 
 try:
     from zstandard import ZstdError
@@ -412,7 +416,7 @@ def _chunk_records(blob: bytes, uncompressed_size: int, pool: _BufferPool) -> me
         raise ValueError(f"unsupported chunk compression {compression!r}")
     if len(records) != size:
         raise ValueError(f"chunk decompressed to {len(records)} bytes, expected {size}")
-    if crc != 0 and zlib.crc32(records) != crc:
+    if crc != 0 and crc32(records) != crc:
         raise ValueError("chunk CRC mismatch")
     return records
 
@@ -444,6 +448,8 @@ class _Image(NamedTuple):
 
 
 def _varint(buf: memoryview, at: int) -> tuple[int, int]:
+    if at < len(buf) and buf[at] < 0x80:  # one byte: tags and short lengths
+        return buf[at], at + 1
     value = shift = 0
     while True:
         if at >= len(buf) or shift > 63:

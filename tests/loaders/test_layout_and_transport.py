@@ -166,3 +166,15 @@ def test_worker_batches_held_by_the_main_process_are_never_overwritten(corpus: P
             del batch
     assert torch.equal(held[0], want[0])
     assert torch.equal(held[1], want[1][1])
+
+
+def test_chunk_crc_is_the_zlib_crc32() -> None:
+    import zlib
+
+    from loaders.dataset import crc32
+
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 1000, 209_000):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert crc32(data) == zlib.crc32(data)
+        assert crc32(memoryview(data)) == zlib.crc32(data)
