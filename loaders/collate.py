@@ -96,15 +96,13 @@ def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
     if len(shapes) > 1 or len(dtypes) > 1:
         hint = " (give the dataset image_size and views)" if "images" in key else ""
         raise CollateError(f"cannot stack {key!r}: items have shapes {sorted(shapes)}{hint}")
-    if (
-        first.device.type != "cpu"
-        or first.nbytes * len(tensors) <= SMALL_STACK_BYTES
-        or any(t.requires_grad for t in tensors)
-    ):
+    if first.device.type != "cpu" or any(t.requires_grad for t in tensors):
         return torch.stack(tensors)
     batch = _consecutive_views(tensors)
     if batch is not None:
         return batch
+    if first.is_contiguous() and first.nbytes * len(tensors) <= SMALL_STACK_BYTES:
+        return torch.stack(tensors)
     order = memory_order(first) if len({t.stride() for t in tensors}) == 1 else None
     if order is None:
         order = list(range(first.ndim))

@@ -4,9 +4,10 @@ Reading is built for speed: an item reads only the chunks that hold the topics i
 t = 0 chunk holds the task, layout, cameras, static images and expert trajectory; stream
 images live in chunks of their own and are not touched with ``frames="static"``), decodes
 only the messages it uses, and decodes the selected views' JPEGs with libjpeg-turbo
-(``simplejpeg``; at a reduced DCT scale when a smaller ``image_size`` allows) into a reused
-buffer, then splits the channels straight into one ``[V, 3, H, W]`` uint8 array. The CRC of
-every chunk read is checked.
+(``simplejpeg``; at a reduced DCT scale when a smaller ``image_size`` allows) straight into the
+batch, whose images are channels-last in memory (a reused buffer and a channel split give
+contiguous ``[V, 3, H, W]`` with ``channels_last=False``). The CRC of every chunk read is
+checked.
 
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
 t = 0 messages other than images (the last :data:`HEAD_CACHE_FILES` files), so a later read
@@ -87,14 +88,22 @@ _STATIC_TOPICS = (TOPIC_TASK, TOPIC_MAP, TOPIC_TF_STATIC, TOPIC_TRAJECTORY)
 _READ_ERRORS = (*PARSE_ERRORS, OSError)
 
 
-def _cv2() -> Any:
+def _imported(module: str, package: str, purpose: str) -> Any:
+    """``module``, or an ImportError that says which package to install for ``purpose``."""
+    import importlib
+
     try:
-        import cv2
-    except ImportError:  # pragma: no cover - exercised only without opencv
-        raise ImportError(
-            "decoding episode images needs OpenCV: pip install opencv-python-headless"
-        ) from None
-    return cv2
+        return importlib.import_module(module)
+    except ImportError:  # pragma: no cover - exercised only without the package
+        raise ImportError(f"{purpose} needs {package}: pip install {package}") from None
+
+
+def _cv2() -> Any:
+    return _imported("cv2", "opencv-python-headless", "decoding episode images")
+
+
+def _simplejpeg() -> Any:
+    return _imported("simplejpeg", "simplejpeg", "decoding episode JPEGs")
 
 
 @dataclass(frozen=True)
@@ -279,16 +288,6 @@ def reduction_factor(stored: tuple[int, int], size: tuple[int, int]) -> int:
         if size[0] * f <= stored[0] and size[1] * f <= stored[1]:
             return f
     return 1
-
-
-def _simplejpeg() -> Any:
-    try:
-        import simplejpeg
-    except ImportError:  # pragma: no cover - exercised only without simplejpeg
-        raise ImportError(
-            "decoding episode JPEGs needs simplejpeg: pip install simplejpeg"
-        ) from None
-    return simplejpeg
 
 
 def decode_rgb(
