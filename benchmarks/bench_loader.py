@@ -16,7 +16,9 @@ Throughput table, one row per method and size; columns:
   decoding each sample's V images from bytes already in memory in a tight loop, no
   container, no tensors, with the best method for the size (full: plain decoding; training
   size: reduced-scale JPEG decoding where the size allows it, then ``INTER_AREA`` resize).
-  ``cv2.imdecode`` of the same bytes (a fresh output array per image) is shown for reference.
+  ``cv2.imdecode`` of the same bytes (a fresh output array per image) is shown for reference,
+  and so is the limit with each sample written into its slot of a batch array (a loader cannot
+  write every sample into one hot buffer).
   0-worker rows compare CPU time with the 1-thread limit (robust to load) and wall time;
   2-worker rows compare wall time with the limit run by 2 threads;
 - ``vs authors``: the authors' format time over ours (>1: ours is faster), wall (and CPU).
@@ -326,6 +328,38 @@ def main(argv: list[str] | None = None) -> int:
             return run
 
         bs = args.batch_size
+
+        def limit_into_batches(size: tuple[int, int] | None) -> Callable[[], None]:
+            """The 1-thread limit, each sample's views written into its slot of one of three
+            batch arrays (in the loader's layout), as any loader must, not one hot buffer."""
+            decode = decoder(size, "simplejpeg")
+            h, w = size if size is not None else (H, W)
+            pixel = (h, w, 3) if channels_last else (3, h, w)
+            batches = [np.zeros((bs, V, *pixel), np.uint8) for _ in range(3)]
+            factor = 1 if size is None else reduction_factor((H, W), size)
+            scratch = np.empty((-(-H // factor), -(-W // factor), 3), np.uint8)
+
+            def run() -> None:
+                for i, views in enumerate(encoded):
+                    slot = batches[(i // bs) % 3][i % bs]
+                    for v, buf in enumerate(views):
+                        if not channels_last:
+                            cv2.split(decode(buf), [slot[v, 0], slot[v, 1], slot[v, 2]])
+                        elif factor == 1 and size in (None, (H, W)):
+                            simplejpeg.decode_jpeg(buf, "RGB", buffer=slot[v])
+                        else:
+                            img = simplejpeg.decode_jpeg(
+                                buf,
+                                "RGB",
+                                min_height=scratch.shape[0],
+                                min_width=scratch.shape[1],
+                                min_factor=factor,
+                                buffer=scratch,
+                            )
+                            cv2.resize(img, (w, h), dst=slot[v], interpolation=cv2.INTER_AREA)
+
+            return run
+
         sizes = {"full": None, "train": train_hw}
         label = {"full": f"{H}x{W}", "train": f"{train_hw[0]}x{train_hw[1]}"}
         methods: dict[tuple[str, str], Callable[[], None]] = {}
@@ -351,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
             methods[key, "decode limit, 1 thread"] = limit(size, 1)
             methods[key, "decode limit, 2 threads"] = limit(size, 2)
             methods[key, "cv2.imdecode, 1 thread (reference)"] = limit(size, 1, "cv2")
+            methods[key, "decode into batches, 1 thread (reference)"] = limit_into_batches(size)
             methods[key, "EpisodeDataset, 0 workers"] = loader_pass(o0)
             methods[key, "EpisodeDataset, 2 workers"] = loader_pass(o2)
             methods[key, "authors' format, 0 workers"] = loader_pass(t0)
@@ -387,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
         lim1, lim2 = (key, "decode limit, 1 thread"), (key, "decode limit, 2 threads")
         rate = n / wall[key, name]
         cpu_ms = f"{1e3 * cpu[key, name] / n:.2f}" if in_process else "(workers)"
-        if name.startswith("decode"):
+        if name.startswith("decode limit"):
             vs_limit = "100%" if "1 thread" in name else ""
         elif "cold" in name:
             vs_limit = f"{100 * wall[lim1] / wall[key, name]:.0f}% wall"
