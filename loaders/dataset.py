@@ -139,6 +139,18 @@ class _Head:
     poses: np.ndarray  # [T+1, 3] float64
     arrays: dict[str, np.ndarray]  # item fields copied into tensors (see _item_fields)
     values: dict[str, Any]  # immutable item fields (see _item_fields)
+    images: dict[str, _ImageAt]  # where each t = 0 image's bytes lie, by topic
+
+
+class _ImageAt(NamedTuple):
+    """Where one image's bytes lie in a file: chunk (position in the chunk index list) and
+    byte range of the decompressed records, with its format and JPEG size (if a JPEG)."""
+
+    chunk: int
+    start: int
+    stop: int
+    format: str
+    jpeg_hw: tuple[int, int] | None
 
 
 @dataclass
@@ -444,6 +456,7 @@ class _Image(NamedTuple):
 
     format: str
     data: memoryview
+    jpeg_hw: tuple[int, int] | None = None  # (height, width) from its JPEG header, if known
 
 
 def _varint(buf: memoryview, at: int) -> tuple[int, int]:
@@ -461,11 +474,11 @@ def _varint(buf: memoryview, at: int) -> tuple[int, int]:
         shift += 7
 
 
-def _compressed_image(buf: memoryview) -> _Image:
-    """``format`` and ``data`` of a serialised ``foxglove.CompressedImage`` (fields 3 and 2),
-    read from the protobuf wire format; other fields are skipped."""
+def _compressed_image(buf: memoryview) -> tuple[str, int, int]:
+    """``format`` and the byte range of ``data`` in a serialised ``foxglove.CompressedImage``
+    (fields 3 and 2), read from the protobuf wire format; other fields are skipped."""
     fmt = ""
-    data = buf[0:0]
+    start = stop = 0
     at, n = 0, len(buf)
     while at < n:
         key, at = _varint(buf, at)
@@ -475,7 +488,7 @@ def _compressed_image(buf: memoryview) -> _Image:
             if at + size > n:
                 raise ValueError("truncated CompressedImage field")
             if field == 2:
-                data = buf[at : at + size]
+                start, stop = at, at + size
             elif field == 3:
                 fmt = bytes(buf[at : at + size]).decode()
             at += size
@@ -489,7 +502,7 @@ def _compressed_image(buf: memoryview) -> _Image:
             raise ValueError(f"CompressedImage has a field of wire type {wire}")
     if at != n:
         raise ValueError("truncated CompressedImage message")
-    return _Image(fmt, data)
+    return fmt, start, stop
 
 
 # (messages, cached pixels, cached stream times, cache key)
@@ -502,6 +515,15 @@ BATCH_POOL_SIZE = 3
 #: Buffers for decompressed chunks a dataset reuses per process: a batch holds the t = 0
 #: chunk of each of its episodes until its images are decoded.
 RECORDS_POOL_SIZE = 32
+
+
+def _image_in(data: memoryview, chunk: int, offset: int) -> tuple[_Image, _ImageAt]:
+    """The ``CompressedImage`` message ``data`` (at ``offset`` in the records of ``chunk``)
+    and where its image bytes lie."""
+    fmt, start, stop = _compressed_image(data)
+    pixels = data[start:stop]
+    hw = jpeg_size(pixels)
+    return _Image(fmt, pixels, hw), _ImageAt(chunk, offset + start, offset + stop, fmt, hw)
 
 
 class _BufferPool:
@@ -986,15 +1008,17 @@ class EpisodeDataset(Dataset):
 
     def _messages(
         self, fh: Any, index: _FileIndex, topics: Sequence[str], *, static: bool
-    ) -> Iterator[tuple[str, int, memoryview]]:
-        """``(topic, log_time, data)`` of ``topics`` at log time 0 (``static``) or after it.
+    ) -> Iterator[tuple[str, int, memoryview, int, int]]:
+        """``(topic, log_time, data, chunk, offset)`` of ``topics`` at log time 0 (``static``)
+        or after it: ``data`` lies at ``offset`` in the records of chunk ``chunk`` (its position
+        in ``index.chunks``).
 
         Only chunks whose index lists one of the channels in that time range are read; each
         is decompressed and CRC-checked once, and its message index gives the offsets of the
         wanted messages, so no other record of the chunk is parsed.
         """
         ids = {index.channels[t]: t for t in topics if t in index.channels}
-        for ci in index.chunks:
+        for position, ci in enumerate(index.chunks):
             if static and ci.message_start_time > 0:
                 continue
             if not static and ci.message_end_time < 1:
@@ -1014,7 +1038,27 @@ class EpisodeDataset(Dataset):
                     channel, stored_time, data = _message_at(records, at)
                     if channel != cid or stored_time != log_time:
                         raise ValueError(f"message index of {ids[cid]} points at another record")
-                    yield ids[cid], log_time, data
+                    yield ids[cid], log_time, data, position, at + _MESSAGE_HEAD.size
+
+    def _images_at(
+        self, fh: Any, index: _FileIndex, images: Sequence[tuple[str, _ImageAt]]
+    ) -> dict[str, _Image]:
+        """The images at known places: each chunk holding one is read, decompressed and
+        CRC-checked once; no record is parsed."""
+        out: dict[str, _Image] = {}
+        for position in sorted({at.chunk for _, at in images}):
+            ci = index.chunks[position]
+            fh.seek(ci.chunk_start_offset)
+            blob = fh.read(ci.chunk_length)
+            if len(blob) != ci.chunk_length:
+                raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
+            records = _chunk_records(blob, ci.uncompressed_size, self._records)
+            for topic, at in images:
+                if at.chunk == position:
+                    if at.stop > len(records):
+                        raise ValueError(f"{topic} lies outside its chunk")
+                    out[topic] = _Image(at.format, records[at.start : at.stop], at.jpeg_hw)
+        return out
 
     def _head(self, fh: Any, path: str, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
         """The file's parsed t = 0 messages (cached per process and file version), and the
@@ -1045,8 +1089,9 @@ class EpisodeDataset(Dataset):
         msgs: dict[str, Any] = {}
         calibs: dict[str, CameraCalibration] = {}
         static: dict[str, _Image] = {}
+        located: dict[str, _ImageAt] = {}
         wanted = [*static_topics, *calib_topics, *image_topics]
-        for topic, _, data in self._messages(fh, index, wanted, static=True):
+        for topic, _, data, chunk, offset in self._messages(fh, index, wanted, static=True):
             if topic == TOPIC_TASK:
                 msgs[topic] = pb.Task.FromString(data)
             elif topic == TOPIC_MAP:
@@ -1058,7 +1103,7 @@ class EpisodeDataset(Dataset):
             elif topic.endswith("/calibration"):
                 calibs[topic] = CameraCalibration.FromString(data)
             else:
-                static[topic] = _compressed_image(data)
+                static[topic], located[topic] = _image_in(data, chunk, offset)
         for topic in static_topics:
             if topic not in msgs:
                 raise ValueError(f"no message on {topic} at t=0")
@@ -1108,6 +1153,7 @@ class EpisodeDataset(Dataset):
             poses=poses,
             arrays=arrays,
             values=values,
+            images=located,
         )
         return head, static
 
@@ -1120,9 +1166,9 @@ class EpisodeDataset(Dataset):
         stream: dict[int, dict[str, _Image]] = {}
         if images:
             if not static:  # the head came from the cache: read (and check) the image chunk
-                sel = [camera_image_topic(n) for n in cameras]
-                for topic, _, data in self._messages(fh, index, sel, static=True):
-                    static[topic] = _compressed_image(data)
+                topics = [camera_image_topic(n) for n in cameras]
+                located = [(t, head.images[t]) for t in topics if t in head.images]
+                static = self._images_at(fh, index, located)
             for name in cameras:
                 img = static.get(camera_image_topic(name))
                 if img is None:
@@ -1131,11 +1177,11 @@ class EpisodeDataset(Dataset):
             if self.frames == "stream":
                 dt_ns = float(meta["dt"]) * 1e9
                 sel_topics = {camera_image_topic(n): n for n in cameras}
-                for topic, log_time, data in self._messages(
+                for topic, log_time, data, chunk, offset in self._messages(
                     fh, index, list(sel_topics), static=False
                 ):
                     t = round(log_time / dt_ns)
-                    stream.setdefault(t, {})[sel_topics[topic]] = _compressed_image(data)
+                    stream.setdefault(t, {})[sel_topics[topic]] = _image_in(data, chunk, offset)[0]
         return _Raw(
             meta=dict(meta),
             task=head.task,
@@ -1177,7 +1223,7 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"batch slot {out.shape} does not fit {shape}")
         for v, img in enumerate(images):
             h, w = sizes[v]
-            stored = jpeg_size(img.data)
+            stored = img.jpeg_hw if img.jpeg_hw is not None else jpeg_size(img.data)
             if stored is not None and stored != (h, w):
                 raise ValueError(
                     f"image of view {v} is {stored[1]}x{stored[0]}, calibration says {w}x{h}"
