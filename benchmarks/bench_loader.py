@@ -336,8 +336,6 @@ def main(argv: list[str] | None = None) -> int:
             h, w = size if size is not None else (H, W)
             pixel = (h, w, 3) if channels_last else (3, h, w)
             batches = [np.zeros((bs, V, *pixel), np.uint8) for _ in range(3)]
-            factor = 1 if size is None else reduction_factor((H, W), size)
-            scratch = np.empty((-(-H // factor), -(-W // factor), 3), np.uint8)
 
             def run() -> None:
                 for i, views in enumerate(encoded):
@@ -345,18 +343,10 @@ def main(argv: list[str] | None = None) -> int:
                     for v, buf in enumerate(views):
                         if not channels_last:
                             cv2.split(decode(buf), [slot[v, 0], slot[v, 1], slot[v, 2]])
-                        elif factor == 1 and size in (None, (H, W)):
+                        elif size is None:
                             simplejpeg.decode_jpeg(buf, "RGB", buffer=slot[v])
-                        else:
-                            img = simplejpeg.decode_jpeg(
-                                buf,
-                                "RGB",
-                                min_height=scratch.shape[0],
-                                min_width=scratch.shape[1],
-                                min_factor=factor,
-                                buffer=scratch,
-                            )
-                            cv2.resize(img, (w, h), dst=slot[v], interpolation=cv2.INTER_AREA)
+                        else:  # reduced decode and area resize, then into the slot
+                            slot[v] = decode(buf)
 
             return run
 

@@ -30,6 +30,7 @@ from schemas.manifest import (
     MANIFEST_NAME,
     Manifest,
     ManifestError,
+    entry_problem,
     load_manifest,
     resolve_inside,
     sha256_file,
@@ -92,17 +93,9 @@ def check_corpus_files(root: str | os.PathLike[str], *, hashes: bool = True) -> 
         return [f"manifest: {exc}"]
     problems: list[str] = []
     for entry in manifest.files:
-        try:
-            path = resolve_inside(root, entry.path)
-        except ManifestError as exc:
-            problems.append(f"{entry.path}: {exc}")
-            continue
-        if not path.is_file():
-            problems.append(f"{entry.path}: missing")
-            continue
-        size = path.stat().st_size
-        if size != entry.bytes:
-            problems.append(f"{entry.path}: {size} bytes, manifest says {entry.bytes}")
+        path, problem = entry_problem(root, entry)
+        if problem:
+            problems.append(problem)
         elif hashes and sha256_file(path) != entry.sha256:
             problems.append(f"{entry.path}: sha256 differs from the manifest")
     return problems

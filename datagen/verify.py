@@ -16,7 +16,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from schemas.manifest import ManifestError, load_manifest, resolve_inside, sha256_file
+from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, split_spec
 
 #: Stored and recomputed robustness may differ by float rounding only.
@@ -149,17 +149,9 @@ def _files_problems(root: Path, workers: int) -> tuple[list[str], list[str], int
     episodes: list[str] = []
     for entry in manifest.files:
         listed.add(entry.path)
-        try:
-            local = resolve_inside(root, entry.path)
-        except ManifestError as exc:
-            problems.append(str(exc))
-            continue
-        if not local.is_file():
-            problems.append(f"{entry.path}: listed in the manifest but missing")
-            continue
-        size = local.stat().st_size
-        if size != entry.bytes:
-            problems.append(f"{entry.path}: {size} bytes, manifest says {entry.bytes}")
+        _, problem = entry_problem(root, entry)
+        if problem:
+            problems.append(problem)
             continue
         if entry.path.endswith(".mcap"):
             episodes.append(entry.path)

@@ -157,18 +157,18 @@ class _ImageAt(NamedTuple):
 class _Raw:
     """What one read of an episode file gives, before tensors are made."""
 
-    meta: dict[str, str]
-    task: pb.Task
-    layout: pb.Layout
-    cameras: list[str]  # selected camera names, in order
-    sizes: list[tuple[int, int]]  # native (height, width) per selected camera
-    K: np.ndarray  # [V, 3, 3] float64, native resolution
-    world_from_camera: np.ndarray  # [V, 4, 4] float64
-    poses: np.ndarray  # [T+1, 3] float64
-    arrays: dict[str, np.ndarray]  # read-only item fields, shared by every read of the file
-    values: dict[str, Any]  # immutable item fields
+    meta: dict[str, str]  # the ``episode`` metadata record (read-only)
+    head: _Head  # the parsed t = 0 messages, shared by every read of the file
     static: dict[str, _Image]  # t = 0 image per selected camera
     stream: dict[int, dict[str, _Image]]  # t -> camera -> image
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.head.cameras
+
+    @property
+    def sizes(self) -> tuple[tuple[int, int], ...]:
+        return self.head.sizes
 
 
 def _yaw(qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
@@ -945,8 +945,8 @@ class EpisodeDataset(Dataset):
         """``(start_pose [3], trajectory [T, 3])`` in float64 without reading any image."""
         f = self.files[index]
         raw = self._read(f.path, images=False)
-        sp = raw.task.start_pose
-        return np.array([sp.x, sp.y, sp.yaw]), raw.poses[1:].copy()
+        sp = raw.head.task.start_pose
+        return np.array([sp.x, sp.y, sp.yaw]), raw.head.poses[1:].copy()
 
     def _pixel_options(self) -> dict[str, Any]:
         return {
@@ -1161,7 +1161,7 @@ class EpisodeDataset(Dataset):
         index = self._file_index(fh, path)
         meta = index.meta
         head, static = self._head(fh, path, index)
-        cameras = list(head.cameras)
+        cameras = head.cameras
         static_sel: dict[str, _Image] = {}
         stream: dict[int, dict[str, _Image]] = {}
         if images:
@@ -1182,20 +1182,7 @@ class EpisodeDataset(Dataset):
                 ):
                     t = round(log_time / dt_ns)
                     stream.setdefault(t, {})[sel_topics[topic]] = _image_in(data, chunk, offset)[0]
-        return _Raw(
-            meta=dict(meta),
-            task=head.task,
-            layout=head.layout,
-            cameras=cameras,
-            sizes=list(head.sizes),
-            K=head.K,
-            world_from_camera=head.world_from_camera,
-            poses=head.poses,
-            arrays=head.arrays,
-            values=head.values,
-            static=static_sel,
-            stream=stream,
-        )
+        return _Raw(meta=meta, head=head, static=static_sel, stream=stream)
 
     # ------------------------------------------------------------------ decoding
 
@@ -1289,14 +1276,16 @@ class EpisodeDataset(Dataset):
                 empty = (0, len(raw.cameras), *((H, W, 3) if self.channels_last else (3, H, W)))
                 stream_images = np.stack(frames) if frames else np.zeros(empty, dtype=np.uint8)
         hw = self._out_size(raw.sizes)
-        K = _scaled_intrinsics(raw.K, raw.sizes, hw) if self.image_size is not None else raw.K
+        K = raw.head.K
+        if self.image_size is not None:
+            K = _scaled_intrinsics(K, raw.sizes, hw)
         item: Item = {
             "images": self._image_tensor(images),
             "K": torch.from_numpy(K.astype(np.float32)),
         }
-        for key, arr in raw.arrays.items():
+        for key, arr in raw.head.arrays.items():
             item[key] = torch.from_numpy(arr.copy())
-        values = raw.values
+        values = raw.head.values
         item.update(
             formula=values["formula"],
             stl_tokens=list(values["stl_tokens"]),

@@ -39,11 +39,13 @@ from schemas.certify import Certificate
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.viz import (
     TIMELINE,
+    camera_grid,
     log_cameras,
     log_robustness,
     log_scene,
     log_trajectory,
     rerun_module,
+    scene_view,
     task_markdown,
 )
 
@@ -222,9 +224,6 @@ def rollout_blueprint(episode: Episode, routing: StepRouting, repaired: bool) ->
     """Viewer layout: scene and texts left; cameras, robustness and routing right."""
     import rerun.blueprint as rrb
 
-    cams = [
-        rrb.Spatial2DView(origin=f"world/cameras/{c.name}", name=c.name) for c in episode.cameras
-    ]
     names = ["expert", "prediction"] + (["repaired"] if repaired else [])
     robustness = [
         rrb.TimeSeriesView(origin=f"robustness/{n}", name=f"robustness: {n}") for n in names
@@ -236,15 +235,7 @@ def rollout_blueprint(episode: Episode, routing: StepRouting, repaired: bool) ->
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(
-                    origin="world",
-                    name="scene",
-                    eye_controls=rrb.EyeControls3D(  # the episode view's top-down eye
-                        position=(0.0, -14.0, 24.0),
-                        look_target=(0.0, 0.0, 0.0),
-                        eye_up=(0.0, 0.0, 1.0),
-                    ),
-                ),
+                scene_view(),
                 rrb.Horizontal(
                     rrb.TextDocumentView(origin="rollout", name="certificates"),
                     rrb.TextDocumentView(origin="task", name="task"),
@@ -253,7 +244,7 @@ def rollout_blueprint(episode: Episode, routing: StepRouting, repaired: bool) ->
                 row_shares=[3, 2],
             ),
             rrb.Vertical(
-                rrb.Grid(*cams, name="cameras"),
+                camera_grid(episode),
                 rrb.Horizontal(*robustness, name="robustness of subformulas"),
                 rrb.Tabs(
                     rrb.Horizontal(*moe, name="MoE routing"),

@@ -57,6 +57,22 @@ def resolve_inside(root: str | os.PathLike[str], path: str) -> Path:
     return target
 
 
+def entry_problem(root: str | os.PathLike[str], entry: FileEntry) -> tuple[Path | None, str]:
+    """The local path of manifest ``entry`` under ``root`` and what is wrong with it there
+    (an unsafe path, a missing file or another size; ``""`` when nothing is). Its content is
+    not read."""
+    try:
+        path = resolve_inside(root, entry.path)
+    except ManifestError as exc:
+        return None, f"{entry.path}: {exc}"
+    if not path.is_file():
+        return path, f"{entry.path}: listed in the manifest but missing"
+    size = path.stat().st_size
+    if size != entry.bytes:
+        return path, f"{entry.path}: {size} bytes, manifest says {entry.bytes}"
+    return path, ""
+
+
 def sha256_file(path: str | os.PathLike[str]) -> str:
     """Hex SHA-256 of a file, read in 1 MiB blocks."""
     digest = hashlib.sha256()

@@ -269,29 +269,43 @@ def task_markdown(episode: Episode) -> str:
     )
 
 
-def blueprint(episode: Episode) -> Any:
+def scene_view() -> Any:
+    """The 3-D view of the world, looked at from a top-down eye above the arena's south side."""
+    import rerun.blueprint as rrb
+
+    return rrb.Spatial3DView(
+        origin="world",
+        name="scene",
+        eye_controls=rrb.EyeControls3D(
+            position=(0.0, -14.0, 24.0),
+            look_target=(0.0, 0.0, 0.0),
+            eye_up=(0.0, 0.0, 1.0),
+        ),
+    )
+
+
+def camera_grid(episode: Episode) -> Any:
+    """One 2-D view per ceiling camera of ``episode``, in a grid."""
     import rerun.blueprint as rrb
 
     cams = [
         rrb.Spatial2DView(origin=f"world/cameras/{c.name}", name=c.name) for c in episode.cameras
     ]
+    return rrb.Grid(*cams, name="cameras")
+
+
+def blueprint(episode: Episode) -> Any:
+    import rerun.blueprint as rrb
+
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(
-                    origin="world",
-                    name="scene",
-                    eye_controls=rrb.EyeControls3D(
-                        position=(0.0, -14.0, 24.0),
-                        look_target=(0.0, 0.0, 0.0),
-                        eye_up=(0.0, 0.0, 1.0),
-                    ),
-                ),
+                scene_view(),
                 rrb.TextDocumentView(origin="task", name="task"),
                 row_shares=[3, 1],
             ),
             rrb.Vertical(
-                rrb.Grid(*cams, name="cameras"),
+                camera_grid(episode),
                 rrb.TimeSeriesView(origin="robustness", name="robustness of subformulas"),
                 rrb.TimeSeriesView(origin="predicates", name="zone signed distance"),
                 row_shares=[3, 2, 2],
