@@ -9,31 +9,33 @@ tiny config). Every row produces the same model input at that size: uint8 RGB
 Throughput table, one row per method and size; columns:
 
 - ``samples/s``: episodes per second of wall time, best round;
-- ``CPU ms/sample``: CPU time of this process per episode (rows with workers do their work
-  in other processes, so they have none);
-- ``vs decode limit``: the decode limit's time over this row's time, in %. The limit is
-  libjpeg-turbo (``simplejpeg``, the fastest decoder measured here, into one reused buffer)
-  decoding each sample's V images from bytes already in memory in a tight loop, no
-  container, no tensors, with the best method for the size (full: plain decoding; training
-  size: reduced-scale JPEG decoding where the size allows it, then ``INTER_AREA`` resize).
-  ``cv2.imdecode`` of the same bytes (a fresh output array per image) is shown for reference,
-  and so is the limit with each sample written into its slot of a batch array (a loader cannot
-  write every sample into one hot buffer).
-  0-worker rows compare CPU time with the 1-thread limit (robust to load) and wall time;
-  2-worker rows compare wall time with the limit run by 2 threads;
-- ``vs authors``: the authors' format time over ours (>1: ours is faster), wall (and CPU).
+- ``CPU ms/sample``: CPU time per episode of this process and its loader's workers (all
+  their threads; workers from ``/proc/<pid>/task/*/schedstat``);
+- ``vs decode limit``: the decode limit's time over this row's time, in %, against the limit
+  run by as many threads. The limit is libjpeg-turbo (``simplejpeg``, the fastest decoder
+  measured here, into one reused buffer per thread) decoding each sample's V images from
+  bytes already in memory in a tight loop, no container, no tensors, with the best method for
+  the size (full: plain decoding; training size: reduced-scale JPEG decoding where the size
+  allows it, then ``INTER_AREA`` resize). ``cv2.imdecode`` of the same bytes (a fresh output
+  array per image) is shown for reference, and so is the limit with each sample written into
+  its slot of a batch array (a loader cannot write every sample into one hot buffer).
+  Rows compare CPU time (robust to load; not for cold reads, which wait for the disk) and
+  wall time, 2-thread and 2-worker rows with the limit run by 2 threads;
+- ``vs authors``: the authors' format read the same way (same workers, same threads) over
+  ours (>1: ours is faster), wall (and CPU).
 
-Methods: ``decode limit`` (1 and 2 threads) and its ``cv2.imdecode`` reference;
-``EpisodeDataset`` + ``collate_episodes`` through a ``DataLoader`` with 0 and 2 workers;
-the authors' format: per sample one ``.npy`` image per view (their sample has one 480x720
+Methods: ``decode limit`` (1 and 2 threads) and its references; ``EpisodeDataset`` +
+``collate_episodes`` through a ``DataLoader`` with 0 workers (1 decode thread, and the
+default: one decode thread per CPU, 2 here) and with 2 workers (one decode thread each); the
+authors' format: per sample one ``.npy`` image per view (their sample has one 480x720
 top-down image; each of our V views becomes one ``.npy`` so both sides carry the same
 pixels), ``meta.json`` and ``trajectory.csv``, read into the same tensors (at the training
-size each image is resized with ``INTER_AREA``);
-``cold``: every file of that format evicted from the page cache (``posix_fadvise``) before
-each pass, as when a corpus is larger than memory; ``memory cache, epoch >= 2``:
-``EpisodeDataset(cache="memory")`` after a first epoch filled the cache (each worker keeps
-its own), the realistic comparison for multi-epoch training, against the authors' format
-(which has no cache) read the same epoch.
+size each image is resized with ``INTER_AREA``) by 1 thread, by 2 threads (the samples of a
+batch side by side) or by 2 workers; ``cold``: every file of that format evicted from the
+page cache (``posix_fadvise``) before each pass, as when a corpus is larger than memory;
+``memory cache, epoch >= 2``: ``EpisodeDataset(cache="memory")`` after a first epoch filled
+the cache (each worker keeps its own), the realistic comparison for multi-epoch training,
+against the authors' format (which has no cache) read the same epoch.
 
 Disk table: bytes of the MCAP episodes (a) rewritten with their static t = 0 views only,
 the content of the authors' sample, like for like, and (b) as stored, with stream frames.
@@ -47,6 +49,7 @@ with the real episode writer: 4 views of 480x720 JPEG of a projected warehouse l
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -134,14 +137,27 @@ class AuthorsFormat(Dataset):
     the same memory layout: channels-last unless ``channels_last=False``)."""
 
     def __init__(
-        self, folders: list[Path], size: tuple[int, int] | None = None, channels_last: bool = True
+        self,
+        folders: list[Path],
+        size: tuple[int, int] | None = None,
+        channels_last: bool = True,
+        pool: ThreadPoolExecutor | None = None,
     ) -> None:
         self.folders = [str(f) for f in folders]
         self.size = size
         self.channels_last = channels_last
+        self.pool = pool  # reads the samples of a batch side by side, like our decode threads
 
     def __len__(self) -> int:
         return len(self.folders)
+
+    def __getitems__(self, indices: list[int]) -> list[dict]:
+        if self.pool is None:
+            return [self[i] for i in indices]
+        return list(self.pool.map(self.__getitem__, indices))
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "pool": None}  # a worker reads with one thread
 
     def __getitem__(self, i: int) -> dict:
         d = self.folders[i]
@@ -226,12 +242,39 @@ def decoder(size: tuple[int, int] | None, library: str) -> Callable[[np.ndarray]
     return decode
 
 
+@dataclasses.dataclass
+class Row:
+    """One measured method: what it runs, the threads it uses (``"1 thread"``, ``"2 threads"``
+    or ``"workers"``), the rows it is compared with, and its best times over the rounds."""
+
+    run: Callable[[], None]
+    threads: str
+    limit: str | None = None  # the decode-limit row with as many threads
+    versus: str | None = None  # the authors'-format row read the same way
+    wall: float = float("inf")
+    cpu: float = float("inf")
+
+
 def loader_pass(loader: DataLoader) -> Callable[[], None]:
     def run() -> None:
         for _ in loader:
             pass
 
+    run.loader = loader  # type: ignore[attr-defined]
     return run
+
+
+def workers_cpu(run: Callable[[], None]) -> float:
+    """CPU seconds used so far by the worker processes (all their threads) of the loader
+    that ``run`` iterates; 0 without workers."""
+    loader = getattr(run, "loader", None)
+    iterator = getattr(loader, "_iterator", None)
+    total = 0
+    for worker in getattr(iterator, "_workers", ()):
+        for stat in Path(f"/proc/{worker.pid}/task").glob("*/schedstat"):
+            with contextlib.suppress(OSError, ValueError, IndexError):  # the thread ended
+                total += int(stat.read_text().split()[0])  # ns on a CPU
+    return total / 1e9
 
 
 def cold(run: Callable[[], None], files: list[Path]) -> Callable[[], None]:
@@ -289,8 +332,6 @@ def main(argv: list[str] | None = None) -> int:
             full.files = full.files[: args.episodes]
         n = len(full)
         train_hw = (int(args.train_size[0]), int(args.train_size[1]))
-        small = EpisodeDataset(root, args.split, image_size=train_hw, channels_last=channels_last)
-        small.files = list(full.files)
         mcap_files = [Path(f.path) for f in full.files]
         folders = to_authors_format(full, work / "authors")
         authors_files = tree_files(work / "authors")
@@ -352,48 +393,92 @@ def main(argv: list[str] | None = None) -> int:
 
         sizes = {"full": None, "train": train_hw}
         label = {"full": f"{H}x{W}", "train": f"{train_hw[0]}x{train_hw[1]}"}
-        methods: dict[tuple[str, str], Callable[[], None]] = {}
+        rows: dict[tuple[str, str], Row] = {}
         loaders: list[DataLoader] = []
+        one, two = "1 thread", "2 threads"
         for key, size in sizes.items():
-            ours = full if size is None else small
-            cached = EpisodeDataset(
-                root, args.split, image_size=size, cache="memory", channels_last=channels_last
-            )
-            cached.files = list(full.files)
+
+            def ours(
+                size: tuple[int, int] | None, threads: int | None = None, cache: str | None = None
+            ) -> EpisodeDataset:
+                ds = EpisodeDataset(
+                    root,
+                    args.split,
+                    image_size=size,
+                    cache=cache,
+                    channels_last=channels_last,
+                    decode_threads=threads,
+                )
+                ds.files = list(full.files)
+                return ds
+
+            default, single = ours(size), ours(size, threads=1)
+            cached = ours(size, cache="memory")
+            assert default.threads() == 2 or os.cpu_count() != 2, "the default decodes with 2"
             theirs = AuthorsFormat(folders, size, channels_last)
-            two = {"num_workers": 2, "persistent_workers": True}
-            o0, o2 = make_loader(ours, bs), make_loader(ours, bs, **two)
-            c0, c2 = make_loader(cached, bs), make_loader(cached, bs, **two)
+            theirs2 = AuthorsFormat(folders, size, channels_last, pool=pool)
+            workers = {"num_workers": 2, "persistent_workers": True}
+            o0, o1 = make_loader(default, bs), make_loader(single, bs)
+            o2 = make_loader(default, bs, **workers)
+            c0, c2 = make_loader(cached, bs), make_loader(cached, bs, **workers)
             t0 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate)
-            t2 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate, **two)
+            t02 = DataLoader(theirs2, batch_size=bs, collate_fn=authors_collate)
+            t2 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate, **workers)
             loaders += [o2, c2, t2]
             # Both sides hand the model the same tensors: same pixels at the stored size (close
             # ones at the training size, where ours decode at a reduced DCT scale), same layout.
             mine, other = next(iter(o0))["images"], next(iter(t0))["images"]
             assert mine.shape == other.shape and mine.stride() == other.stride(), key
             assert size is not None or torch.equal(mine, other), "pixels differ at full size"
-            methods[key, "decode limit, 1 thread"] = limit(size, 1)
-            methods[key, "decode limit, 2 threads"] = limit(size, 2)
-            methods[key, "cv2.imdecode, 1 thread (reference)"] = limit(size, 1, "cv2")
-            methods[key, "decode into batches, 1 thread (reference)"] = limit_into_batches(size)
-            methods[key, "EpisodeDataset, 0 workers"] = loader_pass(o0)
-            methods[key, "EpisodeDataset, 2 workers"] = loader_pass(o2)
-            methods[key, "authors' format, 0 workers"] = loader_pass(t0)
-            methods[key, "authors' format, 2 workers"] = loader_pass(t2)
-            methods[key, "EpisodeDataset, 0 workers, cold"] = cold(loader_pass(o0), mcap_files)
-            methods[key, "authors' format, 0 workers, cold"] = cold(loader_pass(t0), authors_files)
-            methods[key, "EpisodeDataset, memory cache, epoch >= 2, 0 workers"] = loader_pass(c0)
-            methods[key, "EpisodeDataset, memory cache, epoch >= 2, 2 workers"] = loader_pass(c2)
-        for run in methods.values():  # warm-up: workers started, caches and page cache filled
-            run()
-        wall = dict.fromkeys(methods, float("inf"))
-        cpu = dict.fromkeys(methods, float("inf"))
+            assert torch.equal(next(iter(o1))["images"], mine), "threads change the pixels"
+            lim1, lim2 = "decode limit, 1 thread", "decode limit, 2 threads"
+            a1, a12 = (
+                "authors' format, 0 workers, 1 thread",
+                "authors' format, 0 workers, 2 threads",
+            )
+            a2, a1c = "authors' format, 2 workers", "authors' format, 0 workers, 1 thread, cold"
+            a12c = "authors' format, 0 workers, 2 threads, cold"
+            table = {
+                lim1: Row(limit(size, 1), one),
+                lim2: Row(limit(size, 2), two),
+                "cv2.imdecode, 1 thread (reference)": Row(limit(size, 1, "cv2"), one, lim1),
+                "decode into batches, 1 thread (reference)": Row(
+                    limit_into_batches(size), one, lim1
+                ),
+                "EpisodeDataset, 0 workers, 1 decode thread": Row(loader_pass(o1), one, lim1, a1),
+                "EpisodeDataset, 0 workers, 2 decode threads (default)": Row(
+                    loader_pass(o0), two, lim2, a12
+                ),
+                "EpisodeDataset, 2 workers": Row(loader_pass(o2), "workers", lim2, a2),
+                a1: Row(loader_pass(t0), one, lim1),
+                a12: Row(loader_pass(t02), two, lim2),
+                a2: Row(loader_pass(t2), "workers", lim2),
+                "EpisodeDataset, 0 workers, 1 decode thread, cold": Row(
+                    cold(loader_pass(o1), mcap_files), one, lim1, a1c
+                ),
+                "EpisodeDataset, 0 workers, 2 decode threads, cold": Row(
+                    cold(loader_pass(o0), mcap_files), two, lim2, a12c
+                ),
+                a1c: Row(cold(loader_pass(t0), authors_files), one, lim1),
+                a12c: Row(cold(loader_pass(t02), authors_files), two, lim2),
+                "EpisodeDataset, memory cache, epoch >= 2, 0 workers": Row(
+                    loader_pass(c0), two, lim2, a12
+                ),
+                "EpisodeDataset, memory cache, epoch >= 2, 2 workers": Row(
+                    loader_pass(c2), "workers", lim2, a2
+                ),
+            }
+            rows.update({(key, name): row for name, row in table.items()})
+        for row in rows.values():  # warm-up: workers started, caches and page cache filled
+            row.run()
         for _ in range(args.rounds):
-            for name, run in methods.items():
-                c0_, t0_ = time.process_time(), time.perf_counter()
-                run()
-                wall[name] = min(wall[name], time.perf_counter() - t0_)
-                cpu[name] = min(cpu[name], time.process_time() - c0_)
+            for row in rows.values():
+                c0_, w0_ = time.process_time(), workers_cpu(row.run)
+                t0_ = time.perf_counter()
+                row.run()
+                row.wall = min(row.wall, time.perf_counter() - t0_)
+                used = time.process_time() - c0_ + workers_cpu(row.run) - w0_
+                row.cpu = min(row.cpu, used)
         pool.shutdown()
         del loaders
 
@@ -407,31 +492,24 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("| size | method | samples/s | CPU ms/sample | vs decode limit | vs authors' format |")
     print("| --- | --- | ---: | ---: | ---: | ---: |")
-    for key, name in methods:
-        in_process = "2 workers" not in name
-        lim1, lim2 = (key, "decode limit, 1 thread"), (key, "decode limit, 2 threads")
-        rate = n / wall[key, name]
-        cpu_ms = f"{1e3 * cpu[key, name] / n:.2f}" if in_process else "(workers)"
-        if name.startswith("decode limit"):
-            vs_limit = "100%" if "1 thread" in name else ""
-        elif "cold" in name:
-            vs_limit = f"{100 * wall[lim1] / wall[key, name]:.0f}% wall"
-        elif in_process:
-            vs_limit = (
-                f"{100 * cpu[lim1] / cpu[key, name]:.0f}% CPU, "
-                f"{100 * wall[lim1] / wall[key, name]:.0f}% wall"
-            )
-        else:
-            vs_limit = f"{100 * wall[lim2] / wall[key, name]:.0f}% wall (2 threads)"
+    for (key, name), row in rows.items():
+        rate = n / row.wall
+        vs_limit = "100%" if name == "decode limit, 1 thread" else ""
+        if row.limit is not None:
+            limit_row = rows[key, row.limit]
+            vs_limit = f"{100 * limit_row.wall / row.wall:.0f}% wall"
+            if "cold" not in name:  # reading from disk waits without using a CPU
+                vs_limit = f"{100 * limit_row.cpu / row.cpu:.0f}% CPU, " + vs_limit
+            if row.threads != one:
+                vs_limit += " (of 2 threads)"
         vs_other = ""
-        if name.startswith("EpisodeDataset"):
-            other = (key, name.replace("EpisodeDataset", "authors' format"))
-            if "cache" in name:
-                other = (key, f"authors' format, {name.rsplit(', ', 1)[1]}")
-            vs_other = f"{wall[other] / wall[key, name]:.2f}x wall"
-            if in_process and "cold" not in name:
-                vs_other += f", {cpu[other] / cpu[key, name]:.2f}x CPU"
-        print(f"| {label[key]} | {name} | {rate:.1f} | {cpu_ms} | {vs_limit} | {vs_other} |")
+        if row.versus is not None:
+            other = rows[key, row.versus]
+            vs_other = f"{other.wall / row.wall:.2f}x wall"
+            if "cold" not in name:
+                vs_other += f", {other.cpu / row.cpu:.2f}x CPU"
+        cpu_ms = 1e3 * row.cpu / n
+        print(f"| {label[key]} | {name} | {rate:.1f} | {cpu_ms:.2f} | {vs_limit} | {vs_other} |")
     print()
     print("| content | MCAP bytes/sample | authors' format bytes/sample | authors / MCAP |")
     print("| --- | ---: | ---: | ---: |")

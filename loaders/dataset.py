@@ -6,7 +6,8 @@ images live in chunks of their own and are not touched with ``frames="static"``)
 only the messages it uses, and decodes the selected views' JPEGs with libjpeg-turbo
 (``simplejpeg``; at a reduced DCT scale when a smaller ``image_size`` allows) straight into the
 batch, whose images are channels-last in memory (a reused buffer and a channel split give
-contiguous ``[V, 3, H, W]`` with ``channels_last=False``). The CRC of every chunk read is
+contiguous ``[V, 3, H, W]`` with ``channels_last=False``). In the main process the views of a
+batch are decoded by one thread per CPU (``decode_threads``). The CRC of every chunk read is
 checked.
 
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
@@ -27,13 +28,14 @@ from __future__ import annotations
 
 import math
 import os
+import queue
 import struct
 import threading
 import warnings
 import weakref
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -88,14 +90,22 @@ _STATIC_TOPICS = (TOPIC_TASK, TOPIC_MAP, TOPIC_TF_STATIC, TOPIC_TRAJECTORY)
 _READ_ERRORS = (*PARSE_ERRORS, OSError)
 
 
+_MODULES: dict[str, Any] = {}
+
+
 def _imported(module: str, package: str, purpose: str) -> Any:
-    """``module``, or an ImportError that says which package to install for ``purpose``."""
+    """``module``, or an ImportError that says which package to install for ``purpose``
+    (looked up once: this runs for every decoded image)."""
+    found = _MODULES.get(module)
+    if found is not None:
+        return found
     import importlib
 
     try:
-        return importlib.import_module(module)
+        found = _MODULES[module] = importlib.import_module(module)
     except ImportError:  # pragma: no cover - exercised only without the package
         raise ImportError(f"{purpose} needs {package}: pip install {package}") from None
+    return found
 
 
 def _cv2() -> Any:
@@ -137,7 +147,7 @@ class _Head:
     K: np.ndarray  # [V, 3, 3] float64, native resolution
     world_from_camera: np.ndarray  # [V, 4, 4] float64
     poses: np.ndarray  # [T+1, 3] float64
-    arrays: dict[str, np.ndarray]  # item fields copied into tensors (see _item_fields)
+    arrays: dict[str, np.ndarray]  # fields copied into each item: K (items' size) and more
     values: dict[str, Any]  # immutable item fields (see _item_fields)
     images: dict[str, _ImageAt]  # where each t = 0 image's bytes lie, by topic
 
@@ -509,6 +519,18 @@ def _compressed_image(buf: memoryview) -> tuple[str, int, int]:
 _Fetched = tuple[_Raw, np.ndarray | None, np.ndarray | None, str | None]
 
 
+@dataclass
+class _Decoding:
+    """An item of episode ``index`` whose views are decoding into ``out`` (jobs ``tickets``)."""
+
+    index: int
+    parts: _Fetched
+    out: torch.Tensor | None  # its batch slot, None when it has its own array
+    item: Item | None = None
+    tickets: list[int] = field(default_factory=list)
+    error: CorruptEpisodeError | None = None  # found while the item was built
+
+
 #: Batch buffers an ``EpisodeDataset`` reuses when loading in the main process (0 workers):
 #: one batch is built while the caller still holds the previous one.
 BATCH_POOL_SIZE = 3
@@ -582,10 +604,111 @@ class _BufferPool:
 
 _POOLS: weakref.WeakSet[_BufferPool] = weakref.WeakSet()
 
+#: Most threads that decode a batch in the main process when ``decode_threads`` is None.
+DECODE_THREADS_MAX = 8
+_DECODERS: dict[int, _Decoders] = {}
+_DECODERS_LOCK = threading.Lock()
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return os.cpu_count() or 1
+
+
+class _Decoders:
+    """``helpers`` daemon threads running the jobs of one queue (see :class:`_Jobs`)."""
+
+    def __init__(self, helpers: int) -> None:
+        self.queue: queue.SimpleQueue[_Job] = queue.SimpleQueue()
+        for k in range(helpers):
+            threading.Thread(target=self._serve, name=f"loaders-decode-{k}", daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            _run(self.queue.get())
+
+
+def _decoders(helpers: int) -> _Decoders:
+    """This process's ``helpers`` decoding threads (made on first use)."""
+    with _DECODERS_LOCK:
+        decoders = _DECODERS.get(helpers)
+        if decoders is None:
+            decoders = _DECODERS[helpers] = _Decoders(helpers)
+        return decoders
+
+
+class _Jobs:
+    """The decoding jobs of one batch. With ``decoders``, its threads start on each job as
+    soon as it is queued, and the caller joins them in :meth:`run_queued` once it has queued
+    them all: ``n`` helpers and the caller make ``n + 1`` decoders. Jobs tell :meth:`wait`
+    they are done through a queue, without a future or lock of their own."""
+
+    def __init__(self, decoders: _Decoders | None) -> None:
+        self.decoders = decoders
+        self.own: deque[_Job] = deque()  # the jobs when there are no helpers
+        self.done: queue.SimpleQueue[tuple[int, BaseException | None]] = queue.SimpleQueue()
+        self.queued = 0
+        self.finished = 0
+
+    def submit(self, fn: Callable[..., None], *args: Any) -> int:
+        """Queue ``fn(*args)``; its ticket names it in :meth:`wait`'s errors."""
+        ticket = self.queued
+        self.queued += 1
+        job = (self, ticket, fn, args)
+        if self.decoders is None:
+            self.own.append(job)
+        else:
+            self.decoders.queue.put(job)
+        return ticket
+
+    def run_queued(self) -> None:
+        """Run queued jobs in this thread until none is left to start."""
+        while True:
+            try:
+                job = (
+                    self.own.popleft()
+                    if self.decoders is None
+                    else self.decoders.queue.get_nowait()
+                )
+            except (IndexError, queue.Empty):
+                return
+            _run(job)
+
+    def wait(self) -> dict[int, BaseException]:
+        """Wait until every queued job has run; the errors they raised, by ticket."""
+        errors = {}
+        while self.finished < self.queued:
+            ticket, exc = self.done.get()
+            self.finished += 1
+            if exc is not None:
+                errors[ticket] = exc
+        return errors
+
+
+# (the batch's jobs, ticket, function, arguments)
+_Job = tuple[_Jobs, int, Callable[..., None], tuple[Any, ...]]
+
+
+def _run(job: _Job) -> None:
+    jobs, ticket, fn, args = job
+    try:
+        fn(*args)
+    except BaseException as exc:  # handed to the thread that waits for the batch
+        jobs.done.put((ticket, exc))
+    else:
+        jobs.done.put((ticket, None))
+
 
 def _reset_pools_after_fork() -> None:
+    global _DECODERS_LOCK
     for pool in list(_POOLS):
         pool._after_fork()
+    # The parent's decoding threads do not exist in a forked child.
+    _DECODERS.clear()
+    _DECODERS_LOCK = threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):
@@ -614,6 +737,10 @@ class EpisodeDataset(Dataset):
     ``images.permute(0, 2, 3, 1)`` is a free HWC view. JPEGs then decode straight into the
     batch, and convolutions take that layout as it is; ``channels_last=False`` gives
     contiguous ``[..., 3, H, W]`` tensors (the channels split at decode time).
+    ``decode_threads`` threads decode the episodes of a batch (``__getitems__``) side by
+    side while the next ones are read; None (the default) means one per CPU (at most
+    :data:`DECODE_THREADS_MAX`) in the main process and 1 in a ``DataLoader`` worker, where
+    the workers already run in parallel. Items and their order do not depend on it.
 
     An item is a dict: ``images`` uint8 ``[V, 3, H, W]`` (RGB, t = 0), ``K`` ``[V, 3, 3]``,
     ``world_from_camera`` ``[V, 4, 4]``, ``start_pose`` ``[3]``, ``trajectory`` ``[T, 3]``
@@ -637,6 +764,7 @@ class EpisodeDataset(Dataset):
         cache: str | os.PathLike[str] | None = None,
         reduced_decode: bool = True,
         channels_last: bool = True,
+        decode_threads: int | None = None,
     ) -> None:
         split_spec(split)
         if subsets is not None:
@@ -669,6 +797,12 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"reduced_decode must be True or False, got {reduced_decode!r}")
         if not isinstance(channels_last, bool):
             raise ValueError(f"channels_last must be True or False, got {channels_last!r}")
+        if decode_threads is not None and (
+            isinstance(decode_threads, bool)
+            or not isinstance(decode_threads, (int, np.integer))
+            or decode_threads < 1
+        ):
+            raise ValueError(f"decode_threads must be None or >= 1, got {decode_threads!r}")
 
         self.root = Path(root).expanduser()
         self.split = split
@@ -680,6 +814,7 @@ class EpisodeDataset(Dataset):
         self.on_error = on_error
         self.reduced_decode = reduced_decode
         self.channels_last = channels_last
+        self.decode_threads = None if decode_threads is None else int(decode_threads)
         self.cache = None if cache is None else ImageCache(cache)
         self.files: list[EpisodeFile] = self._list_files()
         if not self.files:
@@ -807,32 +942,56 @@ class EpisodeDataset(Dataset):
     def __getitems__(self, indices: Sequence[int]) -> list[Item]:
         """A batch of items whose ``images`` are decoded straight into one batch tensor.
 
-        ``collate_episodes`` recognises the consecutive views and returns that tensor without
-        copying; in a ``DataLoader`` worker it lives in shared memory, so the pixels are
-        written once on their way to the main process.
+        This thread reads the episodes one after the other and queues a decoding job per view;
+        the other :meth:`threads` ``- 1`` threads take jobs as they come, and this one joins
+        them once all episodes are read. ``collate_episodes`` recognises the consecutive
+        views and returns the batch tensor without copying; in a ``DataLoader`` worker it
+        lives in shared memory, so the pixels are written once on their way to the main
+        process.
         """
+        if not indices:
+            return []
+        threads = self.threads()
+        jobs = _Jobs(_decoders(threads - 1) if threads > 1 else None)
         batch: torch.Tensor | None = None
+        started: list[_Decoding] = []
+        try:
+            for k, index in enumerate(indices):
+                # The batch takes the first item's image shape (a later misfit gets its own).
+                i, parts = self._fetch_readable(index)
+                shape = self._image_shape(parts)
+                if k == 0 and shape is not None:
+                    batch = self._new_batch((len(indices), *shape))
+                fits = batch is not None and tuple(batch.shape[1:]) == shape
+                started.append(self._start(i, parts, batch[k] if fits else None, jobs))
+        finally:
+            # Every job has run before the batch is used, or given up on after an error.
+            jobs.run_queued()
+            errors = jobs.wait()
         items = []
-        for k, index in enumerate(indices):
-            # Each episode is decoded right after it is read, while its chunk is in cache;
-            # the batch takes the first item's image shape (a later misfit gets its own).
-            i, parts = self._fetch_readable(index)
-            shape = self._image_shape(parts)
-            if k == 0 and shape is not None:
-                batch = self._new_batch((len(indices), *shape))
-            out = batch[k] if batch is not None and tuple(batch.shape[1:]) == shape else None
+        for job in started:
             try:
-                item = self._finish(i, parts, out)
+                item = self._complete(job, errors)
             except CorruptEpisodeError as exc:
                 if self.on_error == "raise":
                     raise
-                self._skip(i, exc)
-                item = self._load_readable(i)
+                self._skip(job.index, exc)
+                item = self._load_readable(job.index)
+                out = job.out
                 if out is not None and self._in_memory_order(item["images"]).shape == out.shape:
                     out.copy_(self._in_memory_order(item["images"]))
                     item["images"] = self._image_tensor(out)
             items.append(self.transform(item) if self.transform is not None else item)
         return items
+
+    def threads(self) -> int:
+        """Threads that decode a batch here: ``decode_threads``, or its default for this
+        process (see the class docstring)."""
+        if self.decode_threads is not None:
+            return self.decode_threads
+        if get_worker_info() is not None:
+            return 1
+        return min(DECODE_THREADS_MAX, available_cpus())
 
     def _new_batch(self, shape: tuple[int, ...]) -> torch.Tensor:
         """An uninitialised uint8 batch tensor: in a reusable shared-memory block inside a
@@ -907,13 +1066,40 @@ class EpisodeDataset(Dataset):
 
     def _finish(self, index: int, parts: _Fetched, out: torch.Tensor | None) -> Item:
         """Decode the fetched episode into an item (its images into ``out`` when given)."""
-        raw, cached, cached_t, key = parts
+        return self._complete(self._start(index, parts, out, None))
+
+    def _start(
+        self, index: int, parts: _Fetched, out: torch.Tensor | None, jobs: _Jobs | None
+    ) -> _Decoding:
+        """Build the item of a fetched episode; its views are decoded by ``jobs`` (None: here
+        and now), which must all have run before :meth:`_complete`."""
+        job = _Decoding(index, parts, out)
+        raw, cached, cached_t, _ = parts
+        slot = None if out is None else out.numpy()
         try:
-            item = self._item(raw, cached, cached_t, None if out is None else out.numpy())
+            job.item = self._item(raw, cached, cached_t, slot, jobs, job.tickets)
         except (ValueError, KeyError) as exc:
-            raise CorruptEpisodeError(self.files[index].path, str(exc)) from exc
-        if out is not None:
-            item["images"] = self._image_tensor(out)
+            job.error = CorruptEpisodeError(self.files[index].path, str(exc))
+        return job
+
+    def _complete(self, job: _Decoding, errors: dict[int, BaseException] | None = None) -> Item:
+        """The item, its views decoded (and cached); ``CorruptEpisodeError`` if one did not
+        decode (``errors``: what its jobs raised, by ticket)."""
+        for ticket in job.tickets:
+            exc = (errors or {}).get(ticket)
+            if exc is None:
+                continue
+            if not isinstance(exc, ValueError):
+                raise exc
+            if job.error is None:
+                job.error = CorruptEpisodeError(self.files[job.index].path, str(exc))
+        if job.error is not None:
+            raise job.error
+        item = job.item
+        assert item is not None
+        _, cached, _, key = job.parts
+        if job.out is not None:
+            item["images"] = self._image_tensor(job.out)
         if key is not None and cached is None:
             assert self.cache is not None
             images = self._in_memory_order(item["images"]).numpy()
@@ -962,7 +1148,8 @@ class EpisodeDataset(Dataset):
 
     def _read(self, path: str, *, images: bool) -> _Raw:
         try:
-            with open(path, "rb") as fh:
+            # Unbuffered: reads here are whole chunks, and a raw file opens faster.
+            with open(path, "rb", buffering=0) as fh:
                 return self._read_open(fh, path, images=images)
         except CorruptEpisodeError:
             raise
@@ -988,7 +1175,8 @@ class EpisodeDataset(Dataset):
         hit = self._indexes.get(path)
         if hit is not None and hit.ident == ident:
             return hit
-        reader = SeekingReader(fh, validate_crcs=True)
+        # The summary is parsed from many small records: read it through a buffer.
+        reader = SeekingReader(os.fdopen(fh.fileno(), "rb", closefd=False), validate_crcs=True)
         summary = reader.get_summary()
         if summary is None or not summary.chunk_indexes:
             raise ValueError("the file has no summary or chunk index")
@@ -1142,6 +1330,12 @@ class EpisodeDataset(Dataset):
         for arr in (K, pose, poses):
             arr.setflags(write=False)  # shared by every item of this file
         arrays, values = _item_fields(task, msgs[TOPIC_MAP], pose, poses)
+        if self.image_size is not None:  # the intrinsics of the resized views, once per file
+            K_item = _scaled_intrinsics(K, sizes, self.image_size).astype(np.float32)
+        else:
+            K_item = K.astype(np.float32)
+        K_item.setflags(write=False)
+        arrays = {"K": K_item, **arrays}
         head = _Head(
             ident=index.ident,
             task=task,
@@ -1198,10 +1392,12 @@ class EpisodeDataset(Dataset):
         images: Sequence[_Image],
         sizes: Sequence[tuple[int, int]],
         out: np.ndarray | None = None,
+        jobs: _Jobs | None = None,
+        tickets: list[int] | None = None,
     ) -> np.ndarray:
         """Decode (and resize) views into one RGB uint8 array (``out``), ``[V, H, W, 3]``
-        when channels-last, else ``[V, 3, H, W]``."""
-        cv2 = _cv2()
+        when channels-last, else ``[V, 3, H, W]``. With ``jobs``, each view is one of them
+        (its ticket added to ``tickets``): the array is filled once they have run."""
         H, W = self._out_size(sizes)
         shape = (len(images), H, W, 3) if self.channels_last else (len(images), 3, H, W)
         if out is None:
@@ -1218,28 +1414,49 @@ class EpisodeDataset(Dataset):
             factor = 1
             if stored is not None and self.reduced_decode and (h, w) != (H, W):
                 factor = reduction_factor(stored, (H, W))
-            decoded = (-(-h // factor), -(-w // factor))
-            direct = self.channels_last and decoded == (H, W)
-            try:
-                pixels = decode_rgb(img.data, factor, out=out[v] if direct else None, stored=stored)
-            except ValueError as exc:
-                why = f"image of view {v} ({img.format}) does not decode: {exc}"
-                raise ValueError(why) from exc
-            if pixels.shape[:2] != decoded:
-                raise ValueError(
-                    f"image of view {v} is {pixels.shape[1] * factor}x"
-                    f"{pixels.shape[0] * factor}, calibration says {w}x{h}"
+            if jobs is None:
+                self._decode_view(img, v, stored, factor, (h, w), out[v])
+            else:
+                assert tickets is not None
+                tickets.append(
+                    jobs.submit(self._decode_view, img, v, stored, factor, (h, w), out[v])
                 )
-            if direct:
-                continue
-            if self.channels_last:
-                cv2.resize(pixels, (W, H), dst=out[v], interpolation=cv2.INTER_AREA)
-                continue
-            if pixels.shape[:2] != (H, W):
-                pixels = cv2.resize(pixels, (W, H), interpolation=cv2.INTER_AREA)
-            # The channel split is the HWC -> CHW transposition, written straight into ``out``.
-            cv2.split(pixels, [out[v, 0], out[v, 1], out[v, 2]])
         return out
+
+    def _decode_view(
+        self,
+        img: _Image,
+        v: int,
+        stored: tuple[int, int] | None,
+        factor: int,
+        size: tuple[int, int],
+        out: np.ndarray,
+    ) -> None:
+        """Decode view ``v`` (stored at ``size``, decoded at ``1/factor`` scale) into ``out``,
+        resized to it: ``[H, W, 3]`` when channels-last, else ``[3, H, W]``."""
+        cv2 = _cv2()
+        h, w = size
+        H, W = out.shape[:2] if self.channels_last else out.shape[1:]
+        decoded = (-(-h // factor), -(-w // factor))
+        direct = self.channels_last and decoded == (H, W)
+        try:
+            pixels = decode_rgb(img.data, factor, out=out if direct else None, stored=stored)
+        except ValueError as exc:
+            raise ValueError(f"image of view {v} ({img.format}) does not decode: {exc}") from exc
+        if pixels.shape[:2] != decoded:
+            raise ValueError(
+                f"image of view {v} is {pixels.shape[1] * factor}x"
+                f"{pixels.shape[0] * factor}, calibration says {w}x{h}"
+            )
+        if direct:
+            return
+        if self.channels_last:
+            cv2.resize(pixels, (W, H), dst=out, interpolation=cv2.INTER_AREA)
+            return
+        if pixels.shape[:2] != (H, W):
+            pixels = cv2.resize(pixels, (W, H), interpolation=cv2.INTER_AREA)
+        # The channel split is the HWC -> CHW transposition, written straight into ``out``.
+        cv2.split(pixels, [out[0], out[1], out[2]])
 
     def _item(
         self,
@@ -1247,6 +1464,8 @@ class EpisodeDataset(Dataset):
         cached: np.ndarray | None,
         cached_t: np.ndarray | None,
         out: np.ndarray | None = None,
+        jobs: _Jobs | None = None,
+        tickets: list[int] | None = None,
     ) -> Item:
         meta = raw.meta
         stream_images: np.ndarray | None = None
@@ -1260,7 +1479,8 @@ class EpisodeDataset(Dataset):
                 out[...] = images
                 images = out
         else:
-            images = self._decode_views([raw.static[n] for n in raw.cameras], raw.sizes, out)
+            static = [raw.static[n] for n in raw.cameras]
+            images = self._decode_views(static, raw.sizes, out, jobs, tickets)
             if self.frames == "stream":
                 times = sorted(raw.stream)
                 stream_t = np.array(times, dtype=np.int64)
@@ -1275,14 +1495,7 @@ class EpisodeDataset(Dataset):
                 H, W = self._out_size(raw.sizes)
                 empty = (0, len(raw.cameras), *((H, W, 3) if self.channels_last else (3, H, W)))
                 stream_images = np.stack(frames) if frames else np.zeros(empty, dtype=np.uint8)
-        hw = self._out_size(raw.sizes)
-        K = raw.head.K
-        if self.image_size is not None:
-            K = _scaled_intrinsics(K, raw.sizes, hw)
-        item: Item = {
-            "images": self._image_tensor(images),
-            "K": torch.from_numpy(K.astype(np.float32)),
-        }
+        item: Item = {"images": self._image_tensor(images)}
         for key, arr in raw.head.arrays.items():
             item[key] = torch.from_numpy(arr.copy())
         values = raw.head.values
