@@ -32,7 +32,8 @@ top-down image; each of our V views becomes one ``.npy`` so both sides carry the
 pixels), ``meta.json`` and ``trajectory.csv``, read into the same tensors (at the training
 size each image is resized with ``INTER_AREA``) by 1 thread, by 2 threads (the samples of a
 batch side by side) or by 2 workers; ``cold``: every file of that format evicted from the
-page cache (``posix_fadvise``) before each pass, as when a corpus is larger than memory;
+page cache (``posix_fadvise``) before each pass, and no file parsed before by the dataset, as
+when a corpus is larger than memory and than the dataset's cache of parsed files;
 ``memory cache, epoch >= 2``: ``EpisodeDataset(cache="memory")`` after a first epoch filled
 the cache (each worker keeps its own), the realistic comparison for multi-epoch training,
 against the authors' format (which has no cache) read the same epoch.
@@ -277,9 +278,18 @@ def workers_cpu(run: Callable[[], None]) -> float:
     return total / 1e9
 
 
-def cold(run: Callable[[], None], files: list[Path]) -> Callable[[], None]:
+def cold(
+    run: Callable[[], None], files: list[Path], dataset: EpisodeDataset | None = None
+) -> Callable[[], None]:
+    """``run`` with ``files`` evicted from the page cache first and, for ``dataset``, no file
+    parsed before: every file is read as for the first time (a corpus larger than memory and
+    than the dataset's cache of parsed files)."""
+
     def go() -> None:
         evict(files)
+        if dataset is not None:
+            dataset._indexes.clear()
+            dataset._heads.clear()
         run()
 
     return go
@@ -454,10 +464,10 @@ def main(argv: list[str] | None = None) -> int:
                 a12: Row(loader_pass(t02), two, lim2),
                 a2: Row(loader_pass(t2), "workers", lim2),
                 "EpisodeDataset, 0 workers, 1 decode thread, cold": Row(
-                    cold(loader_pass(o1), mcap_files), one, lim1, a1c
+                    cold(loader_pass(o1), mcap_files, single), one, lim1, a1c
                 ),
                 "EpisodeDataset, 0 workers, 2 decode threads, cold": Row(
-                    cold(loader_pass(o0), mcap_files), two, lim2, a12c
+                    cold(loader_pass(o0), mcap_files, default), two, lim2, a12c
                 ),
                 a1c: Row(cold(loader_pass(t0), authors_files), one, lim1),
                 a12c: Row(cold(loader_pass(t02), authors_files), two, lim2),

@@ -11,9 +11,9 @@ batch are decoded by one thread per CPU (``decode_threads``). The CRC of every c
 checked.
 
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
-t = 0 messages other than images (the last :data:`HEAD_CACHE_FILES` files), so a later read
-of the file only decompresses and checks the chunk of the images it decodes (and reads
-nothing when the image cache has them). Batches loaded in the main process reuse a few
+t = 0 messages other than images (of the first :data:`HEAD_CACHE_FILES` files it reads), so a
+later read of the file only decompresses and checks the chunk of the images it decodes (and
+reads nothing when the image cache has them). Batches loaded in the main process reuse a few
 batch buffers, and decompressed chunks reuse a few buffers, once nothing uses them any more;
 a forked ``DataLoader`` worker starts with empty pools, and writes each batch into one of a
 few shared-memory blocks it reuses once the main process has released them
@@ -45,15 +45,12 @@ from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
 from mcap.records import ChunkIndex
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from loaders.cache import ImageCache, cache_key
 from loaders.shm import WORKER_BLOCKS
 from schemas.episode import (
-    FORMAT_VERSION,
-    METADATA_NAME,
     PARSE_ERRORS,
     SUBSETS,
     TOPIC_MAP,
@@ -64,6 +61,7 @@ from schemas.episode import (
     camera_calibration_topic,
     camera_image_topic,
     read_metadata,
+    read_summary,
 )
 from schemas.geometry import Region, Shape
 from schemas.manifest import ManifestError, load_manifest, resolve_inside
@@ -132,7 +130,7 @@ class _FileIndex:
     ident: tuple[int, int, int]  # (size, mtime_ns, inode) of the file they were read from
     meta: dict[str, str]  # the ``episode`` metadata record
     channels: dict[str, int]  # topic -> channel id
-    chunks: list[ChunkIndex]  # chunk index records, in file order
+    chunks: list[ChunkIndex]  # the chunk index records the dataset reads, in file order
 
 
 @dataclass(frozen=True)
@@ -387,9 +385,19 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, l
 
 _LOCAL = threading.local()
 _CACHE_LOCK = threading.Lock()
-#: Episode files whose parsed t = 0 messages (task, layout, calibration, trajectory) each
-#: process keeps, least recently used dropped first; a few KiB per file.
-HEAD_CACHE_FILES = 4096
+#: Episode files whose chunk index and parsed t = 0 messages (task, layout, calibration,
+#: trajectory) each process keeps: the first ones it reads, about 10 KiB each (80 MiB for
+#: 8192, the largest split of the ``v1`` preset). Epochs visit every file, in a new order each
+#: time, so keeping the first files gives a hit rate of HEAD_CACHE_FILES / files, where
+#: evicting the least recently used would give almost none.
+HEAD_CACHE_FILES = 8192
+
+
+def _remember(cache: dict[str, Any], key: str, value: Any) -> None:
+    """Cache ``value`` unless the cache is full (a key already there is replaced)."""
+    with _CACHE_LOCK:
+        if key in cache or len(cache) < HEAD_CACHE_FILES:
+            cache[key] = value
 
 
 def _zstd() -> Any:
@@ -442,13 +450,13 @@ def _chunk_records(blob: bytes, uncompressed_size: int, pool: _BufferPool) -> me
     return records
 
 
-def _message_index(blob: bytes, at: int, channel: int) -> list[tuple[int, int]]:
+def _message_index(blob: bytes, at: int, channel: int) -> list[list[int]]:
     """``(log_time, offset)`` pairs of the MessageIndex record at ``blob[at:]``."""
     op, _, cid, n = _INDEX_HEAD.unpack_from(blob, at)
     if op != _OP_MESSAGE_INDEX or cid != channel or n % 16:
         raise ValueError(f"bad message index record for channel {channel}")
     pairs = np.frombuffer(blob, dtype="<u8", count=n // 8, offset=at + _INDEX_HEAD.size)
-    return [(int(t), int(o)) for t, o in pairs.reshape(-1, 2)]
+    return pairs.reshape(-1, 2).tolist()
 
 
 def _message_at(records: memoryview, at: int) -> tuple[int, int, memoryview]:
@@ -657,7 +665,7 @@ class _Jobs:
         """Queue ``fn(*args)``; its ticket names it in :meth:`wait`'s errors."""
         ticket = self.queued
         self.queued += 1
-        job = (self, ticket, fn, args)
+        job = [self, ticket, fn, args]
         if self.decoders is None:
             self.own.append(job)
         else:
@@ -688,18 +696,22 @@ class _Jobs:
         return errors
 
 
-# (the batch's jobs, ticket, function, arguments)
-_Job = tuple[_Jobs, int, Callable[..., None], tuple[Any, ...]]
+# [the batch's jobs, ticket, function, arguments]: a list, emptied when the job runs
+_Job = list[Any]
 
 
 def _run(job: _Job) -> None:
     jobs, ticket, fn, args = job
+    job.clear()
+    error: BaseException | None = None
     try:
         fn(*args)
     except BaseException as exc:  # handed to the thread that waits for the batch
-        jobs.done.put((ticket, exc))
-    else:
-        jobs.done.put((ticket, None))
+        error = exc
+    # The batch memory in the arguments is let go before the batch is said to be done, so
+    # the next batch finds its buffer free.
+    del fn, args
+    jobs.done.put((ticket, error))
 
 
 def _reset_pools_after_fork() -> None:
@@ -822,7 +834,7 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"no episodes{which} in split {split!r} of {self.root}")
         self._bad: set[int] = set()
         self._indexes: dict[str, _FileIndex] = {}
-        self._heads: OrderedDict[str, _Head] = OrderedDict()
+        self._heads: dict[str, _Head] = {}
         self._pool = _BufferPool(BATCH_POOL_SIZE)
         self._records = _BufferPool(RECORDS_POOL_SIZE)
 
@@ -830,7 +842,7 @@ class EpisodeDataset(Dataset):
         # Workers rebuild file indexes lazily; only the file list and options travel.
         state = self.__dict__.copy()
         state["_indexes"] = {}
-        state["_heads"] = OrderedDict()
+        state["_heads"] = {}
         return state
 
     # ------------------------------------------------------------------ listing
@@ -1175,23 +1187,14 @@ class EpisodeDataset(Dataset):
         hit = self._indexes.get(path)
         if hit is not None and hit.ident == ident:
             return hit
-        # The summary is parsed from many small records: read it through a buffer.
-        reader = SeekingReader(os.fdopen(fh.fileno(), "rb", closefd=False), validate_crcs=True)
-        summary = reader.get_summary()
-        if summary is None or not summary.chunk_indexes:
-            raise ValueError("the file has no summary or chunk index")
-        records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
-        if len(records) != 1:
-            raise ValueError(f"expected one {METADATA_NAME!r} metadata record")
-        meta = dict(records[0].metadata)
-        if meta.get("format_version") != str(FORMAT_VERSION):
-            raise ValueError(f"unsupported format_version {meta.get('format_version')!r}")
-        for key in ("horizon", "dt", "formula", "subset", "episode_id", "split", "layout_id"):
-            if key not in meta:
-                raise ValueError(f"metadata record lacks {key!r}")
-        channels = {c.topic: c.id for c in summary.channels.values() if c.schema_id != 0}
-        index = _FileIndex(ident, meta, channels, list(summary.chunk_indexes))
-        self._indexes[path] = index
+        summary = read_summary(fh)  # metadata keys and format version checked
+        if not summary.chunks:
+            raise ValueError("the file has no chunk index")
+        # Only the chunks this dataset reads: with static frames, those holding t = 0.
+        stream = self.frames == "stream"
+        chunks = [c for c in summary.chunks if stream or c.message_start_time == 0]
+        index = _FileIndex(ident, summary.metadata, summary.channels, chunks)
+        _remember(self._indexes, path, index)
         return index
 
     def _messages(
@@ -1251,17 +1254,11 @@ class EpisodeDataset(Dataset):
     def _head(self, fh: Any, path: str, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
         """The file's parsed t = 0 messages (cached per process and file version), and the
         t = 0 images of all cameras when they had to be read for it (empty on a cache hit)."""
-        with _CACHE_LOCK:
-            head = self._heads.get(path)
-            if head is not None and head.ident == index.ident:
-                self._heads.move_to_end(path)
-                return head, {}
+        head = self._heads.get(path)
+        if head is not None and head.ident == index.ident:
+            return head, {}
         head, static = self._parse_head(fh, index)
-        with _CACHE_LOCK:
-            self._heads[path] = head
-            self._heads.move_to_end(path)
-            while len(self._heads) > HEAD_CACHE_FILES:
-                self._heads.popitem(last=False)
+        _remember(self._heads, path, head)
         return head, static
 
     def _parse_head(self, fh: Any, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:

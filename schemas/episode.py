@@ -43,6 +43,7 @@ from google.protobuf.message import Message as ProtoMessage
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
+from mcap.records import ChunkIndex
 from mcap.records import Message as McapMessage
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType
@@ -943,8 +944,9 @@ def _footer(tail: bytes) -> tuple[int, int, int, bytes]:
     return start, offsets, crc, tail[: _FOOTER.size - 4]
 
 
-def _check_summary(f: IO[bytes], size: int) -> int:
-    """Verify the summary section's CRC; return where the summary starts."""
+def _check_summary_start(f: IO[bytes], size: int) -> int:
+    """Check the magic and footer of a file of ``size`` bytes; return where the summary
+    section starts."""
     tail_size = _FOOTER.size + len(_MAGIC)
     if size < len(_MAGIC) + _DATA_END.size + tail_size:
         raise ValueError(f"file too short for an MCAP file ({size} bytes)")
@@ -952,13 +954,22 @@ def _check_summary(f: IO[bytes], size: int) -> int:
     if f.read(len(_MAGIC)) != _MAGIC:
         raise ValueError("not an MCAP file (bad magic)")
     f.seek(size - tail_size)
-    start, _, crc, covered = _footer(f.read(tail_size))
+    start, _, crc, _ = _footer(f.read(tail_size))
     if start == 0:
         raise ValueError("the file has no summary section")
     if not len(_MAGIC) + _DATA_END.size <= start <= size - tail_size:
         raise ValueError(f"summary offset {start} out of range")
     if crc == 0:
         raise ValueError("the summary section has no CRC")
+    return start
+
+
+def _check_summary(f: IO[bytes], size: int) -> int:
+    """Verify the summary section's CRC; return where the summary starts."""
+    tail_size = _FOOTER.size + len(_MAGIC)
+    start = _check_summary_start(f, size)
+    f.seek(size - tail_size)
+    _, _, crc, covered = _footer(f.read(tail_size))
     f.seek(start)
     actual = zlib.crc32(covered, zlib.crc32(f.read(size - tail_size - start)))
     if actual != crc:
@@ -989,10 +1000,15 @@ def _check_data_section(f: IO[bytes], summary_start: int) -> None:
 
 
 def _episode_metadata(reader: SeekingReader) -> dict[str, str]:
-    records = [m for m in reader.iter_metadata() if m.name == METADATA_NAME]
+    records = [dict(m.metadata) for m in reader.iter_metadata() if m.name == METADATA_NAME]
+    return _checked_metadata(records)
+
+
+def _checked_metadata(records: list[dict[str, str]]) -> dict[str, str]:
+    """The one ``episode`` metadata record among ``records``, its keys and version checked."""
     if len(records) != 1:
         raise ValueError(f"expected one {METADATA_NAME!r} metadata record, found {len(records)}")
-    meta = dict(records[0].metadata)
+    meta = records[0]
     missing = [k for k in METADATA_KEYS if k not in meta]
     if missing:
         raise ValueError(f"metadata record lacks keys {missing}")
@@ -1011,12 +1027,127 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
     """
     try:
         with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            _check_summary(f, size)
-            f.seek(0)
-            return _episode_metadata(SeekingReader(f, validate_crcs=True))
+            return read_summary(f).metadata
     except PARSE_ERRORS as exc:
         raise CorruptEpisodeError(path, str(exc)) from exc
+
+
+@dataclass(frozen=True)
+class FileSummary:
+    """What an episode file's summary section says that a reader needs to find messages."""
+
+    channels: dict[str, int]  # topic -> channel id, of the channels that have a schema
+    chunks: tuple[ChunkIndex, ...]  # chunk index records, in file order
+    metadata: dict[str, str]  # the ``episode`` metadata record (keys and version checked)
+
+
+_OP_CHANNEL, _OP_CHUNK_INDEX, _OP_METADATA, _OP_METADATA_INDEX = 0x04, 0x08, 0x0C, 0x0D
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_CHANNEL_IDS = struct.Struct("<HH")  # channel id, schema id
+_CHUNK_INDEX = struct.Struct("<QQQQI")  # start, end time, chunk offset and length, offsets size
+_INDEX_OFFSET = struct.Struct("<HQ")  # channel id, message index offset
+_SIZES = struct.Struct("<QQ")  # (compressed, uncompressed) or (offset, length)
+
+
+def _string(buf: bytes, at: int, end: int) -> tuple[str, int]:
+    """The length-prefixed UTF-8 string at ``buf[at:]`` (within ``end``), and where it ends."""
+    (n,) = _U32.unpack_from(buf, at)
+    stop = at + 4 + n
+    if stop > end:
+        raise ValueError("a string runs past its record")
+    return buf[at + 4 : stop].decode(), stop
+
+
+def _string_map(buf: bytes, at: int, end: int) -> dict[str, str]:
+    (n,) = _U32.unpack_from(buf, at)
+    at, stop = at + 4, at + 4 + n
+    if stop > end:
+        raise ValueError("a map runs past its record")
+    out = {}
+    while at < stop:
+        key, at = _string(buf, at, stop)
+        out[key], at = _string(buf, at, stop)
+    return out
+
+
+def read_summary(f: IO[bytes]) -> FileSummary:
+    """The channels, chunk indexes and ``episode`` metadata of an open episode file.
+
+    The summary section is read in one piece, its CRC checked, and only the records needed
+    are parsed (schemas and statistics are skipped): many times faster than
+    ``mcap.reader.SeekingReader.get_summary``, for readers that open many files. Raises
+    ``ValueError`` (or ``struct.error``) for a damaged or foreign file.
+    """
+    size = os.fstat(f.fileno()).st_size
+    start = _check_summary_start(f, size)
+    f.seek(start)
+    data = f.read(size - start)
+    tail = _FOOTER.size + len(_MAGIC)
+    if len(data) != size - start:
+        raise ValueError("the summary section is truncated")
+    footer_at = len(data) - tail
+    _, _, crc, _ = _footer(data[footer_at:])
+    actual = zlib.crc32(memoryview(data)[: len(data) - len(_MAGIC) - 4])
+    if actual != crc:
+        raise ValueError(f"summary CRC mismatch (stored {crc:#010x}, computed {actual:#010x})")
+    channels: dict[str, int] = {}
+    chunks: list[ChunkIndex] = []
+    metadata_at: list[tuple[int, int]] = []
+    at = 0
+    while at < footer_at:
+        op = data[at]
+        (length,) = _U64.unpack_from(data, at + 1)
+        body, end = at + 9, at + 9 + length
+        if end > footer_at:
+            raise ValueError("a summary record runs past the footer")
+        if op == _OP_CHANNEL:
+            cid, schema_id = _CHANNEL_IDS.unpack_from(data, body)
+            topic, _ = _string(data, body + _CHANNEL_IDS.size, end)
+            if schema_id != 0:
+                channels[topic] = cid
+        elif op == _OP_CHUNK_INDEX:
+            t0, t1, offset, chunk_length, n = _CHUNK_INDEX.unpack_from(data, body)
+            k = body + _CHUNK_INDEX.size
+            if n % _INDEX_OFFSET.size or k + n > end:
+                raise ValueError("bad message index offsets in a chunk index")
+            offsets = dict(_INDEX_OFFSET.iter_unpack(data[k : k + n]))
+            (index_length,) = _U64.unpack_from(data, k + n)
+            compression, k = _string(data, k + n + 8, end)
+            compressed, uncompressed = _SIZES.unpack_from(data, k)
+            chunks.append(
+                ChunkIndex(
+                    message_start_time=t0,
+                    message_end_time=t1,
+                    chunk_start_offset=offset,
+                    chunk_length=chunk_length,
+                    message_index_offsets=offsets,
+                    message_index_length=index_length,
+                    compression=compression,
+                    compressed_size=compressed,
+                    uncompressed_size=uncompressed,
+                )
+            )
+        elif op == _OP_METADATA_INDEX:
+            offset, record_length = _SIZES.unpack_from(data, body)
+            name, _ = _string(data, body + _SIZES.size, end)
+            if name == METADATA_NAME:
+                metadata_at.append((offset, record_length))
+        at = end
+    records = []
+    for offset, record_length in metadata_at:
+        if offset + record_length > start:
+            raise ValueError("a metadata index points outside the data section")
+        f.seek(offset)
+        record = f.read(record_length)
+        if record_length < 9 or len(record) != record_length:
+            raise ValueError("a metadata index has a bad record length")
+        if record[0] != _OP_METADATA or _U64.unpack_from(record, 1)[0] != record_length - 9:
+            raise ValueError("a metadata index does not point at a metadata record")
+        name, k = _string(record, 9, record_length)
+        if name == METADATA_NAME:
+            records.append(_string_map(record, k, record_length))
+    return FileSummary(channels, tuple(chunks), _checked_metadata(records))
 
 
 class _Messages:

@@ -26,7 +26,7 @@ from loaders import (
 )
 from loaders.cache import ImageCache
 from loaders.collate import CollateError
-from loaders.dataset import jpeg_size, reduction_factor
+from loaders.dataset import BATCH_POOL_SIZE, jpeg_size, reduction_factor
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, read_episode
 from schemas.manifest import load_manifest
@@ -502,11 +502,17 @@ def test_batch_buffers_are_reused_but_never_overwrite_a_held_batch(corpus: Path)
     assert torch.equal(held[0]["images"], want[0])
     assert torch.equal(held[1], want[1][1])
     assert np.array_equal(held[2], want[2][0].numpy())
-    # The held batches keep their buffers; the other batches share the few that are free.
-    assert len(seen) <= 3 + 2
+    # The held batches keep their buffers; the other batches share the few that are free
+    # (with all pooled buffers held, a batch gets a buffer of its own).
+    pooled = {buf.ctypes.data for buf, _ in ds._pool.buffers}
+    assert len(pooled) <= BATCH_POOL_SIZE and pooled <= seen
     live = {held[0]["images"].data_ptr(), held[1].data_ptr()}
     later = [b["images"].data_ptr() for b in loader]
     assert not live & set(later)
+    del held
+    # Once no batch is held, every batch reuses a pooled buffer.
+    again = {b["images"].data_ptr() for b in loader}
+    assert again <= pooled
 
 
 def test_buffer_pool_lends_memory_again_only_once_unused() -> None:
@@ -581,10 +587,17 @@ def test_parsed_messages_cache_is_bounded(corpus: Path, monkeypatch: pytest.Monk
     monkeypatch.setattr(dataset, "HEAD_CACHE_FILES", 3)
     ds = EpisodeDataset(corpus, "train")
     want = [ds[i] for i in range(len(ds))]
-    assert list(ds._heads) == [f.path for f in ds.files[-3:]]
-    for i in (0, 9, 5):
+    # The first files read stay: later epochs hit the cache for them, in any order.
+    first = [f.path for f in ds.files[:3]]
+    assert list(ds._heads) == first and list(ds._indexes) == first
+    for i in (0, 9, 5, 2):
         _assert_items_equal(ds[i], want[i])
-    assert list(ds._heads) == [ds.files[i].path for i in (0, 9, 5)]
+    assert list(ds._heads) == first and list(ds._indexes) == first
+    # With static frames only the chunks holding t = 0 are indexed.
+    assert all(c.message_start_time == 0 for c in ds._indexes[first[0]].chunks)
+    stream = EpisodeDataset(corpus, "val", frames="stream")
+    stream[0]
+    assert any(c.message_start_time > 0 for c in stream._indexes[stream.files[0].path].chunks)
 
 
 def test_decompressed_chunks_in_use_are_not_reused(corpus: Path) -> None:

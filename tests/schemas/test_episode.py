@@ -31,6 +31,7 @@ from schemas.episode import (
     StreamFrame,
     read_episode,
     read_metadata,
+    read_summary,
     write_episode,
 )
 from schemas.geometry import Arena, Obstacle, Region
@@ -450,6 +451,43 @@ def test_truncated_files_are_corrupt(tmp_path: Path, small_file: bytes) -> None:
             with pytest.raises(CorruptEpisodeError) as err:
                 read(path)
             assert str(path) in str(err.value)
+
+
+def test_summary_equals_what_the_mcap_reader_parses(tmp_path: Path, episode: Episode) -> None:
+    path = tmp_path / "ep.mcap"
+    write_episode(path, episode)
+    with open(path, "rb") as f:
+        got = read_summary(f)
+        f.seek(0)
+        reader = make_reader(f)
+        want = reader.get_summary()
+        metadata = [dict(m.metadata) for m in reader.iter_metadata() if m.name == "episode"]
+    assert want is not None
+    assert got.channels == {c.topic: c.id for c in want.channels.values() if c.schema_id}
+    assert list(got.chunks) == list(want.chunk_indexes) and len(got.chunks) > 1
+    assert got.metadata == metadata[0] == read_metadata(path)
+
+
+def test_summary_damage_is_refused(tmp_path: Path, small_file: bytes) -> None:
+    n = len(small_file)
+    footer = n - 37  # opcode, length, summary start, summary offset start, CRC; end magic
+    start = int.from_bytes(small_file[footer + 9 : footer + 17], "little")
+    with open(_damaged(tmp_path, small_file), "rb") as f:
+        assert read_summary(f).chunks
+    # Every byte of the summary section and footer is covered by its CRC (or the magic).
+    for pos in range(start, n, max(1, (n - start) // 97)):
+        data = bytearray(small_file)
+        data[pos] ^= 0x01
+        with open(_damaged(tmp_path, bytes(data)), "rb") as f, pytest.raises(ValueError):
+            read_summary(f)
+    # A metadata record that is not one (the index is intact, the record damaged).
+    with open(_damaged(tmp_path, small_file), "rb") as f:
+        reader = make_reader(f)
+        index = next(i for i in reader.get_summary().metadata_indexes if i.name == "episode")
+    data = bytearray(small_file)
+    data[index.offset] = 0x03
+    with open(_damaged(tmp_path, bytes(data)), "rb") as f, pytest.raises(ValueError, match="meta"):
+        read_summary(f)
 
 
 def test_every_flipped_byte_is_detected(tmp_path: Path, small_file: bytes) -> None:
