@@ -13,7 +13,9 @@ checked.
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
 t = 0 messages other than images (of the first :data:`HEAD_CACHE_FILES` files it reads), so a
 later read of the file only decompresses and checks the chunk of the images it decodes (and
-reads nothing when the image cache has them). Batches loaded in the main process reuse a few
+reads nothing when the image cache has them). For the files of a batch read for the first
+time, the kernel is asked to read ahead their first chunk and summary while earlier episodes
+of the batch decode. Batches loaded in the main process reuse a few
 batch buffers, and decompressed chunks reuse a few buffers, once nothing uses them any more;
 a forked ``DataLoader`` worker starts with empty pools, and writes each batch into one of a
 few shared-memory blocks it reuses once the main process has released them
@@ -391,6 +393,33 @@ _CACHE_LOCK = threading.Lock()
 #: time, so keeping the first files gives a hit rate of HEAD_CACHE_FILES / files, where
 #: evicting the least recently used would give almost none.
 HEAD_CACHE_FILES = 8192
+
+
+#: Bytes at the start (the t = 0 chunk) and at the end (the summary) of an episode file that
+#: are read ahead, from disk, for files of a batch read for the first time.
+READ_AHEAD_HEAD_BYTES = 256 * 1024
+READ_AHEAD_TAIL_BYTES = 64 * 1024
+
+
+def _read_ahead(path: str) -> None:
+    """Ask the kernel to start reading what a first read of an episode file needs, so that
+    the disk works while earlier episodes of the batch decode (best effort)."""
+    advise = getattr(os, "posix_fadvise", None)
+    if advise is None:  # pragma: no cover - not on Linux
+        return
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
+    except OSError:
+        return  # reading it will say what is wrong
+    try:
+        size = os.fstat(fd).st_size
+        advise(fd, 0, min(size, READ_AHEAD_HEAD_BYTES), os.POSIX_FADV_WILLNEED)
+        tail = max(0, size - READ_AHEAD_TAIL_BYTES)
+        advise(fd, tail, size - tail, os.POSIX_FADV_WILLNEED)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _remember(cache: dict[str, Any], key: str, value: Any) -> None:
@@ -967,6 +996,11 @@ class EpisodeDataset(Dataset):
         jobs = _Jobs(_decoders(threads - 1) if threads > 1 else None)
         batch: torch.Tensor | None = None
         started: list[_Decoding] = []
+        n = len(self.files)
+        for index in indices[1:]:
+            path = self.files[index].path if -n <= index < n else None
+            if path is not None and path not in self._heads:  # not read before: maybe cold
+                _read_ahead(path)
         try:
             for k, index in enumerate(indices):
                 # The batch takes the first item's image shape (a later misfit gets its own).

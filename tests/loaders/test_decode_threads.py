@@ -165,3 +165,21 @@ def test_forked_child_gets_its_own_decoding_threads() -> None:
             pytest.fail("the forked process hung")
         time.sleep(0.01)
     assert os.waitstatus_to_exitcode(status) == 0
+
+
+def test_first_reads_of_a_batch_read_ahead_harmlessly(corpus: Path, tmp_path: Path) -> None:
+    from loaders.dataset import _read_ahead
+
+    _read_ahead(str(tmp_path / "absent.mcap"))  # best effort: nothing to read, no error
+    root = tmp_path / "gone"
+    shutil.copytree(corpus, root)
+    (root / "train" / "train_000003.mcap").unlink()
+    ds = EpisodeDataset(root, "train", on_error="skip")
+    with pytest.warns(UserWarning, match=r"train_000003\.mcap"):
+        items = ds.__getitems__([2, 3, 4, -1])
+    assert [it["episode_id"] for it in items] == [
+        "train_000002",
+        "train_000004",
+        "train_000004",
+        "train_000009",
+    ]
