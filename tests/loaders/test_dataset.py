@@ -7,6 +7,7 @@ import pickle
 import shutil
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -648,8 +649,6 @@ def test_worker_batches_are_shared_and_faulted_in_up_front(corpus: Path) -> None
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
 def test_buffer_pools_start_empty_and_unlocked_after_fork() -> None:
-    import threading
-
     from loaders.dataset import _BufferPool
 
     pool = _BufferPool(2)
@@ -679,15 +678,47 @@ def test_buffer_pools_start_empty_and_unlocked_after_fork() -> None:
             os._exit(code)
     release.set()
     thread.join()
-    deadline = time.monotonic() + 20
+    assert _exit_code(pid, "the forked process hung on the pool's lock") == 0
+    assert len(pool.buffers) == 1  # the parent's pool is untouched
+
+
+def _exit_code(pid: int, hung: str, seconds: float = 20) -> int:
+    """The exit code of child ``pid``; the test fails with ``hung`` if it takes too long."""
+    deadline = time.monotonic() + seconds
     while True:
         done, status = os.waitpid(pid, os.WNOHANG)
         if done:
-            break
+            return os.waitstatus_to_exitcode(status)
         if time.monotonic() > deadline:
             os.kill(pid, 9)
             os.waitpid(pid, 0)
-            pytest.fail("the forked process hung on the pool's lock")
+            pytest.fail(hung)
         time.sleep(0.01)
-    assert os.waitstatus_to_exitcode(status) == 0
-    assert len(pool.buffers) == 1  # the parent's pool is untouched
+
+
+def _ran_by_a_helper(helpers) -> bool:
+    """Whether a job queued to ``helpers`` (and not run by the caller) runs elsewhere."""
+    from loaders.dataset import _Jobs
+
+    jobs, where = _Jobs(helpers), []
+    jobs.submit(lambda: where.append(threading.get_ident()))
+    return not jobs.wait() and where != [threading.get_ident()] and len(where) == 1
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+def test_forked_child_gets_its_own_decoding_threads() -> None:
+    from loaders.dataset import _decoders
+
+    parent = _decoders(1)
+    assert _ran_by_a_helper(parent)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # fork with threads running
+        pid = os.fork()
+    if pid == 0:  # child: the parent's threads are gone, new ones must really run jobs
+        code = 1
+        try:
+            helpers = _decoders(1)
+            code = 0 if helpers is not parent and _ran_by_a_helper(helpers) else 2
+        finally:
+            os._exit(code)
+    assert _exit_code(pid, "the forked process hung") == 0

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
-import threading
-import time
 import warnings
 from pathlib import Path
 
@@ -128,43 +125,6 @@ def test_threads_in_forked_workers_after_threads_ran_here(corpus: Path) -> None:
         got = [b["images"] for b in loader]
         assert len(got) == len(want)
         assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
-
-
-def _ran_by_a_helper(helpers) -> bool:
-    """Whether a job queued to ``helpers`` (and not run by the caller) runs elsewhere."""
-    from loaders.dataset import _Jobs
-
-    jobs, where = _Jobs(helpers), []
-    jobs.submit(lambda: where.append(threading.get_ident()))
-    return not jobs.wait() and where != [threading.get_ident()] and len(where) == 1
-
-
-def test_forked_child_gets_its_own_decoding_threads() -> None:
-    from loaders.dataset import _decoders
-
-    parent = _decoders(1)
-    assert _ran_by_a_helper(parent)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # fork with threads running
-        pid = os.fork()
-    if pid == 0:  # child: the parent's threads are gone, new ones must really run jobs
-        code = 1
-        try:
-            helpers = _decoders(1)
-            code = 0 if helpers is not parent and _ran_by_a_helper(helpers) else 2
-        finally:
-            os._exit(code)
-    deadline = time.monotonic() + 30
-    while True:
-        done, status = os.waitpid(pid, os.WNOHANG)
-        if done:
-            break
-        if time.monotonic() > deadline:
-            os.kill(pid, 9)
-            os.waitpid(pid, 0)
-            pytest.fail("the forked process hung")
-        time.sleep(0.01)
-    assert os.waitstatus_to_exitcode(status) == 0
 
 
 def test_first_reads_of_a_batch_read_ahead_harmlessly(corpus: Path, tmp_path: Path) -> None:
