@@ -12,14 +12,13 @@ checked.
 
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
 t = 0 messages other than images (of the first :data:`HEAD_CACHE_FILES` files it reads), so a
-later read of the file only decompresses and checks the chunk of the images it decodes (and
-reads nothing when the image cache has them). For the files of a batch read for the first
-time, the kernel is asked to read ahead their first chunk and summary while earlier episodes
-of the batch decode. Batches loaded in the main process reuse a few
-batch buffers, and decompressed chunks reuse a few buffers, once nothing uses them any more;
-a forked ``DataLoader`` worker starts with empty pools, and writes each batch into one of a
-few shared-memory blocks it reuses once the main process has released them
-(:mod:`loaders.shm`).
+later read of the file only decompresses and checks the chunk of the images it decodes (and reads
+nothing when the image cache has them). For the files of a batch read for the first time, the
+kernel is asked to read ahead their first chunk and summary while earlier episodes of the batch
+decode. Batches loaded in the main process reuse a few batch buffers, and decompressed chunks
+reuse a few buffers, once nothing uses them any more; a forked ``DataLoader`` worker starts with
+empty pools, and writes each batch into one of a few shared-memory blocks it reuses once the
+main process has released them (:mod:`loaders.shm`).
 
 The dataset object holds only the file list and its options, so it pickles cheaply into
 ``DataLoader`` workers (``num_workers > 0``, ``persistent_workers=True``); each worker opens
@@ -998,9 +997,10 @@ class EpisodeDataset(Dataset):
         started: list[_Decoding] = []
         n = len(self.files)
         for index in indices[1:]:
-            path = self.files[index].path if -n <= index < n else None
-            if path is not None and path not in self._heads:  # not read before: maybe cold
-                _read_ahead(path)
+            if isinstance(index, (int, np.integer)) and -n <= index < n:
+                path = self.files[index].path
+                if path not in self._heads:  # not read before: maybe not in the page cache
+                    _read_ahead(path)
         try:
             for k, index in enumerate(indices):
                 # The batch takes the first item's image shape (a later misfit gets its own).
