@@ -25,8 +25,8 @@ Throughput table, one row per method and size; columns:
   ours (>1: ours is faster), wall (and CPU).
 
 Methods: ``decode limit`` (1 and 2 threads) and its references; ``EpisodeDataset`` +
-``collate_episodes`` through a ``DataLoader`` with 0 workers (1 decode thread, and the
-default: one decode thread per CPU, 2 here) and with 2 workers (one decode thread each); the
+``collate_episodes`` through a ``DataLoader`` with 0 workers (1 and 2 decode threads; the
+default is one per CPU) and with 2 workers (one decode thread each, the default); the
 authors' format: per sample one ``.npy`` image per view (their sample has one 480x720
 top-down image; each of our V views becomes one ``.npy`` so both sides carry the same
 pixels), ``meta.json`` and ``trajectory.csv``, read into the same tensors (at the training
@@ -422,9 +422,9 @@ def main(argv: list[str] | None = None) -> int:
                 ds.files = list(full.files)
                 return ds
 
-            default, single = ours(size), ours(size, threads=1)
+            # Two decode threads, like the 2-thread limit (the default on a 2-CPU machine).
+            default, single = ours(size, threads=2), ours(size, threads=1)
             cached = ours(size, cache="memory")
-            assert default.threads() == 2 or os.cpu_count() != 2, "the default decodes with 2"
             theirs = AuthorsFormat(folders, size, channels_last)
             theirs2 = AuthorsFormat(folders, size, channels_last, pool=pool)
             workers = {"num_workers": 2, "persistent_workers": True}
@@ -456,9 +456,7 @@ def main(argv: list[str] | None = None) -> int:
                     limit_into_batches(size), one, lim1
                 ),
                 "EpisodeDataset, 0 workers, 1 decode thread": Row(loader_pass(o1), one, lim1, a1),
-                "EpisodeDataset, 0 workers, 2 decode threads (default)": Row(
-                    loader_pass(o0), two, lim2, a12
-                ),
+                "EpisodeDataset, 0 workers, 2 decode threads": Row(loader_pass(o0), two, lim2, a12),
                 "EpisodeDataset, 2 workers": Row(loader_pass(o2), "workers", lim2, a2),
                 a1: Row(loader_pass(t0), one, lim1),
                 a12: Row(loader_pass(t02), two, lim2),
