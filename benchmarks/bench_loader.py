@@ -429,6 +429,8 @@ def main(argv: list[str] | None = None) -> int:
             theirs2 = AuthorsFormat(folders, size, channels_last, pool=pool)
             workers = {"num_workers": 2, "persistent_workers": True}
             o0, o1 = make_loader(default, bs), make_loader(single, bs)
+            # Cold rows forget what their datasets parsed: datasets of their own.
+            cold2, cold1 = ours(size, threads=2), ours(size, threads=1)
             o2 = make_loader(default, bs, **workers)
             c0, c2 = make_loader(cached, bs), make_loader(cached, bs, **workers)
             t0 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate)
@@ -462,10 +464,10 @@ def main(argv: list[str] | None = None) -> int:
                 a12: Row(loader_pass(t02), two, lim2),
                 a2: Row(loader_pass(t2), "workers", lim2),
                 "EpisodeDataset, 0 workers, 1 decode thread, cold": Row(
-                    cold(loader_pass(o1), mcap_files, single), one, lim1, a1c
+                    cold(loader_pass(make_loader(cold1, bs)), mcap_files, cold1), one, lim1, a1c
                 ),
                 "EpisodeDataset, 0 workers, 2 decode threads, cold": Row(
-                    cold(loader_pass(o0), mcap_files, default), two, lim2, a12c
+                    cold(loader_pass(make_loader(cold2, bs)), mcap_files, cold2), two, lim2, a12c
                 ),
                 a1c: Row(cold(loader_pass(t0), authors_files), one, lim1),
                 a12c: Row(cold(loader_pass(t02), authors_files), two, lim2),
@@ -477,8 +479,11 @@ def main(argv: list[str] | None = None) -> int:
                 ),
             }
             rows.update({(key, name): row for name, row in table.items()})
-        for row in rows.values():  # warm-up: workers started, caches and page cache filled
-            row.run()
+        # Warm-up: workers started, caches and page cache filled; twice, because starting a
+        # worker (a fork) makes this process's buffers copy-on-write until written once more.
+        for _ in range(2):
+            for row in rows.values():
+                row.run()
         for _ in range(args.rounds):
             for row in rows.values():
                 c0_, w0_ = time.process_time(), workers_cpu(row.run)
