@@ -1131,8 +1131,9 @@ class EpisodeDataset(Dataset):
     def _complete(self, job: _Decoding, errors: dict[int, BaseException] | None = None) -> Item:
         """The item, its views decoded (and cached); ``CorruptEpisodeError`` if one did not
         decode (``errors``: what its jobs raised, by ticket)."""
+        errors = errors or {}
         for ticket in job.tickets:
-            exc = (errors or {}).get(ticket)
+            exc = errors.get(ticket)
             if exc is None:
                 continue
             if not isinstance(exc, ValueError):

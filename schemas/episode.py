@@ -944,9 +944,9 @@ def _footer(tail: bytes) -> tuple[int, int, int, bytes]:
     return start, offsets, crc, tail[: _FOOTER.size - 4]
 
 
-def _check_summary_start(f: IO[bytes], size: int) -> int:
-    """Check the magic and footer of a file of ``size`` bytes; return where the summary
-    section starts."""
+def _check_summary(f: IO[bytes], size: int) -> tuple[int, bytes]:
+    """Verify the magic, the footer and the summary section's CRC of a file of ``size``
+    bytes; return where the summary starts and its bytes (up to the footer)."""
     tail_size = _FOOTER.size + len(_MAGIC)
     if size < len(_MAGIC) + _DATA_END.size + tail_size:
         raise ValueError(f"file too short for an MCAP file ({size} bytes)")
@@ -954,27 +954,21 @@ def _check_summary_start(f: IO[bytes], size: int) -> int:
     if f.read(len(_MAGIC)) != _MAGIC:
         raise ValueError("not an MCAP file (bad magic)")
     f.seek(size - tail_size)
-    start, _, crc, _ = _footer(f.read(tail_size))
+    start, _, crc, covered = _footer(f.read(tail_size))
     if start == 0:
         raise ValueError("the file has no summary section")
     if not len(_MAGIC) + _DATA_END.size <= start <= size - tail_size:
         raise ValueError(f"summary offset {start} out of range")
     if crc == 0:
         raise ValueError("the summary section has no CRC")
-    return start
-
-
-def _check_summary(f: IO[bytes], size: int) -> int:
-    """Verify the summary section's CRC; return where the summary starts."""
-    tail_size = _FOOTER.size + len(_MAGIC)
-    start = _check_summary_start(f, size)
-    f.seek(size - tail_size)
-    _, _, crc, covered = _footer(f.read(tail_size))
     f.seek(start)
-    actual = zlib.crc32(covered, zlib.crc32(f.read(size - tail_size - start)))
+    summary = f.read(size - tail_size - start)
+    if len(summary) != size - tail_size - start:
+        raise ValueError("the summary section is truncated")
+    actual = zlib.crc32(covered, zlib.crc32(summary))
     if actual != crc:
         raise ValueError(f"summary CRC mismatch (stored {crc:#010x}, computed {actual:#010x})")
-    return start
+    return start, summary
 
 
 def _check_data_section(f: IO[bytes], summary_start: int) -> None:
@@ -1074,32 +1068,21 @@ def _string_map(buf: bytes, at: int, end: int) -> dict[str, str]:
 def read_summary(f: IO[bytes]) -> FileSummary:
     """The channels, chunk indexes and ``episode`` metadata of an open episode file.
 
-    The summary section is read in one piece, its CRC checked, and only the records needed
-    are parsed (schemas and statistics are skipped): many times faster than
+    The summary section is read in one piece after the footer, its CRC checked, and only the
+    records needed are parsed (schemas and statistics are skipped): many times faster than
     ``mcap.reader.SeekingReader.get_summary``, for readers that open many files. Raises
     ``ValueError`` (or ``struct.error``) for a damaged or foreign file.
     """
-    size = os.fstat(f.fileno()).st_size
-    start = _check_summary_start(f, size)
-    f.seek(start)
-    data = f.read(size - start)
-    tail = _FOOTER.size + len(_MAGIC)
-    if len(data) != size - start:
-        raise ValueError("the summary section is truncated")
-    footer_at = len(data) - tail
-    _, _, crc, _ = _footer(data[footer_at:])
-    actual = zlib.crc32(memoryview(data)[: len(data) - len(_MAGIC) - 4])
-    if actual != crc:
-        raise ValueError(f"summary CRC mismatch (stored {crc:#010x}, computed {actual:#010x})")
+    start, data = _check_summary(f, os.fstat(f.fileno()).st_size)
     channels: dict[str, int] = {}
     chunks: list[ChunkIndex] = []
     metadata_at: list[tuple[int, int]] = []
     at = 0
-    while at < footer_at:
+    while at < len(data):
         op = data[at]
         (length,) = _U64.unpack_from(data, at + 1)
         body, end = at + 9, at + 9 + length
-        if end > footer_at:
+        if end > len(data):
             raise ValueError("a summary record runs past the footer")
         if op == _OP_CHANNEL:
             cid, schema_id = _CHANNEL_IDS.unpack_from(data, body)
@@ -1331,7 +1314,7 @@ def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episod
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
-            summary_start = _check_summary(f, size)
+            summary_start, _ = _check_summary(f, size)
             if stream:
                 _check_data_section(f, summary_start)
             f.seek(0)
