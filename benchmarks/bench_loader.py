@@ -34,6 +34,10 @@ size each image is resized with ``INTER_AREA``) by 1 thread, by 2 threads (the s
 batch side by side) or by 2 workers; ``cold``: every file of that format evicted from the
 page cache (``posix_fadvise``) before each pass, and no file parsed before by the dataset, as
 when a corpus is larger than memory and than the dataset's cache of parsed files;
+``consumer reads the pixels``: the loop over the batches also reads every pixel once (their
+maximum, in memory order), as a training step does; a worker's batch arrives in shared
+memory that this process has to map, so reading it costs page faults unless the mapping is
+kept (compared with the authors' format only: the decode limit has no consumer);
 ``memory cache, epoch >= 2``: ``EpisodeDataset(cache="memory")`` after a first epoch filled
 the cache (each worker keeps its own), the realistic comparison for multi-epoch training,
 against the authors' format (which has no cache) read the same epoch.
@@ -78,6 +82,7 @@ from loaders.dataset import (  # noqa: E402
     make_loader,
     reduction_factor,
 )
+from loaders.shm import memory_order  # noqa: E402
 from schemas.episode import read_episode, write_episode  # noqa: E402
 
 _REDUCED = {
@@ -256,10 +261,16 @@ class Row:
     cpu: float = float("inf")
 
 
-def loader_pass(loader: DataLoader) -> Callable[[], None]:
+def loader_pass(loader: DataLoader, read: bool = False) -> Callable[[], None]:
+    """One epoch of ``loader``; with ``read``, the consumer also reads every pixel of each
+    batch once (as a training step does), which is when the pages of a batch that came from
+    a worker are first touched in this process."""
+
     def run() -> None:
-        for _ in loader:
-            pass
+        for batch in loader:
+            if read:
+                images = batch["images"]  # read in memory order: one pass, no copy
+                images.permute(*memory_order(images)).reshape(-1).numpy().max()
 
     run.loader = loader  # type: ignore[attr-defined]
     return run
@@ -450,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             a2, a1c = "authors' format, 2 workers", "authors' format, 0 workers, 1 thread, cold"
             a12c = "authors' format, 0 workers, 2 threads, cold"
+            a12r = "authors' format, 0 workers, 2 threads, consumer reads the pixels"
+            a2r = "authors' format, 2 workers, consumer reads the pixels"
             table = {
                 lim1: Row(limit(size, 1), one),
                 lim2: Row(limit(size, 2), two),
@@ -471,6 +484,14 @@ def main(argv: list[str] | None = None) -> int:
                 ),
                 a1c: Row(cold(loader_pass(t0), authors_files), one, lim1),
                 a12c: Row(cold(loader_pass(t02), authors_files), two, lim2),
+                "EpisodeDataset, 0 workers, 2 decode threads, consumer reads the pixels": Row(
+                    loader_pass(o0, read=True), two, None, a12r
+                ),
+                "EpisodeDataset, 2 workers, consumer reads the pixels": Row(
+                    loader_pass(o2, read=True), "workers", None, a2r
+                ),
+                a12r: Row(loader_pass(t02, read=True), two),
+                a2r: Row(loader_pass(t2, read=True), "workers"),
                 "EpisodeDataset, memory cache, epoch >= 2, 0 workers": Row(
                     loader_pass(c0), two, lim2, a12
                 ),

@@ -12,21 +12,39 @@ that lives in the block; the main process rebuilds that batch's tensors over a n
 of the block, and a finalizer of that view sets 0 once no tensor of the batch (or a view
 of one) is left. The worker also waits until none of its own tensors use the block. A
 block whose batch never reaches the main process is simply not reused.
+
+The first batch in a block carries its file descriptor: torch passes it over a new socket
+connection to the worker, with an authentication handshake. The main process then keeps
+the block mapped for as long as the worker lives, and says so in byte 1 of the header;
+later batches in that block name it instead of passing it again, and the pages the main
+process has touched stay mapped. Measured with 2 workers and batches of 8: about 1.4 ms of
+CPU less per batch on the two sides, and, for a consumer that reads the pixels of 480x720
+views, about 3.5 ms less of page faults per batch. A thread of the main process waits on a
+pidfd per worker and unmaps a worker's blocks when it exits; a worker that drops a block
+says so with its next batch. Where pidfds are missing the main process keeps no block, and
+every batch passes its descriptor.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import itertools
 import math
 import os
+import select
 import threading
+import time
 import weakref
 from typing import Any
 
 import numpy as np
 import torch
 
-#: Bytes before a block's payload (byte 0: the main process holds a batch in it).
+#: Bytes before a block's payload (byte 0: the main process holds a batch in it; byte 1: the
+#: main process keeps the block mapped, so a batch names the block instead of passing it).
 HEADER = 64
+_HELD, _KEPT = 0, 1
 #: Blocks a worker keeps for reuse (a batch in flight per prefetch slot, one being filled,
 #: one the main process holds).
 POOL_SIZE = 5
@@ -79,13 +97,14 @@ def new_shared_storage(nbytes: int) -> torch.UntypedStorage:
 
 
 class _Block:
-    __slots__ = ("storage", "state", "baseline")
+    __slots__ = ("storage", "state", "baseline", "serial")
 
-    def __init__(self, nbytes: int) -> None:
+    def __init__(self, nbytes: int, serial: int) -> None:
         self.storage = new_shared_storage(HEADER + nbytes)
         self.state = torch.empty(0, dtype=torch.uint8).set_(self.storage, 0, (HEADER,)).numpy()
-        self.state[0] = 0
+        self.state[:] = 0
         self.baseline = _use_count(self.storage)  # references of the pool itself
+        self.serial = serial  # names the block to the main process
 
     @property
     def capacity(self) -> int:
@@ -93,8 +112,16 @@ class _Block:
 
     def free(self) -> bool:
         return self.baseline is not None and (
-            self.state[0] == 0 and _use_count(self.storage) == self.baseline
+            self.state[_HELD] == 0 and _use_count(self.storage) == self.baseline
         )
+
+
+_POOLS = itertools.count()
+
+
+def _pool_token() -> tuple[int, int, int]:
+    """Names a pool of blocks among all processes of a machine: pid, creation time, count."""
+    return (os.getpid(), time.time_ns(), next(_POOLS))
 
 
 class SharedBlocks:
@@ -105,6 +132,9 @@ class SharedBlocks:
         self.blocks: list[_Block] = []
         self.by_ptr: dict[int, _Block] = {}
         self.lock = threading.Lock()
+        self.token = _pool_token()
+        self.serials = itertools.count()
+        self.dropped: list[int] = []  # serials of blocks dropped since the last batch sent
 
     def tensor(self, shape: tuple[int, ...], dtype: torch.dtype = torch.uint8) -> torch.Tensor:
         """An uninitialised tensor in a free block (a new one when none is free)."""
@@ -115,7 +145,7 @@ class SharedBlocks:
             if fits:
                 block = min(fits, key=lambda b: b.capacity)
             else:
-                block = _Block(nbytes)
+                block = _Block(nbytes, next(self.serials))
                 if len(self.blocks) >= self.size:
                     spare = [b for b in self.blocks if b.free()]
                     if spare:  # a free block too small for this batch makes room
@@ -128,17 +158,26 @@ class SharedBlocks:
     def _drop(self, block: _Block) -> None:
         self.blocks.remove(block)
         del self.by_ptr[block.storage.data_ptr()]
+        if block.state[_KEPT]:
+            self.dropped.append(block.serial)
 
-    def lend(self, tensor: torch.Tensor) -> bool:
-        """Mark the block of ``tensor`` as held by the main process; False if it has none."""
+    def lend(self, tensor: torch.Tensor) -> _Block | None:
+        """Mark the block of ``tensor`` as held by the main process; None if it has none."""
         block = self.by_ptr.get(tensor.untyped_storage().data_ptr())
         if block is None:
-            return False
-        block.state[0] = 1
-        return True
+            return None
+        block.state[_HELD] = 1
+        return block
+
+    def take_dropped(self) -> list[int]:
+        """Serials of kept blocks dropped since the last call (the main process unmaps them)."""
+        with self.lock:
+            dropped, self.dropped = self.dropped, []
+        return dropped
 
     def _after_fork(self) -> None:
         self.blocks, self.by_ptr, self.lock = [], {}, threading.Lock()
+        self.token, self.serials, self.dropped = _pool_token(), itertools.count(), []
 
 
 #: This process's blocks; a forked ``DataLoader`` worker starts with none.
@@ -181,36 +220,177 @@ def _in_memory_order(t: torch.Tensor) -> tuple[np.ndarray, list[int] | None]:
 
 
 def _release(state: np.ndarray) -> None:
-    state[0] = 0
+    state[_HELD] = 0
 
 
-def _over_block(tensor: torch.Tensor) -> torch.Tensor:
-    """``tensor`` rebuilt over a numpy view of its block, whose finalizer releases the block
-    to the worker once nothing uses the batch any more."""
+Token = tuple[int, int, int]
+
+
+class KeptBlocks:
+    """Worker blocks this process keeps mapped, each until its worker exits (or drops it).
+
+    A daemon thread waits on a pidfd per worker (``os.pidfd_open``) and forgets the blocks of
+    a worker that has exited; tensors of its batches still in use keep their memory.
+    """
+
+    def __init__(self) -> None:
+        self._reset()
+
+    def _reset(self) -> None:
+        self.lock = threading.Lock()
+        self.blocks: dict[tuple[Token, int], tuple[np.ndarray, np.ndarray]] = {}
+        self.pidfds: dict[Token, int] = {}
+        self._wake: tuple[int, int] | None = None
+        self._thread: threading.Thread | None = None
+        self._stopping = False
+
+    def keep(self, token: Token, serial: int, memory: np.ndarray, state: np.ndarray) -> bool:
+        """Keep a block (its whole memory and header) while the worker of ``token`` lives;
+        False if this process cannot watch that worker (no pidfds here)."""
+        with self.lock:
+            if token not in self.pidfds:
+                pidfd_open = getattr(os, "pidfd_open", None)
+                if pidfd_open is None:
+                    return False
+                try:
+                    if self._wake is None:
+                        self._wake = os.pipe()
+                    self.pidfds[token] = pidfd_open(token[0])
+                except OSError:
+                    return False
+                if self._thread is None:
+                    self._thread = threading.Thread(
+                        target=self._watch, name="loaders-kept-blocks", daemon=True
+                    )
+                    self._thread.start()
+                    atexit.register(self._stop)
+                else:
+                    os.write(self._wake[1], b"w")
+            self.blocks[token, serial] = (memory, state)
+        return True
+
+    def get(self, token: Token, serial: int) -> tuple[np.ndarray, np.ndarray]:
+        with self.lock:
+            found = self.blocks.get((token, serial))
+        if found is None:
+            raise RuntimeError(
+                f"a worker batch names shared block {serial} of worker {token[0]}, which this "
+                "process does not keep (the batch reached another process than its first ones)"
+            )
+        return found
+
+    def forget(self, token: Token, serials: list[int]) -> None:
+        """Unmap blocks the worker of ``token`` has dropped."""
+        with self.lock:
+            for serial in serials:
+                self.blocks.pop((token, serial), None)
+
+    def _watch(self) -> None:
+        assert self._wake is not None
+        wake = self._wake[0]
+        poller = select.poll()
+        poller.register(wake, select.POLLIN)
+        watched: dict[int, Token] = {}
+        while True:
+            with self.lock:
+                for token, fd in self.pidfds.items():
+                    if fd not in watched:
+                        watched[fd] = token
+                        poller.register(fd, select.POLLIN)
+            for fd, _ in poller.poll():
+                if self._stopping:
+                    return
+                if fd == wake:
+                    os.read(wake, 4096)
+                    continue
+                token = watched.pop(fd)  # that worker has exited
+                poller.unregister(fd)
+                with self.lock:
+                    del self.pidfds[token]
+                    gone = [self.blocks.pop(k) for k in list(self.blocks) if k[0] == token]
+                os.close(fd)
+                del gone  # unmapped here, outside the lock
+
+    def _stop(self) -> None:
+        """Stop the watcher before the interpreter finalizes: a daemon thread that frees a
+        tensor then (torch releases the GIL to do it) is ended from inside C++ code, which
+        aborts the process."""
+        thread, wake = self._thread, self._wake
+        if thread is None or wake is None:
+            return
+        self._stopping = True
+        with contextlib.suppress(OSError):
+            os.write(wake[1], b"s")
+        thread.join(timeout=5)
+
+    def _after_fork(self) -> None:
+        """A forked child keeps no blocks of its parent's workers and has no watcher."""
+        for fd in [*self.pidfds.values(), *(self._wake or ())]:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self._reset()
+
+
+#: The worker blocks this process keeps mapped.
+KEPT_BLOCKS = KeptBlocks()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=KEPT_BLOCKS._after_fork)
+
+
+def _batch_view(
+    memory: np.ndarray,
+    state: np.ndarray,
+    start: int,
+    shape: tuple[int, ...],
+    stride: tuple[int, ...],
+    dtype: torch.dtype,
+) -> torch.Tensor:
+    """A batch's tensor over its block's ``memory``, through a numpy view of its own whose
+    finalizer releases the block to the worker once nothing uses the batch any more."""
+    nbytes = math.prod(shape) * torch.empty(0, dtype=dtype).element_size()
+    view = memory[start : start + nbytes]  # a new array object per batch
+    weakref.finalize(view, _release, state)
+    return torch.from_numpy(view).view(dtype).as_strided(shape, stride)
+
+
+def _over_block(tensor: torch.Tensor, token: Token, serial: int) -> torch.Tensor:
+    """``tensor``, received with its block's descriptor, rebuilt over the whole block; the
+    block is kept mapped when this process can watch its worker (header byte 1 says so)."""
     storage = tensor.untyped_storage()
     whole = torch.empty(0, dtype=torch.uint8).set_(storage, 0, (storage.nbytes(),))
     memory = whole.numpy()
     state = whole[:HEADER].numpy()  # its own array: it keeps the block mapped, not ``memory``
-    weakref.finalize(memory, _release, state)
+    if KEPT_BLOCKS.keep(token, serial, memory, state):
+        state[_KEPT] = 1
     start = tensor.storage_offset() * tensor.element_size()
-    payload = torch.from_numpy(memory[start : start + tensor.nbytes]).view(tensor.dtype)
-    return payload.as_strided(tensor.shape, tensor.stride())
+    return _batch_view(
+        memory, state, start, tuple(tensor.shape), tuple(tensor.stride()), tensor.dtype
+    )
 
 
 def _rebuild_batch(
     keys: list[str],
     tensors: dict[str, Any],
     arrays: dict[str, tuple[np.ndarray, list[int] | None]],
-    lent: list[str],
+    lent: dict[str, int],
+    named: dict[str, tuple[int, int, tuple[int, ...], tuple[int, ...], torch.dtype]],
+    token: Token,
+    dropped: list[int],
 ) -> dict[str, Any]:
+    if dropped:
+        KEPT_BLOCKS.forget(token, dropped)
     batch: dict[str, Any] = {}
     for key in keys:
         if key in arrays:
             arr, dims = arrays[key]
             t = torch.from_numpy(arr if arr.flags.writeable else arr.copy())
             batch[key] = t if dims is None else t.permute(*dims)
+        elif key in named:
+            serial, start, shape, stride, dtype = named[key]
+            memory, state = KEPT_BLOCKS.get(token, serial)
+            batch[key] = _batch_view(memory, state, start, shape, stride, dtype)
         elif key in lent:
-            batch[key] = _over_block(tensors[key])
+            batch[key] = _over_block(tensors[key], token, lent[key])
         else:
             batch[key] = tensors[key]
     return batch
@@ -228,14 +408,29 @@ class WorkerBatch(dict):
     """
 
     def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        blocks = WORKER_BLOCKS
         arrays = {k: _in_memory_order(v) for k, v in self.items() if _inlined(v)}
         tensors = {k: v for k, v in self.items() if k not in arrays}
-        lent = [
-            k
-            for k, v in tensors.items()
-            if isinstance(v, torch.Tensor)
-            and memory_order(v) is not None
-            and v.dtype in _NUMPY_DTYPES
-            and WORKER_BLOCKS.lend(v)
-        ]
-        return (_rebuild_batch, (list(self.keys()), tensors, arrays, lent))
+        lent: dict[str, int] = {}
+        named: dict[str, tuple[int, int, tuple[int, ...], tuple[int, ...], torch.dtype]] = {}
+        for k, v in tensors.items():
+            if not (
+                isinstance(v, torch.Tensor)
+                and memory_order(v) is not None
+                and v.dtype in _NUMPY_DTYPES
+            ):
+                continue
+            block = blocks.lend(v)
+            if block is None:
+                continue
+            if block.state[_KEPT]:  # the main process has it mapped: name it
+                start = v.storage_offset() * v.element_size()
+                named[k] = (block.serial, start, tuple(v.shape), tuple(v.stride()), v.dtype)
+            else:
+                lent[k] = block.serial
+        tensors = {k: v for k, v in tensors.items() if k not in named}
+        dropped = blocks.take_dropped()
+        return (
+            _rebuild_batch,
+            (list(self.keys()), tensors, arrays, lent, named, blocks.token, dropped),
+        )
