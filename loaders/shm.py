@@ -347,7 +347,7 @@ def _batch_view(
 ) -> torch.Tensor:
     """A batch's tensor over its block's ``memory``, through a numpy view of its own whose
     finalizer releases the block to the worker once nothing uses the batch any more."""
-    nbytes = math.prod(shape) * torch.empty(0, dtype=dtype).element_size()
+    nbytes = math.prod(shape) * dtype.itemsize
     view = memory[start : start + nbytes]  # a new array object per batch
     weakref.finalize(view, _release, state)
     return torch.from_numpy(view).view(dtype).as_strided(shape, stride)
