@@ -117,9 +117,13 @@ class _Block:
 
 
 _POOLS = itertools.count()
+#: Names a worker's pool of blocks: (pid, creation time in ns, count in that process).
+Token = tuple[int, int, int]
+#: A block named by a batch: (serial, byte offset, shape, strides, dtype).
+_Named = tuple[int, int, tuple[int, ...], tuple[int, ...], torch.dtype]
 
 
-def _pool_token() -> tuple[int, int, int]:
+def _pool_token() -> Token:
     """Names a pool of blocks among all processes of a machine: pid, creation time, count."""
     return (os.getpid(), time.time_ns(), next(_POOLS))
 
@@ -221,9 +225,6 @@ def _in_memory_order(t: torch.Tensor) -> tuple[np.ndarray, list[int] | None]:
 
 def _release(state: np.ndarray) -> None:
     state[_HELD] = 0
-
-
-Token = tuple[int, int, int]
 
 
 class KeptBlocks:
@@ -373,7 +374,7 @@ def _rebuild_batch(
     tensors: dict[str, Any],
     arrays: dict[str, tuple[np.ndarray, list[int] | None]],
     lent: dict[str, int],
-    named: dict[str, tuple[int, int, tuple[int, ...], tuple[int, ...], torch.dtype]],
+    named: dict[str, _Named],
     token: Token,
     dropped: list[int],
 ) -> dict[str, Any]:
@@ -412,7 +413,7 @@ class WorkerBatch(dict):
         arrays = {k: _in_memory_order(v) for k, v in self.items() if _inlined(v)}
         tensors = {k: v for k, v in self.items() if k not in arrays}
         lent: dict[str, int] = {}
-        named: dict[str, tuple[int, int, tuple[int, ...], tuple[int, ...], torch.dtype]] = {}
+        named: dict[str, _Named] = {}
         for k, v in tensors.items():
             if not (
                 isinstance(v, torch.Tensor)

@@ -21,6 +21,7 @@ from loaders.shm import (
     HEADER,
     INLINE_MAX_BYTES,
     KEPT_BLOCKS,
+    POOL_SIZE,
     SharedBlocks,
     WorkerBatch,
     memory_order,
@@ -165,6 +166,35 @@ def _pool(blocks: SharedBlocks):
         shm.WORKER_BLOCKS = owner
 
 
+_DESCRIPTORS_RECEIVED: list[int] = []
+
+
+def _counting_rebuild_storage_fd(*args):
+    _DESCRIPTORS_RECEIVED.append(1)
+    return _REBUILD_STORAGE_FD(*args)
+
+
+def _count_descriptors(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """From now on, one entry per shared-memory descriptor this process receives (unpickling
+    looks torch's rebuild function up by name; workers forked after this pickle a reference
+    to the module-level wrapper)."""
+    import torch.multiprocessing.reductions as reductions
+
+    _DESCRIPTORS_RECEIVED.clear()
+    monkeypatch.setattr(reductions, "rebuild_storage_fd", _counting_rebuild_storage_fd)
+    return _DESCRIPTORS_RECEIVED
+
+
+def _unmapped(tokens: set, timeout: float) -> bool:
+    """Whether this process keeps no block of the workers of ``tokens`` within ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while any(key[0] in tokens for key in KEPT_BLOCKS.blocks):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def _worker(conn) -> None:
     """A stand-in ``DataLoader`` worker (a forked child): fills blocks of its own pool on
     request and sends them as a worker's batches."""
@@ -186,7 +216,7 @@ def _worker(conn) -> None:
             if b.storage.data_ptr() == images.untyped_storage().data_ptr()
         )
         del images
-        conn.send((serial, sorted(b.serial for b in WORKER_BLOCKS.blocks), WORKER_BLOCKS.dropped))
+        conn.send((serial, sorted(b.serial for b in WORKER_BLOCKS.blocks)))
 
 
 def _pattern(shape: tuple[int, ...], value: int) -> np.ndarray:
@@ -203,22 +233,11 @@ def test_a_worker_passes_a_block_once_and_later_batches_name_it(
 ) -> None:
     import multiprocessing
 
-    import torch.multiprocessing.reductions as reductions
-
-    passed = []
-    rebuild = reductions.rebuild_storage_fd
-
-    def counting(*args):
-        passed.append(1)
-        return rebuild(*args)
-
     ctx = multiprocessing.get_context("fork")
     here, there = ctx.Pipe()
     child = ctx.Process(target=_worker, args=(there,), daemon=True)
     child.start()
-    # Unpickling looks the function up by name, so this counts every descriptor received
-    # (patched after the fork: the worker pickles with the real one).
-    monkeypatch.setattr(reductions, "rebuild_storage_fd", counting)
+    passed = _count_descriptors(monkeypatch)
 
     def receive():
         assert here.poll(30), "the worker did not answer"
@@ -228,7 +247,7 @@ def test_a_worker_passes_a_block_once_and_later_batches_name_it(
 
         def batch(shape, value):
             here.send((shape, value))
-            got, (serial, serials, _) = receive(), receive()
+            got, (serial, serials) = receive(), receive()
             assert torch.equal(got["images"], _expected(shape, value))
             assert got["images"].stride() == _expected(shape, value).stride()
             return got, serial, serials
@@ -261,10 +280,7 @@ def test_a_worker_passes_a_block_once_and_later_batches_name_it(
         here.send(None)
         child.join(10)
     # The worker has exited: its blocks are unmapped here too.
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and any(k[0] == token for k in KEPT_BLOCKS.blocks):
-        time.sleep(0.02)
-    assert not any(key[0] == token for key in KEPT_BLOCKS.blocks)
+    assert _unmapped({token}, timeout=10)
 
 
 def test_unsent_blocks_are_reused_once_the_worker_drops_them() -> None:
@@ -294,25 +310,11 @@ def test_worker_batches_held_by_the_main_process_are_never_overwritten(corpus: P
     assert torch.equal(held[1], want[1][1])
 
 
-_DESCRIPTORS_RECEIVED: list[int] = []
-
-
-def _counting_rebuild_storage_fd(*args):
-    _DESCRIPTORS_RECEIVED.append(1)
-    return _REBUILD_STORAGE_FD(*args)
-
-
 @pytest.mark.skipif(not hasattr(os, "pidfd_open"), reason="blocks are kept where pidfds exist")
 def test_workers_pass_each_block_once_and_their_blocks_are_unmapped_when_they_exit(
     corpus: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import torch.multiprocessing.reductions as reductions
-
-    # The workers pickle a reference to this module-level function, so every descriptor
-    # this process receives is counted.
-    passed = _DESCRIPTORS_RECEIVED
-    passed.clear()
-    monkeypatch.setattr(reductions, "rebuild_storage_fd", _counting_rebuild_storage_fd)
+    passed = _count_descriptors(monkeypatch)
     known = set(KEPT_BLOCKS.blocks)
     ds = EpisodeDataset(corpus, "train", image_size=(192, 288))
     loader = make_loader(ds, batch_size=2, num_workers=2)
@@ -323,16 +325,11 @@ def test_workers_pass_each_block_once_and_their_blocks_are_unmapped_when_they_ex
         for k, batch in enumerate(loader):
             assert torch.equal(batch["images"], want[k])
             batches += 1
-    assert len(passed) <= 2 * 5 < batches  # each worker passes each of its blocks once
+    assert len(passed) <= 2 * POOL_SIZE < batches  # each worker passes each block once
     tokens = {key[0] for key in set(KEPT_BLOCKS.blocks) - known}
     assert len(tokens) == 2  # both workers' blocks are kept here
     del loader, batch  # the workers exit
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        if not any(key[0] in tokens for key in KEPT_BLOCKS.blocks):
-            break
-        time.sleep(0.05)
-    assert not any(key[0] in tokens for key in KEPT_BLOCKS.blocks), "blocks outlived the workers"
+    assert _unmapped(tokens, timeout=20), "blocks outlived the workers"
 
 
 def test_chunk_crc_is_the_zlib_crc32() -> None:
