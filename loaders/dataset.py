@@ -35,7 +35,7 @@ import threading
 import warnings
 import weakref
 from collections import OrderedDict, deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -47,7 +47,15 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from mcap.exceptions import McapError
 from mcap.records import ChunkIndex
-from torch.utils.data import DataLoader, Dataset, get_worker_info
+from torch.utils.data import (
+    BatchSampler,
+    DataLoader,
+    Dataset,
+    RandomSampler,
+    Sampler,
+    SequentialSampler,
+    get_worker_info,
+)
 
 from loaders.cache import ImageCache, cache_key
 from loaders.shm import WORKER_BLOCKS
@@ -567,8 +575,18 @@ class _Decoding:
     error: CorruptEpisodeError | None = None  # found while the item was built
 
 
+@dataclass
+class _Batch:
+    """A batch whose episodes are read and whose views are queued for decoding."""
+
+    indices: list[int]  # as asked for
+    jobs: _Jobs
+    started: list[_Decoding]
+    pid: int  # the process that queued its jobs (a forked child has no helpers running them)
+
+
 #: Batch buffers an ``EpisodeDataset`` reuses when loading in the main process (0 workers):
-#: one batch is built while the caller still holds the previous one.
+#: the caller holds one batch while the next is finished and the one after it is decoded.
 BATCH_POOL_SIZE = 3
 #: Buffers for decompressed chunks a dataset reuses per process: a batch holds the t = 0
 #: chunk of each of its episodes until its images are decoded.
@@ -678,7 +696,7 @@ def _decoders(helpers: int) -> _Decoders:
 
 class _Jobs:
     """The decoding jobs of one batch. With ``decoders``, its threads start on each job as
-    soon as it is queued, and the caller joins them in :meth:`run_queued` once it has queued
+    soon as it is queued, and the caller joins them in :meth:`finish` once it has queued
     them all: ``n`` helpers and the caller make ``n + 1`` decoders. Jobs tell :meth:`wait`
     they are done through a queue, without a future or lock of their own."""
 
@@ -700,18 +718,32 @@ class _Jobs:
             self.decoders.queue.put(job)
         return ticket
 
-    def run_queued(self) -> None:
-        """Run queued jobs in this thread until none is left to start."""
-        while True:
+    def _take(self) -> _Job | None:
+        """A queued job not yet started (of this batch, or of a later one sharing the
+        decoders), or None."""
+        try:
+            return self.own.popleft() if self.decoders is None else self.decoders.queue.get_nowait()
+        except (IndexError, queue.Empty):
+            return None
+
+    def finish(self) -> dict[int, BaseException]:
+        """Run queued jobs in this thread until every job of this batch has run; the errors
+        they raised, by ticket. While the last ones run on helpers, this thread starts on the
+        jobs of a batch queued after this one, so no decoder waits at the batch boundary."""
+        errors = {}
+        while self.finished < self.queued:
             try:
-                job = (
-                    self.own.popleft()
-                    if self.decoders is None
-                    else self.decoders.queue.get_nowait()
-                )
-            except (IndexError, queue.Empty):
-                return
-            _run(job)
+                ticket, exc = self.done.get_nowait()
+            except queue.Empty:
+                job = self._take()
+                if job is not None:
+                    _run(job)
+                    continue
+                ticket, exc = self.done.get()
+            self.finished += 1
+            if exc is not None:
+                errors[ticket] = exc
+        return errors
 
     def wait(self) -> dict[int, BaseException]:
         """Wait until every queued job has run; the errors they raised, by ticket."""
@@ -865,12 +897,15 @@ class EpisodeDataset(Dataset):
         self._heads: dict[str, _Head] = {}
         self._pool = _BufferPool(BATCH_POOL_SIZE)
         self._records = _BufferPool(RECORDS_POOL_SIZE)
+        self._upcoming: list[int] | None = None  # see expect_next
+        self._ahead: _Batch | None = None  # that batch, read and queued
 
     def __getstate__(self) -> dict[str, Any]:
         # Workers rebuild file indexes lazily; only the file list and options travel.
         state = self.__dict__.copy()
         state["_indexes"] = {}
         state["_heads"] = {}
+        state["_upcoming"] = state["_ahead"] = None
         return state
 
     # ------------------------------------------------------------------ listing
@@ -987,35 +1022,23 @@ class EpisodeDataset(Dataset):
         them once all episodes are read. ``collate_episodes`` recognises the consecutive
         views and returns the batch tensor without copying; in a ``DataLoader`` worker it
         lives in shared memory, so the pixels are written once on their way to the main
-        process.
+        process. When :meth:`expect_next` named the batch that follows, it is read and queued
+        here too, after this one: its views decode while this batch is handed over.
         """
         if not indices:
             return []
-        threads = self.threads()
-        jobs = _Jobs(_decoders(threads - 1) if threads > 1 else None)
-        batch: torch.Tensor | None = None
-        started: list[_Decoding] = []
-        n = len(self.files)
-        for index in indices[1:]:
-            if isinstance(index, (int, np.integer)) and -n <= index < n:
-                path = self.files[index].path
-                if path not in self._heads:  # not read before: maybe not in the page cache
-                    _read_ahead(path)
-        try:
-            for k, index in enumerate(indices):
-                # The batch takes the first item's image shape (a later misfit gets its own).
-                i, parts = self._fetch_readable(index)
-                shape = self._image_shape(parts)
-                if k == 0 and shape is not None:
-                    batch = self._new_batch((len(indices), *shape))
-                fits = batch is not None and tuple(batch.shape[1:]) == shape
-                started.append(self._start(i, parts, batch[k] if fits else None, jobs))
-        finally:
-            # Every job has run before the batch is used, or given up on after an error.
-            jobs.run_queued()
-            errors = jobs.wait()
+        upcoming, self._upcoming = self._upcoming, None
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead.pid == os.getpid() and ahead.indices == list(indices):
+            batch = ahead
+        else:
+            batch = self._begin(indices)
+        if upcoming and self.threads() > 1:
+            self._ahead = self._begin_ahead(upcoming)
+        # Every job has run before the batch is used.
+        errors = batch.jobs.finish()
         items = []
-        for job in started:
+        for job in batch.started:
             try:
                 item = self._complete(job, errors)
             except CorruptEpisodeError as exc:
@@ -1029,6 +1052,54 @@ class EpisodeDataset(Dataset):
                     item["images"] = self._image_tensor(out)
             items.append(self.transform(item) if self.transform is not None else item)
         return items
+
+    def expect_next(self, indices: Sequence[int] | None) -> None:
+        """Name the batch the caller will ask for after the next :meth:`__getitems__` call
+        (None: no batch). That call then also reads it and queues its views behind its own,
+        so the decoding threads go on while the caller uses the batch; a later call for other
+        indices reads afresh. :class:`LookaheadBatches` says this for a ``DataLoader``."""
+        self._upcoming = None if indices is None else list(indices)
+
+    def _begin(self, indices: Sequence[int], *, ahead: bool = False) -> _Batch:
+        """Read the episodes of a batch and queue the decoding of their views. ``ahead``: no
+        episode is skipped or warned about (an unreadable one raises)."""
+        threads = self.threads()
+        jobs = _Jobs(_decoders(threads - 1) if threads > 1 else None)
+        batch = _Batch(list(indices), jobs, [], os.getpid())
+        out: torch.Tensor | None = None
+        n = len(self.files)
+        for index in indices[1:]:
+            if isinstance(index, (int, np.integer)) and -n <= index < n:
+                path = self.files[index].path
+                if path not in self._heads:  # not read before: maybe not in the page cache
+                    _read_ahead(path)
+        try:
+            for k, index in enumerate(indices):
+                # The batch takes the first item's image shape (a later misfit gets its own).
+                i, parts = (index, self._fetch(index)) if ahead else self._fetch_readable(index)
+                shape = self._image_shape(parts)
+                if k == 0 and shape is not None:
+                    out = self._new_batch((len(indices), *shape))
+                fits = out is not None and tuple(out.shape[1:]) == shape
+                batch.started.append(self._start(i, parts, out[k] if fits else None, jobs))
+        except BaseException:
+            jobs.finish()  # nothing decodes into the batch once it is given up
+            raise
+        return batch
+
+    def _begin_ahead(self, indices: Sequence[int]) -> _Batch | None:
+        """:meth:`_begin` for a batch asked for later; None when one of its episodes is out
+        of range, skipped before or unreadable (the request itself then deals with it)."""
+        n = len(self.files)
+        if not all(
+            isinstance(i, (int, np.integer)) and not isinstance(i, bool) and 0 <= i < n
+            for i in indices
+        ) or any(i in self._bad for i in indices):
+            return None
+        try:
+            return self._begin(indices, ahead=True)
+        except Exception:
+            return None
 
     def threads(self) -> int:
         """Threads that decode a batch here: ``decode_threads``, or its default for this
@@ -1559,6 +1630,39 @@ class EpisodeDataset(Dataset):
         )
 
 
+class LookaheadBatches(Sampler[list[int]]):
+    """The batches of ``batches`` (a batch sampler), each handed out after telling
+    ``dataset`` (:meth:`EpisodeDataset.expect_next`) which batch follows it.
+
+    Give it as ``batch_sampler`` to a ``DataLoader`` with 0 workers: while the loop uses one
+    batch, the dataset's decoding threads already decode the next, so they do not wait for
+    the loop between batches. Batches and their order are those of ``batches``. With
+    workers it changes nothing (each worker reads its own batches).
+    """
+
+    def __init__(self, batches: Sampler[list[int]] | Iterable[list[int]], dataset: Dataset) -> None:
+        self.batches = batches
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.batches)  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[list[int]]:
+        expect = getattr(self.dataset, "expect_next", None)
+        batches = iter(self.batches)
+        current = next(batches, None)
+        try:
+            while current is not None:
+                upcoming = next(batches, None)
+                if expect is not None:
+                    expect(upcoming)
+                yield current
+                current = upcoming
+        finally:
+            if expect is not None:
+                expect(None)
+
+
 def make_loader(
     dataset: Dataset,
     batch_size: int = 8,
@@ -1573,7 +1677,9 @@ def make_loader(
     """A ``DataLoader`` batching with :func:`loaders.collate.collate_episodes`.
 
     Shuffling draws from a ``torch.Generator`` seeded with ``seed``, so the batch order is
-    reproducible. Workers persist across epochs by default when ``num_workers > 0``.
+    reproducible. Workers persist across epochs by default when ``num_workers > 0``. With 0
+    workers (and no sampler of the caller's) the batches come from :class:`LookaheadBatches`,
+    so the dataset decodes the next batch while the loop uses one.
     """
     from loaders.collate import collate_episodes
 
@@ -1585,6 +1691,21 @@ def make_loader(
     generator.manual_seed(int(seed))
     if persistent_workers is None:
         persistent_workers = num_workers > 0
+    if num_workers == 0 and "sampler" not in kwargs and "batch_sampler" not in kwargs:
+        # The batches DataLoader would make itself, from the same generator.
+        order: Sampler[int] = (
+            RandomSampler(dataset, generator=generator)  # type: ignore[arg-type]
+            if shuffle
+            else SequentialSampler(dataset)  # type: ignore[arg-type]
+        )
+        batches = LookaheadBatches(BatchSampler(order, batch_size, drop_last), dataset)
+        return DataLoader(
+            dataset,
+            batch_sampler=batches,
+            collate_fn=collate_episodes,
+            generator=generator,
+            **kwargs,
+        )
     return DataLoader(
         dataset,
         batch_size=batch_size,

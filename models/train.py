@@ -31,10 +31,10 @@ from typing import Any
 import torch
 import torch.distributed
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from torch.utils.data import BatchSampler, DataLoader, Dataset, DistributedSampler, Sampler
 
 from loaders.collate import collate_episodes
-from loaders.dataset import EpisodeDataset
+from loaders.dataset import EpisodeDataset, LookaheadBatches
 from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
@@ -384,13 +384,14 @@ class Trainer:
         sampler.set_epoch(epoch)  # type: ignore[attr-defined]
         if skip:
             sampler = _SkipSampler(sampler, skip * t.batch_size)
+        batches: Sampler[list[int]] = BatchSampler(sampler, t.batch_size, drop_last=shuffle)
+        if t.num_workers == 0:  # the dataset decodes the next batch during the step
+            batches = LookaheadBatches(batches, data)
         return DataLoader(
             data,
-            batch_size=t.batch_size,
-            sampler=sampler,
+            batch_sampler=batches,
             collate_fn=collate_episodes,
             num_workers=t.num_workers,
-            drop_last=shuffle,
             pin_memory=self.device.type == "cuda",
             persistent_workers=False,
         )
