@@ -20,13 +20,17 @@ Throughput table, one row per method and size; columns:
   array per image) is shown for reference, and so is the limit with each sample written into
   its slot of a batch array (a loader cannot write every sample into one hot buffer).
   Rows compare CPU time (robust to load; not for cold reads, which wait for the disk) and
-  wall time, 2-thread and 2-worker rows with the limit run by 2 threads;
+  wall time, 2-thread and 2-worker rows with the limit run by 2 threads (best round of each);
+- ``vs decode limit, paired``: the same ratio per round, with that limit run right before
+  the row, median over the rounds: the two times then see the same load on the machine;
 - ``vs authors``: the authors' format read the same way (same workers, same threads) over
   ours (>1: ours is faster), wall (and CPU).
 
 Methods: ``decode limit`` (1 and 2 threads) and its references; ``EpisodeDataset`` +
-``collate_episodes`` through a ``DataLoader`` with 0 workers (1 and 2 decode threads; the
-default is one per CPU) and with 2 workers (one decode thread each, the default); the
+``collate_episodes`` through ``make_loader``'s ``DataLoader`` with 0 workers (1 and 2 decode
+threads; the default is one per CPU; the next batch is read and decoding while the loop uses
+the current one; ``without reading ahead``: a plain ``DataLoader`` over the same dataset) and
+with 2 workers (one decode thread each, the default); the
 authors' format: per sample one ``.npy`` image per view (their sample has one 480x720
 top-down image; each of our V views becomes one ``.npy`` so both sides carry the same
 pixels), ``meta.json`` and ``trajectory.csv``, read into the same tensors (at the training
@@ -59,6 +63,7 @@ import csv
 import dataclasses
 import json
 import os
+import statistics
 import sys
 import tempfile
 import threading
@@ -76,6 +81,7 @@ from torch.utils.data import DataLoader, Dataset
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from loaders.collate import collate_episodes  # noqa: E402
 from loaders.dataset import (  # noqa: E402
     EpisodeDataset,
     jpeg_size,
@@ -259,6 +265,9 @@ class Row:
     versus: str | None = None  # the authors'-format row read the same way
     wall: float = float("inf")
     cpu: float = float("inf")
+    # The limit's time over this row's in each round, the limit run right before the row.
+    paired_wall: list[float] = dataclasses.field(default_factory=list)
+    paired_cpu: list[float] = dataclasses.field(default_factory=list)
 
 
 def loader_pass(loader: DataLoader, read: bool = False) -> Callable[[], None]:
@@ -274,6 +283,15 @@ def loader_pass(loader: DataLoader, read: bool = False) -> Callable[[], None]:
 
     run.loader = loader  # type: ignore[attr-defined]
     return run
+
+
+def timed(run: Callable[[], None]) -> tuple[float, float]:
+    """Wall and CPU seconds of one ``run()`` (CPU of this process and of its workers)."""
+    c0, w0 = time.process_time(), workers_cpu(run)
+    t0 = time.perf_counter()
+    run()
+    wall = time.perf_counter() - t0
+    return wall, time.process_time() - c0 + workers_cpu(run) - w0
 
 
 def workers_cpu(run: Callable[[], None]) -> float:
@@ -472,6 +490,12 @@ def main(argv: list[str] | None = None) -> int:
                 ),
                 "EpisodeDataset, 0 workers, 1 decode thread": Row(loader_pass(o1), one, lim1, a1),
                 "EpisodeDataset, 0 workers, 2 decode threads": Row(loader_pass(o0), two, lim2, a12),
+                "EpisodeDataset, 0 workers, 2 decode threads, without reading ahead": Row(
+                    loader_pass(DataLoader(default, batch_size=bs, collate_fn=collate_episodes)),
+                    two,
+                    lim2,
+                    a12,
+                ),
                 "EpisodeDataset, 2 workers": Row(loader_pass(o2), "workers", lim2, a2),
                 a1: Row(loader_pass(t0), one, lim1),
                 a12: Row(loader_pass(t02), two, lim2),
@@ -506,13 +530,13 @@ def main(argv: list[str] | None = None) -> int:
             for row in rows.values():
                 row.run()
         for _ in range(args.rounds):
-            for row in rows.values():
-                c0_, w0_ = time.process_time(), workers_cpu(row.run)
-                t0_ = time.perf_counter()
-                row.run()
-                row.wall = min(row.wall, time.perf_counter() - t0_)
-                used = time.process_time() - c0_ + workers_cpu(row.run) - w0_
-                row.cpu = min(row.cpu, used)
+            for (key, _name), row in rows.items():
+                before = timed(rows[key, row.limit].run) if row.limit is not None else None
+                wall, cpu = timed(row.run)
+                row.wall, row.cpu = min(row.wall, wall), min(row.cpu, cpu)
+                if before is not None:
+                    row.paired_wall.append(before[0] / wall)
+                    row.paired_cpu.append(before[1] / cpu)
         pool.shutdown()
         del loaders
 
@@ -524,11 +548,15 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.cpu_count()} CPUs; load average before {load_before[0]:.2f}, after "
         f"{os.getloadavg()[0]:.2f}; {time.perf_counter() - t_start:.0f} s\n"
     )
-    print("| size | method | samples/s | CPU ms/sample | vs decode limit | vs authors' format |")
-    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    print(
+        "| size | method | samples/s | CPU ms/sample | vs decode limit | vs decode limit, paired "
+        "| vs authors' format |"
+    )
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     for (key, name), row in rows.items():
         rate = n / row.wall
         vs_limit = "100%" if name == "decode limit, 1 thread" else ""
+        paired = ""
         if row.limit is not None:
             limit_row = rows[key, row.limit]
             vs_limit = f"{100 * limit_row.wall / row.wall:.0f}% wall"
@@ -536,6 +564,9 @@ def main(argv: list[str] | None = None) -> int:
                 vs_limit = f"{100 * limit_row.cpu / row.cpu:.0f}% CPU, " + vs_limit
             if row.threads != one:
                 vs_limit += " (of 2 threads)"
+            paired = f"{100 * statistics.median(row.paired_wall):.0f}% wall"
+            if "cold" not in name:
+                paired = f"{100 * statistics.median(row.paired_cpu):.0f}% CPU, " + paired
         vs_other = ""
         if row.versus is not None:
             other = rows[key, row.versus]
@@ -543,7 +574,10 @@ def main(argv: list[str] | None = None) -> int:
             if "cold" not in name:
                 vs_other += f", {other.cpu / row.cpu:.2f}x CPU"
         cpu_ms = 1e3 * row.cpu / n
-        print(f"| {label[key]} | {name} | {rate:.1f} | {cpu_ms:.2f} | {vs_limit} | {vs_other} |")
+        print(
+            f"| {label[key]} | {name} | {rate:.1f} | {cpu_ms:.2f} | {vs_limit} | {paired} "
+            f"| {vs_other} |"
+        )
     print()
     print("| content | MCAP bytes/sample | authors' format bytes/sample | authors / MCAP |")
     print("| --- | ---: | ---: | ---: |")
