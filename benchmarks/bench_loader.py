@@ -35,9 +35,13 @@ authors' format: per sample one ``.npy`` image per view (their sample has one 48
 top-down image; each of our V views becomes one ``.npy`` so both sides carry the same
 pixels), ``meta.json`` and ``trajectory.csv``, read into the same tensors (at the training
 size each image is resized with ``INTER_AREA``) by 1 thread, by 2 threads (the samples of a
-batch side by side) or by 2 workers; ``cold``: every file of that format evicted from the
-page cache (``posix_fadvise``) before each pass, and no file parsed before by the dataset, as
-when a corpus is larger than memory and than the dataset's cache of parsed files;
+batch side by side) or by 2 workers. An epoch visits the episodes ``--repeats`` times (4),
+for every reader and the limit alike: with 32 episodes and batch 8 an epoch would otherwise
+be 4 batches, and the start of each (the first batch has nothing read ahead, workers start
+on their prefetch) would weigh as it never does in training. ``cold``: every file of that
+format evicted from the page cache (``posix_fadvise``) before each pass, which visits each
+file once, and no file parsed before by the dataset, as when a corpus is larger than memory
+and than the dataset's cache of parsed files;
 ``consumer reads the pixels``: the loop over the batches also reads every pixel once (their
 maximum, in memory order), as a training step does; a worker's batch arrives in shared
 memory that this process has to map, so reading it costs page faults unless the mapping is
@@ -263,7 +267,8 @@ class Row:
     threads: str
     limit: str | None = None  # the decode-limit row with as many threads
     versus: str | None = None  # the authors'-format row read the same way
-    wall: float = float("inf")
+    samples: int = 0  # samples per pass
+    wall: float = float("inf")  # best seconds per sample
     cpu: float = float("inf")
     # The limit's time over this row's in each round, the limit run right before the row.
     paired_wall: list[float] = dataclasses.field(default_factory=list)
@@ -285,13 +290,15 @@ def loader_pass(loader: DataLoader, read: bool = False) -> Callable[[], None]:
     return run
 
 
-def timed(run: Callable[[], None]) -> tuple[float, float]:
-    """Wall and CPU seconds of one ``run()`` (CPU of this process and of its workers)."""
-    c0, w0 = time.process_time(), workers_cpu(run)
+def timed(row: Row) -> tuple[float, float]:
+    """Wall and CPU seconds per sample of one pass of ``row`` (CPU of this process and of its
+    loader's workers)."""
+    c0, w0 = time.process_time(), workers_cpu(row.run)
     t0 = time.perf_counter()
-    run()
+    row.run()
     wall = time.perf_counter() - t0
-    return wall, time.process_time() - c0 + workers_cpu(run) - w0
+    cpu = time.process_time() - c0 + workers_cpu(row.run) - w0
+    return wall / row.samples, cpu / row.samples
 
 
 def workers_cpu(run: Callable[[], None]) -> float:
@@ -342,9 +349,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stream-stride", type=int, default=0, help="synthetic stream frames")
     parser.add_argument("--train-size", type=int, nargs=2, default=(96, 144), metavar=("H", "W"))
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=4,
+        help="passes over the episodes per epoch (not for cold reads), so an epoch has as "
+        "many batches as in training and starting one is not a quarter of its time",
+    )
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    if args.repeats < 1 or args.rounds < 1 or args.batch_size < 1 or args.episodes < 1:
+        parser.error("--repeats, --rounds, --batch-size and --episodes must be >= 1")
+    repeats = args.repeats
     # Collation runs single-threaded, as it does in DataLoader workers (torch.stack of uint8
     # with several intra-op threads is several times slower on small machines).
     torch.set_num_threads(1)
@@ -385,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         for p in mcap_files:
             images = read_episode(p, stream=False).images.values()
             encoded.append([np.frombuffer(im.data, np.uint8) for im in images])
+        encoded *= repeats
         pool = ThreadPoolExecutor(2)
 
         def limit(
@@ -438,7 +456,10 @@ def main(argv: list[str] | None = None) -> int:
         for key, size in sizes.items():
 
             def ours(
-                size: tuple[int, int] | None, threads: int | None = None, cache: str | None = None
+                size: tuple[int, int] | None,
+                threads: int | None = None,
+                cache: str | None = None,
+                repeats: int = repeats,
             ) -> EpisodeDataset:
                 ds = EpisodeDataset(
                     root,
@@ -448,18 +469,27 @@ def main(argv: list[str] | None = None) -> int:
                     channels_last=channels_last,
                     decode_threads=threads,
                 )
-                ds.files = list(full.files)
+                ds.files = list(full.files) * repeats
                 return ds
 
             # Two decode threads, like the 2-thread limit (the default on a 2-CPU machine).
             default, single = ours(size, threads=2), ours(size, threads=1)
             cached = ours(size, cache="memory")
-            theirs = AuthorsFormat(folders, size, channels_last)
-            theirs2 = AuthorsFormat(folders, size, channels_last, pool=pool)
+            theirs = AuthorsFormat(folders * repeats, size, channels_last)
+            theirs2 = AuthorsFormat(folders * repeats, size, channels_last, pool=pool)
             workers = {"num_workers": 2, "persistent_workers": True}
             o0, o1 = make_loader(default, bs), make_loader(single, bs)
-            # Cold rows forget what their datasets parsed: datasets of their own.
-            cold2, cold1 = ours(size, threads=2), ours(size, threads=1)
+            # Cold rows forget what their datasets parsed: datasets of their own, which visit
+            # each file once per pass (a second visit would find it in the page cache).
+            cold2, cold1 = ours(size, threads=2, repeats=1), ours(size, threads=1, repeats=1)
+            tc0 = DataLoader(
+                AuthorsFormat(folders, size, channels_last), bs, collate_fn=authors_collate
+            )
+            tc02 = DataLoader(
+                AuthorsFormat(folders, size, channels_last, pool=pool),
+                bs,
+                collate_fn=authors_collate,
+            )
             o2 = make_loader(default, bs, **workers)
             c0, c2 = make_loader(cached, bs), make_loader(cached, bs, **workers)
             t0 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate)
@@ -506,8 +536,8 @@ def main(argv: list[str] | None = None) -> int:
                 "EpisodeDataset, 0 workers, 2 decode threads, cold": Row(
                     cold(loader_pass(make_loader(cold2, bs)), mcap_files, cold2), two, lim2, a12c
                 ),
-                a1c: Row(cold(loader_pass(t0), authors_files), one, lim1),
-                a12c: Row(cold(loader_pass(t02), authors_files), two, lim2),
+                a1c: Row(cold(loader_pass(tc0), authors_files), one, lim1),
+                a12c: Row(cold(loader_pass(tc02), authors_files), two, lim2),
                 "EpisodeDataset, 0 workers, 2 decode threads, consumer reads the pixels": Row(
                     loader_pass(o0, read=True), two, None, a12r
                 ),
@@ -523,6 +553,8 @@ def main(argv: list[str] | None = None) -> int:
                     loader_pass(c2), "workers", lim2, a2
                 ),
             }
+            for name, row in table.items():
+                row.samples = n if "cold" in name else n * repeats
             rows.update({(key, name): row for name, row in table.items()})
         # Warm-up: workers started, caches and page cache filled; twice, because starting a
         # worker (a fork) makes this process's buffers copy-on-write until written once more.
@@ -531,8 +563,9 @@ def main(argv: list[str] | None = None) -> int:
                 row.run()
         for _ in range(args.rounds):
             for (key, _name), row in rows.items():
-                before = timed(rows[key, row.limit].run) if row.limit is not None else None
-                wall, cpu = timed(row.run)
+                limit_row = rows[key, row.limit] if row.limit is not None else None
+                before = timed(limit_row) if limit_row is not None else None
+                wall, cpu = timed(row)
                 row.wall, row.cpu = min(row.wall, wall), min(row.cpu, cpu)
                 if before is not None:
                     row.paired_wall.append(before[0] / wall)
@@ -544,6 +577,7 @@ def main(argv: list[str] | None = None) -> int:
         f"\nsource: {source}; {n} episodes, {V} views {H}x{W} (training size "
         f"{train_hw[0]}x{train_hw[1]}: JPEG decoded at 1/{factor} scale), batch {bs}, stream "
         f"frames per file: {stream_frames}; images {'channels-last' if channels_last else 'CHW'}; "
+        f"{n * repeats} samples per epoch ({repeats} passes; cold rows {n}); "
         f"best of {args.rounds} interleaved rounds; "
         f"{os.cpu_count()} CPUs; load average before {load_before[0]:.2f}, after "
         f"{os.getloadavg()[0]:.2f}; {time.perf_counter() - t_start:.0f} s\n"
@@ -554,7 +588,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     print("| --- | --- | ---: | ---: | ---: | ---: | ---: |")
     for (key, name), row in rows.items():
-        rate = n / row.wall
+        rate = 1 / row.wall
         vs_limit = "100%" if name == "decode limit, 1 thread" else ""
         paired = ""
         if row.limit is not None:
@@ -573,7 +607,7 @@ def main(argv: list[str] | None = None) -> int:
             vs_other = f"{other.wall / row.wall:.2f}x wall"
             if "cold" not in name:
                 vs_other += f", {other.cpu / row.cpu:.2f}x CPU"
-        cpu_ms = 1e3 * row.cpu / n
+        cpu_ms = 1e3 * row.cpu
         print(
             f"| {label[key]} | {name} | {rate:.1f} | {cpu_ms:.2f} | {vs_limit} | {paired} "
             f"| {vs_other} |"
