@@ -1679,7 +1679,8 @@ def make_loader(
     Shuffling draws from a ``torch.Generator`` seeded with ``seed``, so the batch order is
     reproducible. Workers persist across epochs by default when ``num_workers > 0``. With 0
     workers (and no sampler of the caller's) the batches come from :class:`LookaheadBatches`,
-    so the dataset decodes the next batch while the loop uses one.
+    so the dataset decodes the next batch while the loop uses one. ``kwargs`` go to the
+    ``DataLoader`` (a ``collate_fn`` of the caller's replaces ``collate_episodes``).
     """
     from loaders.collate import collate_episodes
 
@@ -1691,27 +1692,29 @@ def make_loader(
     generator.manual_seed(int(seed))
     if persistent_workers is None:
         persistent_workers = num_workers > 0
-    if num_workers == 0 and "sampler" not in kwargs and "batch_sampler" not in kwargs:
-        # The batches DataLoader would make itself, from the same generator.
+    collate_fn = kwargs.pop("collate_fn", None) or collate_episodes
+    if num_workers == 0 and "batch_sampler" not in kwargs:
+        sampler = kwargs.pop("sampler", None)
+        if sampler is not None and shuffle:
+            raise ValueError("give either a sampler or shuffle=True, not both")
+        # Without a sampler, the batches DataLoader would make itself, from the same generator.
         order: Sampler[int] = (
-            RandomSampler(dataset, generator=generator)  # type: ignore[arg-type]
+            sampler
+            if sampler is not None
+            else RandomSampler(dataset, generator=generator)  # type: ignore[arg-type]
             if shuffle
             else SequentialSampler(dataset)  # type: ignore[arg-type]
         )
         batches = LookaheadBatches(BatchSampler(order, batch_size, drop_last), dataset)
         return DataLoader(
-            dataset,
-            batch_sampler=batches,
-            collate_fn=collate_episodes,
-            generator=generator,
-            **kwargs,
+            dataset, batch_sampler=batches, collate_fn=collate_fn, generator=generator, **kwargs
         )
     return DataLoader(
         dataset,
         batch_size=batch_size,
         shuffle=shuffle,
         num_workers=num_workers,
-        collate_fn=collate_episodes,
+        collate_fn=collate_fn,
         generator=generator,
         persistent_workers=persistent_workers,
         drop_last=drop_last,

@@ -291,6 +291,23 @@ def test_shuffled_loader_is_reproducible(corpus: Path) -> None:
     assert order == again != other
 
 
+@pytest.mark.parametrize("workers", [0, 1])
+def test_loader_takes_a_sampler_and_a_collate_fn_of_the_callers(corpus: Path, workers: int) -> None:
+    ds = EpisodeDataset(corpus, "train", views=1, image_size=(24, 36), decode_threads=2)
+    picked = [7, 2, 5, 0, 9]
+    loader = make_loader(
+        ds,
+        batch_size=2,
+        num_workers=workers,
+        sampler=picked,
+        collate_fn=lambda items: [it["episode_id"] for it in items],
+    )
+    want = [[f"train_{i:06d}" for i in picked[k : k + 2]] for k in range(0, len(picked), 2)]
+    assert list(loader) == want
+    with pytest.raises(ValueError, match="sampler or shuffle"):
+        make_loader(ds, batch_size=2, sampler=picked, shuffle=True)
+
+
 # ----------------------------------------------------------------------------- cache
 
 
