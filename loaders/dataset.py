@@ -697,7 +697,7 @@ def _decoders(helpers: int) -> _Decoders:
 class _Jobs:
     """The decoding jobs of one batch. With ``decoders``, its threads start on each job as
     soon as it is queued, and the caller joins them in :meth:`finish` once it has queued
-    them all: ``n`` helpers and the caller make ``n + 1`` decoders. Jobs tell :meth:`wait`
+    them all: ``n`` helpers and the caller make ``n + 1`` decoders. Jobs tell :meth:`finish`
     they are done through a queue, without a future or lock of their own."""
 
     def __init__(self, decoders: _Decoders | None) -> None:
@@ -740,16 +740,6 @@ class _Jobs:
                     _run(job)
                     continue
                 ticket, exc = self.done.get()
-            self.finished += 1
-            if exc is not None:
-                errors[ticket] = exc
-        return errors
-
-    def wait(self) -> dict[int, BaseException]:
-        """Wait until every queued job has run; the errors they raised, by ticket."""
-        errors = {}
-        while self.finished < self.queued:
-            ticket, exc = self.done.get()
             self.finished += 1
             if exc is not None:
                 errors[ticket] = exc

@@ -719,7 +719,8 @@ def _ran_by_a_helper(helpers) -> bool:
 
     jobs, where = _Jobs(helpers), []
     jobs.submit(lambda: where.append(threading.get_ident()))
-    return not jobs.wait() and where != [threading.get_ident()] and len(where) == 1
+    _, error = jobs.done.get(timeout=10)  # waits without running the job here
+    return error is None and where != [threading.get_ident()] and len(where) == 1
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
