@@ -161,13 +161,13 @@ def _counting_decodes(ds: EpisodeDataset) -> list[int]:
     return decoded
 
 
-def _settled(decoded: list[int], timeout: float = 10.0) -> int:
-    """The count once no view has been decoded for 0.2 s."""
+def _reaches(decoded: list[int], count: int, timeout: float = 10.0) -> int:
+    """The count once it has reached ``count`` (or ``timeout`` has passed) and then stayed
+    for 0.3 s."""
     deadline = time.monotonic() + timeout
-    seen = -1
-    while len(decoded) != seen and time.monotonic() < deadline:
-        seen = len(decoded)
-        time.sleep(0.2)
+    while len(decoded) < count and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.3)
     return len(decoded)
 
 
@@ -188,7 +188,8 @@ def test_loader_decodes_the_next_batch_ahead_with_the_same_batches(
     batches = iter(loader)
     first = next(batches)
     # The second batch decodes while the first is in use, before it is asked for.
-    assert _settled(decoded) == views * (len(first["episode_id"]) + len(want[1][0]))
+    two_batches = views * (len(first["episode_id"]) + len(want[1][0]))
+    assert _reaches(decoded, two_batches) == two_batches
     got = [first, *batches]
     assert [b["episode_id"] for b in got] == [w[0] for w in want]
     for b, (_, images, trajectory) in zip(got, want, strict=True):
