@@ -1683,6 +1683,7 @@ def make_loader(
     if persistent_workers is None:
         persistent_workers = num_workers > 0
     collate_fn = kwargs.pop("collate_fn", None) or collate_episodes
+    batching: dict[str, Any] = dict(batch_size=batch_size, shuffle=shuffle, drop_last=drop_last)
     if num_workers == 0 and "batch_sampler" not in kwargs:
         sampler = kwargs.pop("sampler", None)
         if sampler is not None and shuffle:
@@ -1696,17 +1697,13 @@ def make_loader(
             else SequentialSampler(dataset)  # type: ignore[arg-type]
         )
         batches = LookaheadBatches(BatchSampler(order, batch_size, drop_last), dataset)
-        return DataLoader(
-            dataset, batch_sampler=batches, collate_fn=collate_fn, generator=generator, **kwargs
-        )
+        batching = {"batch_sampler": batches}
     return DataLoader(
         dataset,
-        batch_size=batch_size,
-        shuffle=shuffle,
         num_workers=num_workers,
         collate_fn=collate_fn,
         generator=generator,
         persistent_workers=persistent_workers,
-        drop_last=drop_last,
+        **batching,
         **kwargs,
     )
