@@ -75,6 +75,7 @@ import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -475,26 +476,28 @@ def main(argv: list[str] | None = None) -> int:
             # Two decode threads, like the 2-thread limit (the default on a 2-CPU machine).
             default, single = ours(size, threads=2), ours(size, threads=1)
             cached = ours(size, cache="memory")
-            theirs = AuthorsFormat(folders * repeats, size, channels_last)
-            theirs2 = AuthorsFormat(folders * repeats, size, channels_last, pool=pool)
+
+            def authors(
+                size: tuple[int, int] | None,
+                passes: int,
+                pool: ThreadPoolExecutor | None = None,
+                **kwargs: Any,
+            ) -> DataLoader:
+                """The authors' format at ``size``, every sample visited ``passes`` times per
+                epoch."""
+                data = AuthorsFormat(folders * passes, size, channels_last, pool=pool)
+                return DataLoader(data, batch_size=bs, collate_fn=authors_collate, **kwargs)
+
             workers = {"num_workers": 2, "persistent_workers": True}
             o0, o1 = make_loader(default, bs), make_loader(single, bs)
             # Cold rows forget what their datasets parsed: datasets of their own, which visit
             # each file once per pass (a second visit would find it in the page cache).
             cold2, cold1 = ours(size, threads=2, repeats=1), ours(size, threads=1, repeats=1)
-            tc0 = DataLoader(
-                AuthorsFormat(folders, size, channels_last), bs, collate_fn=authors_collate
-            )
-            tc02 = DataLoader(
-                AuthorsFormat(folders, size, channels_last, pool=pool),
-                bs,
-                collate_fn=authors_collate,
-            )
+            tc0, tc02 = authors(size, 1), authors(size, 1, pool)
             o2 = make_loader(default, bs, **workers)
             c0, c2 = make_loader(cached, bs), make_loader(cached, bs, **workers)
-            t0 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate)
-            t02 = DataLoader(theirs2, batch_size=bs, collate_fn=authors_collate)
-            t2 = DataLoader(theirs, batch_size=bs, collate_fn=authors_collate, **workers)
+            t0, t02 = authors(size, repeats), authors(size, repeats, pool)
+            t2 = authors(size, repeats, **workers)
             loaders += [o2, c2, t2]
             # Both sides hand the model the same tensors: same pixels at the stored size (close
             # ones at the training size, where ours decode at a reduced DCT scale), same layout.
