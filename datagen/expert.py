@@ -36,9 +36,16 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
-from datagen.roadmap import PLANNER_NAME, ClearanceGrid, Leg, LegPlanner, build_clearance_grid
+from datagen.roadmap import (
+    PLANNER_NAME,
+    ClearanceGrid,
+    Leg,
+    LegPlanner,
+    LegStats,
+    build_clearance_grid,
+)
 from datagen.templates import TaskSpec
 from schemas import stl
 from schemas.certify import MIN_EXPERT_ROBUSTNESS, Certificate, certify
@@ -49,6 +56,10 @@ FloatArray = NDArray[np.float64]
 #: Name recorded in the certificates of expert trajectories.
 EXPERT_PLANNER = f"{PLANNER_NAME}+stl-schedule"
 _START = "start"
+# Clearance (m) a leg must gain per metre travelled from a start or target point that sits
+# closer to obstacles than the preferred clearance: 0.5 lets it leave a rack face at 30° or
+# more instead of first stepping sideways, which would cost turning steps.
+_ESCAPE_SLOPE = 0.5
 
 
 @dataclass(frozen=True)
@@ -67,6 +78,21 @@ class ExpertConfig:
     max_orders: int = 5040  # visit orders tried per alternative (7! covers 7 visits)
     max_candidates: int = 3  # best schedules time-parameterised and certified before giving up
     min_robustness: float = MIN_EXPERT_ROBUSTNESS  # certificate threshold for acceptance
+    # Clearance beyond the robot radius that legs keep in transit wherever the free space
+    # allows it (m); legs leave and reach start and target points closer to obstacles than
+    # this along a cone. At most clearance_margin: legs are planned as with the margin alone.
+    preferred_clearance: float = 0.4
+    # Lower preferred clearances tried in turn, largest first, where the preferred one leaves
+    # no path (m); after them a leg keeps only clearance_margin.
+    clearance_fallbacks: tuple[float, ...] = (0.25, 0.15)
+
+    @property
+    def clearance_levels(self) -> tuple[float, ...]:
+        """The preferred clearances legs are planned with, largest first (may be empty)."""
+        levels = (self.preferred_clearance,) + tuple(
+            c for c in self.clearance_fallbacks if c < self.preferred_clearance
+        )
+        return tuple(c for c in levels if c > self.clearance_margin)
 
     def __post_init__(self) -> None:
         if not self.grid_resolution > 0:
@@ -92,6 +118,18 @@ class ExpertConfig:
             )
         if self.min_robustness <= 0:
             raise ValueError(f"min_robustness must be positive, got {self.min_robustness}")
+        if not self.preferred_clearance >= 0:
+            raise ValueError(
+                f"preferred_clearance must be non-negative, got {self.preferred_clearance}"
+            )
+        fallbacks = tuple(float(c) for c in self.clearance_fallbacks)
+        object.__setattr__(self, "clearance_fallbacks", fallbacks)  # a list would not hash
+        if any(not c >= 0 for c in fallbacks) or any(
+            a <= b for a, b in itertools.pairwise(fallbacks)
+        ):
+            raise ValueError(
+                f"clearance_fallbacks must be non-negative and decreasing, got {fallbacks}"
+            )
 
 
 @dataclass(frozen=True)
@@ -206,6 +244,51 @@ def alternatives(f: stl.Formula, limit: int = 64) -> list[tuple[Requirement, ...
     return alts
 
 
+def connected(mask: NDArray[np.bool_], a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """Whether nodes ``a`` and ``b`` of a boolean grid lie in one 8-connected component.
+
+    Runs of true nodes along each row are joined with the overlapping runs of the next row
+    (union-find), so the cost grows with the number of runs, not of nodes.
+    """
+    if not (mask[a] and mask[b]):
+        return False
+    nx, ny = mask.shape
+    padded = np.zeros((nx, ny + 2), dtype=np.int8)
+    padded[:, 1:-1] = mask
+    edges = np.diff(padded, axis=1)
+    rows, starts = np.nonzero(edges == 1)  # run [start, end) of row ``rows``
+    _, ends = np.nonzero(edges == -1)
+    first = np.searchsorted(rows, np.arange(nx + 1))
+    parent = list(range(len(rows)))
+
+    def find(u: int) -> int:
+        while parent[u] != u:
+            parent[u] = parent[parent[u]]
+            u = parent[u]
+        return u
+
+    lo, hi = starts.tolist(), ends.tolist()
+    for i in range(nx - 1):
+        u, u_end, v, v_end = int(first[i]), int(first[i + 1]), int(first[i + 1]), int(first[i + 2])
+        while u < u_end and v < v_end:
+            # 8-connected: runs touch when they overlap or meet diagonally.
+            if lo[u] <= hi[v] and lo[v] <= hi[u]:
+                ru, rv = find(u), find(v)
+                if ru != rv:
+                    parent[ru] = rv
+            if hi[u] < hi[v]:
+                u += 1
+            else:
+                v += 1
+
+    def run_of(node: tuple[int, int]) -> int:
+        i, j = node
+        k = int(first[i]) + int(np.searchsorted(starts[first[i] : first[i + 1]], j, "right")) - 1
+        return find(k)
+
+    return run_of(a) == run_of(b)
+
+
 def _fingerprint(layout: Any) -> str:
     text = repr((layout.arena, tuple(layout.obstacles), tuple(layout.regions)))
     return hashlib.sha256(text.encode()).hexdigest()
@@ -214,6 +297,28 @@ def _fingerprint(layout: Any) -> str:
 def _derived_seed(*parts: object) -> int:
     digest = hashlib.sha256("|".join(map(str, parts)).encode()).digest()
     return int.from_bytes(digest[:4], "little")
+
+
+def _level_seeds(seed: int) -> tuple[int, ...]:
+    """Seeds of the preferred-clearance levels of a leg whose margin-only seed is ``seed``."""
+    return tuple(int(x) for x in np.random.SeedSequence([seed, 1]).generate_state(8))
+
+
+def _add_stats(total: LegStats, part: LegStats) -> None:
+    for f in dataclasses.fields(LegStats):
+        setattr(total, f.name, getattr(total, f.name) + getattr(part, f.name))
+
+
+@dataclass
+class _StartLegs:
+    """The legs from the start pose planned for one task, with or without clearance."""
+
+    preferred: bool  # legs keep the preferred clearance where they can
+    legs: dict[str, Leg | None] = field(default_factory=dict)  # by target label
+
+
+# Rejections that legs keeping only the clearance margin can turn into an acceptance.
+_RETRY = ("unreachable", "certificate")
 
 
 @dataclass(frozen=True)
@@ -242,7 +347,12 @@ class ExpertPlanner:
             layout.arena,
             self.field.obstacles,
             cfg.grid_resolution,
-            cap=max(2.0, robot_radius + cfg.clearance_margin + cfg.target_margin + 0.5),
+            cap=max(
+                2.0,
+                robot_radius
+                + max(cfg.clearance_margin + cfg.target_margin, cfg.preferred_clearance)
+                + 0.5,
+            ),
         )
         self.legs = LegPlanner(
             layout.arena,
@@ -253,8 +363,9 @@ class ExpertPlanner:
             max_iterations=cfg.max_iterations,
             attempts=cfg.attempts,
         )
+        self.level_stats = LegStats()  # OMPL work of the legs planned with a preferred clearance
         self._targets: dict[frozenset[str], Target | str] = {}
-        self._target_legs: dict[tuple[str, str], Leg | None] = {}
+        self._target_legs: dict[tuple[bool, str, str], tuple[Leg | None, int]] = {}
 
     # -- targets ---------------------------------------------------------------------------
 
@@ -301,19 +412,101 @@ class ExpertPlanner:
 
     # -- legs ------------------------------------------------------------------------------
 
-    def target_leg(self, a: Target, b: Target) -> Leg | None:
-        """The cached leg between two targets (planned once per layout, in either direction)."""
+    def target_leg(self, a: Target, b: Target, preferred: bool = True) -> Leg | None:
+        """The cached leg between two targets (planned once per layout, in either direction).
+
+        With ``preferred`` the leg keeps the config's preferred clearance where it can
+        (:meth:`leg`), else only the clearance margin.
+        """
         if a.label == b.label:
             return Leg(np.array([a.point, a.point]), 0.0, math.inf)
         key = (a.label, b.label) if a.label < b.label else (b.label, a.label)
-        if key not in self._target_legs:
+        cache_key = (preferred, *key)
+        if cache_key not in self._target_legs:
             lo, hi = (a, b) if a.label < b.label else (b, a)
             seed = _derived_seed(self.fingerprint, self.robot_radius, *key)
-            self._target_legs[key] = self.legs.plan(lo.point, hi.point, seed)
-        leg = self._target_legs[key]
+            self._target_legs[cache_key] = self.leg(
+                lo.point, hi.point, seed, _level_seeds(seed) if preferred else ()
+            )
+        leg = self._target_legs[cache_key][0]
         if leg is None or a.label == key[0]:
             return leg
         return leg.reversed()
+
+    def leg(
+        self, a: ArrayLike, b: ArrayLike, seed: int, level_seeds: Sequence[int] = ()
+    ) -> tuple[Leg | None, int]:
+        """A leg from ``a`` to ``b`` and the index of the preferred clearance it keeps.
+
+        The preferred clearances of the config are tried in turn, each with the next of
+        ``level_seeds``; the first with a path wins. A level is skipped without running
+        OMPL when its free space does not connect ``a`` and ``b``. Past the levels (or with
+        no seeds) the leg keeps only the clearance margin (index ``len(levels)``), planned
+        with ``seed``.
+        """
+        levels = self.config.clearance_levels
+        pa = np.asarray(a, dtype=np.float64)[:2]
+        pb = np.asarray(b, dtype=np.float64)[:2]
+        if self.legs.is_free(pa) and self.legs.is_free(pb) and not np.array_equal(pa, pb):
+            for k, (level, level_seed) in enumerate(zip(levels, level_seeds, strict=False)):
+                grid = self._level_grid(pa, pb, level)
+                i, j = grid.nearest_index(np.stack([pa, pb]))
+                free = grid.values >= self.legs.threshold
+                if not connected(free, (int(i[0]), int(j[0])), (int(i[1]), int(j[1]))):
+                    continue
+                planner = LegPlanner(
+                    self.layout.arena,
+                    self.field,
+                    grid,
+                    self.robot_radius,
+                    self.config.clearance_margin,
+                    max_iterations=self.config.max_iterations,
+                    attempts=self.config.attempts,
+                )
+                found = planner.plan(pa, pb, level_seed)
+                _add_stats(self.level_stats, planner.stats)
+                if found is not None:
+                    return found, k
+        return self.legs.plan(pa, pb, seed), len(levels)
+
+    def _level_grid(self, a: FloatArray, b: FloatArray, level: float) -> ClearanceGrid:
+        """The clearance grid less what a leg from ``a`` to ``b`` must keep beyond the margin.
+
+        A node is free for the leg when its clearance reaches the margin's threshold plus
+        ``level − clearance_margin``; around an end point closer to obstacles than that, the
+        requirement starts at the point's own clearance and grows by ``_ESCAPE_SLOPE`` per
+        metre. Nodes free here are free with the margin, so OMPL's paths keep the margin.
+        """
+        g = self.grid
+        base = self.legs.threshold
+        top = base + level - self.config.clearance_margin
+        need = np.full(g.shape, top)
+        nx, ny = g.shape
+        for p in (a, b):
+            i, j = g.nearest_index(p)
+            own = float(g.values[i, j])
+            if own >= top:
+                continue
+            reach = (top - own) / _ESCAPE_SLOPE
+            n = int(math.ceil(reach / g.resolution)) + 1
+            i0, i1 = max(int(i) - n, 0), min(int(i) + n + 1, nx)
+            j0, j1 = max(int(j) - n, 0), min(int(j) + n + 1, ny)
+            xs = g.resolution * (np.arange(i0, i1) - int(i))
+            ys = g.resolution * (np.arange(j0, j1) - int(j))
+            cone = own + _ESCAPE_SLOPE * np.hypot(xs[:, None], ys[None, :])
+            np.minimum(need[i0:i1, j0:j1], cone, out=need[i0:i1, j0:j1])
+        np.maximum(need, base, out=need)
+        return dataclasses.replace(g, values=g.values - (need - base))
+
+    def _counted_target_leg(
+        self, a: Target, b: Target, preferred: bool, counters: dict[str, int]
+    ) -> Leg | None:
+        key = (preferred, *sorted((a.label, b.label)))
+        fresh = a.label != b.label and key not in self._target_legs
+        leg = self.target_leg(a, b, preferred)
+        if fresh and preferred:
+            counters["legs_below_preferred"] += int(self._target_legs[key][1] > 0)
+        return leg
 
     # -- motion ----------------------------------------------------------------------------
 
@@ -377,13 +570,25 @@ class ExpertPlanner:
             raise ValueError(
                 f"the formula uses zone {unknown[0]}, the layout has {sorted(self.regions)}"
             )
-        stats0 = (self.legs.stats.legs, self.legs.stats.attempts, self.legs.stats.validity_checks)
-        counters: dict[str, int] = {"alternatives": 0, "orders": 0, "candidates": 0}
-        result = self._plan(task, int(seed), counters)
-        s = self.legs.stats
-        counters["legs"] = s.legs - stats0[0]
-        counters["ompl_runs"] = s.attempts - stats0[1]
-        counters["validity_checks"] = s.validity_checks - stats0[2]
+        before = LegStats()
+        _add_stats(before, self.legs.stats)
+        _add_stats(before, self.level_stats)
+        counters: dict[str, int] = dict.fromkeys(
+            ("alternatives", "orders", "candidates", "legs_below_preferred", "margin_retries"), 0
+        )
+        preferred = bool(self.config.clearance_levels)
+        result = self._plan(task, int(seed), counters, preferred)
+        if preferred and not result[2] and result[3].split(":", 1)[0] in _RETRY:
+            # Legs with clearance can be longer: a task missing a deadline or the certificate
+            # with them gets the margin-only legs (the plan without a preferred clearance).
+            counters["margin_retries"] = 1
+            result = self._plan(task, int(seed), counters, False)
+        after = LegStats()
+        _add_stats(after, self.legs.stats)
+        _add_stats(after, self.level_stats)
+        counters["legs"] = after.legs - before.legs
+        counters["ompl_runs"] = after.attempts - before.attempts
+        counters["validity_checks"] = after.validity_checks - before.validity_checks
         elapsed = time.perf_counter() - t0
         cert = result[1]
         if cert is not None:
@@ -391,14 +596,14 @@ class ExpertPlanner:
         return ExpertResult(result[0], cert, result[2], result[3], elapsed, counters, result[4])
 
     def _plan(
-        self, task: TaskSpec, seed: int, counters: dict[str, int]
+        self, task: TaskSpec, seed: int, counters: dict[str, int], preferred: bool
     ) -> tuple[FloatArray | None, Certificate | None, bool, str, tuple[Visit, ...]]:
         start = np.asarray(task.start_pose, dtype=np.float64)
         if not self.legs.is_free(start[:2]):
             return None, None, False, "start: the start pose is not in free space", ()
         alts = alternatives(task.formula, self.config.max_alternatives)
         counters["alternatives"] = len(alts)
-        start_legs: dict[str, Leg | None] = {}
+        start_legs = _StartLegs(preferred)
         candidates: list[tuple[float, float, int, list[Visit]]] = []
         best_failure: _Infeasible | None = None
         for k, alt in enumerate(alts):
@@ -451,13 +656,21 @@ class ExpertPlanner:
         )
 
     def _start_leg(
-        self, target: Target, start: FloatArray, seed: int, cache: dict[str, Leg | None]
+        self,
+        target: Target,
+        start: FloatArray,
+        seed: int,
+        cache: _StartLegs,
+        counters: dict[str, int],
     ) -> Leg | None:
-        if target.label not in cache:
+        if target.label not in cache.legs:
             entropy = [seed, zlib.crc32(target.label.encode())]
             leg_seed = int(np.random.SeedSequence(entropy).generate_state(1)[0])
-            cache[target.label] = self.legs.plan(start[:2], target.point, leg_seed)
-        return cache[target.label]
+            levels = _level_seeds(leg_seed) if cache.preferred else ()
+            leg, level = self.leg(start[:2], target.point, leg_seed, levels)
+            counters["legs_below_preferred"] += int(cache.preferred and level > 0)
+            cache.legs[target.label] = leg
+        return cache.legs[target.label]
 
     def _schedule(
         self,
@@ -465,7 +678,7 @@ class ExpertPlanner:
         task: TaskSpec,
         seed: int,
         start: FloatArray,
-        start_legs: dict[str, Leg | None],
+        start_legs: _StartLegs,
         counters: dict[str, int],
     ) -> tuple[float, float, list[Visit]]:
         """(min slack, travel length, visits) of the best order of one alternative."""
@@ -498,9 +711,9 @@ class ExpertPlanner:
             key = (src.label if src else _START, dst.label)
             if key not in motions:
                 leg = (
-                    self._start_leg(dst, start, seed, start_legs)
+                    self._start_leg(dst, start, seed, start_legs, counters)
                     if src is None
-                    else self.target_leg(src, dst)
+                    else self._counted_target_leg(src, dst, start_legs.preferred, counters)
                 )
                 if leg is None:
                     where = "the start" if src is None else f"zone {src.label}"
@@ -576,14 +789,18 @@ class ExpertPlanner:
         visits: Sequence[Visit],
         task: TaskSpec,
         start: FloatArray,
-        start_legs: Mapping[str, Leg | None],
+        start_legs: _StartLegs,
     ) -> FloatArray:
         poses: list[FloatArray] = [start.copy()]
         here: Target | None = None
         for visit in visits:
             tgt = self.target(visit.requirement.zones)
             if here is None or here.label != tgt.label:
-                leg = start_legs[tgt.label] if here is None else self.target_leg(here, tgt)
+                leg = (
+                    start_legs.legs[tgt.label]
+                    if here is None
+                    else self.target_leg(here, tgt, start_legs.preferred)
+                )
                 assert leg is not None
                 poses.extend(self._drive(self._motion(leg, task.d_max), poses[-1], task.dpsi_max))
                 here = tgt
