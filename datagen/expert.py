@@ -299,9 +299,9 @@ def _derived_seed(*parts: object) -> int:
     return int.from_bytes(digest[:4], "little")
 
 
-def _level_seeds(seed: int) -> tuple[int, ...]:
-    """Seeds of the preferred-clearance levels of a leg whose margin-only seed is ``seed``."""
-    return tuple(int(x) for x in np.random.SeedSequence([seed, 1]).generate_state(8))
+def _level_seeds(seed: int, n: int) -> tuple[int, ...]:
+    """Seeds of the ``n`` clearance levels of a leg whose margin-only seed is ``seed``."""
+    return tuple(int(x) for x in np.random.SeedSequence([seed, 1]).generate_state(n))
 
 
 def _add_stats(total: LegStats, part: LegStats) -> None:
@@ -311,9 +311,9 @@ def _add_stats(total: LegStats, part: LegStats) -> None:
 
 @dataclass
 class _StartLegs:
-    """The legs from the start pose planned for one task, with or without clearance."""
+    """The legs from the start pose planned for one task from one clearance level on."""
 
-    preferred: bool  # legs keep the preferred clearance where they can
+    first: int  # index of the first clearance level legs try (len(levels): margin only)
     legs: dict[str, Leg | None] = field(default_factory=dict)  # by target label
 
 
@@ -412,43 +412,41 @@ class ExpertPlanner:
 
     # -- legs ------------------------------------------------------------------------------
 
-    def target_leg(self, a: Target, b: Target, preferred: bool = True) -> Leg | None:
+    def target_leg(self, a: Target, b: Target, first: int = 0) -> Leg | None:
         """The cached leg between two targets (planned once per layout, in either direction).
 
-        With ``preferred`` the leg keeps the config's preferred clearance where it can
-        (:meth:`leg`), else only the clearance margin.
+        The leg keeps the config's clearance levels from ``first`` on where it can
+        (:meth:`leg`); ``first = len(config.clearance_levels)`` keeps the margin only.
         """
         if a.label == b.label:
             return Leg(np.array([a.point, a.point]), 0.0, math.inf)
         key = (a.label, b.label) if a.label < b.label else (b.label, a.label)
-        cache_key = (preferred, *key)
+        cache_key = (first, *key)
         if cache_key not in self._target_legs:
             lo, hi = (a, b) if a.label < b.label else (b, a)
             seed = _derived_seed(self.fingerprint, self.robot_radius, *key)
-            self._target_legs[cache_key] = self.leg(
-                lo.point, hi.point, seed, _level_seeds(seed) if preferred else ()
-            )
+            self._target_legs[cache_key] = self.leg(lo.point, hi.point, seed, first)
         leg = self._target_legs[cache_key][0]
         if leg is None or a.label == key[0]:
             return leg
         return leg.reversed()
 
-    def leg(
-        self, a: ArrayLike, b: ArrayLike, seed: int, level_seeds: Sequence[int] = ()
-    ) -> tuple[Leg | None, int]:
-        """A leg from ``a`` to ``b`` and the index of the preferred clearance it keeps.
+    def leg(self, a: ArrayLike, b: ArrayLike, seed: int, first: int = 0) -> tuple[Leg | None, int]:
+        """A leg from ``a`` to ``b`` and the index of the clearance level it keeps.
 
-        The preferred clearances of the config are tried in turn, each with the next of
-        ``level_seeds``; the first with a path wins. A level is skipped without running
-        OMPL when its free space does not connect ``a`` and ``b``. Past the levels (or with
-        no seeds) the leg keeps only the clearance margin (index ``len(levels)``), planned
-        with ``seed``.
+        The config's clearance levels from index ``first`` on are tried in turn, largest
+        first; the first with a path wins. A level is skipped without running OMPL when its
+        free space does not connect ``a`` and ``b``. Past the levels the leg keeps only the
+        clearance margin (index ``len(levels)``) and is planned with ``seed``, as without a
+        preferred clearance; the levels use seeds derived from it.
         """
         levels = self.config.clearance_levels
         pa = np.asarray(a, dtype=np.float64)[:2]
         pb = np.asarray(b, dtype=np.float64)[:2]
         if self.legs.is_free(pa) and self.legs.is_free(pb) and not np.array_equal(pa, pb):
-            for k, (level, level_seed) in enumerate(zip(levels, level_seeds, strict=False)):
+            level_seeds = _level_seeds(seed, len(levels))
+            for k in range(first, len(levels)):
+                level, level_seed = levels[k], level_seeds[k]
                 grid = self._level_grid(pa, pb, level)
                 i, j = grid.nearest_index(np.stack([pa, pb]))
                 free = grid.values >= self.legs.threshold
@@ -499,12 +497,12 @@ class ExpertPlanner:
         return dataclasses.replace(g, values=g.values - (need - base))
 
     def _counted_target_leg(
-        self, a: Target, b: Target, preferred: bool, counters: dict[str, int]
+        self, a: Target, b: Target, first: int, counters: dict[str, int]
     ) -> Leg | None:
-        key = (preferred, *sorted((a.label, b.label)))
+        key = (first, *sorted((a.label, b.label)))
         fresh = a.label != b.label and key not in self._target_legs
-        leg = self.target_leg(a, b, preferred)
-        if fresh and preferred:
+        leg = self.target_leg(a, b, first)
+        if fresh:
             counters["legs_below_preferred"] += int(self._target_legs[key][1] > 0)
         return leg
 
@@ -574,15 +572,24 @@ class ExpertPlanner:
         _add_stats(before, self.legs.stats)
         _add_stats(before, self.level_stats)
         counters: dict[str, int] = dict.fromkeys(
-            ("alternatives", "orders", "candidates", "legs_below_preferred", "margin_retries"), 0
+            ("alternatives", "orders", "candidates", "legs_below_preferred", "clearance_retries"),
+            0,
         )
-        preferred = bool(self.config.clearance_levels)
-        result = self._plan(task, int(seed), counters, preferred)
-        if preferred and not result[2] and result[3].split(":", 1)[0] in _RETRY:
-            # Legs with clearance can be longer: a task missing a deadline or the certificate
-            # with them gets the margin-only legs (the plan without a preferred clearance).
-            counters["margin_retries"] = 1
-            result = self._plan(task, int(seed), counters, False)
+        n = len(self.config.clearance_levels)
+        result = self._plan(task, int(seed), counters, 0)
+        if n and not result[2] and result[3].split(":", 1)[0] in _RETRY:
+            # Legs with clearance can be longer and miss a deadline (or the certificate). If
+            # margin-only legs (the plan without a preferred clearance) make it, the lower
+            # levels are tried in turn before settling for them.
+            margin_only = self._plan(task, int(seed), counters, n)
+            counters["clearance_retries"] += 1
+            result = margin_only
+            for first in range(1, n) if margin_only[2] else ():
+                counters["clearance_retries"] += 1
+                lower = self._plan(task, int(seed), counters, first)
+                if lower[2]:
+                    result = lower
+                    break
         after = LegStats()
         _add_stats(after, self.legs.stats)
         _add_stats(after, self.level_stats)
@@ -596,14 +603,14 @@ class ExpertPlanner:
         return ExpertResult(result[0], cert, result[2], result[3], elapsed, counters, result[4])
 
     def _plan(
-        self, task: TaskSpec, seed: int, counters: dict[str, int], preferred: bool
+        self, task: TaskSpec, seed: int, counters: dict[str, int], first: int
     ) -> tuple[FloatArray | None, Certificate | None, bool, str, tuple[Visit, ...]]:
         start = np.asarray(task.start_pose, dtype=np.float64)
         if not self.legs.is_free(start[:2]):
             return None, None, False, "start: the start pose is not in free space", ()
         alts = alternatives(task.formula, self.config.max_alternatives)
         counters["alternatives"] = len(alts)
-        start_legs = _StartLegs(preferred)
+        start_legs = _StartLegs(first)
         candidates: list[tuple[float, float, int, list[Visit]]] = []
         best_failure: _Infeasible | None = None
         for k, alt in enumerate(alts):
@@ -666,9 +673,8 @@ class ExpertPlanner:
         if target.label not in cache.legs:
             entropy = [seed, zlib.crc32(target.label.encode())]
             leg_seed = int(np.random.SeedSequence(entropy).generate_state(1)[0])
-            levels = _level_seeds(leg_seed) if cache.preferred else ()
-            leg, level = self.leg(start[:2], target.point, leg_seed, levels)
-            counters["legs_below_preferred"] += int(cache.preferred and level > 0)
+            leg, level = self.leg(start[:2], target.point, leg_seed, cache.first)
+            counters["legs_below_preferred"] += int(level > 0)
             cache.legs[target.label] = leg
         return cache.legs[target.label]
 
@@ -713,7 +719,7 @@ class ExpertPlanner:
                 leg = (
                     self._start_leg(dst, start, seed, start_legs, counters)
                     if src is None
-                    else self._counted_target_leg(src, dst, start_legs.preferred, counters)
+                    else self._counted_target_leg(src, dst, start_legs.first, counters)
                 )
                 if leg is None:
                     where = "the start" if src is None else f"zone {src.label}"
@@ -799,7 +805,7 @@ class ExpertPlanner:
                 leg = (
                     start_legs.legs[tgt.label]
                     if here is None
-                    else self.target_leg(here, tgt, start_legs.preferred)
+                    else self.target_leg(here, tgt, start_legs.first)
                 )
                 assert leg is not None
                 poses.extend(self._drive(self._motion(leg, task.d_max), poses[-1], task.dpsi_max))
