@@ -18,6 +18,7 @@ from datagen.expert import (
     ExpertPlanner,
     ExpertResult,
     alternatives,
+    connected,
     plan_expert,
 )
 from datagen.roadmap import LegPlanner, build_clearance_grid
@@ -264,3 +265,95 @@ def test_sampled_tasks_on_generated_layouts_are_mostly_accepted() -> None:
             else:
                 assert res.reason.split(":")[0] in {"unreachable", "g-conflict", "planner"}
     assert accepted >= 0.7 * n
+
+
+def transit_clearance(
+    res: ExpertResult, t: TaskSpec, layout: HandLayout, gap: float = 1.0
+) -> float:
+    """Min swept clearance over segments with both ends ``gap`` from the start and targets."""
+    assert res.trajectory is not None and t.start_pose is not None
+    traj = res.trajectory
+    planner = ExpertPlanner(layout)
+    ends = [t.start_pose[:2]] + [planner.target(v.requirement.zones).point for v in res.schedule]
+    far = np.min([np.hypot(*(traj[:, :2] - np.asarray(p)).T) for p in ends], axis=0)
+    seg = swept_check(traj, layout.obstacles, layout.arena, t.robot_radius).segment_clearance
+    transit = seg[np.minimum(far[:-1], far[1:]) > gap]
+    assert len(transit) > 0
+    return float(transit.min())
+
+
+def test_legs_keep_the_preferred_clearance_in_transit_in_wide_aisles() -> None:
+    t = task("F[5,70](agent in A) and F[5,70](agent in B) and F[5,70](agent in D)")
+    res = plan_expert(LAYOUT, t, seed=1)
+    assert res.accepted, res.reason
+    recertify(res, t)
+    assert res.counters["legs_below_preferred"] == 0
+    assert transit_clearance(res, t, LAYOUT) >= ExpertConfig().preferred_clearance
+    # Without a preferred clearance the same legs cut the rack corners.
+    hugging = plan_expert(LAYOUT, t, seed=1, config=ExpertConfig(preferred_clearance=0.0))
+    assert hugging.accepted
+    assert transit_clearance(hugging, t, LAYOUT) < 0.25
+
+
+def rack_side_zone_layout() -> HandLayout:
+    """The hand layout with zone B against the middle rack (its free points 0.3 m clear)."""
+    zones = tuple(
+        Region.rect("B", (6, 1.2), (1.6, 0.9)) if r.name == "B" else r for r in LAYOUT.regions
+    )
+    return HandLayout(LAYOUT.arena, LAYOUT.obstacles, zones)
+
+
+def test_zone_next_to_a_rack_is_visited_with_less_clearance_and_certified() -> None:
+    layout = rack_side_zone_layout()
+    t = task("G[40,45](agent in B) and F[5,30](agent in C)")
+    res = plan_expert(layout, t, seed=2)
+    assert res.accepted, res.reason
+    assert recertify(res, t, layout) >= 0.2
+    assert res.trajectory is not None
+    whole = swept_check(res.trajectory, layout.obstacles, layout.arena, t.robot_radius)
+    target = ExpertConfig().preferred_clearance
+    assert 0.05 <= whole.min_clearance < target  # the dwell in B, next to the rack
+    assert transit_clearance(res, t, layout) >= target
+
+
+def test_a_narrow_gap_falls_back_to_a_lower_clearance() -> None:
+    # A rack wall across the arena with one 1.2 m gap: 0.3 m beyond the radius at its middle.
+    layout = HandLayout(
+        Arena(),
+        (
+            Obstacle.box("rack", (-5.3, 0.0), (9.4, 0.6), 2.0),
+            Obstacle.box("rack", (5.3, 0.0), (9.4, 0.6), 2.0),
+        ),
+        (
+            Region.circle("A", (-5, -5), 0.9),
+            Region.circle("B", (5, -5), 0.9),
+            Region.circle("C", (-5, 5), 0.9),
+            Region.circle("D", (5, 5), 0.9),
+        ),
+    )
+    t = task("F[5,70](agent in A) and F[5,75](agent in D)", start=(-8.0, -8.0, 0.0))
+    res = plan_expert(layout, t, seed=0)
+    assert res.accepted, res.reason
+    recertify(res, t, layout)
+    assert res.counters["legs_below_preferred"] >= 1
+    assert 0.15 <= transit_clearance(res, t, layout) < 0.3
+
+
+def test_preferred_clearance_config_is_validated() -> None:
+    assert ExpertConfig().clearance_levels == (0.4, 0.25, 0.15)
+    assert ExpertConfig(preferred_clearance=0.3).clearance_levels == (0.3, 0.25, 0.15)
+    assert ExpertConfig(preferred_clearance=0.0).clearance_levels == ()
+    assert ExpertConfig(clearance_fallbacks=[0.2]).clearance_fallbacks == (0.2,)
+    with pytest.raises(ValueError, match="preferred_clearance"):
+        ExpertConfig(preferred_clearance=-0.1)
+    with pytest.raises(ValueError, match="decreasing"):
+        ExpertConfig(clearance_fallbacks=(0.15, 0.25))
+
+
+def test_connected_joins_runs_across_rows_and_diagonals() -> None:
+    mask = np.zeros((6, 6), dtype=bool)
+    mask[0, :] = mask[5, :] = True  # two bands
+    assert not connected(mask, (0, 0), (5, 5))
+    mask[1, 2] = mask[2, 3] = mask[3, 4] = mask[4, 5] = True  # a diagonal staircase
+    assert connected(mask, (0, 0), (5, 0))
+    assert not connected(mask, (0, 0), (3, 0))  # a blocked node
