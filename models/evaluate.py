@@ -1,13 +1,20 @@
 """Evaluation: the paper's success metric per split × subset (Table I), optionally after TSP.
 
 :func:`evaluate` runs a :class:`models.predictors.Predictor` over the episode files of the
-evaluation splits and scores every predicted trajectory ``[T+1, 3]`` with
-:func:`schemas.certify.certify`: a prediction succeeds iff its exact robustness is positive,
-the footprint disc swept along it is collision-free inside the arena and every step is
-within the task's limits (DESIGN §6). With a :class:`models.tsp.TspConfig` the repaired
-trajectories are scored too. :class:`EvalResult` holds the per-episode scores and writes
-``results.md`` (Table I), ``results.csv`` and ``results.json``; :func:`plot_comparison`
-draws runs side by side.
+evaluation splits and scores every predicted trajectory ``[T+1, 3]`` with two criteria:
+
+- ``success`` (strict, :func:`schemas.certify.certify`): exact robustness ρ > 0, the footprint
+  disc swept along the trajectory collision-free and inside the arena, every step and turn
+  within the task's ``d_max`` and ``dpsi_max``;
+- ``success_authors`` (:func:`schemas.certify.certify_authors`), the criteria of the S-MSP
+  authors' released test script, so that figures can be read against the paper's: the same
+  exact ρ > 0, the waypoints themselves (points, no radius) outside every obstacle polygon and
+  at least 0.5 m inside the arena walls, steps ≤ 1.65 m and turns ≤ 0.75 rad.
+
+With a :class:`models.tsp.TspConfig` the repaired trajectories are scored with both too.
+:class:`EvalResult` holds the per-episode scores and writes ``results.md`` (Table I, a row per
+method and criterion), ``results.csv`` and ``results.json``; :func:`plot_comparison` draws runs
+side by side, one panel per criterion.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import sys
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -29,24 +37,59 @@ import numpy as np
 from models.predictors import PREDICTORS, Predictor, make_predictor
 from models.tsp import TspConfig, TspTask, repair
 from schemas import stl
-from schemas.certify import Certificate
+from schemas.certify import (
+    AUTHORS_ARENA_INSET,
+    AUTHORS_MAX_STEP,
+    AUTHORS_MAX_TURN,
+    AuthorsCertificate,
+    Certificate,
+    certify_authors,
+)
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.manifest import write_atomic
 from schemas.splits import EVAL_SPLITS, split_index, split_spec
 
-#: Version of the ``results.json`` layout.
-RESULTS_FORMAT = 1
+#: Version of the ``results.json`` layout (2: the authors' criteria beside the strict ones).
+RESULTS_FORMAT = 2
 #: Key of the whole split in every per-split table.
 ALL = "all"
-#: Table I columns: the five subsets and the whole of ``test``, then the OOD splits (All).
+#: Table I columns: the five subsets and the whole of ``test``, then every other split of
+#: :data:`schemas.splits.EVAL_SPLITS` (All), in that order.
 TABLE_ID_SPLIT = "test"
-TABLE_OOD_SPLITS: tuple[tuple[str, str], ...] = (
-    ("ood1", "OOD-1 (All)"),
-    ("ood2", "OOD-2 (All)"),
-    ("ood3", "OOD-3 (All)"),
-)
-#: Rates reported per cell (fractions of episodes for which the check holds).
-RATES: tuple[str, ...] = ("success", "stl_ok", "collision_free", "feasible")
+#: Column labels of splits whose label is not ``OOD-<n> (All)``.
+SPLIT_LABELS: dict[str, str] = {"test": "ID (seen layouts, novel Φ)", "ood0": "new ID layouts"}
+#: The checks of each success criterion: (success, STL, collisions, kinematics). STL (exact
+#: ρ > 0) is the same check in both.
+CRITERIA: dict[str, tuple[str, str, str, str]] = {
+    "success": ("success", "stl_ok", "collision_free", "feasible"),
+    "success_authors": (
+        "success_authors",
+        "stl_ok",
+        "collision_free_authors",
+        "feasible_authors",
+    ),
+}
+#: Row labels of the criteria in the tables and the chart.
+CRITERION_LABELS: dict[str, str] = {"success": "strict", "success_authors": "authors'"}
+#: Rates reported per cell (percent of episodes for which the check holds).
+RATES: tuple[str, ...] = tuple(dict.fromkeys(c for checks in CRITERIA.values() for c in checks))
+#: What each criterion means, recorded in ``results.json``.
+CRITERIA_DEFINITIONS: dict[str, dict[str, Any]] = {
+    "success": {
+        "stl": "exact robustness > 0",
+        "collisions": "robot footprint disc swept along every segment, inside the arena",
+        "max_step": "task d_max",
+        "max_turn": "task dpsi_max",
+    },
+    "success_authors": {
+        "stl": "exact robustness > 0",
+        "collisions": "waypoints as points outside every obstacle polygon, inside the arena "
+        "inset by arena_inset",
+        "arena_inset": AUTHORS_ARENA_INSET,
+        "max_step": AUTHORS_MAX_STEP,
+        "max_turn": AUTHORS_MAX_TURN,
+    },
+}
 #: TSP statistics reported per cell.
 TSP_STATS: tuple[str, ...] = ("triggered", "repaired", "mean_displacement", "max_displacement")
 
@@ -57,21 +100,34 @@ class EvalError(ValueError):
 
 @dataclass(frozen=True)
 class Score:
-    """The certificate verdicts of one trajectory."""
+    """The verdicts of one trajectory under both criteria."""
 
-    success: bool  # the paper's success: all three checks below
-    stl_ok: bool  # exact robustness > 0
+    success: bool  # strict success: stl_ok, collision_free and feasible
+    stl_ok: bool  # exact robustness > 0 (shared by both criteria)
     collision_free: bool  # swept footprint clear of obstacles, inside the arena
     feasible: bool  # every step within d_max and every turn within dpsi_max
+    success_authors: bool  # the authors' success: stl_ok and the two checks below
+    collision_free_authors: bool  # waypoints outside obstacles, 0.5 m inside the walls
+    feasible_authors: bool  # steps <= 1.65 m, turns <= 0.75 rad
     robustness: float  # exact robustness (NaN for a non-finite prediction)
 
     @classmethod
-    def of(cls, cert: Certificate) -> Score:
-        return cls(cert.success, cert.stl_ok, cert.collision_free, cert.feasible, cert.robustness)
+    def of(cls, cert: Certificate, authors: AuthorsCertificate) -> Score:
+        """The score of a strict certificate and the authors' one of the same trajectory."""
+        return cls(
+            success=cert.success,
+            stl_ok=cert.stl_ok,
+            collision_free=cert.collision_free,
+            feasible=cert.feasible,
+            success_authors=authors.success,
+            collision_free_authors=authors.collision_free,
+            feasible_authors=authors.feasible,
+            robustness=cert.robustness,
+        )
 
 
 #: The score of a prediction with non-finite values: it fails every check.
-_NON_FINITE = Score(False, False, False, False, math.nan)
+_NON_FINITE = Score(False, False, False, False, False, False, False, math.nan)
 
 
 @dataclass(frozen=True)
@@ -181,6 +237,7 @@ class EvalResult:
             "splits": list(self.splits),
             "subsets": list(stl.SUBSETS),
             "seed": self.seed,
+            "criteria": CRITERIA_DEFINITIONS,
             "n": self.counts(),
         }
         for check in RATES:
@@ -206,7 +263,7 @@ class EvalResult:
         return out
 
     def to_markdown(self) -> str:
-        """Table I (success in percent) and a table of the separate checks per split."""
+        """Table I (success in percent, a row per criterion) and the separate checks per split."""
         lines = [_table_header(), _table_rule()]
         lines.extend(_table_rows(self.to_dict()))
         lines += ["", _details_header(self.tsp_config is not None)]
@@ -252,16 +309,29 @@ class EvalResult:
 # -- tables ------------------------------------------------------------------------------------
 
 
+def split_label(split: str) -> str:
+    """The Table I column label of the whole of ``split``."""
+    if split in SPLIT_LABELS:
+        return SPLIT_LABELS[split]
+    m = re.fullmatch(r"ood(\d+)", split)
+    return f"OOD-{m.group(1)} (All)" if m else split
+
+
+def _table_splits() -> tuple[str, ...]:
+    """Splits of Table I's whole-split columns: ``test`` first, then the other eval splits."""
+    return (TABLE_ID_SPLIT, *(s for s in EVAL_SPLITS if s != TABLE_ID_SPLIT))
+
+
 def _columns() -> list[str]:
-    return [*stl.SUBSETS, "All (ID)", *(label for _, label in TABLE_OOD_SPLITS)]
+    return [*stl.SUBSETS, *(split_label(s) for s in _table_splits())]
 
 
 def _table_header() -> str:
-    return "| Method | " + " | ".join(_columns()) + " |"
+    return "| Method | Criterion | " + " | ".join(_columns()) + " |"
 
 
 def _table_rule() -> str:
-    return "|---|" + "---:|" * len(_columns())
+    return "|---|---|" + "---:|" * len(_columns())
 
 
 def _fmt(value: float | None) -> str:
@@ -275,22 +345,41 @@ def _fmt_csv(value: float | None) -> str:
 def _row_values(success: Mapping[str, Mapping[str, float | None]]) -> list[float | None]:
     test = success.get(TABLE_ID_SPLIT, {})
     values = [test.get(s) for s in (*stl.SUBSETS, ALL)]
-    values += [success.get(split, {}).get(ALL) for split, _ in TABLE_OOD_SPLITS]
+    values += [success.get(split, {}).get(ALL) for split in _table_splits()[1:]]
     return values
 
 
-def _table_rows(data: Mapping[str, Any]) -> list[str]:
-    rows = [(data["predictor"], data["success"])]
+def _runs(data: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    """``(method, rates)`` of a run: the raw predictions, then the TSP repairs if any."""
+    runs = [(str(data["predictor"]), data)]
     if data.get("tsp"):
-        rows.append((f"{data['predictor']} + TSP", data["tsp"]["success"]))
+        runs.append((f"{data['predictor']} + TSP", data["tsp"]))
+    return runs
+
+
+def _table_rows(data: Mapping[str, Any]) -> list[str]:
     return [
-        f"| {name} | " + " | ".join(_fmt(v) for v in _row_values(success)) + " |"
-        for name, success in rows
+        f"| {name} | {CRITERION_LABELS[criterion]} | "
+        + " | ".join(_fmt(v) for v in _row_values(source[criterion]))
+        + " |"
+        for name, source in _runs(data)
+        for criterion in CRITERIA
     ]
 
 
+_DETAIL_LABELS: dict[str, str] = {
+    "success": "Success",
+    "stl_ok": "STL",
+    "collision_free": "Collision-free",
+    "feasible": "Feasible",
+    "success_authors": "Success (authors')",
+    "collision_free_authors": "Collision-free (authors')",
+    "feasible_authors": "Feasible (authors')",
+}
+
+
 def _details_header(with_tsp: bool) -> str:
-    cols = ["Method", "Split", "n", "Success", "STL", "Collision-free", "Feasible", "Mean ρ"]
+    cols = ["Method", "Split", "n", *(_DETAIL_LABELS[c] for c in RATES), "Mean ρ"]
     if with_tsp:
         cols += ["TSP triggered", "TSP repaired", "Mean disp. (m)", "Max disp. (m)"]
     return "| " + " | ".join(cols) + " |\n|---|---|" + "---:|" * (len(cols) - 2)
@@ -322,7 +411,7 @@ def _details_rows(data: Mapping[str, Any]) -> list[str]:
 
 
 def markdown_table(results: Iterable[EvalResult | Mapping[str, Any]]) -> str:
-    """Table I with one or two rows (raw, + TSP) per run."""
+    """Table I with a row per criterion for each run (and for each run + TSP)."""
     lines = [_table_header(), _table_rule()]
     for r in results:
         lines.extend(_table_rows(r.to_dict() if isinstance(r, EvalResult) else r))
@@ -343,40 +432,48 @@ def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise EvalError(f"no results file at {p}") from None
     except json.JSONDecodeError as exc:
         raise EvalError(f"{p} is not valid JSON: {exc}") from None
-    if not isinstance(data, dict) or data.get("format") != RESULTS_FORMAT or "success" not in data:
-        raise EvalError(f"{p} is not a format-{RESULTS_FORMAT} results.json")
+    if not isinstance(data, dict) or "format" not in data:
+        raise EvalError(f"{p} is not a results.json of smsp eval")
+    if data["format"] != RESULTS_FORMAT:
+        raise EvalError(
+            f"{p} is a format-{data['format']} results.json, this version reads format "
+            f"{RESULTS_FORMAT} (strict and authors' criteria): re-run smsp eval"
+        )
+    if not all(c in data for c in CRITERIA):
+        raise EvalError(f"{p} lacks {' or '.join(CRITERIA)}: not a complete results.json")
     return data
 
 
 def plot_comparison(
     results: Sequence[EvalResult | str | os.PathLike[str]], out_png: str | os.PathLike[str]
 ) -> Path:
-    """A grouped bar chart of Table I's columns, one bar per run (and per run + TSP)."""
+    """Grouped bar charts of Table I's columns, one bar per run (and per run + TSP): the strict
+    success on top, the authors' criteria below, on the same axes."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     if not results:
         raise EvalError("plot_comparison needs at least one result")
-    series: list[tuple[str, list[float | None]]] = []
+    runs: list[tuple[str, Mapping[str, Any]]] = []
     for r in results:
-        data = r.to_dict() if isinstance(r, EvalResult) else load_results(r)
-        series.append((data["predictor"], _row_values(data["success"])))
-        if data.get("tsp"):
-            series.append((f"{data['predictor']} + TSP", _row_values(data["tsp"]["success"])))
+        runs.extend(_runs(r.to_dict() if isinstance(r, EvalResult) else load_results(r)))
     columns = _columns()
     x = np.arange(len(columns))
-    width = 0.8 / len(series)
-    fig = Figure(figsize=(max(8.0, 1.1 * len(columns)), 4.5), dpi=120)
+    width = 0.8 / len(runs)
+    fig = Figure(figsize=(max(8.0, 1.1 * len(columns)), 8.0), dpi=120)
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    for i, (name, values) in enumerate(series):
-        heights = [np.nan if v is None else v for v in values]
-        ax.bar(x - 0.4 + width * (i + 0.5), heights, width, label=name)
-    ax.set_xticks(x, columns, rotation=20, ha="right")
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 100)
-    ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize="small")
+    axes = fig.subplots(len(CRITERIA), 1, sharex=True)
+    for ax, criterion in zip(axes, CRITERIA, strict=True):
+        for i, (name, source) in enumerate(runs):
+            values = _row_values(source[criterion])
+            heights = [np.nan if v is None else v for v in values]
+            ax.bar(x - 0.4 + width * (i + 0.5), heights, width, label=name, color=f"C{i % 10}")
+        ax.set_title(_CHART_TITLES[criterion], fontsize="medium")
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize="small")
+    axes[-1].set_xticks(x, columns, rotation=20, ha="right")
     fig.tight_layout()
     out = Path(out_png)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -384,6 +481,15 @@ def plot_comparison(
     fig.savefig(buf, format="png")
     write_atomic(out, buf.getvalue())
     return out
+
+
+_CHART_TITLES: dict[str, str] = {
+    "success": "strict: exact ρ > 0, swept footprint collision-free, task limits",
+    "success_authors": (
+        f"authors' criteria: exact ρ > 0, waypoints clear, {AUTHORS_ARENA_INSET:g} m inside "
+        f"the walls, steps ≤ {AUTHORS_MAX_STEP:g} m, turns ≤ {AUTHORS_MAX_TURN:g} rad"
+    ),
+}
 
 
 # -- evaluation --------------------------------------------------------------------------------
@@ -406,7 +512,8 @@ def _score(traj: np.ndarray, ep: Episode, formula: stl.Formula) -> Score:
     if not np.all(np.isfinite(traj)):
         return _NON_FINITE
     cert = ep.certify(traj, formula)
-    return Score.of(cert)
+    authors = certify_authors(traj, formula, ep.regions, ep.obstacles, ep.arena)
+    return Score.of(cert, authors)
 
 
 def evaluate(

@@ -14,6 +14,9 @@ import torch
 
 from models.evaluate import (
     ALL,
+    CRITERIA,
+    RATES,
+    RESULTS_FORMAT,
     EvalError,
     EvalResult,
     evaluate,
@@ -21,6 +24,7 @@ from models.evaluate import (
     markdown_table,
     plot_comparison,
     register_cli,
+    split_label,
 )
 from models.predictors import (
     ExpertPredictor,
@@ -35,6 +39,7 @@ from schemas import stl
 from schemas.certify import certify
 from schemas.episode import Camera, EncodedImage, Episode, write_episode
 from schemas.geometry import Arena, Obstacle, ObstacleField, Region
+from schemas.splits import EVAL_SPLITS
 
 ARENA = Arena()
 RACK = Obstacle.box("rack", (0.0, 0.0), (2.0, 1.0), 2.0)  # x in [-1, 1], y in [-0.5, 0.5]
@@ -142,6 +147,7 @@ def _single(root: Path, traj: np.ndarray):
 def test_passing_trajectory_succeeds(one_episode):
     s = _single(one_episode, polyline([(-4.0, 3.0), (5.0, 3.0), (5.0, 0.0)], [10, 4]))
     assert s.success and s.stl_ok and s.collision_free and s.feasible
+    assert s.success_authors and s.collision_free_authors and s.feasible_authors
     assert s.robustness == pytest.approx(1.0)
 
 
@@ -153,6 +159,19 @@ def test_segment_clipping_a_rack_corner_fails_although_waypoints_are_clear(one_e
     s = _single(one_episode, traj)
     assert s.stl_ok and s.feasible
     assert not s.collision_free and not s.success
+    # The authors' criteria test the waypoints only: a success for them.
+    assert s.collision_free_authors and s.feasible_authors and s.success_authors
+
+
+def test_cutting_through_a_rack_between_waypoints_is_a_success_only_for_the_authors(one_episode):
+    # (1.35, 0.1) and (0.6, 0.85) are 0.35 m from the rack, more than the robot radius; the
+    # 1.06 m step between them cuts through the rack's corner (1, 0.5).
+    legs = [(-4.0, 3.0), (1.6, 3.0), (1.35, 0.1), (0.6, 0.85), (0.6, 1.5), (5.0, 1.5), (5.0, 0.0)]
+    traj = polyline(legs, [6, 3, 1, 1, 5, 2])
+    assert ObstacleField([RACK]).clearance(traj[:, :2]).min() > 0.3
+    s = _single(one_episode, traj)
+    assert s.stl_ok and s.feasible and not s.collision_free and not s.success
+    assert s.collision_free_authors and s.success_authors
 
 
 def test_five_cm_outside_the_zone_for_the_whole_window_fails(one_episode):
@@ -172,6 +191,18 @@ def test_step_beyond_d_max_fails(one_episode):
     traj = polyline([(-4.0, 3.0), (5.0, 3.0), (5.0, 0.0)], [5, 4])  # 1.8 m steps
     s = _single(one_episode, traj)
     assert s.stl_ok and s.collision_free and not s.feasible and not s.success
+    assert s.collision_free_authors and not s.feasible_authors and not s.success_authors
+    # 1.6 m steps: beyond d_max = 1.5 m, within the authors' 1.65 m.
+    s = _single(one_episode, polyline([(-4.0, 3.0), (5.6, 3.0), (5.0, 0.0)], [6, 4]))
+    assert not s.feasible and not s.success
+    assert s.feasible_authors and s.success_authors
+
+
+def test_the_authors_arena_is_half_a_metre_inside_the_walls(one_episode):
+    # Up to y = 9.6: 0.4 m from the north wall clears the disc, not the ±9.5 m arena.
+    traj = polyline([(-4.0, 3.0), (-4.0, 9.6), (5.0, 9.6), (5.0, 0.0)], [5, 7, 7])
+    s = _single(one_episode, traj)
+    assert s.success and not s.collision_free_authors and not s.success_authors
 
 
 def test_expert_scores_100_and_stand_still_only_where_the_start_satisfies(corpus):
@@ -204,24 +235,67 @@ def test_results_files_structure_and_plot(corpus, tmp_path):
         for subset in stl.SUBSETS:
             n, v = data["n"][split][subset], data["success"][split][subset]
             assert (v is None) == (n == 0)
-    for key in ("stl_ok", "collision_free", "feasible", "mean_robustness"):
+    assert data["format"] == RESULTS_FORMAT == 2
+    rates = ("stl_ok", "collision_free", "feasible")
+    authors = ("success_authors", "collision_free_authors", "feasible_authors")
+    assert set(RATES) == {"success", *rates, *authors}
+    for key in (*rates, *authors, "mean_robustness"):
         assert set(data[key]) == {"test", "ood1"}
+    for key in ("success", *RATES):  # the same shape for every rate
+        for split in ("test", "ood1"):
+            assert set(data[key][split]) == {*stl.SUBSETS, ALL}
+            assert (data[key][split][ALL] is None) == (data["n"][split][ALL] == 0)
+    assert data["criteria"]["success_authors"]["max_step"] == 1.65
+    assert data["criteria"]["success_authors"]["max_turn"] == 0.75
+    assert data["criteria"]["success_authors"]["arena_inset"] == 0.5
     tsp = data["tsp"]
     assert tsp["config"]["M"] == 16
-    for key in ("success", "triggered", "repaired", "mean_displacement", "max_displacement"):
+    for key in (*RATES, "triggered", "repaired", "mean_displacement", "max_displacement"):
         assert set(tsp[key]["test"]) == {*stl.SUBSETS, ALL}
     assert tsp["triggered"]["test"][ALL] == 100.0  # standing still violates every formula
     assert len(data["episodes"]) == 6
+    for ep in data["episodes"]:
+        for which in ("predicted", "repaired"):
+            assert set(ep[which]) == {*RATES, "robustness"}
+            if ep[which]["success"]:
+                assert ep[which]["success_authors"]  # strict success implies the authors'
     md = paths["md"].read_text()
-    assert md.splitlines()[0].startswith("| Method | single-F | single-G | only-AND")
-    assert "| Stand-still + TSP |" in md and "OOD-1 (All)" in md
+    assert md.splitlines()[0].startswith("| Method | Criterion | single-F | single-G | only-AND")
+    for row in ("| Stand-still | strict |", "| Stand-still | authors' |"):
+        assert row in md
+    for row in ("| Stand-still + TSP | strict |", "| Stand-still + TSP | authors' |"):
+        assert row in md
+    assert "OOD-1 (All)" in md and "Success (authors')" in md
     rows = paths["csv"].read_text().splitlines()
-    assert rows[0].startswith("method,split,subset,n,success")
+    assert rows[0].startswith("method,split,subset,n,success,stl_ok,collision_free,feasible,")
+    assert "success_authors,collision_free_authors,feasible_authors" in rows[0]
     assert len(rows) == 1 + 2 * 2 * 6
     png = plot_comparison([result, paths["json"]], tmp_path / "cmp.png")
     assert png.read_bytes().startswith(b"\x89PNG")
     assert cv2.imread(str(png)).shape[0] > 100
-    assert markdown_table([result, data]).count("Stand-still + TSP") == 2
+    assert markdown_table([result, data]).count("Stand-still + TSP") == 2 * len(CRITERIA)
+
+
+def test_table_columns_follow_the_eval_splits(corpus):
+    result = evaluate(ExpertPredictor(), corpus, splits=["test", "ood1"], progress=False)
+    header = result.to_markdown().splitlines()[0]
+    cells = [c.strip() for c in header.strip("|").split("|")]
+    assert cells[:2] == ["Method", "Criterion"]
+    assert cells[2:7] == list(stl.SUBSETS)
+    assert cells[7:] == [split_label(s) for s in ("test", *(s for s in EVAL_SPLITS if s != "test"))]
+    assert split_label("test") == "ID (seen layouts, novel Φ)"
+    assert split_label("ood0") == "new ID layouts"
+    assert split_label("ood2") == "OOD-2 (All)"
+
+
+def test_old_results_files_are_refused_with_a_clear_error(tmp_path):
+    old = tmp_path / "results.json"
+    old.write_text(json.dumps({"format": 1, "predictor": "x", "success": {}}))
+    with pytest.raises(EvalError, match="format-1 results.json.*re-run smsp eval"):
+        load_results(tmp_path)
+    old.write_text(json.dumps([1, 2]))
+    with pytest.raises(EvalError, match="not a results.json"):
+        load_results(old)
 
 
 def test_tsp_never_lowers_success(corpus):
@@ -229,7 +303,9 @@ def test_tsp_never_lowers_success(corpus):
         ExpertPredictor(), corpus, splits=["test"], tsp=TspConfig(M=16), progress=False
     )
     assert all(s.repaired.success and s.tsp_triggered == 0 for s in result.scores)
+    assert all(s.repaired.success_authors for s in result.scores)
     assert result.rate("success", repaired=True)["test"][ALL] == 100.0
+    assert result.rate("success_authors", repaired=True)["test"][ALL] == 100.0
 
 
 def test_bad_input_is_a_clear_error(corpus, tmp_path):
@@ -265,9 +341,10 @@ def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
     )  # fmt: skip
     assert args.func(args) == 0
     printed = capsys.readouterr().out
-    assert "| Expert | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 | 100.00 | — | — |" in (
-        printed
-    )
+    others = [s for s in EVAL_SPLITS if s != "test"]
+    cells = ["100.00"] * 6 + ["100.00" if s == "ood1" else "—" for s in others]
+    for criterion in ("strict", "authors'"):
+        assert f"| Expert | {criterion} | " + " | ".join(cells) + " |" in printed
     assert (out / "results.json").is_file()
     bad = parser.parse_args(
         ["eval", "--data", str(corpus), "--predictor", "expert", "--limit", "0"]
