@@ -1,4 +1,4 @@
-"""The certified expert planner: STL-aware scheduling on top of OMPL legs (DESIGN §5).
+"""The certified expert planner: STL-aware scheduling on top of OMPL legs.
 
 :func:`plan_expert` turns a task (formula, start pose, limits) in a layout into a trajectory of
 ``T+1`` poses, or a rejection with a reason:
@@ -16,6 +16,15 @@
    schedule kept is the one with the largest minimum slack before a deadline.
 4. *Trajectory.* The chosen schedule is time-parameterised at dt = 1 s, certified with
    :func:`schemas.certify.certify` and accepted only if ``certificate.expert_ok()``.
+
+*Clearance.* Legs keep ``preferred_clearance`` beyond the robot radius wherever the free
+space allows it: OMPL plans in the free space of that clearance, with a cone around start and
+target points that sit closer to obstacles (a zone may lie next to a rack), so only the
+approach to such a point keeps less. Where that space does not connect a leg's ends (a grid
+connectivity check, no OMPL run), the lower ``clearance_fallbacks`` are tried, then the
+clearance margin alone. A task that misses a deadline or the certificate with these legs is
+planned again with margin-only legs and, if they succeed, with the lower levels first, so
+the preferred clearance never costs an accepted task. The certificate is the same for all.
 
 Geometric legs between zone targets depend only on the layout and are cached per layout;
 legs from the start pose are seeded from the task's seed, so a trajectory depends only on
@@ -843,7 +852,7 @@ def planner_for(
 def plan_expert(
     layout: Any, task: TaskSpec, seed: int, config: ExpertConfig | None = None
 ) -> ExpertResult:
-    """Plan a certified expert trajectory for ``task`` in ``layout`` (DESIGN §5).
+    """Plan a certified expert trajectory for ``task`` in ``layout``.
 
     ``layout`` has ``arena``, ``obstacles`` and ``regions``. Infeasible tasks come back with
     ``accepted=False`` and a reason; bad input (no start pose, unknown zones) raises
