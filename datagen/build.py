@@ -1,11 +1,17 @@
-"""The corpus builder: layouts, renders, tasks and experts into MCAP episodes (DESIGN §4).
+"""The corpus builder: layouts, renders, tasks and experts into MCAP episodes.
 
-A build is split into *layout groups*: the episodes ``[g·E, (g+1)·E)`` of a split share the
-layout ``g`` and its static render. Groups are the unit of work handed to the executor
-(local processes or Ray); every episode is written atomically, so an interrupted build loses
-at most the episodes in flight, and a re-run resumes by skipping the episodes already on disk.
-The bytes of an episode depend only on (build seed, split, index) and the content config,
-never on the executor or the worker count.
+Episodes come in *blocks* of ``E = --episodes-per-layout`` consecutive indices on one layout:
+block ``b`` holds the episodes ``[b·E, (b+1)·E)`` of a split. A split with layouts of its own
+(``ood0``–``ood3``) draws a new layout per block; ``train``, ``val`` and ``test`` cycle their
+blocks through the ``N = --train-layouts`` training layouts (block ``b`` is on training layout
+``b mod N``), so every ``val``/``test`` layout is a ``train`` layout and each training layout
+holds about ``n_train / N`` train episodes. A *layout group*, the episodes of one split on one
+layout, is the unit of work handed to the executor (local processes or Ray) and shares one
+static render and one roadmap. Every episode is written atomically, so an interrupted build
+loses at most the episodes in flight, and a re-run resumes by skipping the episodes already on
+disk. The bytes of an episode depend only on (build seed, split, index) and the content config,
+never on the executor or the worker count; adding episodes to a split never changes the ones
+already built.
 """
 
 from __future__ import annotations
@@ -29,11 +35,40 @@ from schemas.splits import SPLIT_NAMES, split_spec
 
 #: Episode counts per split of the published presets (all five subsets balanced).
 PRESETS: dict[str, dict[str, int]] = {
-    "v1": {"train": 8000, "val": 1000, "test": 1000, "ood1": 800, "ood2": 800, "ood3": 800},
-    "mini": {"train": 50, "val": 10, "test": 10, "ood1": 10, "ood2": 10, "ood3": 10},
+    "v1": {
+        "train": 8000,
+        "val": 1000,
+        "test": 1000,
+        "ood0": 800,
+        "ood1": 800,
+        "ood2": 800,
+        "ood3": 800,
+    },
+    "mini": {
+        "train": 50,
+        "val": 10,
+        "test": 10,
+        "ood0": 10,
+        "ood1": 10,
+        "ood2": 10,
+        "ood3": 10,
+    },
     # Sized for training and evaluating the tiny models on a CPU (scripts/reproduce.py).
-    "cpu": {"train": 400, "val": 50, "test": 100, "ood1": 50, "ood2": 50, "ood3": 50},
+    "cpu": {
+        "train": 400,
+        "val": 50,
+        "test": 100,
+        "ood0": 50,
+        "ood1": 50,
+        "ood2": 50,
+        "ood3": 50,
+    },
 }
+#: Distinct training layouts of each preset (``--train-layouts``). With 8 episodes per layout
+#: block: ``v1`` puts 80 train episodes (16 per subset) on each of 100 layouts, and its 125
+#: val/test blocks visit every one; ``cpu`` puts 40 on each of 10, so that the small models
+#: see every layout many times; ``mini`` spreads its 7 train blocks over 3 layouts.
+PRESET_TRAIN_LAYOUTS: dict[str, int] = {"v1": 100, "mini": 3, "cpu": 10}
 LOCK_NAME = ".build.lock"
 
 
@@ -61,7 +96,8 @@ class BuildConfig:
     height: int = 480  # image height in pixels
     width: int = 720  # image width in pixels
     frame_stride: int = 10  # the stream with the robot is logged every this many steps
-    episodes_per_layout: int = 8  # episodes sharing one layout and its static render
+    episodes_per_layout: int = 8  # consecutive episodes on one layout (a block)
+    train_layouts: int | None = None  # distinct training layouts; None: the preset's value
     image_format: str = "jpeg"  # "jpeg" or "png" for the compressed images
     jpeg_quality: int = 90  # JPEG quality 1..100
     max_attempts: int = 25  # task draws per episode before the build gives up on it
@@ -89,6 +125,8 @@ class BuildConfig:
             raise ValueError("--frame-stride must be at least 1")
         if self.episodes_per_layout < 1:
             raise ValueError("episodes per layout must be at least 1")
+        if self.train_layouts is not None:
+            self._check_train_layouts(self.train_layouts)
         if self.image_format not in ("jpeg", "png"):
             raise ValueError("image format must be 'jpeg' or 'png'")
         if not 1 <= self.jpeg_quality <= 100:
@@ -98,9 +136,50 @@ class BuildConfig:
         if self.max_attempts < 1:
             raise ValueError("max attempts must be at least 1")
 
+    def _check_train_layouts(self, n: int) -> None:
+        if n < 1:
+            raise ValueError(f"--train-layouts must be at least 1, got {n}")
+        blocks = self.train_blocks
+        if n > blocks:
+            n_train, per = self.count("train"), self.episodes_per_layout
+            raise ValueError(
+                f"--train-layouts {n} is more than {n_train} train episode(s) fill at "
+                f"{per} per layout (at most {blocks}); lower it, or --episodes-per-layout"
+            )
+
     def count(self, split: str) -> int:
         """Episodes to build in ``split``."""
         return self.episodes if self.episodes is not None else PRESETS[self.preset][split]
+
+    @property
+    def train_blocks(self) -> int:
+        """Blocks of ``episodes_per_layout`` train episodes (the last one may be short)."""
+        return -(-self.count("train") // self.episodes_per_layout)
+
+    @property
+    def layouts_in_train(self) -> int:
+        """Distinct training layouts: ``train_layouts``, else the preset's value.
+
+        The preset's value is lowered to :attr:`train_blocks` when the train split is too small
+        to hold it (a small ``--episodes``), so that every training layout holds train
+        episodes; an explicit ``train_layouts`` that does not fit is refused instead.
+        """
+        if self.train_layouts is not None:
+            return self.train_layouts
+        return min(PRESET_TRAIN_LAYOUTS[self.preset], self.train_blocks)
+
+    def layout_group(self, split: str, index: int) -> int:
+        """The layout group of episode ``index`` of ``split``.
+
+        For splits on the training layouts, the index of the training layout (``block mod
+        N``); for splits with layouts of their own, the block itself (a new layout per block).
+        """
+        if index < 0:
+            raise ValueError(f"episode index must be non-negative, got {index}")
+        block = index // self.episodes_per_layout
+        if split_spec(split).layouts == "train":
+            return block % self.layouts_in_train
+        return block
 
     def content(self) -> dict[str, Any]:
         """The fields that decide episode bytes (hashed into ``config_hash``)."""
@@ -111,6 +190,7 @@ class BuildConfig:
             "width": self.width,
             "frame_stride": self.frame_stride,
             "episodes_per_layout": self.episodes_per_layout,
+            "train_layouts": self.layouts_in_train,
             "image_format": self.image_format,
             "jpeg_quality": self.jpeg_quality,
             "max_attempts": self.max_attempts,
@@ -125,7 +205,7 @@ class BuildConfig:
 
 
 def episode_id(split: str, index: int) -> str:
-    """``<split>_<index:06d>`` (DESIGN §4)."""
+    """``<split>_<index:06d>``."""
     return f"{split}_{index:06d}"
 
 
@@ -135,10 +215,10 @@ def episode_path(root: Path, split: str, index: int) -> Path:
 
 @dataclass(frozen=True)
 class GroupJob:
-    """One unit of work: the episodes of one layout of one split."""
+    """One unit of work: the episodes of one split on one layout."""
 
     split: str  # split name
-    group: int  # layout index within the split
+    group: int  # layout group (BuildConfig.layout_group): training layout or block index
     indices: tuple[int, ...]  # episode indices still to build
     content: dict[str, Any] = field(hash=False)  # BuildConfig.content()
     config_hash: str = ""  # recorded in every episode
@@ -226,7 +306,6 @@ def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], int, int]:
     jobs: list[GroupJob] = []
     complete = 0
     total = 0
-    per_layout = config.episodes_per_layout
     for split in config.splits:
         n = config.count(split)
         total += n
@@ -235,7 +314,7 @@ def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], int, int]:
             if _is_complete(episode_path(config.out, split, index), config.config_hash):
                 complete += 1
             else:
-                missing.setdefault(index // per_layout, []).append(index)
+                missing.setdefault(config.layout_group(split, index), []).append(index)
         for group, indices in sorted(missing.items()):
             jobs.append(
                 GroupJob(
@@ -422,6 +501,7 @@ def _progress_bar(config: BuildConfig, total: int, initial: int) -> Any:
 
 __all__ = [
     "PRESETS",
+    "PRESET_TRAIN_LAYOUTS",
     "BuildConfig",
     "BuildError",
     "BuildReport",

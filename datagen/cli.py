@@ -122,7 +122,16 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
         "--episodes-per-layout",
         type=int,
         default=8,
-        help="episodes sharing one layout (default: 8)",
+        help="consecutive episodes on one layout; ood0-ood3 draw a new layout for each such "
+        "block, train/val/test cycle the blocks through the training layouts (default: 8)",
+    )
+    p.add_argument(
+        "--train-layouts",
+        type=int,
+        default=None,
+        metavar="N",
+        help="distinct training layouts, shared by train, val and test (default: the "
+        "preset's, at most one per block of train episodes)",
     )
     p.add_argument("--image-format", default="jpeg", choices=["jpeg", "png"])
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -144,6 +153,7 @@ def _run_build(args: argparse.Namespace) -> int:
         width=args.width,
         frame_stride=args.frame_stride,
         episodes_per_layout=args.episodes_per_layout,
+        train_layouts=args.train_layouts,
         image_format=args.image_format,
         workers=args.workers,
         executor=Executor(args.executor),

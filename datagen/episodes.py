@@ -22,7 +22,7 @@ from schemas.manifest import sha256_file
 from schemas.splits import split_spec
 from schemas.stl import SUBSETS
 
-#: Seconds per time step of every episode (DESIGN §2).
+#: Seconds per time step of every episode.
 DT = 1.0
 
 
@@ -97,7 +97,9 @@ def run_group(job: GroupJob) -> GroupResult:
     fmt, quality = content["image_format"], content["jpeg_quality"]
 
     t0 = time.perf_counter()
-    layout_seed = derive_int(content["seed"], job.split, Purpose.LAYOUT, job.group)
+    # Splits on the training layouts draw them from the train split's layout streams.
+    layout_split = "train" if spec.layouts == "train" else job.split
+    layout_seed = derive_int(content["seed"], layout_split, Purpose.LAYOUT, job.group)
     layout = generate_layout(spec.family, layout_seed, _layout_config(content))
     stages["layout"] += time.perf_counter() - t0
 
@@ -120,7 +122,9 @@ def run_group(job: GroupJob) -> GroupResult:
             t0 = time.perf_counter()
             last_reason = ""
             for _ in range(content["max_attempts"]):
-                task = sample_task(spec.template_pool, subset, rng, layout)
+                task = sample_task(
+                    spec.template_pool, subset, rng, layout, admit=spec.admits_formula
+                )
                 episode_seed = int(rng.integers(0, 2**31))
                 expert = planner.plan(task, episode_seed)
                 if expert.accepted:

@@ -1,4 +1,4 @@
-"""STL task templates: the two template pools and the task sampler (DESIGN §2, §3).
+"""STL task templates: the two template pools and the task sampler.
 
 A :class:`Template` is a formula skeleton with placeholders, e.g.
 ``F[{a0},{b0}](agent in {R1}) and G[{a1},{b1}](agent in {R2})``, plus the rules for drawing
@@ -7,13 +7,14 @@ draws its start ``a_i`` and length ``b_i − a_i`` from integer ranges, optional
 an earlier window's start or end so that visits in different zones leave the robot time to
 drive between them (≈ 1 m per step, 20 m arena).
 
-Two pools feed the splits of :mod:`schemas.splits`: :data:`TRAIN_POOL` (``train``, ``val``)
-and :data:`HELDOUT_POOL` (``test``, ``ood*``). They never share a formula: the compound
+Two pools feed the splits of :mod:`schemas.splits`: :data:`TRAIN_POOL` (``train``, ``val``,
+which split its formulas by :func:`schemas.splits.in_val_share`) and :data:`HELDOUT_POOL`
+(``test``, ``ood0``–``ood3``). They never share a formula: the compound
 subsets use different skeletons in each pool, and where a subset has only one skeleton
 (``single-F``, ``single-G``) the pools use disjoint window-length ranges (held-out ``G``
 windows last 1–4 steps, training ones 5–8; held-out ``single-F`` windows 3–9, training ones
 10 or more). The held-out pool holds the formulas of the paper's Fig. 3. The builder may also
-pass canonical formulas to exclude to :func:`sample_task`.
+pass canonical formulas to exclude, or a test they must pass, to :func:`sample_task`.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from __future__ import annotations
 import itertools
 import math
 import re
-from collections.abc import Collection, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -31,9 +32,9 @@ from schemas import stl
 from schemas.geometry import ObstacleField, wrap_angle
 from schemas.stl import SUBSETS, Formula
 
-#: Zones a template may use (DESIGN §2).
+#: Zones a template may use.
 ZONES: tuple[str, ...] = stl.DEFAULT_REGIONS
-#: Default task limits (DESIGN §2).
+#: Default task limits.
 DEFAULT_D_MAX = 1.5
 DEFAULT_DPSI_MAX = 0.6
 DEFAULT_ROBOT_RADIUS = 0.3
@@ -513,14 +514,16 @@ def sample_task(
     layout: Any | None = None,
     *,
     exclude: Collection[str] = frozenset(),
+    admit: Callable[[str], bool] | None = None,
     horizon: int = DEFAULT_HORIZON,
     max_tries: int = 1000,
 ) -> TaskSpec:
     """Draw a task of ``subset`` from ``pool`` (a pool name or a sequence of templates).
 
     A template of the subset is chosen uniformly, then its slots; formulas whose canonical
-    text is in ``exclude`` are drawn again. With ``layout`` the start pose is drawn too
-    (:func:`sample_start_pose`), otherwise it is left None.
+    text is in ``exclude``, or that ``admit`` (when given) refuses, are drawn again. With
+    ``layout`` the start pose is drawn too (:func:`sample_start_pose`), otherwise it is left
+    None.
     """
     templates = get_pool(pool) if isinstance(pool, str) else tuple(pool)
     if subset not in SUBSETS:
@@ -532,7 +535,7 @@ def sample_task(
         template = candidates[int(rng.integers(len(candidates)))]
         formula = template.draw(rng, horizon)
         canon = str(stl.canonical(formula))
-        if canon in exclude:
+        if canon in exclude or (admit is not None and not admit(canon)):
             continue
         start = sample_start_pose(layout, rng) if layout is not None else None
         return TaskSpec(template.template_id, subset, formula, canon, start, horizon=horizon)

@@ -2,9 +2,17 @@
 
 Every file against the manifest (size, SHA-256, nothing missing or extra), every episode
 decoded, every certificate recomputed with the exact STL monitor and the swept collision
-check, every layout recognised by its family predicate, and the splits disjoint (no layout of
-another split in ``train``, no canonical formula of a test split in ``train``) and complete
-(contiguous indices, balanced subsets).
+check, every layout recognised by its family predicate, the split rules held and every split
+complete (contiguous indices, balanced subsets). The split rules (see :mod:`schemas.splits`):
+
+- every ``val`` and ``test`` layout is a ``train`` layout;
+- no layout of ``ood0``–``ood3`` appears in ``train``;
+- no canonical formula of ``val``, ``test`` or ``ood0``–``ood3`` appears in ``train``, and the
+  ``train``/``val`` formulas lie in their shares of the training pool;
+- every template comes from the split's pool and every layout is of the split's family.
+
+A corpus without ``train`` (a partial download) cannot be compared with it: the report says so
+in a note instead of a problem.
 """
 
 from __future__ import annotations
@@ -17,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
-from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, split_spec
+from schemas.splits import SPLIT_NAMES, SPLITS, split_spec
 
 #: Stored and recomputed robustness may differ by float rounding only.
 ROBUSTNESS_TOLERANCE = 1e-9
@@ -44,6 +52,7 @@ class VerifyReport:
 
     root: Path
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what could not be checked, and why
     files_checked: int = 0
     episodes_decoded: int = 0
     counts: dict[str, Counter[str]] = field(default_factory=dict)  # split -> subset -> n
@@ -58,7 +67,8 @@ class VerifyReport:
             f"{self.root}: {self.files_checked} files, {self.episodes_decoded} episodes decoded, "
             f"{len(self.problems)} problem(s)"
         )
-        return "\n".join([head, *(f"  - {p}" for p in self.problems)])
+        lines = [head, *(f"  note: {n}" for n in self.notes)]
+        return "\n".join([*lines, *(f"  - {p}" for p in self.problems)])
 
 
 def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
@@ -100,6 +110,12 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     if pool != spec.template_pool:
         problems.append(
             f"{rel_path}: template {ep.template_id!r} is not from the {spec.template_pool!r} pool"
+        )
+    if not spec.admits_formula(summary.formula):
+        share = "outside" if spec.formulas == "val" else "inside"
+        problems.append(
+            f"{rel_path}: formula lies {share} the validation share of the training pool, "
+            f"which split {ep.split!r} does not draw from"
         )
     layout = Layout(
         ep.layout_id, ep.layout_family, ep.arena, tuple(ep.obstacles), tuple(ep.regions)
@@ -189,22 +205,7 @@ def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> 
         formulas[s.split].add(s.formula)
         indices[s.split].append(int(Path(s.path).stem.rsplit("_", 1)[1]))
         report.counts.setdefault(s.split, Counter())[s.subset] += 1
-    train_layouts, train_formulas = layouts.get("train", set()), formulas.get("train", set())
-    for split in layouts:
-        if split == "train":
-            continue
-        shared = layouts[split] & train_layouts
-        if shared:
-            report.problems.append(
-                f"split {split} shares {len(shared)} layout(s) with train, e.g. {min(shared)}"
-            )
-        if split in EVAL_SPLITS:
-            seen = formulas[split] & train_formulas
-            if seen:
-                report.problems.append(
-                    f"split {split} has {len(seen)} canonical formula(s) seen in train, "
-                    f"e.g. {min(seen)}"
-                )
+    _split_rules(layouts, formulas, report)
     for split, idx in indices.items():
         missing = sorted(set(range(max(idx) + 1)) - set(idx))
         if missing:
@@ -215,6 +216,41 @@ def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> 
         counts = report.counts[split]
         if len(idx) >= 5 and (max(counts.values()) - min(counts.values()) > 1 or len(counts) < 5):
             report.problems.append(f"split {split} subsets are unbalanced: {dict(counts)}")
+
+
+def _split_rules(
+    layouts: dict[str, set[str]], formulas: dict[str, set[str]], report: VerifyReport
+) -> None:
+    """Compare every split's layouts and canonical formulas with those of ``train``."""
+    others = [s for s in SPLIT_NAMES if s in layouts and s != "train"]
+    if "train" not in layouts:
+        if others:
+            report.notes.append(
+                "no train split here: layouts and formulas of the other splits were not "
+                "compared with train"
+            )
+        return
+    train_layouts, train_formulas = layouts["train"], formulas["train"]
+    for split in others:
+        if SPLITS[split].layouts == "train":
+            outside = layouts[split] - train_layouts
+            if outside:
+                report.problems.append(
+                    f"split {split} has {len(outside)} layout(s) that are not train layouts, "
+                    f"e.g. {min(outside)}"
+                )
+        else:
+            shared = layouts[split] & train_layouts
+            if shared:
+                report.problems.append(
+                    f"split {split} shares {len(shared)} layout(s) with train, e.g. {min(shared)}"
+                )
+        seen = formulas[split] & train_formulas
+        if seen:
+            report.problems.append(
+                f"split {split} has {len(seen)} canonical formula(s) seen in train, "
+                f"e.g. {min(seen)}"
+            )
 
 
 def verify_corpus(root: str | Path, *, workers: int = 1, progress: bool = False) -> VerifyReport:

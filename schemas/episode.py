@@ -1,4 +1,4 @@
-"""Episode files: one MCAP file per episode, protobuf-encoded throughout (DESIGN §4).
+"""Episode files: one MCAP file per episode, protobuf-encoded throughout.
 
 :class:`Episode` holds everything of one episode in memory; :func:`write_episode` stores it
 as an MCAP file (zstd chunks, summary, message index, every schema embedded as a
@@ -55,6 +55,7 @@ from schemas import __version__, stl
 from schemas.certify import Certificate, certify
 from schemas.geometry import Arena, Obstacle, Region, Shape
 from schemas.proto import warehouse_stl_pb2 as pb
+from schemas.splits import SPLIT_NAMES
 
 try:  # zstandard is what mcap decompresses zstd chunks with
     from zstandard import ZstdError
@@ -63,11 +64,12 @@ except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without i
 
 FloatArray = NDArray[np.float64]
 
-#: Version of the episode file format written and accepted here.
-FORMAT_VERSION = 1
+#: Version of the episode file format written and accepted here (2: the ``ood0`` split, and
+#: ``test``/``val`` on the training layouts).
+FORMAT_VERSION = 2
 #: Name of the MCAP metadata record that describes the episode.
 METADATA_NAME = "episode"
-#: Keys of the ``episode`` metadata record (DESIGN §4), then the ones this version adds.
+#: Keys of the ``episode`` metadata record, then the ones this version adds.
 METADATA_KEYS: tuple[str, ...] = (
     "format_version",
     "episode_id",
@@ -84,8 +86,8 @@ METADATA_KEYS: tuple[str, ...] = (
     "dt",
     "frame_stride",
 )
-#: Splits of the corpus (DESIGN §2).
-SPLITS: tuple[str, ...] = ("train", "val", "test", "ood1", "ood2", "ood3")
+#: Splits of the corpus, in table order (declared in :mod:`schemas.splits`).
+SPLITS: tuple[str, ...] = SPLIT_NAMES
 #: STL subsets of the corpus (the paper's table columns).
 SUBSETS: tuple[str, ...] = ("single-F", "single-G", "only-AND", "only-OR", "and-or")
 #: Encodings accepted for camera images.
@@ -417,7 +419,7 @@ class Episode:
         self, trajectory: ArrayLike | None = None, formula: stl.Formula | None = None
     ) -> Certificate:
         """Exact checks of ``trajectory`` ``[T+1, 3]`` (default: the stored expert) against
-        this episode's formula, obstacles, arena and limits (DESIGN §5, §6)."""
+        this episode's formula, obstacles, arena and limits."""
         return certify(
             self.trajectory if trajectory is None else trajectory,
             formula

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,7 @@ from datagen.verify import verify_corpus
 from schemas import stl
 from schemas.episode import read_episode, read_metadata
 from schemas.manifest import MANIFEST_NAME, load_manifest, sha256_file
-from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, split_spec
+from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, in_val_share, split_spec
 
 STAGES = ("layout", "render", "plan", "stream", "encode", "write")
 
@@ -235,32 +236,70 @@ def test_episodes_of_an_interrupted_build_of_another_config_are_kept(
 # --------------------------------------------------------------------------- split rules
 
 
-def test_test_splits_share_no_layout_or_formula_with_train(corpus: Path) -> None:
+def test_splits_follow_their_layout_and_formula_rules(corpus: Path) -> None:
     train = _metadata(corpus, "train")
     train_layouts = {m["layout_id"] for m in train}
     train_formulas = {m["formula"] for m in train}
     train_templates = {m["template_id"] for m in train}
-    assert len(train_layouts) == 2  # six episodes, four per layout
+    assert len(train_layouts) == 2  # six episodes, four per layout block
+    assert not any(in_val_share(f) for f in train_formulas)
     for split in SPLIT_NAMES:
         meta = _metadata(corpus, split)
-        assert {m["layout_family"] for m in meta} == {split_spec(split).family}
+        spec = split_spec(split)
+        assert {m["layout_family"] for m in meta} == {spec.family}
         if split == "train":
             continue
-        assert not {m["layout_id"] for m in meta} & train_layouts, split
+        layouts = [m["layout_id"] for m in meta]
+        if spec.layouts == "train":  # val, test: the same layout blocks as train
+            assert layouts == [m["layout_id"] for m in train], split
+        else:
+            assert not set(layouts) & train_layouts, split
+        assert not {m["formula"] for m in meta} & train_formulas, split
         if split in EVAL_SPLITS:
-            assert not {m["formula"] for m in meta} & train_formulas, split
             assert not {m["template_id"] for m in meta} & train_templates, split
+    assert all(in_val_share(m["formula"]) for m in _metadata(corpus, "val"))
+    assert {m["template_id"].split("/", 1)[0] for m in _metadata(corpus, "val")} == {"train"}
 
 
-def test_a_train_and_test_build_is_disjoint(kit, tmp_path: Path) -> None:
-    root = tmp_path / "tt"
-    build(kit.config(root, splits=("train", "test"), seed=kit.seed + 11, episodes=5))
+def test_train_blocks_cycle_through_the_training_layouts(kit, tmp_path: Path) -> None:
+    # Six episodes in blocks of two on two layouts: blocks 0, 1, 2 on layouts 0, 1, 0.
+    root = tmp_path / "cycle"
+    config = kit.config(root, splits=("train", "test"), seed=kit.seed + 11, train_layouts=2)
+    config = replace(config, episodes_per_layout=2)
+    assert build(config).built == 12
     train, test = _metadata(root, "train"), _metadata(root, "test")
-    assert len(train) == len(test) == 5
-    assert not {m["layout_id"] for m in train} & {m["layout_id"] for m in test}
+    first, second = train[0]["layout_id"], train[2]["layout_id"]
+    assert first != second
+    assert [m["layout_id"] for m in train] == [first] * 2 + [second] * 2 + [first] * 2
+    assert [m["layout_id"] for m in test] == [m["layout_id"] for m in train]
     assert not {m["formula"] for m in train} & {m["formula"] for m in test}
     assert {m["template_id"].split("/", 1)[0] for m in test} == {"heldout"}
     assert {m["template_id"].split("/", 1)[0] for m in train} == {"train"}
+    assert load_manifest(root).config["train_layouts"] == 2
+    # More train episodes leave the built ones as they are; the blocks go on cycling.
+    before = kit.hashes(root, ("train",))
+    report = build(replace(config, splits=("train",), episodes=7))
+    assert (report.built, report.skipped) == (1, 6)
+    assert _metadata(root, "train")[6]["layout_id"] == second
+    assert {p: d for p, d in kit.hashes(root, ("train",)).items() if p in before} == before
+
+
+def test_layout_groups_and_the_training_layout_count() -> None:
+    config = BuildConfig(episodes=40, episodes_per_layout=4, train_layouts=3)
+    assert config.layouts_in_train == 3 and config.train_blocks == 10
+    assert [config.layout_group("train", i) for i in range(0, 40, 4)] == [0, 1, 2] * 3 + [0]
+    assert [config.layout_group("test", i) for i in (0, 3, 4, 12)] == [0, 0, 1, 0]
+    assert [config.layout_group("ood0", i) for i in (0, 3, 4, 12)] == [0, 0, 1, 3]
+    # The preset's value, lowered to what a small train split holds.
+    assert BuildConfig(preset="cpu").layouts_in_train == 10
+    assert BuildConfig(preset="v1").layouts_in_train == 100
+    assert BuildConfig(episodes=6, episodes_per_layout=4).layouts_in_train == 2
+    assert BuildConfig(preset="cpu").content()["train_layouts"] == 10
+    with pytest.raises(ValueError, match="--train-layouts must be at least 1"):
+        BuildConfig(train_layouts=0)
+    with pytest.raises(ValueError, match=r"at most 50\); lower it"):
+        BuildConfig(preset="cpu", train_layouts=51)
+    assert BuildConfig(preset="cpu", train_layouts=50).layouts_in_train == 50
 
 
 def test_ids_are_contiguous_and_subsets_balanced(kit, corpus: Path) -> None:

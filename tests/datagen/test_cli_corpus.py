@@ -24,6 +24,8 @@ BAD_INPUT_CASES = (
     "no episodes",
     "no workers",
     "bad image size",
+    "no train layouts",
+    "more train layouts than train episodes fill",
     "verify missing dir",
     "info missing dir",
     "card missing dir",
@@ -135,6 +137,15 @@ def _bad_inputs(tmp: Path, corpus: Path) -> dict[str, tuple[list[str], str]]:
         "no episodes": (["build", "--episodes", "0", "--out", out], "--episodes must be at least"),
         "no workers": (["build", "--workers", "0", "--out", out], "--workers must be at least"),
         "bad image size": (["build", "--height", "8", "--out", out], "image size"),
+        "no train layouts": (
+            ["build", "--train-layouts", "0", "--out", out],
+            "--train-layouts must be at least 1, got 0",
+        ),
+        "more train layouts than train episodes fill": (
+            ["build", "--episodes", "6", "--episodes-per-layout", "4", "--train-layouts", "3"]
+            + ["--out", out],
+            "--train-layouts 3 is more than 6 train episode(s) fill at 4 per layout (at most 2)",
+        ),
         "verify missing dir": (["verify", str(tmp / "absent")], "no corpus folder"),
         "info missing dir": (["info", str(tmp / "absent")], "no manifest.json"),
         "card missing dir": (

@@ -1,4 +1,8 @@
-"""``datagen verify``: a clean corpus passes; damaged, missing, extra, forged, leaked files fail."""
+"""``datagen verify``: a clean corpus passes; damaged, missing, extra, forged, leaked files fail.
+
+The split rules are checked by tampering with a copy of the session corpus: an episode moved
+to a split whose rule it breaks must be reported as exactly that problem.
+"""
 
 from __future__ import annotations
 
@@ -111,29 +115,98 @@ def test_a_tampered_trajectory_is_found(kit, corpus_copy: Path) -> None:
     assert any("stored certificate differs" in p for p in found), report.format()
 
 
-def test_a_train_episode_copied_into_test_is_found(kit, corpus_copy: Path) -> None:
-    leaked = "test/test_000006.mcap"
-    shutil.copy(corpus_copy / "train/train_000000.mcap", corpus_copy / leaked)
+def _relabel(kit, root: Path, source: str, split: str, index: int, **changes: object) -> str:
+    """Store the episode ``source`` as episode ``index`` of ``split`` (metadata to match)."""
+    episode = read_episode(root / source)
+    episode_id = f"{split}_{index:06d}"
+    rel = f"{split}/{episode_id}.mcap"
+    write_episode(root / rel, replace(episode, split=split, episode_id=episode_id, **changes))
+    kit.refresh_entry(root, rel, subset=episode.subset)
+    return rel
+
+
+def test_the_split_rules_hold_in_a_clean_corpus(corpus: Path) -> None:
+    report = verify_corpus(corpus)
+    assert report.ok and not report.notes, report.format()
+    meta = {
+        s: [read_episode(p, stream=False) for p in (corpus / s).glob("*.mcap")] for s in SPLIT_NAMES
+    }
+    layouts = {s: {e.layout_id for e in eps} for s, eps in meta.items()}
+    formulas = {s: {e.formula for e in eps} for s, eps in meta.items()}
+    # val and test are on the training layouts; ood0 on new id layouts.
+    assert layouts["test"] <= layouts["train"] and layouts["val"] <= layouts["train"]
+    assert not layouts["ood0"] & layouts["train"]
+    assert {e.layout_family for e in meta["ood0"]} == {"id"}
+    for split in SPLIT_NAMES[1:]:
+        assert not formulas[split] & formulas["train"], split
+
+
+def test_a_test_episode_on_a_layout_not_in_train_is_found(kit, corpus_copy: Path) -> None:
+    # An ood0 episode (id family, held-out template) passes every rule of test but one.
+    moved = _relabel(kit, corpus_copy, "ood0/ood0_000001.mcap", "test", 6)
+    layout = read_episode(corpus_copy / moved, stream=False).layout_id
+    report = verify_corpus(corpus_copy)
+    assert report.problems == [
+        f"split test has 1 layout(s) that are not train layouts, e.g. {layout}"
+    ], report.format()
+    result = kit.cli("verify", str(corpus_copy), "--workers", "1", "--quiet")
+    assert result.returncode == 1 and "not train layouts" in result.stdout
+
+
+def test_a_test_formula_seen_in_train_is_found(kit, corpus_copy: Path) -> None:
+    # A train episode stored as a test one: a train layout (allowed), a train formula (not).
+    moved = _relabel(kit, corpus_copy, "train/train_000001.mcap", "test", 6)
+    formula = read_episode(corpus_copy / moved, stream=False).formula
+    report = verify_corpus(corpus_copy)
+    assert f"split test has 1 canonical formula(s) seen in train, e.g. {formula}" in (
+        report.problems
+    )
+    assert not any("layout" in p for p in report.problems), report.format()
+    assert any(f"{moved}: template" in p and "'heldout' pool" in p for p in report.problems)
+
+
+def test_a_val_formula_seen_in_train_is_found(kit, corpus_copy: Path) -> None:
+    moved = _relabel(kit, corpus_copy, "train/train_000001.mcap", "val", 6)
+    formula = read_episode(corpus_copy / moved, stream=False).formula
+    report = verify_corpus(corpus_copy)
+    assert sorted(report.problems) == sorted(
+        [
+            f"split val has 1 canonical formula(s) seen in train, e.g. {formula}",
+            f"{moved}: formula lies outside the validation share of the training pool, "
+            "which split 'val' does not draw from",
+        ]
+    ), report.format()
+
+
+def test_a_train_episode_copied_into_ood0_is_found(kit, corpus_copy: Path) -> None:
+    leaked = "ood0/ood0_000006.mcap"
+    shutil.copy(corpus_copy / "train/train_000001.mcap", corpus_copy / leaked)
     subset = read_episode(corpus_copy / leaked, stream=False).subset
     kit.refresh_entry(corpus_copy, leaked, subset=subset)
     report = verify_corpus(corpus_copy)
     found = _problems_naming(report, leaked)
-    assert any("episode of split 'train' stored under 'test'" in p for p in found)
+    assert any("episode of split 'train' stored under 'ood0'" in p for p in found)
     assert any("does not match the file name" in p for p in found)
-    assert any(p.startswith("split test shares 1 layout(s) with train") for p in report.problems)
-    assert any("split test has 1 canonical formula(s) seen in train" in p for p in report.problems)
+    assert any(p.startswith("split ood0 shares 1 layout(s) with train") for p in report.problems)
+    assert any("split ood0 has 1 canonical formula(s) seen in train" in p for p in report.problems)
+
+
+def test_without_train_the_split_rules_are_a_note(kit, corpus_copy: Path) -> None:
+    for path in (corpus_copy / "train").glob("*.mcap"):
+        path.unlink()
+        kit.drop_entry(corpus_copy, f"train/{path.name}")
+    report = verify_corpus(corpus_copy)
+    assert report.ok, report.format()
+    assert len(report.notes) == 1 and "no train split" in report.notes[0]
+    assert f"note: {report.notes[0]}" in report.format()
 
 
 def test_a_layout_of_the_wrong_family_is_found(kit, corpus_copy: Path) -> None:
-    # An ood2 episode relabelled as a test episode of the id family: the geometry gives it away.
-    moved = "test/test_000006.mcap"
-    episode = read_episode(corpus_copy / "ood2/ood2_000001.mcap")
-    relabelled = replace(episode, split="test", episode_id="test_000006", layout_family="id")
-    write_episode(corpus_copy / moved, relabelled)
-    kit.refresh_entry(corpus_copy, moved, subset=episode.subset)
+    # An ood2 episode relabelled as an ood0 episode of the id family: the geometry gives it away.
+    moved = _relabel(kit, corpus_copy, "ood2/ood2_000001.mcap", "ood0", 6, layout_family="id")
     report = verify_corpus(corpus_copy)
     found = _problems_naming(report, moved)
-    assert len(found) == 1, report.format()
+    assert len(report.problems) == len(found) == 1, report.format()
     assert "needs family 'id'" in found[0] and "geometry says 'ood2'" in found[0]
 
 

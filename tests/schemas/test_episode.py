@@ -222,7 +222,7 @@ def test_read_metadata(written: Path, episode: Episode) -> None:
     meta = read_metadata(written)
     assert list(meta) == list(METADATA_KEYS)
     assert all(isinstance(v, str) for v in meta.values())
-    assert meta["format_version"] == "1"
+    assert meta["format_version"] == "2"
     assert meta["episode_id"] == "val_000042"
     assert meta["formula"] == episode.formula
     assert int(meta["seed"]) == episode.seed and int(meta["horizon"]) == HORIZON
@@ -603,11 +603,12 @@ def test_wrong_format_version_is_refused(
     tmp_path: Path, episode: Episode, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     path = tmp_path / "future.mcap"
-    monkeypatch.setattr(episode_module, "FORMAT_VERSION", 2)
+    future = episode_module.FORMAT_VERSION + 1
+    monkeypatch.setattr(episode_module, "FORMAT_VERSION", future)
     write_episode(path, episode)
     monkeypatch.undo()
     for read in (read_episode, read_metadata):
-        with pytest.raises(CorruptEpisodeError, match="format_version '2'"):
+        with pytest.raises(CorruptEpisodeError, match=f"format_version '{future}'"):
             read(path)
 
 

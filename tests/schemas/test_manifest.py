@@ -5,6 +5,7 @@ import os
 import pytest
 
 from schemas.manifest import (
+    MANIFEST_FORMAT_VERSION,
     FileEntry,
     Manifest,
     ManifestError,
@@ -92,7 +93,7 @@ def test_round_trip_and_counts(tmp_path):
 )
 def test_bad_manifests_are_refused(mutate, message):
     data = {
-        "format_version": 1,
+        "format_version": MANIFEST_FORMAT_VERSION,
         "generator_version": "0.1.0",
         "config": {},
         "files": [{"path": "train/a.mcap", "bytes": 1, "sha256": SHA}],
