@@ -649,7 +649,13 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--tsp", action="store_true", help="also score TSP-repaired trajectories")
     p.add_argument("--out", default=None, help="folder for results.md/.csv/.json")
-    p.add_argument("--predictor", choices=PREDICTORS, default="model", help="what to score")
+    p.add_argument(
+        "--predictor",
+        choices=PREDICTORS,
+        default="model",
+        help="what to score: a checkpoint, the expert, standing still, or retrieval of the "
+        "nearest training expert (<data>/train)",
+    )
     p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (model predictor)")
     p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
@@ -661,7 +667,7 @@ def run_eval(args: argparse.Namespace) -> int:
     """Score a predictor on the evaluation splits (the paper's Table I)."""
     if args.limit is not None and args.limit < 1:
         raise EvalError(f"--limit must be a positive integer, got {args.limit}")
-    predictor = make_predictor(args.predictor, args.checkpoint, args.device)
+    predictor = make_predictor(args.predictor, args.checkpoint, args.device, data_root=args.data)
     splits = [s.strip() for s in args.splits.split(",") if s.strip()]
     result = evaluate(
         predictor,

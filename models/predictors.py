@@ -1,21 +1,28 @@
-"""Trajectory predictors the evaluator scores: a trained model, the expert, standing still.
+"""Trajectory predictors the evaluator scores: a trained model, the expert, standing still,
+and retrieval of the nearest training expert.
 
 A predictor maps a batch of episodes to trajectories ``[B, T+1, 3]`` with pose 0 = start;
 :func:`models.evaluate.evaluate` scores whatever it returns with the exact certificate.
-The expert is the ceiling (it must score 100%), standing still the floor.
+The expert is the ceiling (it must score 100%), standing still the trivial floor, and
+:class:`RetrievalPredictor` the floor that any learned model must beat: it looks at no image
+and learns nothing, it replays the expert of the most similar training episode.
 """
 
 from __future__ import annotations
 
+import itertools
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 
-from schemas.episode import Episode
+from schemas import stl
+from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.geometry import wrap_angle
 
 FloatArray = NDArray[np.float64]
 
@@ -131,13 +138,220 @@ class ModelPredictor:
         return np.concatenate([starts[:, None, :], poses], axis=1)
 
 
-PREDICTORS: tuple[str, ...] = ("model", "expert", "stand-still")
+# -- retrieval -------------------------------------------------------------------------------
+
+
+def _skeleton_text(f: stl.Formula, names: Mapping[str, str]) -> str:
+    if isinstance(f, stl.Atom):
+        return f"{stl.AGENT} in {names.get(f.region, f.region)}"
+    if isinstance(f, stl.Temporal):
+        return f"{f.op}({_skeleton_text(f.child, names)})"
+    if isinstance(f, (stl.And, stl.Or)):
+        parts = []
+        for child in f.children:
+            text = _skeleton_text(child, names)
+            parts.append(
+                f"({text})" if isinstance(f, stl.And) and isinstance(child, stl.Or) else text
+            )
+        return f" {f.op} ".join(sorted(parts))
+    raise TypeError(f"not a formula: {f!r}")
+
+
+def formula_skeleton(formula: str | stl.Formula, regions: bool = True) -> str:
+    """The formula with every time bound removed, operands sorted: ``F(agent in B) and G(...)``.
+
+    Args:
+        formula: an STL formula or its text.
+        regions: keep the region names (``True``) or replace them by ``R1``, ``R2``, ... so
+            that formulas equal up to a renaming of regions share one skeleton (the smallest
+            text over all renamings, so the result does not depend on which names were used).
+    """
+    f = stl.parse(formula, regions=None) if isinstance(formula, str) else formula
+    if regions:
+        return _skeleton_text(f, {})
+    used = f.regions
+    labels = [f"R{i + 1}" for i in range(len(used))]
+    return min(
+        _skeleton_text(f, dict(zip(used, perm, strict=True)))
+        for perm in itertools.permutations(labels)
+    )
+
+
+@dataclass(frozen=True)
+class RetrievalWeights:
+    """Weights of the retrieval distance between two episodes.
+
+    ``d² = start_xy·‖Δp₀‖² + start_yaw·wrap(Δψ₀)² + Σ_z w_z·‖Δc_z‖²`` over the start position
+    p₀ (m), start heading ψ₀ (rad) and the centre c_z (m) of each zone z, with w_z =
+    ``formula_zone`` for the zones the evaluated formula names and ``other_zone`` for the rest.
+    """
+
+    start_xy: float = 1.0  # per m²: the start position decides the first legs
+    start_yaw: float = 1.0  # per rad²: 1 rad weighs like 1 m of start offset
+    formula_zone: float = 1.0  # per m², zones the evaluated formula names
+    other_zone: float = 0.25  # per m², the other zones (they only tell the layout apart)
+
+    def __post_init__(self) -> None:
+        for name in ("start_xy", "start_yaw", "formula_zone", "other_zone"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+                raise ValueError(f"retrieval weight {name} must be >= 0, got {value!r}")
+
+
+#: Penalty, in m², of a zone that one of the two episodes lacks.
+_MISSING_ZONE_PENALTY = 400.0
+
+
+@dataclass(frozen=True)
+class Retrieved:
+    """The training episode retrieved for one evaluated episode."""
+
+    episode_id: str  # the training episode whose expert is replayed
+    tier: str  # which candidates it came from: "regions", "structure" or "any"
+    distance: float  # the retrieval distance (see RetrievalWeights)
+
+
+class RetrievalPredictor:
+    """The expert of the nearest training episode, replayed from the evaluated start pose.
+
+    The index holds every episode of ``<data_root>/<split>`` (start pose, zone centres,
+    formula skeletons, expert trajectory), read once with
+    :func:`schemas.episode.read_episode` without the stream. For an evaluated episode the
+    candidates are the training episodes of the same horizon whose formula has the same
+    skeleton with region names (:func:`formula_skeleton`, bounds removed), else the same
+    skeleton up to a renaming of regions, else all of them; the nearest candidate under
+    :class:`RetrievalWeights` is retrieved (ties: the first by file name).
+
+    Its expert is translated so that it starts at the evaluated start position, and its
+    headings are offset by the difference of the start headings: every step length and every
+    turn of the retrieved expert is kept, so the prediction is as feasible as that expert.
+    The cost is honest: where the start poses differ, zones and racks are missed by as much.
+    A training episode retrieved for itself returns its own expert exactly.
+    """
+
+    name = "Retrieval"
+
+    def __init__(
+        self,
+        data_root: str | os.PathLike[str],
+        split: str = "train",
+        weights: RetrievalWeights | None = None,
+    ) -> None:
+        folder = Path(data_root) / split
+        files = sorted(folder.glob("*.mcap")) if folder.is_dir() else []
+        if not files:
+            raise PredictorError(f"the retrieval predictor needs episode files in {folder}")
+        self.checkpoint = str(folder)  # what it retrieves from
+        self.weights = weights or RetrievalWeights()
+        ids, starts, trajectories, centres, by_regions, by_structure = [], [], [], [], [], []
+        for path in files:
+            try:
+                ep = read_episode(path, stream=False)
+            except CorruptEpisodeError as exc:
+                raise PredictorError(str(exc)) from None
+            ids.append(ep.episode_id)
+            starts.append(ep.start_pose)
+            trajectories.append(np.asarray(ep.trajectory, dtype=np.float64))
+            centres.append({r.name: r.center for r in ep.regions})
+            phi = stl.parse(ep.formula, regions=None)
+            by_regions.append(formula_skeleton(phi, regions=True))
+            by_structure.append(formula_skeleton(phi, regions=False))
+        self.episode_ids: tuple[str, ...] = tuple(ids)
+        self._starts = np.array(starts, dtype=np.float64)
+        self._trajectories = trajectories
+        self._horizons = np.array([len(t) - 1 for t in trajectories])
+        self.zones: tuple[str, ...] = tuple(sorted({z for c in centres for z in c}))
+        self._centres = np.full((len(ids), len(self.zones), 2), np.nan)
+        for i, c in enumerate(centres):
+            for j, z in enumerate(self.zones):
+                if z in c:
+                    self._centres[i, j] = c[z]
+        self._keys = {"regions": np.array(by_regions), "structure": np.array(by_structure)}
+
+    def __len__(self) -> int:
+        return len(self.episode_ids)
+
+    def retrieve(self, episode: Episode) -> Retrieved:
+        """The training episode whose expert :meth:`predict` replays for ``episode``."""
+        return self._retrieve(episode)[0]
+
+    def _retrieve(self, ep: Episode) -> tuple[Retrieved, int]:
+        same_horizon = self._horizons == ep.horizon
+        if not same_horizon.any():
+            raise PredictorError(
+                f"no training episode has the horizon {ep.horizon} of {ep.episode_id}"
+            )
+        phi = stl.parse(ep.formula, regions=None)
+        keys = {
+            "regions": formula_skeleton(phi, regions=True),
+            "structure": formula_skeleton(phi, regions=False),
+        }
+        tier, mask = "any", same_horizon
+        for name, key in keys.items():
+            match = same_horizon & (self._keys[name] == key)
+            if match.any():
+                tier, mask = name, match
+                break
+        idx = np.flatnonzero(mask)
+        d2 = self._distance2(ep, phi.regions, idx)
+        k = int(np.argmin(d2))  # first minimum: ties go to the first file
+        i = int(idx[k])
+        return Retrieved(self.episode_ids[i], tier, float(np.sqrt(d2[k]))), i
+
+    def _distance2(self, ep: Episode, used: Sequence[str], idx: np.ndarray) -> np.ndarray:
+        w = self.weights
+        start = np.asarray(ep.start_pose, dtype=np.float64)
+        starts = self._starts[idx]
+        d2 = w.start_xy * np.sum((starts[:, :2] - start[:2]) ** 2, axis=1)
+        d2 = d2 + w.start_yaw * wrap_angle(starts[:, 2] - start[2]) ** 2
+        query = {r.name: r.center for r in ep.regions}
+        for z in sorted(set(self.zones) | set(query)):
+            weight = w.formula_zone if z in used else w.other_zone
+            if weight == 0.0:
+                continue
+            if z in query and z in self.zones:
+                diff = self._centres[idx, self.zones.index(z)] - np.asarray(query[z])
+                gap = np.sum(diff**2, axis=1)
+                gap = np.where(np.isnan(gap), _MISSING_ZONE_PENALTY, gap)
+            else:
+                gap = np.full(len(idx), _MISSING_ZONE_PENALTY)
+            d2 = d2 + weight * gap
+        return d2
+
+    def predict(self, episodes: Sequence[Episode], paths: Sequence[Path]) -> FloatArray:
+        """The retrieved experts, moved to each episode's start pose, ``[B, T+1, 3]``."""
+        _same_horizon(episodes)
+        out = []
+        for ep in episodes:
+            _, i = self._retrieve(ep)
+            out.append(relocate(self._trajectories[i], ep.start_pose))
+        return np.stack(out)
+
+
+def relocate(trajectory: np.ndarray, start_pose: Sequence[float]) -> FloatArray:
+    """``trajectory [T+1, 3]`` translated to start at ``start_pose``'s position, with its
+    headings offset by the start heading difference: steps and turns are unchanged."""
+    traj = np.array(trajectory, dtype=np.float64)
+    start = np.asarray(start_pose, dtype=np.float64)
+    traj[:, :2] += start[:2] - traj[0, :2]
+    dpsi = float(wrap_angle(start[2] - traj[0, 2]))
+    if dpsi != 0.0:
+        traj[:, 2] = wrap_angle(traj[:, 2] + dpsi)
+    traj[0] = start
+    return traj
+
+
+PREDICTORS: tuple[str, ...] = ("model", "expert", "stand-still", "retrieval")
 
 
 def make_predictor(
-    kind: str, checkpoint: str | os.PathLike[str] | None = None, device: str = "cpu"
+    kind: str,
+    checkpoint: str | os.PathLike[str] | None = None,
+    device: str = "cpu",
+    data_root: str | os.PathLike[str] | None = None,
 ) -> Predictor:
-    """A predictor by name: ``"model"`` (needs ``checkpoint``), ``"expert"``, ``"stand-still"``."""
+    """A predictor by name: ``"model"`` (needs ``checkpoint``), ``"expert"``, ``"stand-still"``,
+    ``"retrieval"`` (needs ``data_root``, the corpus whose ``train`` split it retrieves from)."""
     if kind == "expert":
         return ExpertPredictor()
     if kind == "stand-still":
@@ -146,4 +360,8 @@ def make_predictor(
         if checkpoint is None:
             raise PredictorError("the model predictor needs --checkpoint")
         return ModelPredictor(checkpoint, device)
+    if kind == "retrieval":
+        if data_root is None:
+            raise PredictorError("the retrieval predictor needs the corpus folder (--data)")
+        return RetrievalPredictor(data_root)
     raise PredictorError(f"unknown predictor {kind!r} (expected one of {', '.join(PREDICTORS)})")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -30,14 +31,18 @@ from models.predictors import (
     ExpertPredictor,
     ModelPredictor,
     PredictorError,
+    RetrievalPredictor,
+    RetrievalWeights,
     StandStillPredictor,
+    formula_skeleton,
     make_predictor,
+    relocate,
 )
 from models.stl_torch import smooth_max
 from models.tsp import TspConfig
 from schemas import stl
-from schemas.certify import certify
-from schemas.episode import Camera, EncodedImage, Episode, write_episode
+from schemas.certify import certify, step_limits
+from schemas.episode import Camera, EncodedImage, Episode, read_episode, write_episode
 from schemas.geometry import Arena, Obstacle, ObstacleField, Region
 from schemas.splits import EVAL_SPLITS
 
@@ -380,3 +385,153 @@ def test_model_predictor_runs_a_real_checkpoint(one_episode, tmp_path):
     (score,) = result.scores
     assert math.isfinite(score.predicted.robustness)
     assert result.to_dict()["checkpoint"] == str(tmp_path / "ck.pt")
+
+
+# -- retrieval ---------------------------------------------------------------------------------
+
+TRAIN_FORMULAS = (
+    "F[10,50](agent in B)",  # same skeleton as FORMULAS[0] with regions
+    "G[20,25](agent in B)",  # G(B): as FORMULAS[1]
+    "F[2,30](agent in A) and G[40,60](agent in C)",  # F and G of two regions
+    "G[0,80](agent in B)",
+)
+
+
+@pytest.fixture()
+def with_train(corpus: Path) -> Path:
+    """The ``corpus`` fixture plus a ``train`` split: experts to B from various starts."""
+    (corpus / "train").mkdir()
+    starts = (-6.0, -3.5, -7.5)
+    for i, (formula, sx) in enumerate(zip(TRAIN_FORMULAS[:3], starts, strict=False)):
+        expert = expert_to_b(sx)
+        if i == 2:  # F(A) then G(C) would need another expert: a hand-made one to A and C
+            expert = polyline([(-4.0, -2.0), (-5.0, -5.0), (-8.0, 8.0)], [4, 14])
+        ep = make_episode("train", i, formula, expert)
+        write_episode(corpus / "train" / f"{ep.episode_id}.mcap", ep)
+    still = np.tile([5.0, 0.0, 0.0], (81, 1))
+    ep = make_episode("train", 3, TRAIN_FORMULAS[3], still)
+    write_episode(corpus / "train" / f"{ep.episode_id}.mcap", ep)
+    return corpus
+
+
+def test_formula_skeleton_drops_bounds_and_optionally_region_names():
+    assert formula_skeleton("G[50,70](agent in C) and F[20,40](agent in B)") == (
+        "F(agent in B) and G(agent in C)"
+    )
+    a = "(F[18,28](agent in C) or G[19,22](agent in B)) and F[14,28](agent in B)"
+    b = "F[1,2](agent in D) and (G[3,4](agent in D) or F[5,6](agent in A))"  # a, renamed
+    c = "(F[18,28](agent in C) or G[19,22](agent in B)) and F[14,28](agent in C)"
+    assert formula_skeleton(a) == "(F(agent in C) or G(agent in B)) and F(agent in B)"
+    assert formula_skeleton(a) != formula_skeleton(b)
+    assert (
+        formula_skeleton(a, regions=False)
+        == formula_skeleton(b, regions=False)
+        == ("(F(agent in R1) or G(agent in R2)) and F(agent in R2)")
+    )
+    assert formula_skeleton(a, regions=False) != formula_skeleton(c, regions=False)
+
+
+def test_relocate_keeps_steps_and_turns_and_starts_at_the_new_pose():
+    traj = polyline([(-4.0, 3.0), (5.0, 3.0), (5.0, 0.0)], [10, 4])
+    traj[:, 2] = np.linspace(-3.0, 3.0, 81)
+    moved = relocate(traj, (1.0, -2.0, 2.5))
+    assert moved[0].tolist() == [1.0, -2.0, 2.5]
+    assert step_limits(moved) == pytest.approx(step_limits(traj))
+    np.testing.assert_allclose(moved[:, :2] - traj[:, :2], np.tile([5.0, -5.0], (81, 1)))
+    assert np.array_equal(relocate(traj, tuple(traj[0])), traj)
+
+
+def test_retrieval_of_a_train_episode_from_itself_returns_its_own_expert(with_train):
+    predictor = make_predictor("retrieval", data_root=with_train)
+    assert isinstance(predictor, RetrievalPredictor) and len(predictor) == 4
+    assert predictor.checkpoint == str(with_train / "train")
+    paths = sorted((with_train / "train").glob("*.mcap"))
+    episodes = [read_episode(p, stream=False) for p in paths]
+    preds = predictor.predict(episodes, paths)
+    for ep, pred in zip(episodes, preds, strict=True):
+        assert np.array_equal(pred, ep.trajectory), ep.episode_id
+        got = predictor.retrieve(ep)
+        assert (got.episode_id, got.tier, got.distance) == (ep.episode_id, "regions", 0.0)
+
+
+def _test_episodes(root: Path) -> dict[str, Episode]:
+    return {
+        ep.formula: ep for ep in (read_episode(p) for p in sorted((root / "test").glob("*.mcap")))
+    }
+
+
+def test_retrieval_prefers_the_skeleton_with_regions_then_the_structure_then_any(with_train):
+    predictor = RetrievalPredictor(with_train)
+    test = _test_episodes(with_train)
+    # F(B): only train_000000 has that skeleton, whatever the distances.
+    got = predictor.retrieve(test[FORMULAS[0]])
+    assert (got.episode_id, got.tier) == ("train_000000", "regions")
+    assert predictor.retrieve(test[FORMULAS[1]]).episode_id == "train_000001"  # G(B)
+    # F(D) and G(B) is F(A) and G(C) with the regions renamed.
+    renamed = dataclasses.replace(
+        test[FORMULAS[2]], formula="F[20,40](agent in D) and G[50,70](agent in B)"
+    )
+    got = predictor.retrieve(renamed)
+    assert (got.episode_id, got.tier) == ("train_000002", "structure")
+    # F(B) and G(B) (one region twice) and F(A) or G(B): no skeleton matches, the nearest of all.
+    for formula in FORMULAS[2:4]:
+        ep = test[formula]
+        got = predictor.retrieve(ep)
+        assert got.tier == "any"
+        dist = {
+            e: np.hypot(*np.subtract(s[:2], ep.start_pose[:2])) ** 2
+            + (s[2] - ep.start_pose[2]) ** 2
+            for e, s in zip(predictor.episode_ids, predictor._starts, strict=True)
+        }
+        assert got.episode_id == min(dist, key=dist.get)
+        assert got.distance == pytest.approx(math.sqrt(dist[got.episode_id]))
+
+
+def test_retrieval_ranks_by_start_pose_and_zone_positions(with_train):
+    predictor = RetrievalPredictor(with_train)
+    query = _test_episodes(with_train)[FORMULAS[3]]
+    # Move every zone of the query 3 m east: all train episodes are 3 m per zone away, the
+    # zones named by the formula (A, B) at full weight, the other two at a quarter.
+    moved = [
+        dataclasses.replace(r, center=(r.center[0] + 3.0, r.center[1]))
+        if r.shape.name != "POLYGON"
+        else r
+        for r in query.regions
+    ]
+    far = dataclasses.replace(query, regions=moved)
+    near, shifted = predictor.retrieve(query), predictor.retrieve(far)
+    assert shifted.episode_id == near.episode_id
+    assert shifted.distance**2 == pytest.approx(near.distance**2 + 9.0 * (2 * 1.0 + 2 * 0.25))
+    heavy = RetrievalPredictor(with_train, weights=RetrievalWeights(start_xy=0.0, start_yaw=0.0))
+    assert heavy.retrieve(far).distance == pytest.approx(3.0 * math.sqrt(2.5))
+    with pytest.raises(ValueError, match="start_yaw"):
+        RetrievalWeights(start_yaw=-1.0)
+
+
+def test_evaluator_runs_the_retrieval_predictor_end_to_end(with_train, tmp_path, capsys):
+    result = evaluate(
+        make_predictor("retrieval", data_root=with_train), with_train, splits=["test", "train"],
+        tsp=TspConfig(M=8), progress=False,
+    )  # fmt: skip
+    assert result.predictor == "Retrieval"
+    train = [s for s in result.scores if s.split == "train"]
+    assert all(s.predicted.success and s.predicted.success_authors for s in train)
+    # test_000005 stays in B for G[0,80]: it retrieves train_000003, which stays too.
+    (still,) = [s for s in result.scores if s.episode_id == "test_000005"]
+    assert still.predicted.success
+    parser = argparse.ArgumentParser(prog="smsp")
+    register_cli(parser.add_subparsers(dest="verb"))
+    args = parser.parse_args(
+        ["eval", "--data", str(with_train), "--predictor", "retrieval", "--splits", "test",
+         "--out", str(tmp_path / "ret"), "--no-progress"]
+    )  # fmt: skip
+    assert args.func(args) == 0
+    assert "| Retrieval | strict |" in capsys.readouterr().out
+    assert load_results(tmp_path / "ret")["checkpoint"] == str(with_train / "train")
+
+
+def test_retrieval_needs_a_train_split(corpus):
+    with pytest.raises(PredictorError, match="needs episode files"):
+        make_predictor("retrieval", data_root=corpus)
+    with pytest.raises(PredictorError, match="--data"):
+        make_predictor("retrieval")
