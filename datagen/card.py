@@ -32,7 +32,8 @@ def statistics_markdown(info: CorpusInfo, recipe: str | None = None) -> str:
         f"Seed {config.get('seed')}, {config.get('views')} views of "
         f"{config.get('height')}×{config.get('width')} ({config.get('image_format')}), "
         f"stream every {config.get('frame_stride')} steps, "
-        f"{config.get('episodes_per_layout')} episodes per layout.",
+        f"blocks of {config.get('episodes_per_layout')} episodes per layout, "
+        f"{config.get('train_layouts')} training layouts.",
         "",
         info.to_markdown(name=info.root.name),
     ]
