@@ -11,6 +11,7 @@ and learns nothing, it replays the expert of the most similar training episode.
 from __future__ import annotations
 
 import itertools
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
@@ -222,11 +223,11 @@ class RetrievalPredictor:
     skeleton up to a renaming of regions, else all of them; the nearest candidate under
     :class:`RetrievalWeights` is retrieved (ties: the first by file name).
 
-    Its expert is translated so that it starts at the evaluated start position, and its
-    headings are offset by the difference of the start headings: every step length and every
-    turn of the retrieved expert is kept, so the prediction is as feasible as that expert.
-    The cost is honest: where the start poses differ, zones and racks are missed by as much.
-    A training episode retrieved for itself returns its own expert exactly.
+    Its expert stays in the world frame, where the layout's zones and racks are, and is made
+    to start at the evaluated start pose by :func:`relocate`: the start offset fades out over
+    the first steps, after which the poses are the retrieved expert's own. Those first steps
+    are where the prediction may leave the limits or touch a rack; nothing repairs them. A
+    training episode retrieved for itself returns its own expert exactly.
     """
 
     name = "Retrieval"
@@ -328,15 +329,37 @@ class RetrievalPredictor:
         return np.stack(out)
 
 
-def relocate(trajectory: np.ndarray, start_pose: Sequence[float]) -> FloatArray:
-    """``trajectory [T+1, 3]`` translated to start at ``start_pose``'s position, with its
-    headings offset by the start heading difference: steps and turns are unchanged."""
+#: Largest position change per step that :func:`relocate` adds while fading a start offset out.
+RELOCATE_STEP = 0.25
+#: Largest heading change per step that :func:`relocate` adds, radians.
+RELOCATE_TURN = 0.1
+
+
+def relocate(trajectory: ArrayLike, start_pose: Sequence[float]) -> FloatArray:
+    """``trajectory [T+1, 3]`` made to start at ``start_pose``, in the same world frame.
+
+    The offset from the trajectory's pose 0 to ``start_pose`` (position and wrapped heading)
+    is added in full at t = 0 and faded out linearly, reaching zero at step K, the fewest
+    steps that add at most :data:`RELOCATE_STEP` metres and :data:`RELOCATE_TURN` radians per
+    step; from step K on the poses are the trajectory's own. A trajectory that already
+    starts at ``start_pose`` is returned unchanged, bit for bit.
+    """
     traj = np.array(trajectory, dtype=np.float64)
+    if traj.ndim != 2 or traj.shape[1] != 3 or len(traj) < 1:
+        raise ValueError(f"trajectory must have shape [T+1, 3], got {traj.shape}")
     start = np.asarray(start_pose, dtype=np.float64)
-    traj[:, :2] += start[:2] - traj[0, :2]
+    offset = start[:2] - traj[0, :2]
     dpsi = float(wrap_angle(start[2] - traj[0, 2]))
+    k = max(
+        1,
+        math.ceil(float(np.hypot(*offset)) / RELOCATE_STEP),
+        math.ceil(abs(dpsi) / RELOCATE_TURN),
+    )
+    fade = 1.0 - np.arange(min(k, len(traj))) / k  # 1 at t = 0, > 0 before step k
+    n = len(fade)
+    traj[:n, :2] += fade[:, None] * offset
     if dpsi != 0.0:
-        traj[:, 2] = wrap_angle(traj[:, 2] + dpsi)
+        traj[:n, 2] = wrap_angle(traj[:n, 2] + fade * dpsi)
     traj[0] = start
     return traj
 

@@ -28,6 +28,8 @@ from models.evaluate import (
     split_label,
 )
 from models.predictors import (
+    RELOCATE_STEP,
+    RELOCATE_TURN,
     ExpertPredictor,
     ModelPredictor,
     PredictorError,
@@ -41,9 +43,9 @@ from models.predictors import (
 from models.stl_torch import smooth_max
 from models.tsp import TspConfig
 from schemas import stl
-from schemas.certify import certify, step_limits
+from schemas.certify import certify
 from schemas.episode import Camera, EncodedImage, Episode, read_episode, write_episode
-from schemas.geometry import Arena, Obstacle, ObstacleField, Region
+from schemas.geometry import Arena, Obstacle, ObstacleField, Region, wrap_angle
 from schemas.splits import EVAL_SPLITS
 
 ARENA = Arena()
@@ -431,14 +433,22 @@ def test_formula_skeleton_drops_bounds_and_optionally_region_names():
     assert formula_skeleton(a, regions=False) != formula_skeleton(c, regions=False)
 
 
-def test_relocate_keeps_steps_and_turns_and_starts_at_the_new_pose():
+def test_relocate_fades_the_start_offset_out_in_the_world_frame():
     traj = polyline([(-4.0, 3.0), (5.0, 3.0), (5.0, 0.0)], [10, 4])
     traj[:, 2] = np.linspace(-3.0, 3.0, 81)
-    moved = relocate(traj, (1.0, -2.0, 2.5))
-    assert moved[0].tolist() == [1.0, -2.0, 2.5]
-    assert step_limits(moved) == pytest.approx(step_limits(traj))
-    np.testing.assert_allclose(moved[:, :2] - traj[:, :2], np.tile([5.0, -5.0], (81, 1)))
+    moved = relocate(traj, (-4.0, 1.0, -2.5))  # 2 m south: 8 steps of 0.25 m fade it out
+    assert moved[0].tolist() == [-4.0, 1.0, -2.5]
+    assert np.array_equal(moved[8:], traj[8:])
+    added = np.diff(moved[:, :2] - traj[:, :2], axis=0)
+    assert np.hypot(*added.T).max() == pytest.approx(RELOCATE_STEP)
+    turned = relocate(traj, (-4.0, 3.0, -1.0))  # 2 rad left of −3: 20 steps of 0.1 rad
+    assert np.array_equal(turned[20:], traj[20:]) and not np.array_equal(turned[19], traj[19])
+    assert np.array_equal(turned[:, :2], traj[:, :2])
+    added = np.diff(wrap_angle(turned[:, 2] - traj[:, 2]))
+    assert np.abs(added).max() == pytest.approx(RELOCATE_TURN)
     assert np.array_equal(relocate(traj, tuple(traj[0])), traj)
+    with pytest.raises(ValueError, match="shape"):
+        relocate(np.zeros((81, 2)), (0.0, 0.0, 0.0))
 
 
 def test_retrieval_of_a_train_episode_from_itself_returns_its_own_expert(with_train):
