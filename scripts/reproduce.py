@@ -5,16 +5,17 @@
     python scripts/reproduce.py --profile paper --device cuda   # the published configuration
 
 Writes under ``results/<profile>/``: the corpus, one run folder per trained model, one eval
-folder per model (``results.json`` with and without TSP), ``table1.md`` (the paper's Table I),
-``table2.md`` (the γ / k / resolution ablations of Table II, All (ID) on val and test) and
-``comparison.png``. Every step resumes: re-running skips a built corpus, continues a training
-run from its last checkpoint and reuses finished evaluations.
+folder per model and per reference predictor (expert, stand-still, retrieval of the nearest
+training expert), ``table1.md`` (the paper's Table I over ``schemas.splits.EVAL_SPLITS``, a
+row per method and criterion: strict and the authors'), ``table2.md`` (the γ / k / resolution
+ablations of Table II, All on val and test, both criteria) and ``comparison.png``. Every step
+resumes: re-running skips a built corpus, continues a training run from its last checkpoint
+and reuses finished evaluations (re-running those written in an older results format).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import subprocess
@@ -165,39 +166,57 @@ def evaluate(
     device: str,
     tsp: bool,
 ) -> dict:
+    """``smsp eval`` of one predictor into ``out``, reused when it is there already for the
+    same splits in the current results format."""
+    from models.evaluate import EvalError, load_results
+
     results = out / "results.json"
-    if not results.exists():
-        cmd = [
-            tool("smsp"),
-            "eval",
-            "--predictor",
-            predictor,
-            "--data",
-            str(corpus),
-            "--splits",
-            splits,
-            "--out",
-            str(out),
-            "--device",
-            device,
-            "--no-progress",
-        ]
-        if checkpoint is not None:
-            cmd += ["--checkpoint", str(checkpoint)]
-        if tsp:
-            cmd.append("--tsp")
-        if profile.eval_limit is not None:
-            cmd += ["--limit", str(profile.eval_limit)]
-        run(cmd, log)
-    return json.loads(results.read_text())
+    try:
+        done = load_results(results)
+        if done["splits"] == splits.split(","):
+            return done
+    except EvalError:  # not there yet, or written in an older format: (re)run it
+        pass
+    cmd = [
+        tool("smsp"),
+        "eval",
+        "--predictor",
+        predictor,
+        "--data",
+        str(corpus),
+        "--splits",
+        splits,
+        "--out",
+        str(out),
+        "--device",
+        device,
+        "--no-progress",
+    ]
+    if checkpoint is not None:
+        cmd += ["--checkpoint", str(checkpoint)]
+    if tsp:
+        cmd.append("--tsp")
+    if profile.eval_limit is not None:
+        cmd += ["--limit", str(profile.eval_limit)]
+    run(cmd, log)
+    return load_results(results)
 
 
 def ablation_table(title: str, rows: list[tuple[str, dict]]) -> list[str]:
-    lines = [f"**{title}**", "", "| setting | Val Acc. | Test Acc. |", "|---|---:|---:|"]
+    """One Table II block: All success on val and test, strict and with the authors' criteria."""
+    lines = [
+        f"**{title}**",
+        "",
+        "| setting | Val Acc. | Test Acc. | Val Acc. (authors') | Test Acc. (authors') |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for name, data in rows:
-        val = data["success"].get("val", {}).get("all")
-        test = data["success"].get("test", {}).get("all")
-        lines.append(f"| {name} | {_pct(val)} | {_pct(test)} |")
+        cells = [
+            _pct(data[criterion].get(split, {}).get("all"))
+            for criterion in ("success", "success_authors")
+            for split in ("val", "test")
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return [*lines, ""]
 
 
@@ -235,8 +254,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     run([tool("datagen"), "verify", str(corpus), "--quiet"], logs / "verify.log")
 
+    from schemas.splits import EVAL_SPLITS
+
+    eval_splits = ",".join(EVAL_SPLITS)
     evals = []
-    for predictor in ("expert", "stand-still"):
+    for predictor in ("expert", "stand-still", "retrieval"):
         evals.append(
             evaluate(
                 profile,
@@ -245,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
                 logs / "eval.log",
                 predictor,
                 None,
-                "test,ood1,ood2,ood3",
+                eval_splits,
                 args.device,
                 tsp=False,
             )
@@ -268,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
             logs / "eval.log",
             "model",
             ckpt,
-            "test,ood1,ood2,ood3",
+            eval_splits,
             args.device,
             tsp=True,
         )
@@ -279,12 +301,15 @@ def main(argv: list[str] | None = None) -> int:
 
     table1 = markdown_table(evals)
     (out / "table1.md").write_text(table1)
-    plot_comparison([str(out / "eval" / m) for m in ("baseline", "smsp")], out / "comparison.png")
+    plot_comparison(
+        [str(out / "eval" / m) for m in ("retrieval", "baseline", "smsp")], out / "comparison.png"
+    )
     print(table1)
 
     if not args.no_ablations and profile.ablation_epochs > 0:
         lines = [
-            "Ablations of S-MSP (All (ID) success rate, %), "
+            "Ablations of S-MSP (success rate on all of val and test, %, strict and with the "
+            "authors' criteria), "
             f"{profile.ablation_epochs} epochs each.",
             "",
         ]
