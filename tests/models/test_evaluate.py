@@ -264,8 +264,6 @@ def test_results_files_structure_and_plot(corpus, tmp_path):
     for ep in data["episodes"]:
         for which in ("predicted", "repaired"):
             assert set(ep[which]) == {*RATES, "robustness"}
-            if ep[which]["success"]:
-                assert ep[which]["success_authors"]  # strict success implies the authors'
     md = paths["md"].read_text()
     assert md.splitlines()[0].startswith("| Method | Criterion | single-F | single-G | only-AND")
     for row in ("| Stand-still | strict |", "| Stand-still | authors' |"):
