@@ -9,7 +9,8 @@ complete (contiguous indices, balanced subsets). The split rules (see :mod:`sche
 - no layout of ``ood0``–``ood3`` appears in ``train``;
 - no canonical formula of ``val``, ``test`` or ``ood0``–``ood3`` appears in ``train``, and the
   ``train``/``val`` formulas lie in their shares of the training pool;
-- every template comes from the split's pool and every layout is of the split's family.
+- every template comes from the split's pool and every layout is of the split's family;
+- episodes that name the same layout id have the same layout geometry.
 
 A corpus without ``train`` (a partial download) cannot be compared with it: the report says so
 in a note instead of a problem.
@@ -17,6 +18,7 @@ in a note instead of a problem.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Iterator
@@ -39,6 +41,7 @@ class EpisodeSummary:
     split: str = ""
     subset: str = ""
     layout_id: str = ""
+    layout_digest: str = ""  # SHA-256 of the layout's geometry (arena, obstacles, zones)
     formula: str = ""
     template_id: str = ""
     robustness: float = math.nan
@@ -120,6 +123,8 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     layout = Layout(
         ep.layout_id, ep.layout_family, ep.arena, tuple(ep.obstacles), tuple(ep.regions)
     )
+    geometry = repr((ep.arena, tuple(ep.obstacles), tuple(ep.regions))).encode()
+    summary.layout_digest = hashlib.sha256(geometry).hexdigest()
     try:
         family = layout_family_of(layout)
     except ValueError as exc:
@@ -198,13 +203,16 @@ def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> 
     layouts: dict[str, set[str]] = defaultdict(set)
     formulas: dict[str, set[str]] = defaultdict(set)
     indices: dict[str, list[int]] = defaultdict(list)
+    by_layout: dict[str, list[EpisodeSummary]] = defaultdict(list)
     for s in summaries:
         if not s.split:
             continue
+        by_layout[s.layout_id].append(s)
         layouts[s.split].add(s.layout_id)
         formulas[s.split].add(s.formula)
         indices[s.split].append(int(Path(s.path).stem.rsplit("_", 1)[1]))
         report.counts.setdefault(s.split, Counter())[s.subset] += 1
+    _same_geometry(by_layout, report)
     _split_rules(layouts, formulas, report)
     for split, idx in indices.items():
         missing = sorted(set(range(max(idx) + 1)) - set(idx))
@@ -216,6 +224,20 @@ def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> 
         counts = report.counts[split]
         if len(idx) >= 5 and (max(counts.values()) - min(counts.values()) > 1 or len(counts) < 5):
             report.problems.append(f"split {split} subsets are unbalanced: {dict(counts)}")
+
+
+def _same_geometry(by_layout: dict[str, list[EpisodeSummary]], report: VerifyReport) -> None:
+    """Episodes naming one layout id must carry one geometry (train's, where train has it)."""
+    for layout_id, episodes in by_layout.items():
+        episodes = [e for e in episodes if e.layout_digest]  # the undecodable are reported
+        if not episodes:
+            continue
+        ref = next((e for e in episodes if e.split == "train"), episodes[0])
+        for e in episodes:
+            if e.layout_digest != ref.layout_digest:
+                report.problems.append(
+                    f"{e.path}: layout {layout_id} differs from the layout of that id in {ref.path}"
+                )
 
 
 def _split_rules(

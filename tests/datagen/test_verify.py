@@ -153,6 +153,19 @@ def test_a_test_episode_on_a_layout_not_in_train_is_found(kit, corpus_copy: Path
     assert result.returncode == 1 and "not train layouts" in result.stdout
 
 
+def test_a_test_episode_on_another_layout_under_a_train_layout_id_is_found(
+    kit, corpus_copy: Path
+) -> None:
+    # The id is a train layout's, the geometry is not: the id alone proves nothing.
+    train_layout = read_episode(corpus_copy / "train/train_000000.mcap", stream=False).layout_id
+    moved = _relabel(kit, corpus_copy, "ood0/ood0_000001.mcap", "test", 6, layout_id=train_layout)
+    report = verify_corpus(corpus_copy)
+    assert report.problems == [
+        f"{moved}: layout {train_layout} differs from the layout of that id in "
+        "train/train_000000.mcap"
+    ], report.format()
+
+
 def test_a_test_formula_seen_in_train_is_found(kit, corpus_copy: Path) -> None:
     # A train episode stored as a test one: a train layout (allowed), a train formula (not).
     moved = _relabel(kit, corpus_copy, "train/train_000001.mcap", "test", 6)
