@@ -180,22 +180,27 @@ def formula_skeleton(formula: str | stl.Formula, regions: bool = True) -> str:
 
 @dataclass(frozen=True)
 class RetrievalWeights:
-    """Weights of the retrieval distance between two episodes.
+    """Weights of the retrieval cost of a training episode for an evaluated one.
 
-    ``d² = start_xy·‖Δp₀‖² + start_yaw·wrap(Δψ₀)² + Σ_z w_z·‖Δc_z‖²`` over the start position
-    p₀ (m), start heading ψ₀ (rad) and the centre c_z (m) of each zone z, with w_z =
-    ``formula_zone`` for the zones the evaluated formula names and ``other_zone`` for the rest.
+    ``cost = start_xy·‖Δp₀‖² + start_yaw·wrap(Δψ₀)² + Σ_z w_z·‖Δc_z‖² + skeleton·m`` over the
+    start position p₀ (m), start heading ψ₀ (rad) and the centre c_z (m) of each zone z, with
+    w_z = ``formula_zone`` for the zones the evaluated formula names and ``other_zone`` for
+    the rest; m counts the skeleton levels that differ (0: the same :func:`formula_skeleton`
+    with region names, 1: the same only up to a renaming of regions, 2: neither). With
+    ``skeleton=inf`` the skeleton decides first and the distance only among equals.
     """
 
     start_xy: float = 1.0  # per m²: the start position decides the first legs
     start_yaw: float = 1.0  # per rad²: 1 rad weighs like 1 m of start offset
     formula_zone: float = 1.0  # per m², zones the evaluated formula names
     other_zone: float = 0.25  # per m², the other zones (they only tell the layout apart)
+    skeleton: float = 16.0  # per differing skeleton level: like 4 m of start offset
 
     def __post_init__(self) -> None:
-        for name in ("start_xy", "start_yaw", "formula_zone", "other_zone"):
+        for name in ("start_xy", "start_yaw", "formula_zone", "other_zone", "skeleton"):
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and np.isfinite(value) and value >= 0):
+            finite = np.isfinite(value) or name == "skeleton"
+            if not (isinstance(value, (int, float)) and finite and value >= 0):
                 raise ValueError(f"retrieval weight {name} must be >= 0, got {value!r}")
 
 
@@ -208,8 +213,8 @@ class Retrieved:
     """The training episode retrieved for one evaluated episode."""
 
     episode_id: str  # the training episode whose expert is replayed
-    tier: str  # which candidates it came from: "regions", "structure" or "any"
-    distance: float  # the retrieval distance (see RetrievalWeights)
+    skeleton: str  # what its formula shares: "regions" (skeleton), "structure" or "none"
+    distance: float  # sqrt of the cost without the skeleton term (see RetrievalWeights)
 
 
 class RetrievalPredictor:
@@ -218,10 +223,13 @@ class RetrievalPredictor:
     The index holds every episode of ``<data_root>/<split>`` (start pose, zone centres,
     formula skeletons, expert trajectory), read once with
     :func:`schemas.episode.read_episode` without the stream. For an evaluated episode the
-    candidates are the training episodes of the same horizon whose formula has the same
-    skeleton with region names (:func:`formula_skeleton`, bounds removed), else the same
-    skeleton up to a renaming of regions, else all of them; the nearest candidate under
-    :class:`RetrievalWeights` is retrieved (ties: the first by file name).
+    training episode of the same horizon with the lowest :class:`RetrievalWeights` cost is
+    retrieved (ties: the first by file name): near in start pose and zone positions, and
+    preferably with the same formula skeleton (:func:`formula_skeleton`, bounds removed) with
+    region names, else up to a renaming of regions. A candidate of another skeleton wins only
+    when it is nearer by more than the skeleton penalty, and it is the fallback when no
+    skeleton matches. (A strict filter, ``skeleton=inf``, scored lower on the ``cpu`` corpus
+    preset: a same-skeleton expert is often from another layout and crosses its racks.)
 
     Its expert stays in the world frame, where the layout's zones and racks are, and is made
     to start at the evaluated start pose by :func:`relocate`: the start offset fades out over
@@ -283,21 +291,21 @@ class RetrievalPredictor:
                 f"no training episode has the horizon {ep.horizon} of {ep.episode_id}"
             )
         phi = stl.parse(ep.formula, regions=None)
-        keys = {
-            "regions": formula_skeleton(phi, regions=True),
-            "structure": formula_skeleton(phi, regions=False),
-        }
-        tier, mask = "any", same_horizon
-        for name, key in keys.items():
-            match = same_horizon & (self._keys[name] == key)
-            if match.any():
-                tier, mask = name, match
-                break
-        idx = np.flatnonzero(mask)
+        idx = np.flatnonzero(same_horizon)
+        differ = np.zeros(len(idx), dtype=np.int64)  # skeleton levels that differ, 0..2
+        for level in ("regions", "structure"):
+            key = formula_skeleton(phi, regions=level == "regions")
+            differ += self._keys[level][idx] != key
         d2 = self._distance2(ep, phi.regions, idx)
-        k = int(np.argmin(d2))  # first minimum: ties go to the first file
+        penalty = self.weights.skeleton
+        if math.isinf(penalty):
+            order = np.lexsort((d2, differ))  # stable: ties go to the first file
+            k = int(order[0])
+        else:
+            k = int(np.argmin(d2 + penalty * differ))  # first minimum: the first file
         i = int(idx[k])
-        return Retrieved(self.episode_ids[i], tier, float(np.sqrt(d2[k]))), i
+        match = ("regions", "structure", "none")[int(differ[k])]
+        return Retrieved(self.episode_ids[i], match, float(np.sqrt(d2[k]))), i
 
     def _distance2(self, ep: Episode, used: Sequence[str], idx: np.ndarray) -> np.ndarray:
         w = self.weights

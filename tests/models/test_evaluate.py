@@ -459,7 +459,7 @@ def test_retrieval_of_a_train_episode_from_itself_returns_its_own_expert(with_tr
     for ep, pred in zip(episodes, preds, strict=True):
         assert np.array_equal(pred, ep.trajectory), ep.episode_id
         got = predictor.retrieve(ep)
-        assert (got.episode_id, got.tier, got.distance) == (ep.episode_id, "regions", 0.0)
+        assert (got.episode_id, got.skeleton, got.distance) == (ep.episode_id, "regions", 0.0)
 
 
 def _test_episodes(root: Path) -> dict[str, Episode]:
@@ -468,31 +468,57 @@ def _test_episodes(root: Path) -> dict[str, Episode]:
     }
 
 
-def test_retrieval_prefers_the_skeleton_with_regions_then_the_structure_then_any(with_train):
+def _expected(query: Episode, train: list[Episode], penalty: float = 16.0) -> tuple[str, str]:
+    """The documented retrieval cost, computed here independently (all zones coincide)."""
+    best = None
+    for ep in train:
+        dx, dy = np.subtract(ep.start_pose[:2], query.start_pose[:2])
+        dpsi = math.remainder(ep.start_pose[2] - query.start_pose[2], 2 * math.pi)
+        level = 0
+        if formula_skeleton(ep.formula) != formula_skeleton(query.formula):
+            level = (
+                1
+                if formula_skeleton(ep.formula, False) == formula_skeleton(query.formula, False)
+                else 2
+            )
+        cost = dx * dx + dy * dy + dpsi * dpsi + penalty * level
+        if best is None or cost < best[0]:
+            best = (cost, ep.episode_id, ("regions", "structure", "none")[level])
+    assert best is not None
+    return best[1], best[2]
+
+
+def _started_at(ep: Episode, start: tuple[float, float, float]) -> Episode:
+    """``ep`` asked from another start pose (its expert moved along, for consistency)."""
+    return dataclasses.replace(ep, start_pose=start, trajectory=relocate(ep.trajectory, start))
+
+
+def test_retrieval_prefers_the_same_skeleton_unless_another_is_much_nearer(with_train):
     predictor = RetrievalPredictor(with_train)
+    train = [read_episode(p) for p in sorted((with_train / "train").glob("*.mcap"))]
     test = _test_episodes(with_train)
-    # F(B): only train_000000 has that skeleton, whatever the distances.
-    got = predictor.retrieve(test[FORMULAS[0]])
-    assert (got.episode_id, got.tier) == ("train_000000", "regions")
-    assert predictor.retrieve(test[FORMULAS[1]]).episode_id == "train_000001"  # G(B)
-    # F(D) and G(B) is F(A) and G(C) with the regions renamed.
-    renamed = dataclasses.replace(
+    renamed = dataclasses.replace(  # F(A) and G(C) of train_000002, regions renamed
         test[FORMULAS[2]], formula="F[20,40](agent in D) and G[50,70](agent in B)"
     )
-    got = predictor.retrieve(renamed)
-    assert (got.episode_id, got.tier) == ("train_000002", "structure")
-    # F(B) and G(B) (one region twice) and F(A) or G(B): no skeleton matches, the nearest of all.
-    for formula in FORMULAS[2:4]:
-        ep = test[formula]
-        got = predictor.retrieve(ep)
-        assert got.tier == "any"
-        dist = {
-            e: np.hypot(*np.subtract(s[:2], ep.start_pose[:2])) ** 2
-            + (s[2] - ep.start_pose[2]) ** 2
-            for e, s in zip(predictor.episode_ids, predictor._starts, strict=True)
-        }
-        assert got.episode_id == min(dist, key=dist.get)
-        assert got.distance == pytest.approx(math.sqrt(dist[got.episode_id]))
+    for query in [*test.values(), renamed]:
+        got = predictor.retrieve(query)
+        assert (got.episode_id, got.skeleton) == _expected(query, train), query.formula
+    got = predictor.retrieve(test[FORMULAS[0]])  # F(B): only train_000000 has it
+    assert (got.episode_id, got.skeleton) == ("train_000000", "regions")
+    # F(B) from (-3.5, 3): train_000000 (F(B), 2.5 m away) beats train_000001 (G(B), 0 m
+    # away, 2 × 16 m² of penalty); from B's centre, train_000003 (G(B), 0 m) beats it.
+    f_b = test[FORMULAS[0]]
+    near_1 = _started_at(f_b, (-3.5, 3.0, 0.0))
+    assert predictor.retrieve(near_1).episode_id == "train_000000"
+    in_b = _started_at(f_b, (5.0, 0.0, 0.0))
+    got = predictor.retrieve(in_b)
+    assert (got.episode_id, got.skeleton, got.distance) == ("train_000003", "none", 0.0)
+    # With an infinite penalty the skeleton decides first.
+    strict = RetrievalPredictor(with_train, weights=RetrievalWeights(skeleton=math.inf))
+    assert strict.retrieve(in_b).episode_id == "train_000000"
+    assert strict.retrieve(renamed).skeleton == "structure"
+    for formula in FORMULAS[2:4]:  # no skeleton matches: the nearest of all
+        assert strict.retrieve(test[formula]).episode_id == _expected(test[formula], train, 0.0)[0]
 
 
 def test_retrieval_ranks_by_start_pose_and_zone_positions(with_train):
