@@ -162,7 +162,9 @@ class BuildConfig:
 
         The preset's value is lowered to :attr:`train_blocks` when the train split is too small
         to hold it (a small ``--episodes``), so that every training layout holds train
-        episodes; an explicit ``train_layouts`` that does not fit is refused instead.
+        episodes; an explicit ``train_layouts`` that does not fit is refused instead. The value
+        is part of the content config: to add train episodes to a corpus whose value was
+        lowered, pass the same ``train_layouts`` explicitly.
         """
         if self.train_layouts is not None:
             return self.train_layouts
