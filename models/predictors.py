@@ -199,8 +199,8 @@ class RetrievalWeights:
     def __post_init__(self) -> None:
         for name in ("start_xy", "start_yaw", "formula_zone", "other_zone", "skeleton"):
             value = getattr(self, name)
-            finite = np.isfinite(value) or name == "skeleton"
-            if not (isinstance(value, (int, float)) and finite and value >= 0):
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not (number and value >= 0 and (math.isfinite(value) or name == "skeleton")):
                 raise ValueError(f"retrieval weight {name} must be >= 0, got {value!r}")
 
 

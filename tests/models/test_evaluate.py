@@ -538,8 +538,9 @@ def test_retrieval_ranks_by_start_pose_and_zone_positions(with_train):
     assert shifted.distance**2 == pytest.approx(near.distance**2 + 9.0 * (2 * 1.0 + 2 * 0.25))
     heavy = RetrievalPredictor(with_train, weights=RetrievalWeights(start_xy=0.0, start_yaw=0.0))
     assert heavy.retrieve(far).distance == pytest.approx(3.0 * math.sqrt(2.5))
-    with pytest.raises(ValueError, match="start_yaw"):
-        RetrievalWeights(start_yaw=-1.0)
+    for bad in ({"start_yaw": -1.0}, {"formula_zone": math.inf}, {"skeleton": "big"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            RetrievalWeights(**bad)
 
 
 def test_evaluator_runs_the_retrieval_predictor_end_to_end(with_train, tmp_path, capsys):
