@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from models.config import PRESETS, get_config
+from models.config import ENCODERS, PRESETS, get_config
 from models.smsp import MODEL_NAMES
 
 Verb = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
@@ -34,6 +34,12 @@ def _add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gamma", type=float, default=None, help="margin γ of the STL hinge")
     p.add_argument("--stl-k", type=float, default=None, help="smooth robustness sharpness k")
     p.add_argument("--image-size", type=_image_size, default=None, help="views resized to HxW")
+    p.add_argument(
+        "--encoder",
+        choices=ENCODERS,
+        default=None,
+        help="images (default), or geometry: obstacles and zones as tokens, a diagnostic bound",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -63,6 +69,8 @@ def _run_train(args: argparse.Namespace) -> int:
     cfg = cfg.replace(loss={k: v for k, v in loss.items() if v is not None})
     if args.image_size is not None:
         cfg = cfg.replace(model={"image_size": args.image_size})
+    if args.encoder is not None:
+        cfg = cfg.replace(model={"encoder": args.encoder})
     result = train(
         args.data,
         model_name=args.model,
@@ -72,9 +80,11 @@ def _run_train(args: argparse.Namespace) -> int:
         resume=args.resume,
         progress=not args.no_progress,
     )
+    unit = " %" if result.selected_on.endswith("success") else ""
     print(
-        f"trained {args.model} for {result.step} steps: last loss {result.last_loss:.4f}, "
-        f"best {result.best_metric:.4f}; checkpoints in {result.run_dir / 'checkpoints'}"
+        f"trained {args.model} for {result.step} steps: last loss {result.last_loss:.4f}; "
+        f"best.pt from step {result.best_step} ({result.selected_on} "
+        f"{result.best_metric:.4g}{unit}); checkpoints in {result.run_dir / 'checkpoints'}"
     )
     return 0
 

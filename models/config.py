@@ -13,9 +13,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 BACKBONES = ("cnn", "swin")
+ENCODERS = ("images", "geometry")
 TEXT_ENCODERS = ("char", "hf")
 ALPHA_MODES = ("scalar", "channel")
 HEADS = ("bounded", "free")
+OBS_REDUCTIONS = ("mean", "sum", "max")
+POSITION_LOSSES = ("mse", "huber")
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -48,6 +51,7 @@ class ModelConfig:
     d_model: int = 64  # d, width of every token
     num_heads: int = 4  # attention heads everywhere
     dropout: float = 0.0  # dropout in attention and FFNs
+    encoder: str = "images"  # "images", or "geometry": obstacles and zones as tokens (diagnostic)
     backbone: str = "cnn"  # "cnn" (small CNN from scratch) or "swin" (timm Swin-B, local weights)
     backbone_weights: str = ""  # path of a local Swin-B state dict (backbone "swin" only)
     cnn_widths: tuple[int, int, int, int] = (16, 32, 48, 64)  # channels of the 4 CNN stages
@@ -114,6 +118,7 @@ class ModelConfig:
             raise ValueError(f"dropout must be < 1, got {self.dropout}")
         if not math.isfinite(self.alpha_init):
             raise ValueError("alpha_init must be finite")
+        _choice(self, "encoder", ENCODERS)
         _choice(self, "backbone", BACKBONES)
         _choice(self, "text_encoder", TEXT_ENCODERS)
         _choice(self, "alpha_mode", ALPHA_MODES)
@@ -142,6 +147,9 @@ class LossConfig:
     stl_k: float = 300.0  # smoothing temperature k of the smooth robustness
     obs_margin: float = 0.05  # metres of clearance beyond the robot radius still penalised
     obs_sharpness: float = 10.0  # β of softplus(β·(margin − sd))/β, in 1/m
+    obs_reduce: str = "mean"  # barrier over time: "mean", "sum" or "max"
+    position_loss: str = "mse"  # rec/end position error: "mse" (m²) or "huber" (on the distance)
+    huber_delta: float = 1.0  # metres where the Huber error turns from quadratic to linear
 
     def __post_init__(self) -> None:
         _non_negative(
@@ -158,12 +166,21 @@ class LossConfig:
             "gamma",
             "obs_margin",
         )
-        _positive(self, "stl_k", "obs_sharpness")
+        _positive(self, "stl_k", "obs_sharpness", "huber_delta")
+        _choice(self, "obs_reduce", OBS_REDUCTIONS)
+        _choice(self, "position_loss", POSITION_LOSSES)
+
+
+SELECTION_METRICS = ("success", "loss")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimiser, schedules and bookkeeping of a training run."""
+    """Optimiser, schedules and bookkeeping of a training run.
+
+    Every schedule is a fraction of the run's optimiser steps (``max_steps``, or ``epochs``
+    times the steps of one epoch), so a run behaves the same whatever the corpus size.
+    """
 
     batch_size: int = 4  # episodes per optimiser step (per process under DDP)
     lr: float = 1e-3  # base learning rate
@@ -172,39 +189,48 @@ class TrainConfig:
     router_weight_decay: float = 1e-3  # small decay of the router keys
     betas: tuple[float, float] = (0.9, 0.95)  # AdamW betas
     epochs: int = 24  # training length when max_steps is 0
-    max_steps: int = 0  # stop after this many optimiser steps (0 = epochs decide)
-    lr_warmup_steps: int = 50  # linear learning-rate warm-up, then cosine decay to 10 %
-    tf_decay_epochs: float = 12.0  # E of ρ(e) = max(0, 1 − e/E), teacher-forcing probability
-    loss_warmup_epochs: float = 4.0  # E_warm of the secondary-weight warm-up r(e)
-    loss_warmup_min: float = 0.1  # r_min
+    max_steps: int = 0  # training length in optimiser steps (0 = epochs decide)
+    lr_warmup: float = 0.05  # fraction of the run of linear lr warm-up, then cosine to 10 %
+    tf_free_from: float = 0.4  # fraction of the run where teacher forcing has fallen to 0
+    loss_warmup: float = 0.1  # fraction of the run over which secondary weights reach 1
+    loss_warmup_min: float = 0.1  # r_min, secondary-weight factor at step 0
+    rollout_gradients: bool = True  # backpropagate through fed-back poses (False: detach them)
     grad_clip: float = 1.0  # max global gradient norm (0 disables)
     log_every: int = 10  # steps between metrics.csv rows
-    val_every: int = 0  # steps between validations (0 = once per epoch)
-    val_batches: int = 8  # batches of the val split per validation (0 = all)
+    val_every: int = 0  # steps between validations (0 = 20 validations over the run)
+    val_batches: int = 8  # batches per validation (0 = all)
+    select_by: str = "success"  # best.pt: highest free-running "success" (ties: loss) or "loss"
     seed: int = 0  # seed of parameter init, shuffling, scheduled sampling and dropout
     num_workers: int = 0  # DataLoader worker processes
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
         _positive(self, "batch_size", "lr", "router_lr_mult", "epochs", "log_every")
-        _positive(self, "tf_decay_epochs", "loss_warmup_min")
+        _positive(self, "loss_warmup_min")
         _non_negative(
             self,
             "weight_decay",
             "router_weight_decay",
             "max_steps",
-            "lr_warmup_steps",
-            "loss_warmup_epochs",
+            "lr_warmup",
+            "tf_free_from",
+            "loss_warmup",
             "grad_clip",
             "val_every",
             "val_batches",
             "seed",
             "num_workers",
         )
+        for name in ("lr_warmup", "tf_free_from", "loss_warmup"):
+            if getattr(self, name) > 1:
+                raise ValueError(
+                    f"TrainConfig.{name} is a fraction of the run, got {getattr(self, name)}"
+                )
         if self.loss_warmup_min > 1:
             raise ValueError(f"loss_warmup_min must be in (0, 1], got {self.loss_warmup_min}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"betas must be two values in [0, 1), got {self.betas}")
+        _choice(self, "select_by", SELECTION_METRICS)
 
 
 @dataclass(frozen=True)
@@ -287,7 +313,11 @@ def paper() -> RunConfig:
             router_weight_decay=1e-3,
             betas=(0.9, 0.95),
             epochs=24,
-            lr_warmup_steps=500,
+            # The paper's schedules at its scale (24 epochs): 500 warm-up steps of ~16k,
+            # teacher forcing decayed over 12 epochs, secondary weights over 4.
+            lr_warmup=0.03,
+            tf_free_from=0.5,
+            loss_warmup=1 / 6,
         ),
     )
 

@@ -7,6 +7,8 @@
 - :class:`TextEncoder`: the canonical formula text → ``L [B, m_text, d]`` (a byte-level
   transformer from scratch, or a local Hugging Face encoder).
 - :class:`PoseRegionEncoder`: start pose and arena → context tokens ``c1, c2``.
+- :class:`GeometryEncoder`: a privileged diagnostic replacing the images: obstacle footprints
+  and zones as tokens ``[B, O + Z, d]``, the upper bound of what the planning head can do.
 - :class:`StructuralEncoder`: Eq. (7), token + interval + depth (+ arity) embeddings of the
   preorder AST, a CLS token and a small transformer → (``[B, d]``, ``[B, L, d]``).
 """
@@ -286,6 +288,77 @@ class PoseRegionEncoder(nn.Module):
         half = (arena[:, 2:] - arena[:, :2]) / 20.0
         c2 = self.region(torch.cat([center, half, limits], dim=-1))
         return torch.stack([c1, c2], dim=1)
+
+
+#: Zone names with an embedding of their own; any other name shares the last row.
+ZONE_NAMES: tuple[str, ...] = ("A", "B", "C", "D")
+
+
+class GeometryEncoder(nn.Module):
+    """Obstacle polygons and zones → memory tokens ``[B, O + Z, d]`` with their mask.
+
+    A diagnostic encoder for the learning ladder: it hands the planner the map the images
+    show, so a model with it measures planning alone. Each obstacle is a DeepSets pooling of
+    its vertices (centroid and offsets, in arena-normalised units); each zone is its name,
+    shape and extent.
+    """
+
+    def __init__(self, d_model: int) -> None:
+        super().__init__()
+        self.vertex = nn.Sequential(nn.Linear(4, d_model), nn.GELU(), nn.Linear(d_model, d_model))
+        self.obstacle = nn.Sequential(nn.GELU(), nn.Linear(d_model, d_model))
+        self.zone = nn.Sequential(nn.Linear(5, d_model), nn.GELU(), nn.Linear(d_model, d_model))
+        self.zone_name = nn.Embedding(len(ZONE_NAMES) + 1, d_model)
+
+    def forward(
+        self,
+        polygons: Tensor,
+        obstacle_mask: Tensor,
+        vertex_mask: Tensor,
+        regions: list[list],
+        arena: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """Tokens and their mask (True where real) for one batch."""
+        half = (arena[:, 2:] - arena[:, :2]) / 2  # [B, 2]
+        vm = vertex_mask[..., None].to(polygons.dtype)
+        centroid = (polygons * vm).sum(2) / vm.sum(2).clamp_min(1.0)  # [B, O, 2]
+        offsets = (polygons - centroid[:, :, None]) / half[:, None, None]
+        feats = torch.cat(
+            [normalize_xy(centroid, arena)[:, :, None].expand_as(offsets), offsets], dim=-1
+        )
+        h = self.vertex(feats).masked_fill(~vertex_mask[..., None], -1e4).amax(2)
+        obstacles = self.obstacle(h) * obstacle_mask[..., None]
+        device = polygons.device
+        z = max((len(r) for r in regions), default=0)
+        zone_feats = torch.zeros(len(regions), z, 5, device=device)
+        names = torch.full((len(regions), z), len(ZONE_NAMES), dtype=torch.long, device=device)
+        zone_mask = torch.zeros(len(regions), z, dtype=torch.bool, device=device)
+        for i, item in enumerate(regions):
+            for j, region in enumerate(item):
+                lo, hi = region_extent(region)
+                zone_feats[i, j] = torch.tensor([*lo, *hi, float(region.radius > 0)])
+                if region.name in ZONE_NAMES:
+                    names[i, j] = ZONE_NAMES.index(region.name)
+                zone_mask[i, j] = True
+        lo_hi = zone_feats[..., :4].reshape(len(regions), z, 2, 2)
+        zone_feats = torch.cat(
+            [normalize_xy(lo_hi, arena).reshape(len(regions), z, 4), zone_feats[..., 4:]], -1
+        )
+        zones = (self.zone(zone_feats) + self.zone_name(names)) * zone_mask[..., None]
+        return torch.cat([obstacles, zones], dim=1), torch.cat([obstacle_mask, zone_mask], dim=1)
+
+
+def region_extent(region) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Axis-aligned bounding box ``((x0, y0), (x1, y1))`` of a :class:`schemas.geometry.Region`."""
+    if region.radius > 0:
+        (cx, cy), r = region.center, region.radius
+        return (cx - r, cy - r), (cx + r, cy + r)
+    if region.vertices:
+        xs = [v[0] for v in region.vertices]
+        ys = [v[1] for v in region.vertices]
+        return (min(xs), min(ys)), (max(xs), max(ys))
+    (cx, cy), (sx, sy) = region.center, region.size
+    return (cx - sx / 2, cy - sy / 2), (cx + sx / 2, cy + sy / 2)
 
 
 def normalize_xy(xy: Tensor, arena: Tensor) -> Tensor:

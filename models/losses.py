@@ -96,10 +96,25 @@ def clearance_torch(points: Tensor, batch: Mapping[str, Any]) -> Tensor:
 
 
 def obstacle_loss(pred: Tensor, batch: Mapping[str, Any], cfg: LossConfig) -> Tensor:
-    """Mean barrier ``softplus(β·(m − clearance))/β`` over steps and batch."""
+    """Barrier ``softplus(β·(m − clearance))/β`` per step, reduced over time by
+    ``cfg.obs_reduce`` (mean, sum or max) and averaged over the batch."""
     sd = clearance_torch(pred[..., :2], batch)
     beta = cfg.obs_sharpness
-    return (F.softplus(beta * (cfg.obs_margin - sd)) / beta).mean()
+    barrier = F.softplus(beta * (cfg.obs_margin - sd)) / beta  # [B, T]
+    if cfg.obs_reduce == "sum":
+        return barrier.sum(-1).mean()
+    if cfg.obs_reduce == "max":
+        return barrier.amax(-1).mean()
+    return barrier.mean()
+
+
+def position_error(dxy: Tensor, cfg: LossConfig) -> Tensor:
+    """Per-pose position error of ``dxy [..., 2]``: squared metres, or Huber on the distance."""
+    if cfg.position_loss == "huber":
+        dist = _safe_norm(dxy)
+        delta = cfg.huber_delta
+        return torch.where(dist <= delta, 0.5 * dist * dist, delta * (dist - 0.5 * delta))
+    return (dxy * dxy).sum(-1)
 
 
 def feasibility_loss(pred: Tensor, start: Tensor, limits: Tensor, lambda_psi: float) -> Tensor:
@@ -156,8 +171,8 @@ def composite_loss(
         raise ValueError(f"predictions {tuple(pred.shape)} and ground truth {tuple(gt.shape)}")
     dxy = pred[..., :2] - gt[..., :2]
     dpsi = wrap_angle_torch(pred[..., 2] - gt[..., 2])
-    rec = ((dxy * dxy).sum(-1) + dpsi * dpsi).mean()
-    end = (dxy[:, -1] * dxy[:, -1]).sum(-1).mean()
+    rec = (position_error(dxy, cfg) + dpsi * dpsi).mean()
+    end = position_error(dxy[:, -1], cfg).mean()
     obs = obstacle_loss(pred, batch, cfg)
     feas = feasibility_loss(pred, batch["start_pose"], batch["limits"], cfg.lambda_psi)
     rho = smooth_robustness(pred, batch, cfg.stl_k)
@@ -177,11 +192,14 @@ def composite_loss(
     return LossOutput(total, terms, rho)
 
 
-def schedule(epoch: float, cfg: TrainConfig) -> tuple[float, float]:
-    """``(ρ, r)`` at (fractional) ``epoch``: teacher forcing ``max(0, 1 − e/E)`` and the
-    secondary-weight factor rising linearly from ``r_min`` to 1 over ``E_warm`` epochs."""
-    tf = max(0.0, 1.0 - epoch / cfg.tf_decay_epochs)
-    if cfg.loss_warmup_epochs <= 0:
+def schedule(progress: float, cfg: TrainConfig) -> tuple[float, float]:
+    """``(ρ, r)`` at ``progress`` (fraction of the run's steps done, in [0, 1]).
+
+    Teacher forcing falls linearly from 1 to 0 at ``tf_free_from`` (free running after), and
+    the secondary-weight factor rises linearly from ``r_min`` to 1 over ``loss_warmup``.
+    """
+    tf = 0.0 if cfg.tf_free_from <= 0 else max(0.0, 1.0 - progress / cfg.tf_free_from)
+    if cfg.loss_warmup <= 0:
         return tf, 1.0
-    frac = min(1.0, max(0.0, epoch / cfg.loss_warmup_epochs))
+    frac = min(1.0, max(0.0, progress / cfg.loss_warmup))
     return tf, cfg.loss_warmup_min + (1.0 - cfg.loss_warmup_min) * frac

@@ -12,8 +12,9 @@ limits by construction; the ``free`` head leaves deltas unbounded and relies on 
 feasibility loss. Yaw is wrapped to (−π, π].
 
 Scheduled sampling (§V-B). With probability ``ρ`` a step is fed the ground-truth pose,
-otherwise the model's own (detached) previous prediction; ``ρ = 1`` runs all steps in one
-teacher-forced pass, ``ρ < 1`` decodes step by step through the KV cache.
+otherwise the model's own previous prediction (gradients flow through it unless the trainer
+detaches it); ``ρ = 1`` runs all steps in one teacher-forced pass, ``ρ < 1`` decodes step by
+step through the KV cache.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from torch import Tensor, nn
 from models.config import ModelConfig
 from models.decoder import TrajectoryDecoder
 from models.encoders import (
+    GeometryEncoder,
     ImageEncoder,
     PoseRegionEncoder,
     StructuralEncoder,
@@ -70,7 +72,10 @@ class SMSP(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.use_moe = use_moe and cfg.moe_layers > 0
-        self.image_encoder = ImageEncoder(cfg)
+        if cfg.encoder == "geometry":
+            self.geometry_encoder = GeometryEncoder(cfg.d_model)
+        else:
+            self.image_encoder = ImageEncoder(cfg)
         self.text_encoder = TextEncoder(cfg)
         self.context_encoder = PoseRegionEncoder(cfg.d_model)
         self.structural_encoder = StructuralEncoder(cfg)
@@ -88,7 +93,17 @@ class SMSP(nn.Module):
         if horizon != self.cfg.horizon:
             raise ValueError(f"batch horizon {horizon} differs from the model's {self.cfg.horizon}")
         device = self.head.weight.device
-        v = self.image_encoder(batch["images"])
+        if self.cfg.encoder == "geometry":
+            v, v_mask = self.geometry_encoder(
+                batch["obstacles"],
+                batch["obstacle_mask"],
+                batch["vertex_mask"],
+                list(batch["regions"]),
+                batch["arena"],
+            )
+        else:
+            v = self.image_encoder(batch["images"])
+            v_mask = torch.ones(v.shape[:2], dtype=torch.bool, device=device)
         text = self.text_encoder(list(batch["formula"]))
         ctx = self.context_encoder(batch["start_pose"], batch["arena"], batch["limits"])
         cls, s = self.structural_encoder(
@@ -106,10 +121,11 @@ class SMSP(nn.Module):
         ).to(device)
         tokens = torch.cat(parts, dim=1) + self.memory_type(types)
         b = tokens.shape[0]
-        ones = torch.ones(b, tokens.shape[1] - (s.shape[1] if self.cfg.struct_in_memory else 0))
-        mask = ones.to(device=device, dtype=torch.bool)
+        rest = sum(p.shape[1] for p in parts[1:4])  # text, context and CLS are always real
+        masks = [v_mask, torch.ones(b, rest, dtype=torch.bool, device=device)]
         if self.cfg.struct_in_memory:
-            mask = torch.cat([mask, batch["stl_mask"].to(torch.bool)], dim=1)
+            masks.append(batch["stl_mask"].to(device=device, dtype=torch.bool))
+        mask = torch.cat(masks, dim=1)
         buckets = batch_buckets(batch["stl_tokens"], horizon, self.cfg.num_bands).to(device)
         return Memory(tokens, mask, buckets, cls)
 
@@ -139,8 +155,13 @@ class SMSP(nn.Module):
         teacher_forcing: float = 1.0,
         generator: torch.Generator | None = None,
         memory: Memory | None = None,
+        detach_feedback: bool = False,
     ) -> ModelOutput:
-        """Training pass: predictions for ``t = 1..T`` with scheduled sampling at rate ρ."""
+        """Training pass: predictions for ``t = 1..T`` with scheduled sampling at rate ρ.
+
+        With ``detach_feedback`` the poses fed back are detached, so a step's loss reaches
+        only its own delta; by default gradients flow through the whole rollout.
+        """
         if not 0.0 <= teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be in [0, 1], got {teacher_forcing}")
         mem = self.encode(batch) if memory is None else memory
@@ -151,7 +172,7 @@ class SMSP(nn.Module):
             raise ValueError(f"trajectory has {gt.shape[1]} steps, expected {self.cfg.horizon}")
         coins = torch.rand(gt.shape[:2], generator=generator, device="cpu").to(gt.device)
         use_gt = coins < teacher_forcing
-        return self._autoregressive(batch, mem, gt, use_gt)
+        return self._autoregressive(batch, mem, gt, use_gt, detach_feedback)
 
     def _teacher_forced(self, batch: Mapping[str, Any], mem: Memory) -> ModelOutput:
         gt = batch["trajectory"]
@@ -168,6 +189,7 @@ class SMSP(nn.Module):
         mem: Memory,
         gt: Tensor | None,
         use_gt: Tensor | None,
+        detach_feedback: bool = False,
     ) -> ModelOutput:
         cache = self.decoder.init_cache(mem.tokens, mem.mask, mem.buckets)
         prev = batch["start_pose"][:, None]
@@ -178,7 +200,7 @@ class SMSP(nn.Module):
             h = self.decoder.step(x, cache)
             pose = self._step_pose(prev, self.head(h), limits)
             out.append(pose)
-            prev = pose.detach()
+            prev = pose.detach() if detach_feedback else pose
             if gt is not None and use_gt is not None:
                 prev = torch.where(use_gt[:, i, None, None], gt[:, i : i + 1], prev)
         return ModelOutput(torch.cat(out, dim=1), self.decoder.routing(cache))

@@ -37,9 +37,10 @@ from loaders.collate import collate_episodes
 from loaders.dataset import EpisodeDataset, LookaheadBatches
 from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
+from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 METRIC_FIELDS = (
     "step",
     "epoch",
@@ -58,7 +59,13 @@ METRIC_FIELDS = (
     "warm",
     "lr",
     "samples_per_s",
+    "success",
+    "stl_ok",
+    "collision_free",
+    "feasible",
 )
+#: Exact free-running rates (percent) in validation rows of metrics.csv.
+SCORE_FIELDS = ("success", "stl_ok", "collision_free", "feasible")
 
 
 class TrainingError(RuntimeError):
@@ -197,7 +204,9 @@ class TrainResult:
     run_dir: Path  # the run folder
     step: int  # optimiser steps done
     last_loss: float  # training loss of the last step
-    best_metric: float  # best validation (or training) loss seen
+    best_metric: float  # the selection metric of best.pt (success in %, or loss)
+    best_step: int  # the step best.pt was saved at (0: none yet)
+    selected_on: str  # what best.pt was selected on, e.g. "val success"
     history: list[dict[str, float]]  # the logged training rows
 
 
@@ -212,7 +221,12 @@ def train_step(
 ) -> LossOutput:
     """One optimiser step on a collated batch (already on the model's device)."""
     model.train()
-    out = model(batch, teacher_forcing=tf_prob, generator=generator)
+    out = model(
+        batch,
+        teacher_forcing=tf_prob,
+        generator=generator,
+        detach_feedback=not cfg.train.rollout_gradients,
+    )
     core: SMSP = model.module if hasattr(model, "module") else model  # type: ignore[assignment]
     loss = composite_loss(
         out.trajectory, batch, out.routing, cfg.loss, core.cfg.num_buckets, warm=warm
@@ -280,7 +294,9 @@ class Trainer:
             saved = RunConfig.from_dict(state["config"])
             ours = config.to_dict()
             mine = saved.to_dict()
-            for key in ("max_steps", "num_workers"):  # may change between sessions
+            # Worker count may change between sessions; the run length may not, since every
+            # schedule spans it.
+            for key in ("num_workers",):
                 mine["train"][key] = ours["train"][key]
             if mine != ours:
                 diff = [
@@ -298,7 +314,8 @@ class Trainer:
         self.optimizer = make_optimizer(self.model, config)
         self.generator = torch.Generator().manual_seed(config.train.seed * 1000 + self.rank)
         self.step = 0
-        self.best = math.inf
+        self.best: list[float] = [math.inf, math.inf]  # lexicographic key, lower is better
+        self.best_step = 0
         self.rng_state: dict[str, Any] | None = None
         self._state = state
 
@@ -320,7 +337,8 @@ class Trainer:
                 "model_name": self.model_name,
                 "config": self.cfg.to_dict(),
                 "step": self.step,
-                "best": self.best,
+                "best": list(self.best),
+                "best_step": self.best_step,
                 "model": self._core().state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
@@ -330,8 +348,18 @@ class Trainer:
 
     # -- loops --------------------------------------------------------------------------------
 
-    def fit(self, train_data: Dataset, val_data: Dataset | None = None) -> TrainResult:
-        """Train until ``max_steps`` (or ``epochs``) and return where the run ended."""
+    def fit(
+        self, train_data: Dataset, val_data: Dataset | None = None, stop_at: int | None = None
+    ) -> TrainResult:
+        """Train until ``max_steps`` (or ``epochs``) and return where the run ended.
+
+        Args:
+            train_data: the training episodes.
+            val_data: held-out episodes for checkpoint selection; without them best.pt is
+                selected on free-running rollouts of training episodes.
+            stop_at: stop after this many steps with ``last.pt`` saved, as an interrupted run
+                would (``resume`` continues it); the schedules still span the whole run.
+        """
         t = self.cfg.train
         n = len(train_data)  # type: ignore[arg-type]
         per_step = t.batch_size * self.world
@@ -340,19 +368,18 @@ class Trainer:
             raise TrainingError(
                 f"{n} training episodes are fewer than one batch of {per_step} episodes"
             )
-        # The learning-rate schedule spans the configured epochs; max_steps only stops early,
-        # so a run stopped and resumed follows the same schedule as one run straight through.
-        planned = t.epochs * steps_per_epoch
-        total = t.max_steps or planned
+        # Every schedule spans the run's steps, so a small corpus does not compress them.
+        total = t.max_steps or t.epochs * steps_per_epoch
         scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, WarmupCosine(t.lr_warmup_steps, planned)
+            self.optimizer, WarmupCosine(round(t.lr_warmup * total), total)
         )
         if self._state is not None:
             self._core().load_state_dict(self._state["model"])
             self.optimizer.load_state_dict(self._state["optimizer"])
             scheduler.load_state_dict(self._state["scheduler"])
             self.step = int(self._state["step"])
-            self.best = float(self._state["best"])
+            self.best = [float(v) for v in self._state["best"]]
+            self.best_step = int(self._state["best_step"])
             self.generator.set_state(self._state["rng"]["sampling"])
             self.rng_state = self._state["rng"]
         if self.world > 1:
@@ -374,7 +401,8 @@ class Trainer:
                 torch.set_rng_state(self.rng_state["torch"])
                 if "cuda" in self.rng_state and self.device.type == "cuda":
                     torch.cuda.set_rng_state(self.rng_state["cuda"], self.device)
-            return self._loop(train_data, val_data, scheduler, steps_per_epoch, total)
+            end = total if stop_at is None else min(total, int(stop_at))
+            return self._loop(train_data, val_data, scheduler, steps_per_epoch, total, end)
 
     def _loader(self, data: Dataset, epoch: int, skip: int, shuffle: bool) -> DataLoader:
         t = self.cfg.train
@@ -403,24 +431,25 @@ class Trainer:
         scheduler: Any,
         steps_per_epoch: int,
         total: int,
+        end: int,
     ) -> TrainResult:
         t = self.cfg.train
         metrics = _MetricsFile(self.run_dir / "metrics.csv") if self.rank == 0 else None
         writer = _tensorboard(self.run_dir) if self.rank == 0 else None
         history: list[dict[str, float]] = []
         bar = _progress(total, self.step, self.progress)
+        val_every = t.val_every or max(1, total // 20)
         last_loss = math.nan
-        window: list[float] = []
         tic, seen = time.perf_counter(), 0
         try:
-            while self.step < total:
+            while self.step < end:
                 epoch = self.step // steps_per_epoch
                 skip = self.step - epoch * steps_per_epoch
                 for raw in self._loader(train_data, epoch, skip, shuffle=True):
-                    if self.step >= total:
+                    if self.step >= end:
                         break
                     batch = batch_to(raw, self.device)
-                    tf_prob, warm = schedule(self.step / steps_per_epoch, t)
+                    tf_prob, warm = schedule(self.step / total, t)
                     loss = train_step(
                         self.model, batch, self.optimizer, self.cfg, tf_prob, warm, self.generator
                     )
@@ -428,11 +457,10 @@ class Trainer:
                     self.step += 1
                     seen += batch["trajectory"].shape[0] * self.world
                     last_loss = float(loss.total.detach())
-                    window.append(last_loss)
                     if bar is not None:
                         bar.update(1)
                         bar.set_postfix(loss=f"{last_loss:.3f}")
-                    if self.step % t.log_every == 0 or self.step == total:
+                    if self.step % t.log_every == 0 or self.step == end:
                         rate = seen / max(time.perf_counter() - tic, 1e-9)
                         row = self._row("train", loss, tf_prob, warm, rate, steps_per_epoch)
                         history.append(row)
@@ -443,15 +471,18 @@ class Trainer:
                                 if key not in ("step", "split", "epoch"):
                                     writer.add_scalar(f"train/{key}", value, self.step)
                         tic, seen = time.perf_counter(), 0
-                    end_of_epoch = self.step % steps_per_epoch == 0
-                    due = self.step % t.val_every == 0 if t.val_every else end_of_epoch
-                    if due or self.step == total:
-                        metric = self._validate(val_data, metrics, writer, steps_per_epoch)
-                        if metric is None:
-                            metric = sum(window) / len(window)
-                        window = []
-                        if metric < self.best:
-                            self.best = metric
+                    if self.step % val_every == 0 or self.step == end:
+                        held_out = val_data is not None and len(val_data) > 0  # type: ignore[arg-type]
+                        scores = self._validate(
+                            val_data if held_out else train_data,
+                            "val" if held_out else "train_free",
+                            metrics,
+                            writer,
+                            steps_per_epoch,
+                        )
+                        key = self._selection_key(scores)
+                        if key < self.best:
+                            self.best, self.best_step = key, self.step
                             self._save("best.pt", scheduler)
                         self._save("last.pt", scheduler)
         finally:
@@ -459,7 +490,28 @@ class Trainer:
                 bar.close()
             if writer is not None:
                 writer.close()
-        return TrainResult(self.run_dir, self.step, last_loss, self.best, history)
+        return TrainResult(
+            self.run_dir,
+            self.step,
+            last_loss,
+            self._best_value(),
+            self.best_step,
+            self._selected_on(val_data),
+            history,
+        )
+
+    def _selection_key(self, scores: Mapping[str, float]) -> list[float]:
+        if self.cfg.train.select_by == "success":
+            return [-scores["success"], scores["loss"]]
+        return [scores["loss"], -scores["success"]]
+
+    def _best_value(self) -> float:
+        first = self.best[0]
+        return -first if self.cfg.train.select_by == "success" else first
+
+    def _selected_on(self, val_data: Dataset | None) -> str:
+        split = "val" if val_data is not None and len(val_data) else "train (free-running)"  # type: ignore[arg-type]
+        return f"{split} {self.cfg.train.select_by}"
 
     def _row(
         self,
@@ -488,11 +540,13 @@ class Trainer:
         return row
 
     def _validate(
-        self, data: Dataset | None, metrics: Any, writer: Any, steps_per_epoch: int
-    ) -> float | None:
-        """Free-running validation loss (teacher forcing 0, full weights); None without data."""
-        if data is None:
-            return None
+        self, data: Dataset, split: str, metrics: Any, writer: Any, steps_per_epoch: int
+    ) -> dict[str, float]:
+        """Free-running scores (teacher forcing 0, full loss weights) on ``data``.
+
+        Returns the mean loss terms and the exact success rates in percent (``success``,
+        ``stl_ok``, ``collision_free``, ``feasible``), as ``smsp eval`` scores them.
+        """
         core = self._core()
         core.eval()
         totals: dict[str, float] = {}
@@ -514,6 +568,10 @@ class Trainer:
                     "rho": loss.rho.mean(),
                 }.items():
                     totals[key] = totals.get(key, 0.0) + float(value) * b
+                for cert in batch_certificates(out.trajectory, batch):
+                    for key in SCORE_FIELDS:
+                        ok = cert.success if key == "success" else getattr(cert, key)
+                        totals[key] = totals.get(key, 0.0) + 100.0 * float(ok)
                 count += b
         core.train()
         if self.world > 1:  # every rank saw its own shard: sum over ranks so all agree on best
@@ -527,12 +585,12 @@ class Trainer:
             totals = dict(zip(keys, packed[:-1].tolist(), strict=True))
             count = int(packed[-1].item())
         if count == 0:
-            return None
+            raise TrainingError(f"validation on {split} saw no episode")
         mean = {k: v / count for k, v in totals.items()}
         row = {
             "step": self.step,
             "epoch": round(self.step / steps_per_epoch, 4),
-            "split": "val",
+            "split": split,
             **{k: mean.get(k, 0.0) for k in METRIC_FIELDS if k in mean},
             "tf_prob": 0.0,
             "warm": 1.0,
@@ -542,9 +600,9 @@ class Trainer:
         if metrics is not None:
             metrics.write(row)
         if writer is not None:
-            for key in ("loss", "stl", "obs", "rho"):
-                writer.add_scalar(f"val/{key}", mean.get(key, 0.0), self.step)
-        return mean["loss"]
+            for key in ("loss", "stl", "obs", "rho", *SCORE_FIELDS):
+                writer.add_scalar(f"{split}/{key}", mean.get(key, 0.0), self.step)
+        return mean
 
 
 class _MetricsFile:

@@ -159,9 +159,13 @@ def test_full_loss_gives_every_parameter_group_a_gradient():
         assert all(p.grad is not None for p in group["params"]), group["name"]
 
 
-def test_schedules():
-    cfg = TrainConfig(tf_decay_epochs=10, loss_warmup_epochs=4, loss_warmup_min=0.2)
+def test_schedules_are_fractions_of_the_run():
+    cfg = TrainConfig(tf_free_from=0.5, loss_warmup=0.2, loss_warmup_min=0.2)
     assert schedule(0, cfg) == (1.0, pytest.approx(0.2))
-    tf, warm = schedule(2, cfg)
+    tf, warm = schedule(0.1, cfg)
     assert tf == pytest.approx(0.8) and warm == pytest.approx(0.6)
-    assert schedule(20, cfg) == (0.0, 1.0)
+    assert schedule(0.5, cfg) == (0.0, 1.0)
+    assert schedule(1.0, cfg) == (0.0, 1.0)
+    assert schedule(0.3, TrainConfig(tf_free_from=0.0, loss_warmup=0.0)) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="fraction of the run"):
+        TrainConfig(tf_free_from=12)

@@ -398,3 +398,26 @@ def test_hand_made_expert_paths_satisfy_their_formulas():
     full = torch.cat([batch["start_pose"][:, None], batch["trajectory"]], 1).numpy()
     for i, text in enumerate(batch["formula"]):
         assert robustness(parse(text), predicate_signals(full[i], REGIONS)) > 0.2
+
+
+def test_geometry_encoder_reads_the_map_and_not_the_images():
+    model = build_model("smsp", small_config(encoder="geometry"), seed=0).eval()
+    batch = make_batch(2, seed=1)
+    base = model.generate(batch).trajectory
+    blank = dict(batch, images=torch.zeros_like(batch["images"]))
+    assert torch.equal(model.generate(blank).trajectory, base)
+    moved = dict(batch, obstacles=batch["obstacles"] + torch.tensor([2.0, -1.0]))
+    assert not torch.allclose(model.generate(moved).trajectory, base)
+    zones = [
+        [r if r.name != "A" else Region.circle("A", (5.0, 5.0), 1.0) for r in rs]
+        for rs in batch["regions"]
+    ]
+    assert not torch.allclose(model.generate(dict(batch, regions=zones)).trajectory, base)
+    # Padded obstacles are masked out: adding an all-padding obstacle changes nothing.
+    pad = dict(
+        batch,
+        obstacles=torch.cat([batch["obstacles"], torch.zeros(2, 1, 5, 2)], 1),
+        obstacle_mask=torch.cat([batch["obstacle_mask"], torch.zeros(2, 1, dtype=torch.bool)], 1),
+        vertex_mask=torch.cat([batch["vertex_mask"], torch.zeros(2, 1, 5, dtype=torch.bool)], 1),
+    )
+    assert torch.allclose(model.generate(pad).trajectory, base, atol=1e-5)

@@ -14,6 +14,7 @@ from models.config import RunConfig, TrainConfig
 from models.losses import composite_loss
 from models.smsp import build_model
 from models.train import (
+    CHECKPOINT_FORMAT,
     Trainer,
     TrainingError,
     load_checkpoint,
@@ -54,9 +55,9 @@ def _config(**train) -> RunConfig:
         batch_size=2,
         lr=1e-3,
         epochs=3,
-        lr_warmup_steps=2,
-        tf_decay_epochs=1.0,  # teacher forcing below 1 after the first step: sequential decoding
-        loss_warmup_epochs=1.0,
+        lr_warmup=0.2,
+        tf_free_from=0.5,  # teacher forcing below 1 after the first step: sequential decoding
+        loss_warmup=0.5,
         log_every=1,
         seed=3,
     )
@@ -75,8 +76,8 @@ def test_trainer_checkpoints_and_resumes_exactly(tmp_path):
     res_a = straight.fit(items, val)
     assert res_a.step == 5
 
-    first = Trainer("smsp", _config(max_steps=2), tmp_path / "b", progress=False)
-    assert first.fit(items, val).step == 2
+    first = Trainer("smsp", _config(max_steps=5), tmp_path / "b", progress=False)
+    assert first.fit(items, val, stop_at=2).step == 2
     resumed = Trainer("smsp", _config(max_steps=5), tmp_path / "b", resume=True, progress=False)
     res_b = resumed.fit(items, val)
     assert res_b.step == 5
@@ -100,13 +101,72 @@ def test_trainer_checkpoints_and_resumes_exactly(tmp_path):
         assert all(r[key] != "" for r in train_rows), key
 
 
+def _rows(path):
+    with path.open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_schedules_span_the_run_whatever_the_corpus_size(tmp_path):
+    # 4 and 12 episodes give 2 and 6 steps an epoch: the schedules over 12 steps are the same.
+    cfg = _config(max_steps=12, batch_size=2, epochs=1)
+    logged = []
+    for n in (4, 12):
+        Trainer("baseline", cfg, tmp_path / str(n), progress=False).fit(make_items(n, seed=n))
+        rows = [r for r in _rows(tmp_path / str(n) / "metrics.csv") if r["split"] == "train"]
+        logged.append([(r["step"], r["tf_prob"], r["warm"], r["lr"]) for r in rows])
+    assert logged[0] == logged[1]
+    tf = [float(row[1]) for row in logged[0]]
+    assert tf[0] == 1.0 and tf[5] > 0 and tf[6:] == [0.0] * 6  # free from 50 % of the run
+    lr = [float(row[3]) for row in logged[0]]
+    # Logged after the step: warm-up peaks at step 1 of 2, then the cosine falls to 10 %.
+    assert lr[0] == max(lr) and lr == sorted(lr, reverse=True)
+    assert lr[-1] == pytest.approx(0.1 * max(lr))
+
+
+@pytest.mark.parametrize("with_val", [True, False])
+def test_best_checkpoint_is_the_best_free_running_validation(tmp_path, with_val):
+    cfg = _config(max_steps=6, val_every=2, val_batches=0)
+    trainer = Trainer("smsp", cfg, tmp_path, progress=False)
+    result = trainer.fit(make_items(4, seed=1), make_items(2, seed=2) if with_val else None)
+    split = "val" if with_val else "train_free"
+    rows = [r for r in _rows(tmp_path / "metrics.csv") if r["split"] == split]
+    assert [int(r["step"]) for r in rows] == [2, 4, 6]
+    for key in ("success", "stl_ok", "collision_free", "feasible"):
+        assert all(0.0 <= float(r[key]) <= 100.0 for r in rows), key
+    # Highest success first, then lowest free-running loss; the first such row wins ties.
+    best = min(rows, key=lambda r: (-float(r["success"]), float(r["loss"]), int(r["step"])))
+    ckpt = load_checkpoint(tmp_path / "checkpoints" / "best.pt")
+    assert ckpt["step"] == result.best_step == int(best["step"])
+    assert result.best_metric == pytest.approx(float(best["success"]))
+    assert result.selected_on == ("val success" if with_val else "train (free-running) success")
+    assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["step"] == 6
+
+
+def test_free_running_scores_are_the_exact_checks():
+    from models.scoring import batch_certificates
+
+    batch = make_batch(2, seed=3)
+    expert = batch_certificates(batch["trajectory"], batch)
+    assert all(c.stl_ok and c.robustness > 0 for c in expert)
+    through = batch["trajectory"].clone()
+    through[:, 40, :2] = torch.tensor([-4.0, 0.0])  # the centre of the second obstacle
+    assert not any(c.collision_free or c.success for c in batch_certificates(through, batch))
+    far = batch["trajectory"].clone()
+    far[:, :, :2] += 100.0  # outside the arena and every region, with a 100 m first step
+    assert not any(c.stl_ok or c.feasible for c in batch_certificates(far, batch))
+    nan = torch.full_like(far, float("nan"))
+    assert not any(c.success for c in batch_certificates(nan, batch))
+
+
 def test_resume_refuses_a_different_configuration(tmp_path):
     items = make_items(4)
     Trainer("smsp", _config(max_steps=1), tmp_path, progress=False).fit(items)
     with pytest.raises(TrainingError, match="train.lr"):
         Trainer("smsp", _config(max_steps=2, lr=5e-4), tmp_path, resume=True)
     with pytest.raises(TrainingError, match="baseline"):
-        Trainer("baseline", _config(max_steps=2), tmp_path, resume=True)
+        Trainer("baseline", _config(max_steps=1), tmp_path, resume=True)
+    with pytest.raises(TrainingError, match="train.max_steps"):  # the schedules span the run
+        Trainer("smsp", _config(max_steps=2), tmp_path, resume=True)
 
 
 def test_checkpoints_cannot_run_code(tmp_path):
@@ -115,10 +175,10 @@ def test_checkpoints_cannot_run_code(tmp_path):
             return (print, ("side effect",))
 
     path = tmp_path / "evil.pt"
-    torch.save({"format": 1, "payload": Payload()}, path)
+    torch.save({"format": CHECKPOINT_FORMAT, "payload": Payload()}, path)
     with pytest.raises(TrainingError, match="cannot read checkpoint"):
         load_checkpoint(path)
-    save_checkpoint(tmp_path / "ok.pt", {"format": 1, "w": torch.ones(2)})
+    save_checkpoint(tmp_path / "ok.pt", {"format": CHECKPOINT_FORMAT, "w": torch.ones(2)})
     assert list(tmp_path.glob(".*tmp*")) == []
     assert torch.equal(load_checkpoint(tmp_path / "ok.pt")["w"], torch.ones(2))
 
@@ -139,7 +199,7 @@ def test_too_few_episodes_for_a_batch(tmp_path):
 
 
 def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
-    """Two gloo processes train one model: the same checkpoint, the same best validation loss."""
+    """Two gloo processes train one model: the same checkpoint, the same best validation."""
     import os
     import re
     import subprocess
@@ -202,8 +262,8 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
         check=False,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
-    best = re.findall(r"best ([0-9.]+)", proc.stdout)
-    assert len(best) == 2 and best[0] == best[1]
+    best = re.findall(r"best\.pt from step (\d+) \(val success ([0-9.]+) %\)", proc.stdout)
+    assert len(best) == 2 and best[0] == best[1], proc.stdout
     with (run_dir / "metrics.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert [int(r["step"]) for r in rows if r["split"] == "train"][-1] == 2
