@@ -8,8 +8,9 @@ Writes under ``results/<profile>/``: the corpus, one run folder per trained mode
 folder per model and per reference predictor (expert, stand-still, retrieval of the nearest
 training expert), ``table1.md`` (the paper's Table I over ``schemas.splits.EVAL_SPLITS``, a
 row per method and criterion: strict and the authors'), ``table2.md`` (the γ / k / resolution
-ablations of Table II, All on val and test, both criteria) and ``comparison.png``. Every step
-resumes: re-running skips a built corpus, continues a training run from its last checkpoint
+ablations of Table II, All on val and test, both criteria), ``comparison.png`` and
+``learning_curves.png`` (free-running validation success against optimiser steps; the ladder's
+rows also include S-MSP given the map as tokens, ``--encoder geometry``). Every step resumes: re-running skips a built corpus, continues a training run from its last checkpoint
 and reuses finished evaluations (re-running those written in an older results format).
 """
 
@@ -31,13 +32,14 @@ class Profile:
 
     corpus: list[str]  # extra `datagen build` arguments
     model_config: str  # `smsp train --config`
-    epochs: int  # epochs of the main runs
+    epochs: int  # epochs of the main runs (when steps is None)
     batch_size: int  # episodes per step
     ablation_epochs: int  # epochs of each ablation run (0: no ablations)
     gammas: tuple[float, ...] = (0.0, 0.2, 1.0)  # Table IIa
     ks: tuple[float, ...] = (10.0, 300.0, 10000.0)  # Table IIb
     image_sizes: tuple[str, ...] = ()  # Table IIc (HxW); the first is the default
-    max_steps: int | None = None  # hard cap on optimiser steps (smoke runs)
+    steps: int | None = None  # length of the main runs in optimiser steps (None: epochs)
+    ablation_steps: int | None = None  # length of each ablation run (None: ablation_epochs)
     eval_limit: int | None = None  # first N episodes per split
     extra_train: list[str] = field(default_factory=list)
 
@@ -65,7 +67,8 @@ PROFILES: dict[str, Profile] = {
         gammas=(0.0, 0.2),
         ks=(10.0, 300.0),
         image_sizes=("64x96", "96x144"),
-        max_steps=2,
+        steps=2,
+        ablation_steps=2,
     ),
     "cpu": Profile(
         corpus=["--preset", "cpu"],
@@ -74,6 +77,10 @@ PROFILES: dict[str, Profile] = {
         batch_size=16,
         ablation_epochs=4,
         image_sizes=("96x144", "64x96"),
+        # About an hour per model on 2 CPU cores (40 % teacher-forced at ~35 samples/s, the
+        # rest free-running at ~14), i.e. ~120 passes over the 400 training episodes.
+        steps=3000,
+        ablation_steps=750,
     ),
     "paper": Profile(
         corpus=["--preset", "v1"],
@@ -119,6 +126,7 @@ def train(
     device: str,
     log: Path,
     epochs: int,
+    steps: int | None,
     extra: list[str],
 ) -> Path:
     ckpt = out / "checkpoints" / "last.pt"
@@ -145,8 +153,8 @@ def train(
             *extra,
             *profile.extra_train,
         ]
-        if profile.max_steps is not None:
-            cmd += ["--max-steps", str(profile.max_steps)]
+        if steps is not None:
+            cmd += ["--max-steps", str(steps)]
         if ckpt.exists():
             cmd.append("--resume")
         run(cmd, log)
@@ -272,21 +280,28 @@ def main(argv: list[str] | None = None) -> int:
                 tsp=False,
             )
         )
-    for model in ("baseline", "smsp"):
+    # The learning ladder: the image models, then S-MSP given the map as tokens (privileged:
+    # the upper bound of the planning head alone).
+    for model, tag, extra in (
+        ("baseline", "baseline", []),
+        ("smsp", "smsp", []),
+        ("smsp", "smsp-geometry", ["--encoder", "geometry"]),
+    ):
         ckpt = train(
             profile,
             corpus,
-            out / "runs" / model,
+            out / "runs" / tag,
             model,
             args.device,
-            logs / f"train-{model}.log",
+            logs / f"train-{tag}.log",
             profile.epochs,
-            [],
+            profile.steps,
+            extra,
         )
         data = evaluate(
             profile,
             corpus,
-            out / "eval" / model,
+            out / "eval" / tag,
             logs / "eval.log",
             "model",
             ckpt,
@@ -294,7 +309,11 @@ def main(argv: list[str] | None = None) -> int:
             args.device,
             tsp=True,
         )
-        data["predictor"] = {"smsp": "S-MSP", "baseline": "Baseline (no-MoE)"}[model]
+        data["predictor"] = {
+            "smsp": "S-MSP",
+            "baseline": "Baseline (no-MoE)",
+            "smsp-geometry": "S-MSP, geometry tokens (privileged)",
+        }[tag]
         evals.append(data)
 
     from models.evaluate import markdown_table, plot_comparison  # the project's own tables
@@ -302,15 +321,29 @@ def main(argv: list[str] | None = None) -> int:
     table1 = markdown_table(evals)
     (out / "table1.md").write_text(table1)
     plot_comparison(
-        [str(out / "eval" / m) for m in ("retrieval", "baseline", "smsp")], out / "comparison.png"
+        [str(out / "eval" / m) for m in ("retrieval", "baseline", "smsp", "smsp-geometry")],
+        out / "comparison.png",
     )
     print(table1)
+    from models.curves import plot_learning_curves
+
+    plot_learning_curves(
+        {
+            "S-MSP": out / "runs" / "smsp",
+            "baseline": out / "runs" / "baseline",
+            "S-MSP, geometry": out / "runs" / "smsp-geometry",
+        },
+        out / "learning_curves.png",
+    )
 
     if not args.no_ablations and profile.ablation_epochs > 0:
         lines = [
             "Ablations of S-MSP (success rate on all of val and test, %, strict and with the "
-            "authors' criteria), "
-            f"{profile.ablation_epochs} epochs each.",
+            "authors' criteria), "(
+                f"{profile.ablation_steps} steps each."
+                if profile.ablation_steps
+                else f"{profile.ablation_epochs} epochs each."
+            ),
             "",
         ]
         groups = [
@@ -338,6 +371,7 @@ def main(argv: list[str] | None = None) -> int:
                     args.device,
                     logs / f"train-{tag}.log",
                     profile.ablation_epochs,
+                    profile.ablation_steps,
                     extra,
                 )
                 rows.append(

@@ -11,6 +11,7 @@ from test_model import make_batch, make_items, small_config
 
 from models.cli import main
 from models.config import RunConfig, TrainConfig
+from models.curves import plot_learning_curves, validation_curve
 from models.losses import composite_loss
 from models.smsp import build_model
 from models.train import (
@@ -140,6 +141,10 @@ def test_best_checkpoint_is_the_best_free_running_validation(tmp_path, with_val)
     assert result.best_metric == pytest.approx(float(best["success"]))
     assert result.selected_on == ("val success" if with_val else "train (free-running) success")
     assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["step"] == 6
+    curve = validation_curve(tmp_path)
+    assert curve["success"] == [(int(r["step"]), float(r["success"])) for r in rows]
+    png = plot_learning_curves({"run": tmp_path, "missing": tmp_path / "nope"}, tmp_path / "c.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_free_running_scores_are_the_exact_checks():
