@@ -191,7 +191,7 @@ class TrainConfig:
     epochs: int = 24  # training length when max_steps is 0
     max_steps: int = 0  # training length in optimiser steps (0 = epochs decide)
     lr_warmup: float = 0.05  # fraction of the run of linear lr warm-up, then cosine to 10 %
-    tf_free_from: float = 0.4  # fraction of the run where teacher forcing has fallen to 0
+    tf_free_from: float = 0.8  # fraction of the run where teacher forcing has fallen to 0
     loss_warmup: float = 0.1  # fraction of the run over which secondary weights reach 1
     loss_warmup_min: float = 0.1  # r_min, secondary-weight factor at step 0
     rollout_gradients: bool = True  # backpropagate through fed-back poses (False: detach them)

@@ -1,0 +1,32 @@
+"""The reference model learns: it overfits 8 training episodes of one layout (slow, ~10 min)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from loaders.collate import collate_episodes
+from models.config import get_config
+from models.scoring import batch_certificates
+from models.train import Trainer, load_model, open_split
+
+pytestmark = pytest.mark.slow
+
+
+def test_tiny_smsp_overfits_eight_episodes_of_one_layout(tmp_path):
+    corpus = tmp_path / "corpus"
+    build = [sys.executable, "-m", "datagen.cli", "build", "--split", "train", "--out", str(corpus)]
+    build += ["--episodes", "8", "--episodes-per-layout", "8", "--height", "96", "--width", "144"]
+    subprocess.run([*build, "--frame-stride", "40", "--quiet"], check=True, timeout=600)
+    torch.set_num_threads(1)  # the benchmark's setting: same figures
+    cfg = get_config("tiny").replace(train={"max_steps": 400, "seed": 0})
+    data = open_split(corpus, "train", cfg)
+    Trainer("smsp", cfg, tmp_path / "run", progress=False).fit(data)
+    model = load_model(tmp_path / "run" / "checkpoints" / "best.pt")
+    batch = next(iter(DataLoader(data, batch_size=8, collate_fn=collate_episodes)))
+    certs = batch_certificates(model.generate(batch).trajectory, batch)
+    assert sum(c.success for c in certs) >= 6, [(c.stl_ok, c.collision_free) for c in certs]
