@@ -1,7 +1,7 @@
 """Procedural warehouse layouts: racks, pallets, the four task zones and the camera rig.
 
 A layout is pure geometry plus appearance parameters; nothing here renders. Four families
-(DESIGN §2) are generated from per-family ranges:
+are generated from per-family ranges:
 
 - ``id``: three parallel rack rows along x, zones in the aisles between rows;
 - ``ood1``: the same racks, zones in slots ``id`` never uses (perimeter corridors, row ends);

@@ -281,7 +281,7 @@ def tiny() -> RunConfig:
 
 
 def paper() -> RunConfig:
-    """The published configuration (paper §VI-B, DESIGN §7)."""
+    """The published configuration (paper §VI-B)."""
     return RunConfig(
         name="paper",
         model=ModelConfig(

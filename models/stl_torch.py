@@ -1,4 +1,4 @@
-"""Smooth STL robustness in torch: the differentiable training surrogate of DESIGN §3.
+"""Smooth STL robustness in torch: the differentiable training surrogate.
 
 The exact monitor of :mod:`schemas.stl` decides success; here ``max`` and ``min`` are replaced by
 

@@ -1,6 +1,6 @@
 """Planar geometry of the warehouse: arena, task regions, obstacles, signed distances.
 
-Conventions (DESIGN §3): a signed distance is positive inside a shape and negative outside;
+Conventions: a signed distance is positive inside a shape and negative outside;
 its magnitude is the Euclidean distance to the shape's boundary. Every function here is
 vectorised over leading point dimensions: ``points`` has shape ``[..., 2]`` and the result
 ``[...]``.
@@ -131,7 +131,7 @@ class Region:
     """A named task region (zone) on the floor.
 
     Build one with :meth:`circle`, :meth:`rect` or :meth:`polygon`. Rectangles are
-    axis-aligned, as the predicate of DESIGN §3 is.
+    axis-aligned, as the STL predicate of the format is.
     """
 
     name: str  # region id used in formulas, e.g. "A"
@@ -198,7 +198,7 @@ class Region:
         )
 
     def signed_distance(self, points: ArrayLike) -> FloatArray:
-        """The predicate function μ of ``agent in <name>``: positive inside (DESIGN §3)."""
+        """The predicate function μ of ``agent in <name>``: positive inside."""
         p = _as_points(points)
         if self.shape is Shape.CIRCLE:
             return self.radius - np.hypot(p[..., 0] - self.center[0], p[..., 1] - self.center[1])

@@ -1,6 +1,6 @@
 """Signal Temporal Logic for WarehouseSTL: AST, parser, printer and exact robustness.
 
-The fragment (DESIGN §3, paper §III) is
+The fragment (paper §III) is
 
     φ ::= χ | F[a,b] χ | G[a,b] χ | φ ∧ φ | φ ∨ φ
 
@@ -38,9 +38,9 @@ from schemas.geometry import Region
 
 FloatArray = NDArray[np.float64]
 
-#: Default planning horizon T (DESIGN §2).
+#: Default planning horizon T.
 DEFAULT_HORIZON = 80
-#: The four task regions of the warehouse (DESIGN §2).
+#: The four task regions of the warehouse.
 DEFAULT_REGIONS: tuple[str, ...] = ("A", "B", "C", "D")
 #: Agent name used when printing atoms.
 AGENT = "agent"
@@ -719,7 +719,7 @@ def _eval(f: Formula, sig: Mapping[str, FloatArray], start: int, length: int) ->
 def robustness(
     formula: Formula, signals: Mapping[str, ArrayLike], t: int = 0
 ) -> float | FloatArray:
-    """Exact robustness ρ(φ, x, t) (DESIGN §3).
+    """Exact robustness ρ(φ, x, t).
 
     ``signals`` maps each region of the formula to μ over time, ``[T+1]`` (gives a float) or
     batched ``[B, T+1]`` (gives ``[B]``). Windows are closed, ``[t+a, t+b]``; signals shorter

@@ -10,7 +10,8 @@ training expert), ``table1.md`` (the paper's Table I over ``schemas.splits.EVAL_
 row per method and criterion: strict and the authors'), ``table2.md`` (the γ / k / resolution
 ablations of Table II, All on val and test, both criteria), ``comparison.png`` and
 ``learning_curves.png`` (free-running validation success against optimiser steps; the ladder's
-rows also include S-MSP given the map as tokens, ``--encoder geometry``). Every step resumes: re-running skips a built corpus, continues a training run from its last checkpoint
+rows also include S-MSP given the map as tokens, ``--encoder geometry``). Every step
+resumes: re-running skips a built corpus, continues a training run from its last checkpoint
 and reuses finished evaluations (re-running those written in an older results format).
 """
 

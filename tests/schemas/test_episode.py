@@ -1,4 +1,4 @@
-"""Episode files: round trip, the MCAP contract of DESIGN §4, integrity and atomicity."""
+"""Episode files: round trip, the MCAP contract of docs/format.md, integrity and atomicity."""
 
 from __future__ import annotations
 

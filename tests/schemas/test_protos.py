@@ -1,4 +1,4 @@
-"""The committed protobuf code is what the .proto file generates, and matches DESIGN §4."""
+"""The committed protobuf code is what the .proto file generates, and matches docs/format.md."""
 
 from __future__ import annotations
 
