@@ -172,6 +172,7 @@ class LossConfig:
 
 
 SELECTION_METRICS = ("success", "loss")
+SAMPLING_MODES = ("sequential", "two_pass")
 
 
 @dataclass(frozen=True)
@@ -191,10 +192,11 @@ class TrainConfig:
     epochs: int = 24  # training length when max_steps is 0
     max_steps: int = 0  # training length in optimiser steps (0 = epochs decide)
     lr_warmup: float = 0.05  # fraction of the run of linear lr warm-up, then cosine to 10 %
-    tf_free_from: float = 0.8  # fraction of the run where teacher forcing has fallen to 0
+    tf_free_from: float = 1.0  # fraction of the run where teacher forcing has fallen to 0
     loss_warmup: float = 0.1  # fraction of the run over which secondary weights reach 1
     loss_warmup_min: float = 0.1  # r_min, secondary-weight factor at step 0
     rollout_gradients: bool = True  # backpropagate through fed-back poses (False: detach them)
+    scheduled_sampling: str = "two_pass"  # 0 < ρ < 1: "two_pass" (parallel) or "sequential"
     grad_clip: float = 1.0  # max global gradient norm (0 disables)
     log_every: int = 10  # steps between metrics.csv rows
     val_every: int = 0  # steps between validations (0 = 20 validations over the run)
@@ -231,6 +233,7 @@ class TrainConfig:
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
             raise ValueError(f"betas must be two values in [0, 1), got {self.betas}")
         _choice(self, "select_by", SELECTION_METRICS)
+        _choice(self, "scheduled_sampling", SAMPLING_MODES)
 
 
 @dataclass(frozen=True)
@@ -318,6 +321,7 @@ def paper() -> RunConfig:
             lr_warmup=0.03,
             tf_free_from=0.5,
             loss_warmup=1 / 6,
+            scheduled_sampling="sequential",  # the paper's: each step fed its own prediction
         ),
     )
 

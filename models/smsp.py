@@ -156,11 +156,16 @@ class SMSP(nn.Module):
         generator: torch.Generator | None = None,
         memory: Memory | None = None,
         detach_feedback: bool = False,
+        sampling: str = "sequential",
     ) -> ModelOutput:
         """Training pass: predictions for ``t = 1..T`` with scheduled sampling at rate ρ.
 
         With ``detach_feedback`` the poses fed back are detached, so a step's loss reaches
         only its own delta; by default gradients flow through the whole rollout.
+        ``sampling="two_pass"`` replaces the step-by-step decoding of ``0 < ρ < 1`` by two
+        parallel passes: a teacher-forced pass without gradient, then a pass fed the
+        ground truth where the coin says so and the first pass's prediction elsewhere
+        (ρ = 0 still decodes step by step).
         """
         if not 0.0 <= teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be in [0, 1], got {teacher_forcing}")
@@ -172,10 +177,20 @@ class SMSP(nn.Module):
             raise ValueError(f"trajectory has {gt.shape[1]} steps, expected {self.cfg.horizon}")
         coins = torch.rand(gt.shape[:2], generator=generator, device="cpu").to(gt.device)
         use_gt = coins < teacher_forcing
+        if sampling == "two_pass" and teacher_forcing > 0.0:
+            with torch.no_grad():
+                first = self._teacher_forced(batch, mem).trajectory
+            fed = torch.where(use_gt[..., None], gt, first)
+            return self._teacher_forced(batch, mem, fed)
+        if sampling not in ("sequential", "two_pass"):
+            raise ValueError(f"sampling must be 'sequential' or 'two_pass', got {sampling!r}")
         return self._autoregressive(batch, mem, gt, use_gt, detach_feedback)
 
-    def _teacher_forced(self, batch: Mapping[str, Any], mem: Memory) -> ModelOutput:
-        gt = batch["trajectory"]
+    def _teacher_forced(
+        self, batch: Mapping[str, Any], mem: Memory, fed: Tensor | None = None
+    ) -> ModelOutput:
+        """One parallel pass fed ``fed [B, T, 3]`` (default: the ground truth)."""
+        gt = batch["trajectory"] if fed is None else fed
         if gt.shape[1] != self.cfg.horizon:
             raise ValueError(f"trajectory has {gt.shape[1]} steps, expected {self.cfg.horizon}")
         prev = torch.cat([batch["start_pose"][:, None], gt[:, :-1]], dim=1)

@@ -226,6 +226,7 @@ def train_step(
         teacher_forcing=tf_prob,
         generator=generator,
         detach_feedback=not cfg.train.rollout_gradients,
+        sampling=cfg.train.scheduled_sampling,
     )
     core: SMSP = model.module if hasattr(model, "module") else model  # type: ignore[assignment]
     loss = composite_loss(

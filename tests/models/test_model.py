@@ -421,3 +421,24 @@ def test_geometry_encoder_reads_the_map_and_not_the_images():
         vertex_mask=torch.cat([batch["vertex_mask"], torch.zeros(2, 1, 5, dtype=torch.bool)], 1),
     )
     assert torch.allclose(model.generate(pad).trajectory, base, atol=1e-5)
+
+
+def test_two_pass_scheduled_sampling_feeds_first_pass_predictions():
+    model = build_model("smsp", small_config(), seed=0)
+    batch = make_batch(2, seed=2)
+    forced = model(batch, teacher_forcing=1.0).trajectory
+    gen = torch.Generator().manual_seed(0)
+    almost = model(batch, teacher_forcing=1 - 1e-9, generator=gen, sampling="two_pass")
+    assert torch.allclose(almost.trajectory, forced)  # every coin picks the ground truth
+    gen = torch.Generator().manual_seed(0)
+    mixed = model(batch, teacher_forcing=0.5, generator=gen, sampling="two_pass").trajectory
+    gen = torch.Generator().manual_seed(0)
+    use_gt = torch.rand(batch["trajectory"].shape[:2], generator=gen) < 0.5
+    with torch.no_grad():
+        fed = torch.where(use_gt[..., None], batch["trajectory"], forced)
+        expected = model._teacher_forced(batch, model.encode(batch), fed).trajectory
+    assert torch.allclose(mixed, expected, atol=1e-6) and not torch.allclose(mixed, forced)
+    mixed.sum().backward()
+    assert model.image_encoder.latents.grad is not None
+    with pytest.raises(ValueError, match="sampling"):
+        model(batch, teacher_forcing=0.5, sampling="three_pass")

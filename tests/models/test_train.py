@@ -57,7 +57,7 @@ def _config(**train) -> RunConfig:
         lr=1e-3,
         epochs=3,
         lr_warmup=0.2,
-        tf_free_from=0.5,  # teacher forcing below 1 after the first step: sequential decoding
+        tf_free_from=0.5,  # two-pass sampling after the first step, step by step from half-way
         loss_warmup=0.5,
         log_every=1,
         seed=3,
