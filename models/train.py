@@ -63,6 +63,7 @@ METRIC_FIELDS = (
     "stl_ok",
     "collision_free",
     "feasible",
+    "best",
 )
 #: Exact free-running rates (percent) in validation rows of metrics.csv.
 SCORE_FIELDS = ("success", "stl_ok", "collision_free", "feasible")
@@ -474,17 +475,19 @@ class Trainer:
                         tic, seen = time.perf_counter(), 0
                     if self.step % val_every == 0 or self.step == end:
                         held_out = val_data is not None and len(val_data) > 0  # type: ignore[arg-type]
-                        scores = self._validate(
+                        scores, row = self._validate(
                             val_data if held_out else train_data,
                             "val" if held_out else "train_free",
-                            metrics,
                             writer,
                             steps_per_epoch,
                         )
                         key = self._selection_key(scores)
+                        row["best"] = int(key < self.best)
                         if key < self.best:
                             self.best, self.best_step = key, self.step
                             self._save("best.pt", scheduler)
+                        if metrics is not None:
+                            metrics.write(row)
                         self._save("last.pt", scheduler)
         finally:
             if bar is not None:
@@ -541,12 +544,13 @@ class Trainer:
         return row
 
     def _validate(
-        self, data: Dataset, split: str, metrics: Any, writer: Any, steps_per_epoch: int
-    ) -> dict[str, float]:
+        self, data: Dataset, split: str, writer: Any, steps_per_epoch: int
+    ) -> tuple[dict[str, float], dict[str, Any]]:
         """Free-running scores (teacher forcing 0, full loss weights) on ``data``.
 
         Returns the mean loss terms and the exact success rates in percent (``success``,
-        ``stl_ok``, ``collision_free``, ``feasible``), as ``smsp eval`` scores them.
+        ``stl_ok``, ``collision_free``, ``feasible``), as ``smsp eval`` scores them, and the
+        ``metrics.csv`` row of this validation.
         """
         core = self._core()
         core.eval()
@@ -598,12 +602,10 @@ class Trainer:
             "lr": self.optimizer.param_groups[0]["lr"],
             "samples_per_s": count / max(time.perf_counter() - tic, 1e-9),
         }
-        if metrics is not None:
-            metrics.write(row)
         if writer is not None:
             for key in ("loss", "stl", "obs", "rho", *SCORE_FIELDS):
                 writer.add_scalar(f"{split}/{key}", mean.get(key, 0.0), self.step)
-        return mean
+        return mean, row
 
 
 class _MetricsFile:

@@ -138,6 +138,10 @@ def test_best_checkpoint_is_the_best_free_running_validation(tmp_path, with_val)
     best = min(rows, key=lambda r: (-float(r["success"]), float(r["loss"]), int(r["step"])))
     ckpt = load_checkpoint(tmp_path / "checkpoints" / "best.pt")
     assert ckpt["step"] == result.best_step == int(best["step"])
+    # metrics.csv marks every validation that replaced best.pt; the last mark is best.pt.
+    marked = [int(r["step"]) for r in rows if r["best"] == "1"]
+    assert marked[0] == 2 and marked[-1] == result.best_step
+    assert all(r["best"] in ("0", "1") for r in rows)
     assert result.best_metric == pytest.approx(float(best["success"]))
     assert result.selected_on == ("val success" if with_val else "train (free-running) success")
     assert load_checkpoint(tmp_path / "checkpoints" / "last.pt")["step"] == 6
