@@ -441,6 +441,7 @@ class Trainer:
         history: list[dict[str, float]] = []
         bar = _progress(total, self.step, self.progress)
         val_every = t.val_every or max(1, total // 20)
+        held_out = _has_episodes(val_data)
         last_loss = math.nan
         tic, seen = time.perf_counter(), 0
         try:
@@ -474,7 +475,6 @@ class Trainer:
                                     writer.add_scalar(f"train/{key}", value, self.step)
                         tic, seen = time.perf_counter(), 0
                     if self.step % val_every == 0 or self.step == end:
-                        held_out = val_data is not None and len(val_data) > 0  # type: ignore[arg-type]
                         scores, row = self._validate(
                             val_data if held_out else train_data,
                             "val" if held_out else "train_free",
@@ -482,8 +482,9 @@ class Trainer:
                             steps_per_epoch,
                         )
                         key = self._selection_key(scores)
-                        row["best"] = int(key < self.best)
-                        if key < self.best:
+                        improved = key < self.best
+                        row["best"] = int(improved)
+                        if improved:
                             self.best, self.best_step = key, self.step
                             self._save("best.pt", scheduler)
                         if metrics is not None:
@@ -514,7 +515,7 @@ class Trainer:
         return -first if self.cfg.train.select_by == "success" else first
 
     def _selected_on(self, val_data: Dataset | None) -> str:
-        split = "val" if val_data is not None and len(val_data) else "train (free-running)"  # type: ignore[arg-type]
+        split = "val" if _has_episodes(val_data) else "train (free-running)"
         return f"{split} {self.cfg.train.select_by}"
 
     def _row(
@@ -606,6 +607,10 @@ class Trainer:
             for key in ("loss", "stl", "obs", "rho", *SCORE_FIELDS):
                 writer.add_scalar(f"{split}/{key}", mean.get(key, 0.0), self.step)
         return mean, row
+
+
+def _has_episodes(data: Dataset | None) -> bool:
+    return data is not None and len(data) > 0  # type: ignore[arg-type]
 
 
 class _MetricsFile:
