@@ -78,10 +78,10 @@ PROFILES: dict[str, Profile] = {
         batch_size=16,
         ablation_epochs=4,
         image_sizes=("96x144", "64x96"),
-        # About an hour per model on 2 CPU cores (40 % teacher-forced at ~35 samples/s, the
-        # rest free-running at ~14), i.e. ~120 passes over the 400 training episodes.
-        steps=3000,
-        ablation_steps=750,
+        # About an hour per model on 2 CPU cores: two-pass sampling trains ~45 samples/s
+        # there, so 9,000 steps of 16 are 144k samples, ~360 passes over the 400 episodes.
+        steps=9000,
+        ablation_steps=2000,
     ),
     "paper": Profile(
         corpus=["--preset", "v1"],
