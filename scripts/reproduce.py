@@ -340,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_ablations and profile.ablation_epochs > 0:
         lines = [
             "Ablations of S-MSP (success rate on all of val and test, %, strict and with the "
-            "authors' criteria), "(
+            "authors' criteria), "
+            + (
                 f"{profile.ablation_steps} steps each."
                 if profile.ablation_steps
                 else f"{profile.ablation_epochs} epochs each."
