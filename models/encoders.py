@@ -330,35 +330,24 @@ class GeometryEncoder(nn.Module):
         obstacles = self.obstacle(h) * obstacle_mask[..., None]
         device = polygons.device
         z = max((len(r) for r in regions), default=0)
-        zone_feats = torch.zeros(len(regions), z, 5, device=device)
-        names = torch.full((len(regions), z), len(ZONE_NAMES), dtype=torch.long, device=device)
-        zone_mask = torch.zeros(len(regions), z, dtype=torch.bool, device=device)
-        for i, item in enumerate(regions):
-            for j, region in enumerate(item):
-                lo, hi = region_extent(region)
-                zone_feats[i, j] = torch.tensor([*lo, *hi, float(region.radius > 0)])
-                if region.name in ZONE_NAMES:
-                    names[i, j] = ZONE_NAMES.index(region.name)
-                zone_mask[i, j] = True
-        lo_hi = zone_feats[..., :4].reshape(len(regions), z, 2, 2)
-        zone_feats = torch.cat(
-            [normalize_xy(lo_hi, arena).reshape(len(regions), z, 4), zone_feats[..., 4:]], -1
-        )
+        # One row per zone slot: its bounds (x0, y0, x1, y1), a circle flag, a name index, and
+        # whether the slot is real; padding rows stay zero with the shared "other" name.
+        rows = [
+            [[*r.bounds, float(r.radius > 0), _zone_index(r.name), 1.0] for r in item]
+            + [[0.0] * 5 + [len(ZONE_NAMES), 0.0]] * (z - len(item))
+            for item in regions
+        ]
+        table = torch.tensor(rows, dtype=polygons.dtype, device=device).reshape(-1, z, 7)
+        zone_mask = table[..., 6] > 0
+        names = table[..., 5].long()
+        corners = normalize_xy(table[..., :4].reshape(-1, z, 2, 2), arena).reshape(-1, z, 4)
+        zone_feats = torch.cat([corners, table[..., 4:5]], dim=-1)
         zones = (self.zone(zone_feats) + self.zone_name(names)) * zone_mask[..., None]
         return torch.cat([obstacles, zones], dim=1), torch.cat([obstacle_mask, zone_mask], dim=1)
 
 
-def region_extent(region) -> tuple[tuple[float, float], tuple[float, float]]:
-    """Axis-aligned bounding box ``((x0, y0), (x1, y1))`` of a :class:`schemas.geometry.Region`."""
-    if region.radius > 0:
-        (cx, cy), r = region.center, region.radius
-        return (cx - r, cy - r), (cx + r, cy + r)
-    if region.vertices:
-        xs = [v[0] for v in region.vertices]
-        ys = [v[1] for v in region.vertices]
-        return (min(xs), min(ys)), (max(xs), max(ys))
-    (cx, cy), (sx, sy) = region.center, region.size
-    return (cx - sx / 2, cy - sy / 2), (cx + sx / 2, cy + sy / 2)
+def _zone_index(name: str) -> int:
+    return ZONE_NAMES.index(name) if name in ZONE_NAMES else len(ZONE_NAMES)
 
 
 def normalize_xy(xy: Tensor, arena: Tensor) -> Tensor:

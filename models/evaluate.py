@@ -512,7 +512,7 @@ def _score(traj: np.ndarray, ep: Episode, formula: stl.Formula) -> Score:
     if not np.all(np.isfinite(traj)):
         return _NON_FINITE
     cert = ep.certify(traj, formula)
-    authors = certify_authors(traj, formula, ep.regions, ep.obstacles, ep.arena)
+    authors = certify_authors(traj, formula, ep.regions, ep.obstacles, ep.arena, strict=cert)
     return Score.of(cert, authors)
 
 

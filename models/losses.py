@@ -127,7 +127,8 @@ def feasibility_loss(pred: Tensor, start: Tensor, limits: Tensor, lambda_psi: fl
 
 
 @functools.lru_cache(maxsize=4096)
-def _parse(text: str, horizon: int) -> Formula:
+def parsed_formula(text: str, horizon: int) -> Formula:
+    """The formula of a batch item's text, parsed once per (text, horizon) and cached."""
     return parse(text, horizon=horizon, regions=None)
 
 
@@ -140,7 +141,7 @@ def smooth_robustness(pred: Tensor, batch: Mapping[str, Any], k: float) -> Tenso
         groups.setdefault(text, []).append(i)
     rho = pred.new_zeros(pred.shape[0])
     for text, rows in groups.items():
-        formula = _parse(text, horizon)
+        formula = parsed_formula(text, horizon)
         index = torch.tensor(rows, device=pred.device)
         regions: Sequence[Any] = [batch["regions"][i] for i in rows]
         signals = predicate_signals_torch(full[index], regions)

@@ -8,21 +8,15 @@ each item's task from the batch tensors of :mod:`loaders.collate`.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from torch import Tensor
 
-from schemas import stl
+from models.losses import parsed_formula
 from schemas.certify import Certificate, certify
 from schemas.geometry import Arena, Obstacle
-
-
-@functools.lru_cache(maxsize=4096)
-def _formula(text: str, horizon: int) -> stl.Formula:
-    return stl.parse(text, horizon=horizon, regions=None)
 
 
 def _obstacles(polygons: np.ndarray, obstacle_mask: np.ndarray, vertex_mask: np.ndarray):
@@ -61,7 +55,7 @@ def batch_certificates(trajectory: Tensor, batch: Mapping[str, Any]) -> list[Cer
         out.append(
             certify(
                 poses,
-                _formula(batch["formula"][i], horizon),
+                parsed_formula(batch["formula"][i], horizon),
                 batch["regions"][i],
                 _obstacles(polys[i], omask[i], vmask[i]),
                 Arena(x0, x1, y0, y1),

@@ -169,6 +169,8 @@ class SMSP(nn.Module):
         """
         if not 0.0 <= teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be in [0, 1], got {teacher_forcing}")
+        if sampling not in ("sequential", "two_pass"):
+            raise ValueError(f"sampling must be 'sequential' or 'two_pass', got {sampling!r}")
         mem = self.encode(batch) if memory is None else memory
         if teacher_forcing >= 1.0:
             return self._teacher_forced(batch, mem)
@@ -182,8 +184,6 @@ class SMSP(nn.Module):
                 first = self._teacher_forced(batch, mem).trajectory
             fed = torch.where(use_gt[..., None], gt, first)
             return self._teacher_forced(batch, mem, fed)
-        if sampling not in ("sequential", "two_pass"):
-            raise ValueError(f"sampling must be 'sequential' or 'two_pass', got {sampling!r}")
         return self._autoregressive(batch, mem, gt, use_gt, detach_feedback)
 
     def _teacher_forced(

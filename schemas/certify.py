@@ -95,6 +95,17 @@ def _check_horizon(phi: object, traj: np.ndarray) -> None:
         raise ValueError(f"formula looks at t={horizon} but the trajectory has {len(traj)} poses")
 
 
+def _robustness(
+    traj: np.ndarray, formula: object, regions: Mapping[str, Region] | Iterable[Region]
+) -> float:
+    """Exact robustness of ``formula`` (a Formula or its text) over a checked trajectory."""
+    from schemas import stl
+
+    phi = stl.parse(formula, regions=None) if isinstance(formula, str) else formula
+    _check_horizon(phi, traj)
+    return float(stl.robustness(phi, stl.predicate_signals(traj, regions)))
+
+
 def certify(
     trajectory: ArrayLike,
     formula: object,
@@ -112,13 +123,8 @@ def certify(
 
     ``formula`` is a :class:`schemas.stl.Formula` or its text.
     """
-    from schemas import stl
-
     traj = _checked_trajectory(trajectory)
-    phi = stl.parse(formula, regions=None) if isinstance(formula, str) else formula
-    _check_horizon(phi, traj)
-    signals = stl.predicate_signals(traj, regions)
-    rho = float(stl.robustness(phi, signals))
+    rho = _robustness(traj, formula, regions)
     swept = swept_check(traj, obstacles, arena, robot_radius)
     max_step, max_turn = step_limits(traj)
     feasible = max_step <= d_max + LIMIT_TOLERANCE and max_turn <= dpsi_max + LIMIT_TOLERANCE
@@ -187,6 +193,8 @@ def certify_authors(
     regions: Mapping[str, Region] | Iterable[Region],
     obstacles: ObstacleField | Sequence[Obstacle],
     arena: Arena,
+    *,
+    strict: Certificate | None = None,
 ) -> AuthorsCertificate:
     """Check a pose sequence ``[T+1, 3]`` with the authors' test-script criteria.
 
@@ -194,15 +202,16 @@ def certify_authors(
     outside every obstacle polygon and at least :data:`AUTHORS_ARENA_INSET` inside the arena
     walls, every step is at most :data:`AUTHORS_MAX_STEP` and every heading change at most
     :data:`AUTHORS_MAX_TURN`. ``formula`` is a :class:`schemas.stl.Formula` or its text.
+    ``strict``, the :func:`certify` certificate of the same trajectory and task, lends its
+    robustness and step limits instead of computing them again.
     """
-    from schemas import stl
-
     traj = _checked_trajectory(trajectory)
-    phi = stl.parse(formula, regions=None) if isinstance(formula, str) else formula
-    _check_horizon(phi, traj)
-    rho = float(stl.robustness(phi, stl.predicate_signals(traj, regions)))
+    if strict is None:
+        rho = _robustness(traj, formula, regions)
+        max_step, max_turn = step_limits(traj)
+    else:
+        rho, max_step, max_turn = strict.robustness, strict.max_step, strict.max_turn
     clear, margin = waypoints_clear(traj, obstacles, arena)
-    max_step, max_turn = step_limits(traj)
     return AuthorsCertificate(
         robustness=rho,
         min_wall_margin=margin,
