@@ -27,6 +27,7 @@ files as it reads them.
 
 from __future__ import annotations
 
+import atexit
 import math
 import os
 import queue
@@ -673,16 +674,33 @@ def available_cpus() -> int:
 
 
 class _Decoders:
-    """``helpers`` daemon threads running the jobs of one queue (see :class:`_Jobs`)."""
+    """``helpers`` daemon threads running the jobs of one queue (see :class:`_Jobs`).
+
+    They are stopped at interpreter exit, after the jobs already queued (a batch read ahead
+    and never used): a daemon thread ended by finalization while torch runs a job for it
+    aborts the process from inside C++ code.
+    """
 
     def __init__(self, helpers: int) -> None:
-        self.queue: queue.SimpleQueue[_Job] = queue.SimpleQueue()
-        for k in range(helpers):
-            threading.Thread(target=self._serve, name=f"loaders-decode-{k}", daemon=True).start()
+        self.queue: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
+        self.threads = [
+            threading.Thread(target=self._serve, name=f"loaders-decode-{k}", daemon=True)
+            for k in range(helpers)
+        ]
+        for thread in self.threads:
+            thread.start()
+        atexit.register(self.stop)
 
     def _serve(self) -> None:
-        while True:
-            _run(self.queue.get())
+        while (job := self.queue.get()) is not None:
+            _run(job)
+
+    def stop(self) -> None:
+        """End the threads once the queued jobs are done (waits up to 5 s each)."""
+        for _ in self.threads:
+            self.queue.put(None)
+        for thread in self.threads:
+            thread.join(timeout=5)
 
 
 def _decoders(helpers: int) -> _Decoders:

@@ -283,3 +283,16 @@ def test_forked_child_reads_afresh_a_batch_still_decoding_in_the_parent(corpus: 
         gate.set()
     items = ds.__getitems__([2, 3])  # the parent's own batch read ahead, now finished
     assert all(torch.equal(it["images"], w) for it, w in zip(items, want, strict=True))
+
+
+def test_decoding_threads_finish_queued_jobs_and_stop_at_exit():
+    from loaders.dataset import _Decoders, _Jobs
+
+    decoders = _Decoders(2)  # a pool of its own: the module's shared ones stay untouched
+    jobs = _Jobs(decoders)
+    out = []
+    for k in range(6):
+        jobs.submit(lambda k=k: (time.sleep(0.01), out.append(torch.ones(4).sum() + k)))
+    decoders.stop()  # what interpreter exit runs (atexit): queued jobs first, then stop
+    assert sorted(int(v) for v in out) == [4, 5, 6, 7, 8, 9]
+    assert not any(t.is_alive() for t in decoders.threads)
