@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from models.config import ENCODERS, PRESETS, get_config
+from models.config import DECODINGS, ENCODERS, PRESETS, get_config
 from models.smsp import MODEL_NAMES
 
 Verb = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
@@ -39,6 +39,13 @@ def _add_train(p: argparse.ArgumentParser) -> None:
         choices=ENCODERS,
         default=None,
         help="images (default), or geometry: obstacles and zones as tokens, a diagnostic bound",
+    )
+    p.add_argument(
+        "--decoding",
+        choices=DECODINGS,
+        default=None,
+        help="autoregressive (the paper's: each step fed the previous pose) or parallel "
+        "(all steps at once from the start pose)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -71,6 +78,8 @@ def _run_train(args: argparse.Namespace) -> int:
         cfg = cfg.replace(model={"image_size": args.image_size})
     if args.encoder is not None:
         cfg = cfg.replace(model={"encoder": args.encoder})
+    if args.decoding is not None:
+        cfg = cfg.replace(model={"decoding": args.decoding})
     result = train(
         args.data,
         model_name=args.model,

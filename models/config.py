@@ -16,7 +16,8 @@ BACKBONES = ("cnn", "swin")
 ENCODERS = ("images", "geometry")
 TEXT_ENCODERS = ("char", "hf")
 ALPHA_MODES = ("scalar", "channel")
-HEADS = ("bounded", "free")
+HEADS = ("bounded", "free", "waypoints")
+DECODINGS = ("autoregressive", "parallel")
 OBS_REDUCTIONS = ("mean", "sum", "max")
 POSITION_LOSSES = ("mse", "huber")
 
@@ -66,6 +67,9 @@ class ModelConfig:
     max_depth: int = 8  # size of the AST-depth embedding table
     max_arity: int = 16  # size of the arity embedding table
     struct_in_memory: bool = True  # also append [CLS; S] to the decoder memory
+    # add to step t's query the structural tokens of the temporal operators whose interval
+    # holds t (what the formula asks at that time)
+    step_conditioning: bool = False
     decoder_layers: int = 4  # causal decoder blocks
     ffn_dim: int = 128  # hidden width of dense and expert FFNs
     moe_layers: int = 2  # L_moe, last decoder layers whose FFN is the HKV-MoE (0 = dense)
@@ -76,7 +80,12 @@ class ModelConfig:
     router_temperature: float = 1.0  # τ dividing the router logits
     alpha_mode: str = "scalar"  # MoE blend gate α: "scalar" or "channel"
     alpha_init: float = -4.0  # initial gate logit, sigmoid(-4) ≈ 0.018 (towards the dense path)
-    head: str = "bounded"  # "bounded": |Δ| ≤ limits by tanh; "free": unbounded linear deltas
+    # "bounded": |Δ| ≤ limits by tanh; "free": unbounded linear deltas; "waypoints" (parallel
+    # decoding only): each step's pose relative to p0, steps and turns clipped to the limits
+    head: str = "bounded"
+    # "autoregressive": step t is fed pose t−1 (the paper's); "parallel": every step is fed p0
+    # and its time, attends to all steps, and the poses are the running sum of the deltas
+    decoding: str = "autoregressive"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -123,6 +132,9 @@ class ModelConfig:
         _choice(self, "text_encoder", TEXT_ENCODERS)
         _choice(self, "alpha_mode", ALPHA_MODES)
         _choice(self, "head", HEADS)
+        _choice(self, "decoding", DECODINGS)
+        if self.head == "waypoints" and self.decoding != "parallel":
+            raise ValueError("head 'waypoints' needs decoding 'parallel'")
 
     @property
     def num_buckets(self) -> int:
@@ -255,6 +267,9 @@ class RunConfig:
         parts: dict[str, Any] = {"name": data.get("name", "custom")}
         for key, kind in (("model", ModelConfig), ("loss", LossConfig), ("train", TrainConfig)):
             values = dict(data.get(key, {}))
+            if key == "model" and "model" in data:
+                # Configs written before parallel decoding existed decoded autoregressively.
+                values.setdefault("decoding", "autoregressive")
             known = {f.name for f in dataclasses.fields(kind)}
             unknown = sorted(set(values) - known)
             if unknown:
@@ -306,6 +321,8 @@ def paper() -> RunConfig:
             top_k=2,
             router_dim=64,
             router_temperature=1.0,
+            decoding="autoregressive",
+            head="bounded",
         ),
         loss=LossConfig(gamma=0.2, stl_k=300.0),
         train=TrainConfig(

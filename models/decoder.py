@@ -4,6 +4,9 @@ Step ``t`` (index ``i = t − 1``) reads the query ``E_frame(ỹ_{t−1}) + E_ti
 attends causally to the earlier steps and across to the memory ``M0``, and runs a dense FFN
 or, in the last ``L_moe`` blocks, the STL-structured :class:`~models.moe.HKVMoE`.
 
+With ``ModelConfig.decoding="parallel"`` the same blocks read ``E_frame(p0) + E_time(t) +
+E_pos(t)`` for every step and attend to all steps (no causal mask): the whole plan in one pass.
+
 For inference :class:`DecoderCache` keeps each block's self-attention keys/values in
 preallocated buffers and projects the memory to cross-attention keys/values once, so a step
 costs one token's work instead of re-encoding the whole memory and prefix.
@@ -99,12 +102,17 @@ class DecoderBlock(nn.Module):
         return x + self.drop(self.ffn(h)), None
 
     def forward(
-        self, x: Tensor, mem_kv: tuple[Tensor, Tensor], mem_mask: Tensor, buckets: Tensor
+        self,
+        x: Tensor,
+        mem_kv: tuple[Tensor, Tensor],
+        mem_mask: Tensor,
+        buckets: Tensor,
+        causal: bool = True,
     ) -> tuple[Tensor, RoutingInfo | None]:
         """All steps at once: ``x [B, n, d]``, ``buckets [B, n]``."""
         hs = self.norm_self(x)
         k, v = self.self_attn.keys_values(hs)
-        x = x + self.drop(self.self_attn.attend(hs, k, v, causal=True))
+        x = x + self.drop(self.self_attn.attend(hs, k, v, causal=causal))
         x = x + self.drop(self.cross_attn.attend(self.norm_cross(x), *mem_kv, mask=mem_mask))
         return self._ffn(x, buckets)
 
@@ -167,6 +175,7 @@ class TrajectoryDecoder(nn.Module):
         )
         self.norm = nn.LayerNorm(d)
         self.num_heads = cfg.num_heads
+        self.causal = cfg.decoding == "autoregressive"  # parallel plans attend to every step
 
     def embed(self, frames: Tensor, start: int) -> Tensor:
         """Frame features ``[B, n, 4]`` of steps ``start..start+n−1`` → queries ``[B, n, d]``."""
@@ -186,7 +195,8 @@ class TrajectoryDecoder(nn.Module):
         mask = self._mask(mem_mask)
         infos = []
         for block in self.blocks:
-            x, info = block(x, block.cross_attn.keys_values(memory), mask, buckets[:, : x.shape[1]])
+            kv = block.cross_attn.keys_values(memory)
+            x, info = block(x, kv, mask, buckets[:, : x.shape[1]], causal=self.causal)
             if info is not None:
                 infos.append(info)
         return self.norm(x), infos

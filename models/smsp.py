@@ -11,6 +11,11 @@ free-running rollout (inference, or teacher forcing 0) respects the step-length 
 limits by construction; the ``free`` head leaves deltas unbounded and relies on the
 feasibility loss. Yaw is wrapped to (−π, π].
 
+Parallel decoding (``ModelConfig.decoding="parallel"``, not the paper's): every step reads
+``p0`` and its own time, attends to all steps, and the poses are ``p0`` plus the running sums
+of the bounded deltas, so training and inference run the same computation (no exposure
+bias, no teacher forcing) and the limits still hold by construction.
+
 Scheduled sampling (§V-B). With probability ``ρ`` a step is fed the ground-truth pose,
 otherwise the model's own previous prediction (gradients flow through it unless the trainer
 detaches it); ``ρ = 1`` runs all steps in one teacher-forced pass, ``ρ < 1`` decodes step by
@@ -55,6 +60,7 @@ class Memory:
     mask: Tensor  # [B, M] True where a token is real
     buckets: Tensor  # [B, T] routing bucket of each step
     formula_embedding: Tensor  # [B, d] CLS output of the structural encoder
+    step_context: Tensor | None = None  # [B, T, d] added to each step's query (or None)
 
 
 @dataclass
@@ -80,6 +86,10 @@ class SMSP(nn.Module):
         self.context_encoder = PoseRegionEncoder(cfg.d_model)
         self.structural_encoder = StructuralEncoder(cfg)
         self.memory_type = nn.Embedding(5, cfg.d_model)  # image / text / context / CLS / S
+        if cfg.step_conditioning:
+            self.step_context = nn.Linear(cfg.d_model, cfg.d_model)
+            nn.init.zeros_(self.step_context.weight)
+            nn.init.zeros_(self.step_context.bias)
         self.decoder = TrajectoryDecoder(cfg, self.use_moe)
         self.head = nn.Linear(cfg.d_model, 3)
         nn.init.zeros_(self.head.bias)
@@ -127,7 +137,27 @@ class SMSP(nn.Module):
             masks.append(batch["stl_mask"].to(device=device, dtype=torch.bool))
         mask = torch.cat(masks, dim=1)
         buckets = batch_buckets(batch["stl_tokens"], horizon, self.cfg.num_bands).to(device)
-        return Memory(tokens, mask, buckets, cls)
+        context = None
+        if self.cfg.step_conditioning:
+            context = self._step_context(s, batch["stl_intervals"], batch["stl_mask"], horizon)
+        return Memory(tokens, mask, buckets, cls, context)
+
+    def _step_context(self, s: Tensor, intervals: Tensor, mask: Tensor, horizon: int) -> Tensor:
+        """Mean of the structural tokens ``s [B, L, d]`` whose interval ``[a, b]`` (fractions
+        of the horizon) holds step ``t``, for ``t = 1..T`` → ``[B, T, d]``."""
+        tau = torch.arange(1, horizon + 1, device=s.device, dtype=s.dtype)[None, :, None] / horizon
+        lo, hi = intervals[:, None, :, 0].to(s.dtype), intervals[:, None, :, 1].to(s.dtype)
+        real = mask.to(device=s.device, dtype=torch.bool)[:, None, :] & (hi > 0)
+        active = ((lo <= tau + 1e-6) & (tau <= hi + 1e-6) & real).to(s.dtype)  # [B, T, L]
+        pooled = active @ s / active.sum(-1, keepdim=True).clamp_min(1.0)
+        return self.step_context(pooled)
+
+    def _queries(self, frames: Tensor, start: int, mem: Memory) -> Tensor:
+        """Decoder queries of steps ``start..start+n−1`` from their frame features."""
+        x = self.decoder.embed(frames, start)
+        if mem.step_context is not None:
+            x = x + mem.step_context[:, start : start + x.shape[1]]
+        return x
 
     # -- decoding ------------------------------------------------------------------------------
 
@@ -135,19 +165,54 @@ class SMSP(nn.Module):
         yaw = poses[..., 2:3]
         return torch.cat([normalize_xy(poses[..., :2], arena), yaw.cos(), yaw.sin()], dim=-1)
 
-    def _step_pose(self, prev: Tensor, raw: Tensor, limits: Tensor) -> Tensor:
-        """Pose ``prev ⊕ Δ(raw)`` for ``prev, raw [B, n, 3]``, ``limits [B, 3]``."""
+    def _deltas(self, raw: Tensor, limits: Tensor) -> tuple[Tensor, Tensor]:
+        """Position and heading deltas ``[B, n, 2]``, ``[B, n, 1]`` of head outputs ``raw``."""
         d_max = limits[:, None, 0:1]
         dpsi_max = limits[:, None, 1:2]
         u = raw[..., :2]
         if self.cfg.head == "bounded":
             norm = torch.sqrt((u * u).sum(-1, keepdim=True) + 1e-12)
-            dxy = d_max * torch.tanh(norm) * u / norm
-            dpsi = dpsi_max * torch.tanh(raw[..., 2:3])
-        else:
-            dxy = d_max * u
-            dpsi = dpsi_max * raw[..., 2:3]
+            return d_max * torch.tanh(norm) * u / norm, dpsi_max * torch.tanh(raw[..., 2:3])
+        return d_max * u, dpsi_max * raw[..., 2:3]
+
+    def _step_pose(self, prev: Tensor, raw: Tensor, limits: Tensor) -> Tensor:
+        """Pose ``prev ⊕ Δ(raw)`` for ``prev, raw [B, n, 3]``, ``limits [B, 3]``."""
+        dxy, dpsi = self._deltas(raw, limits)
         return torch.cat([prev[..., :2] + dxy, wrap_angle_torch(prev[..., 2:3] + dpsi)], dim=-1)
+
+    @staticmethod
+    def _clipped_steps(
+        start: Tensor, raw: Tensor, arena: Tensor, limits: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Steps of the ``waypoints`` head: ``raw [B, T, 3]`` are poses relative to ``p0``
+        (positions in half-arena units, yaw in radians); each step between consecutive
+        waypoints is clipped to ``d_max`` in length and ``δ_max`` in turn, so a plan within
+        the limits passes unchanged and every position's error reaches its own output."""
+        half = (arena[:, None, 2:] - arena[:, None, :2]) / 2
+        xy = torch.cat([start[..., :2], start[..., :2] + raw[..., :2] * half], dim=1)
+        yaw = torch.cat([start[..., 2:3], start[..., 2:3] + raw[..., 2:3]], dim=1)
+        step = xy[:, 1:] - xy[:, :-1]
+        d_max, dpsi_max = limits[:, None, 0:1], limits[:, None, 1:2]
+        norm = torch.sqrt((step * step).sum(-1, keepdim=True) + 1e-12)
+        # Clipped just inside the limits, so float32 rounding never lands a step beyond them.
+        d_max, dpsi_max = d_max * (1 - 1e-5), dpsi_max * (1 - 1e-5)
+        dxy = step * torch.clamp(d_max / norm, max=1.0)
+        turn = wrap_angle_torch(yaw[:, 1:] - yaw[:, :-1])
+        return dxy, torch.maximum(torch.minimum(turn, dpsi_max), -dpsi_max)
+
+    def _parallel(self, batch: Mapping[str, Any], mem: Memory) -> ModelOutput:
+        """All ``T`` steps in one pass, each fed ``p0`` and its time; poses are ``p0`` plus
+        the running sums of the deltas, so training sees exactly what inference produces."""
+        start = batch["start_pose"][:, None]
+        frames = self._frames(start, batch["arena"]).expand(-1, self.cfg.horizon, -1)
+        h, infos = self.decoder(self._queries(frames, 0, mem), mem.tokens, mem.mask, mem.buckets)
+        if self.cfg.head == "waypoints":
+            dxy, dpsi = self._clipped_steps(start, self.head(h), batch["arena"], batch["limits"])
+        else:
+            dxy, dpsi = self._deltas(self.head(h), batch["limits"])
+        xy = start[..., :2] + dxy.cumsum(dim=1)
+        yaw = wrap_angle_torch(start[..., 2:3] + dpsi.cumsum(dim=1))
+        return ModelOutput(torch.cat([xy, yaw], dim=-1), infos)
 
     def forward(
         self,
@@ -165,13 +230,16 @@ class SMSP(nn.Module):
         ``sampling="two_pass"`` replaces the step-by-step decoding of ``0 < ρ < 1`` by two
         parallel passes: a teacher-forced pass without gradient, then a pass fed the
         ground truth where the coin says so and the first pass's prediction elsewhere
-        (ρ = 0 still decodes step by step).
+        (ρ = 0 still decodes step by step). With ``decoding="parallel"`` there is nothing to
+        feed back: ρ and the sampling mode are ignored and the output is the inference output.
         """
         if not 0.0 <= teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be in [0, 1], got {teacher_forcing}")
         if sampling not in ("sequential", "two_pass"):
             raise ValueError(f"sampling must be 'sequential' or 'two_pass', got {sampling!r}")
         mem = self.encode(batch) if memory is None else memory
+        if self.cfg.decoding == "parallel":
+            return self._parallel(batch, mem)
         if teacher_forcing >= 1.0:
             return self._teacher_forced(batch, mem)
         gt = batch["trajectory"]
@@ -194,7 +262,7 @@ class SMSP(nn.Module):
         if gt.shape[1] != self.cfg.horizon:
             raise ValueError(f"trajectory has {gt.shape[1]} steps, expected {self.cfg.horizon}")
         prev = torch.cat([batch["start_pose"][:, None], gt[:, :-1]], dim=1)
-        x = self.decoder.embed(self._frames(prev, batch["arena"]), 0)
+        x = self._queries(self._frames(prev, batch["arena"]), 0, mem)
         h, infos = self.decoder(x, mem.tokens, mem.mask, mem.buckets)
         return ModelOutput(self._step_pose(prev, self.head(h), batch["limits"]), infos)
 
@@ -211,7 +279,7 @@ class SMSP(nn.Module):
         arena, limits = batch["arena"], batch["limits"]
         out = []
         for i in range(self.cfg.horizon):
-            x = self.decoder.embed(self._frames(prev, arena), i)
+            x = self._queries(self._frames(prev, arena), i, mem)
             h = self.decoder.step(x, cache)
             pose = self._step_pose(prev, self.head(h), limits)
             out.append(pose)
@@ -228,13 +296,15 @@ class SMSP(nn.Module):
         """
         with torch.no_grad():
             mem = self.encode(batch)
+            if self.cfg.decoding == "parallel":
+                return self._parallel(batch, mem)
             if use_cache:
                 return self._autoregressive(batch, mem, None, None)
             poses = batch["start_pose"][:, None]
             arena, limits = batch["arena"], batch["limits"]
             infos: list[RoutingInfo] = []
             for i in range(self.cfg.horizon):
-                x = self.decoder.embed(self._frames(poses, arena), 0)
+                x = self._queries(self._frames(poses, arena), 0, mem)
                 h, infos = self.decoder(x, mem.tokens, mem.mask, mem.buckets)
                 nxt = self._step_pose(poses[:, i : i + 1], self.head(h[:, i : i + 1]), limits)
                 poses = torch.cat([poses, nxt], dim=1)

@@ -453,6 +453,8 @@ class Trainer:
                         break
                     batch = batch_to(raw, self.device)
                     tf_prob, warm = schedule(self.step / total, t)
+                    if self.cfg.model.decoding == "parallel":
+                        tf_prob = 0.0  # nothing is fed back: every step is the rollout's own
                     loss = train_step(
                         self.model, batch, self.optimizer, self.cfg, tf_prob, warm, self.generator
                     )

@@ -47,6 +47,8 @@ def small_config(**overrides) -> ModelConfig:
         ffn_dim=32,
         moe_layers=1,
         router_dim=8,
+        decoding="autoregressive",  # the paper's decoder; parallel decoding is tested apart
+        head="bounded",
     )
     base.update(overrides)
     return ModelConfig(**base)
@@ -442,3 +444,38 @@ def test_two_pass_scheduled_sampling_feeds_first_pass_predictions():
     assert model.image_encoder.latents.grad is not None
     with pytest.raises(ValueError, match="sampling"):
         model(batch, teacher_forcing=0.5, sampling="three_pass")
+
+
+@pytest.mark.parametrize("head", ["bounded", "waypoints"])
+@pytest.mark.parametrize("name", ["smsp", "baseline"])
+def test_parallel_decoding_trains_on_exactly_what_it_infers(name, head):
+    cfg = small_config(decoding="parallel", head=head, step_conditioning=True)
+    model = build_model(name, cfg, seed=2).eval()
+    batch = make_batch(3, seed=6)
+    with torch.no_grad():
+        model.head.weight.mul_(1000.0)  # deltas at their bounds
+        try:
+            tf = model(batch, teacher_forcing=1.0).trajectory
+            mixed = model(batch, teacher_forcing=0.3, generator=torch.Generator()).trajectory
+            gen = model.generate(batch)
+        finally:
+            model.head.weight.div_(1000.0)
+    # No feedback: the ground truth and ρ change nothing, and training sees the rollout.
+    assert torch.equal(tf, gen.trajectory) and torch.equal(mixed, gen.trajectory)
+    full = torch.cat([batch["start_pose"][:, None], gen.trajectory], dim=1)
+    step = (full[:, 1:, :2] - full[:, :-1, :2]).norm(dim=-1)
+    dpsi = torch.atan2(
+        torch.sin(full[:, 1:, 2] - full[:, :-1, 2]), torch.cos(full[:, 1:, 2] - full[:, :-1, 2])
+    ).abs()
+    assert 1.0 < step.max() <= 1.5 + 1e-4 and dpsi.max() <= 0.6 + 1e-4
+    assert gen.trajectory[..., 2].abs().max() <= math.pi + 1e-6
+    assert len(gen.routing) == sum(block.is_moe for block in model.decoder.blocks)
+    # Every step attends to the whole plan: an end-point loss moves the first step.
+    model.train()
+    out = model(batch).trajectory
+    grad = torch.autograd.grad(out[:, -1, :2].sum(), model.head.weight)[0]
+    assert grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="decoding"):
+        small_config(decoding="beam")
+    with pytest.raises(ValueError, match="waypoints"):
+        small_config(head="waypoints")  # autoregressive
