@@ -55,8 +55,8 @@ PRESETS: dict[str, dict[str, int]] = {
     },
     # Sized for training and evaluating the tiny models on a CPU (scripts/reproduce.py).
     "cpu": {
-        "train": 400,
-        "val": 50,
+        "train": 2000,
+        "val": 100,
         "test": 100,
         "ood0": 50,
         "ood1": 50,
@@ -66,9 +66,9 @@ PRESETS: dict[str, dict[str, int]] = {
 }
 #: Distinct training layouts of each preset (``--train-layouts``). With 8 episodes per layout
 #: block: ``v1`` puts 80 train episodes (16 per subset) on each of 100 layouts, and its 125
-#: val/test blocks visit every one; ``cpu`` puts 40 on each of 10, so that the small models
+#: val/test blocks visit every one; ``cpu`` puts 100 on each of 20, so that the small models
 #: see every layout many times; ``mini`` spreads its 7 train blocks over 3 layouts.
-PRESET_TRAIN_LAYOUTS: dict[str, int] = {"v1": 100, "mini": 3, "cpu": 10}
+PRESET_TRAIN_LAYOUTS: dict[str, int] = {"v1": 100, "mini": 3, "cpu": 20}
 LOCK_NAME = ".build.lock"
 
 

@@ -291,15 +291,15 @@ def test_layout_groups_and_the_training_layout_count() -> None:
     assert [config.layout_group("test", i) for i in (0, 3, 4, 12)] == [0, 0, 1, 0]
     assert [config.layout_group("ood0", i) for i in (0, 3, 4, 12)] == [0, 0, 1, 3]
     # The preset's value, lowered to what a small train split holds.
-    assert BuildConfig(preset="cpu").layouts_in_train == 10
+    assert BuildConfig(preset="cpu").layouts_in_train == 20
     assert BuildConfig(preset="v1").layouts_in_train == 100
     assert BuildConfig(episodes=6, episodes_per_layout=4).layouts_in_train == 2
-    assert BuildConfig(preset="cpu").content()["train_layouts"] == 10
+    assert BuildConfig(preset="cpu").content()["train_layouts"] == 20
     with pytest.raises(ValueError, match="--train-layouts must be at least 1"):
         BuildConfig(train_layouts=0)
-    with pytest.raises(ValueError, match=r"at most 50\); lower it"):
-        BuildConfig(preset="cpu", train_layouts=51)
-    assert BuildConfig(preset="cpu", train_layouts=50).layouts_in_train == 50
+    with pytest.raises(ValueError, match=r"at most 250\); lower it"):
+        BuildConfig(preset="cpu", train_layouts=251)
+    assert BuildConfig(preset="cpu", train_layouts=250).layouts_in_train == 250
 
 
 def test_ids_are_contiguous_and_subsets_balanced(kit, corpus: Path) -> None:
