@@ -6,7 +6,8 @@ FileDescriptorSet) that opens in Rerun and Foxglove, and :func:`read_episode` re
 exactly. :func:`read_metadata` returns only the ``episode`` metadata record.
 
 Stream images are written in chunks of their own, so ``read_episode(path, stream=False)``
-does not even decompress them.
+does not even decompress them. Version-3 files also carry point clouds for viewers
+(:mod:`schemas.clouds`, in a chunk of their own); readers here skip them.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 from numpy.typing import ArrayLike, NDArray
 
-from schemas import __version__, stl
+from schemas import __version__, clouds, stl
 from schemas.certify import Certificate, certify
 from schemas.geometry import Arena, Obstacle, Region, Shape
 from schemas.proto import warehouse_stl_pb2 as pb
@@ -64,9 +65,11 @@ except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without i
 
 FloatArray = NDArray[np.float64]
 
-#: Version of the episode file format written and accepted here (2: the ``ood0`` split, and
-#: ``test``/``val`` on the training layouts).
-FORMAT_VERSION = 2
+#: Version of the episode file format written here (3: point clouds that Rerun and Foxglove
+#: draw natively; 2: the ``ood0`` split, and ``test``/``val`` on the training layouts).
+FORMAT_VERSION = 3
+#: Format versions read here: version 2 files read exactly as before (they have no clouds).
+READ_FORMAT_VERSIONS: tuple[int, ...] = (2, 3)
 #: Name of the MCAP metadata record that describes the episode.
 METADATA_NAME = "episode"
 #: Keys of the ``episode`` metadata record, then the ones this version adds.
@@ -103,6 +106,12 @@ TOPIC_TRAJECTORY = "/expert/trajectory"
 TOPIC_STATE = "/expert/state"
 TOPIC_TF = "/tf"
 TOPIC_CERTIFICATE = "/expert/certificate"
+TOPIC_MAP_OBSTACLES = "/map/obstacles"
+TOPIC_MAP_ZONES = "/map/zones"
+TOPIC_PATH = "/expert/path"
+TOPIC_FOOTPRINT = "/robot/footprint"
+#: Point-cloud topics for viewers (format 3); readers of the episode skip them.
+VIEWER_TOPICS: tuple[str, ...] = (TOPIC_MAP_OBSTACLES, TOPIC_MAP_ZONES, TOPIC_PATH, TOPIC_FOOTPRINT)
 
 #: Chunks close after this many uncompressed bytes.
 CHUNK_SIZE = 1 << 20
@@ -116,13 +125,6 @@ _FOOTER = struct.Struct("<BQQQI")  # opcode, record length, summary_start, offse
 _DATA_END = struct.Struct("<BQI")  # opcode, record length, data section crc
 _OP_FOOTER, _OP_DATA_END = 0x02, 0x0F
 _ROTATION_TOLERANCE = 1e-6
-_KIND_COLORS: dict[str, tuple[float, float, float, float]] = {
-    "rack": (0.85, 0.45, 0.15, 1.0),
-    "shelf": (0.35, 0.45, 0.75, 1.0),
-    "pallet": (0.65, 0.5, 0.3, 1.0),
-    "wall": (0.6, 0.6, 0.6, 1.0),
-}
-_DEFAULT_KIND_COLOR = (0.5, 0.5, 0.5, 1.0)
 
 
 class CorruptEpisodeError(Exception):
@@ -701,7 +703,11 @@ def _scene_message(ep: Episode) -> SceneUpdate:
                 id=f"obstacle/{i:03d}",
                 metadata=[KeyValuePair(key="kind", value=ob.kind)],
                 triangles=[
-                    _prism(ob.polygon, ob.height, _KIND_COLORS.get(ob.kind, _DEFAULT_KIND_COLOR))
+                    _prism(
+                        ob.polygon,
+                        ob.height,
+                        clouds.KIND_COLORS.get(ob.kind, clouds.DEFAULT_KIND_COLOR),
+                    )
                 ],
             )
         )
@@ -824,6 +830,13 @@ def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
         0,
     )
     out.write(TOPIC_CERTIFICATE, _certificate_message(ep.certificate), 0)
+    # The viewers' clouds get a chunk of their own, so readers that skip them never read it.
+    out.mcap.flush()
+    out.write(TOPIC_MAP_OBSTACLES, clouds.obstacles_cloud(ep.arena, ep.obstacles), 0)
+    out.write(TOPIC_MAP_ZONES, clouds.zones_cloud(ep.regions), 0)
+    out.write(TOPIC_PATH, clouds.path_cloud(ep.trajectory), 0)
+    out.mcap.flush()
+    footprint = clouds.footprint_cloud(ep.robot_radius, 0, ROBOT_FRAME)
 
     frames: dict[int, list[StreamFrame]] = {}
     for frame in ep.stream:
@@ -841,6 +854,8 @@ def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
             rotation=_yaw_quaternion(yaw),
         )
         out.write(TOPIC_TF, tf, ns, t)
+        footprint.timestamp.CopyFrom(_timestamp(ns))
+        out.write(TOPIC_FOOTPRINT, footprint, ns, t)
         if t in frames:
             # Stream images get chunks of their own, so readers can skip them cheaply.
             out.mcap.flush()
@@ -1008,10 +1023,10 @@ def _checked_metadata(records: list[dict[str, str]]) -> dict[str, str]:
     missing = [k for k in METADATA_KEYS if k not in meta]
     if missing:
         raise ValueError(f"metadata record lacks keys {missing}")
-    if meta["format_version"] != str(FORMAT_VERSION):
+    if meta["format_version"] not in {str(v) for v in READ_FORMAT_VERSIONS}:
         raise ValueError(
             f"unsupported format_version {meta['format_version']!r} "
-            f"(this reader reads {FORMAT_VERSION})"
+            f"(this reader reads {', '.join(map(str, READ_FORMAT_VERSIONS))})"
         )
     return meta
 
@@ -1326,9 +1341,14 @@ def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episod
             if summary is None:
                 raise ValueError("the file has no summary section")
             topics = {c.topic for c in summary.channels.values()}
+            if meta["format_version"] != "2":
+                for topic in VIEWER_TOPICS:
+                    if topic not in topics:
+                        raise ValueError(f"missing topic {topic}")
+            topics -= set(VIEWER_TOPICS)  # drawn by viewers, derived from the rest
             msgs = _Messages()
             if stream:
-                _decode(reader.iter_messages(), msgs)
+                _decode(reader.iter_messages(topics=sorted(topics)), msgs)
             else:
                 images = {t for t in topics if t.endswith("/image")}
                 _decode(reader.iter_messages(topics=sorted(topics - images)), msgs)

@@ -19,7 +19,9 @@ from typing import Any
 
 MANIFEST_NAME = "manifest.json"
 #: Version of the manifest and of the corpus format it describes (equal to the episode format).
-MANIFEST_FORMAT_VERSION = 2
+MANIFEST_FORMAT_VERSION = 3
+#: Manifest versions read here (2: a corpus of format-2 episodes, read as before).
+READ_MANIFEST_VERSIONS: tuple[int, ...] = (2, 3)
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _SEGMENT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _HASH_BLOCK = 1 << 20
@@ -183,10 +185,10 @@ class Manifest:
             ]
         except (KeyError, TypeError) as exc:
             raise ManifestError(f"manifest is missing a field: {exc}") from None
-        if version != MANIFEST_FORMAT_VERSION:
+        if version not in READ_MANIFEST_VERSIONS:
             raise ManifestError(
-                f"manifest format_version {version!r} is not supported (expected "
-                f"{MANIFEST_FORMAT_VERSION})"
+                f"manifest format_version {version!r} is not supported (expected one of "
+                f"{', '.join(map(str, READ_MANIFEST_VERSIONS))})"
             )
         return cls(
             generator_version=str(data.get("generator_version", "")),

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from schemas import stl
 from schemas.certify import certify
@@ -227,14 +228,34 @@ def corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
 
 
+def damage_static_images(path: Path) -> None:
+    """Zero 64 bytes in the middle of the chunk that holds the t = 0 images of ``path``, in
+    place (size, inode and the rest of the file unchanged)."""
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    images = {c.id for c in summary.channels.values() if c.topic.endswith("/image")}
+    chunk = next(
+        c
+        for c in summary.chunk_indexes
+        if c.message_start_time == 0 and images & set(c.message_index_offsets)
+    )
+    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    with open(path, "r+b") as fh:
+        fh.seek(middle)
+        fh.write(bytes(64))
+
+
+@pytest.fixture
+def damage_images() -> Callable[[Path], None]:
+    """:func:`damage_static_images`, for tests that damage a file themselves."""
+    return damage_static_images
+
+
 @pytest.fixture
 def corrupt_corpus(corpus: Path, tmp_path: Path) -> Path:
     """A copy of ``corpus`` whose train episode 2 has damaged image bytes."""
     root = tmp_path / "corrupt"
     shutil.copytree(corpus, root)
-    path = root / "train" / "train_000002.mcap"
-    data = bytearray(path.read_bytes())
-    middle = len(data) // 3
-    data[middle : middle + 64] = bytes(64)
-    path.write_bytes(bytes(data))
+    damage_static_images(root / "train" / "train_000002.mcap")
     return root

@@ -575,7 +575,7 @@ def test_items_of_one_file_do_not_share_mutable_state(corpus: Path) -> None:
 
 
 def test_changed_file_is_read_again_and_crcs_are_checked_on_cached_reads(
-    corpus: Path, tmp_path: Path
+    corpus: Path, tmp_path: Path, damage_images
 ) -> None:
     root = tmp_path / "copy"
     shutil.copytree(corpus, root)
@@ -588,11 +588,7 @@ def test_changed_file_is_read_again_and_crcs_are_checked_on_cached_reads(
     path = root / "train" / "train_000002.mcap"
     ds[2]
     st = path.stat()
-    data = bytearray(path.read_bytes())
-    middle = len(data) // 3
-    data[middle : middle + 64] = bytes(64)
-    with open(path, "r+b") as fh:
-        fh.write(data)
+    damage_images(path)
     os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert path.stat().st_ino == st.st_ino and path.stat().st_mtime_ns == st.st_mtime_ns
     with pytest.raises(CorruptEpisodeError, match="train_000002.mcap.*CRC"):

@@ -222,7 +222,7 @@ def test_read_metadata(written: Path, episode: Episode) -> None:
     meta = read_metadata(written)
     assert list(meta) == list(METADATA_KEYS)
     assert all(isinstance(v, str) for v in meta.values())
-    assert meta["format_version"] == "2"
+    assert meta["format_version"] == "3"
     assert meta["episode_id"] == "val_000042"
     assert meta["formula"] == episode.formula
     assert int(meta["seed"]) == episode.seed and int(meta["horizon"]) == HORIZON
@@ -267,6 +267,10 @@ def test_topics_types_and_log_times(written: Path, episode: Episode) -> None:
         "/expert/state": "warehouse_stl.v1.EgoState",
         "/tf": "foxglove.FrameTransform",
         "/expert/certificate": "warehouse_stl.v1.Certificate",
+        "/map/obstacles": "foxglove.PointCloud",
+        "/map/zones": "foxglove.PointCloud",
+        "/expert/path": "foxglove.PointCloud",
+        "/robot/footprint": "foxglove.PointCloud",
     }
     for cam in ("cam0", "cam1", "cam2"):
         expected[f"/cameras/{cam}/calibration"] = "foxglove.CameraCalibration"
@@ -285,11 +289,15 @@ def test_topics_types_and_log_times(written: Path, episode: Episode) -> None:
         "/expert/trajectory",
         "/expert/certificate",
         "/cameras/cam0/calibration",
+        "/map/obstacles",
+        "/map/zones",
+        "/expert/path",
     ):
         assert [t for t, _ in msgs[topic]] == [0], topic
     ns = [t * 1_000_000_000 for t in range(HORIZON + 1)]
     assert [t for t, _ in msgs["/expert/state"]] == ns
     assert [t for t, _ in msgs["/tf"]] == ns
+    assert [t for t, _ in msgs["/robot/footprint"]] == ns
     image_times = [t for t, _ in msgs["/cameras/cam1/image"]]
     assert image_times == [0] + [t * 1_000_000_000 for t in range(STRIDE, HORIZON + 1, STRIDE)]
 
@@ -425,6 +433,18 @@ def test_rerun_converts_and_checks_the_file(written: Path, tmp_path: Path) -> No
         [rerun, "rrd", "verify", str(out)], capture_output=True, text=True, env=env, timeout=120
     )
     assert verify.returncode == 0, verify.stderr
+    # Rerun's importer draws the viewers' clouds natively, as points in 3-D.
+    printed = subprocess.run(
+        [rerun, "rrd", "print", str(out)], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert printed.returncode == 0, printed.stderr
+    columns = {}
+    for line in printed.stdout.splitlines():
+        if " - data columns: [" in line:
+            entity, cols = line.split(" - ", 1)[1].split(" - data columns: [")
+            columns.setdefault(entity, set()).update(cols.rstrip("]").split())
+    for topic in ("/map/obstacles", "/map/zones", "/expert/path", "/robot/footprint"):
+        assert {"Points3D:positions", "Points3D:colors"} <= columns[topic], topic
 
 
 # --------------------------------------------------------------------------- integrity
@@ -590,6 +610,10 @@ def test_copy_without_dropping_reads_back(written: Path, tmp_path: Path, episode
         "/expert/certificate",
         "/cameras/cam1/calibration",
         "/cameras/cam2/image",
+        "/map/obstacles",
+        "/map/zones",
+        "/expert/path",
+        "/robot/footprint",
     ],
 )
 def test_missing_topics_are_corrupt(written: Path, tmp_path: Path, topic: str) -> None:
