@@ -374,10 +374,12 @@ def _run_ray(jobs: Sequence[GroupJob], workers: int, address: str | None) -> Ite
 
 
 def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> Path:
-    """Write ``manifest.json`` listing every episode of every split folder in the corpus.
+    """Write ``manifest.json`` listing every episode of every split folder in the corpus and
+    the viewer files in its root (:mod:`datagen.viewers`, files of no split).
 
     ``hashes`` holds the digests already known from this run; other files are hashed here.
     """
+    from datagen.viewers import VIEWER_FILES
     from schemas.episode import read_metadata
 
     entries: list[FileEntry] = []
@@ -399,6 +401,12 @@ def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> P
                     split=split,
                     subset=meta.get("subset", ""),
                 )
+            )
+    for name in VIEWER_FILES:
+        path = config.out / name
+        if path.is_file():
+            entries.append(
+                FileEntry(path=name, bytes=path.stat().st_size, sha256=sha256_file(path))
             )
     manifest = Manifest(
         generator_version=GENERATOR_VERSION,
@@ -449,7 +457,10 @@ ProgressHook = Callable[[GroupResult], None]
 
 
 def build(config: BuildConfig, on_group: ProgressHook | None = None) -> BuildReport:
-    """Build (or resume) the requested splits of a corpus and write its manifest."""
+    """Build (or resume) the requested splits of a corpus, then write its viewer files and
+    its manifest."""
+    from datagen.viewers import write_viewer_files
+
     report = BuildReport()
     start = time.perf_counter()
     with build_lock(config.out):
@@ -486,6 +497,7 @@ def build(config: BuildConfig, on_group: ProgressHook | None = None) -> BuildRep
         finally:
             if bar is not None:
                 bar.close()
+        write_viewer_files(config.out, config.views)
         report.manifest = write_manifest(config, hashes)
     report.seconds = time.perf_counter() - start
     return report

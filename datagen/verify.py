@@ -1,9 +1,10 @@
 """``datagen verify``: check a corpus folder from scratch.
 
-Every file against the manifest (size, SHA-256, nothing missing or extra), every episode
-decoded, every certificate recomputed with the exact STL monitor and the swept collision
-check, every layout recognised by its family predicate, the split rules held and every split
-complete (contiguous indices, balanced subsets). The split rules (see :mod:`schemas.splits`):
+Every file against the manifest (size, SHA-256, nothing missing or extra; the viewer files of
+:mod:`datagen.viewers` included), every episode decoded, every certificate recomputed with the
+exact STL monitor and the swept collision check, every layout recognised by its family
+predicate, the split rules held and every split complete (contiguous indices, balanced
+subsets). The split rules (see :mod:`schemas.splits`):
 
 - every ``val`` and ``test`` layout is a ``train`` layout;
 - no layout of ``ood0``–``ood3`` appears in ``train``;
@@ -26,6 +27,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from datagen.viewers import VIEWER_FILES
 from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
 from schemas.splits import SPLIT_NAMES, SPLITS, split_spec
 
@@ -167,26 +169,26 @@ def _files_problems(root: Path, workers: int) -> tuple[list[str], list[str], int
     except ManifestError as exc:
         return [str(exc)], [], 0
     listed = set()
-    episodes: list[str] = []
+    present: list[str] = []
     for entry in manifest.files:
         listed.add(entry.path)
         _, problem = entry_problem(root, entry)
         if problem:
             problems.append(problem)
-            continue
-        if entry.path.endswith(".mcap"):
-            episodes.append(entry.path)
-    digests = _map(sha256_file, [root / p for p in episodes], workers)
-    by_path = dict(zip(episodes, digests, strict=True))
+        else:
+            present.append(entry.path)
+    digests = _map(sha256_file, [root / p for p in present], workers)
+    by_path = dict(zip(present, digests, strict=True))
     for entry in manifest.files:
         digest = by_path.get(entry.path)
         if digest is not None and digest != entry.sha256:
             problems.append(f"{entry.path}: sha256 differs from the manifest (file changed)")
+    on_disk = [name for name in VIEWER_FILES if (root / name).is_file()]
     for split in SPLIT_NAMES:
-        for path in sorted((root / split).glob("*.mcap")) if (root / split).is_dir() else []:
-            rel = f"{split}/{path.name}"
-            if rel not in listed:
-                problems.append(f"{rel}: on disk but not in the manifest")
+        if (root / split).is_dir():
+            on_disk += [f"{split}/{path.name}" for path in sorted((root / split).glob("*.mcap"))]
+    problems += [f"{rel}: on disk but not in the manifest" for rel in on_disk if rel not in listed]
+    episodes = [p for p in present if p.endswith(".mcap")]
     return problems, episodes, len(manifest.files)
 
 

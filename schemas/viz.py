@@ -14,7 +14,15 @@ from typing import Any
 import numpy as np
 
 from schemas import stl
-from schemas.episode import Episode
+from schemas.episode import (
+    TOPIC_FOOTPRINT,
+    TOPIC_MAP_OBSTACLES,
+    TOPIC_MAP_ZONES,
+    TOPIC_PATH,
+    TOPIC_TRAJECTORY,
+    Episode,
+    camera_image_topic,
+)
 from schemas.geometry import Arena, Obstacle, Region
 
 TIMELINE = "t"
@@ -269,18 +277,20 @@ def task_markdown(episode: Episode) -> str:
     )
 
 
-def scene_view() -> Any:
-    """The 3-D view of the world, looked at from a top-down eye above the arena's south side."""
+def scene_view(origin: str = "world", **kwargs: Any) -> Any:
+    """The 3-D view of the world, looked at from a top-down eye above the arena's south side
+    (``kwargs`` go to ``rerun.blueprint.Spatial3DView``)."""
     import rerun.blueprint as rrb
 
     return rrb.Spatial3DView(
-        origin="world",
+        origin=origin,
         name="scene",
         eye_controls=rrb.EyeControls3D(
             position=(0.0, -14.0, 24.0),
             look_target=(0.0, 0.0, 0.0),
             eye_up=(0.0, 0.0, 1.0),
         ),
+        **kwargs,
     )
 
 
@@ -312,6 +322,47 @@ def blueprint(episode: Episode) -> Any:
             ),
             column_shares=[3, 2],
         ),
+        collapse_panels=True,
+    )
+
+
+#: Application id of :func:`mcap_blueprint`'s ``.rbl`` file; an episode converted with
+#: ``rerun mcap convert --application-id warehouse_stl_mcap`` opens with it.
+MCAP_APPLICATION_ID = "warehouse_stl_mcap"
+#: Point radii (metres) that :func:`mcap_blueprint` gives the episode's clouds: as large as
+#: their spacing needs to read solid when zoomed in (schemas.clouds).
+MCAP_POINT_RADII: dict[str, float] = {
+    TOPIC_MAP_OBSTACLES: 0.05,
+    TOPIC_MAP_ZONES: 0.04,
+    TOPIC_PATH: 0.05,
+    TOPIC_FOOTPRINT: 0.03,
+}
+
+
+def mcap_blueprint(cameras: Sequence[str]) -> Any:
+    """A Rerun blueprint for an episode file as Rerun's MCAP importer reads it (no package of
+    ours needed): the 3-D scene from the clouds, the cameras and the robot on the left, one
+    view per camera image on the right, the log-time line below.
+
+    Args:
+        cameras: Camera names of the corpus (``cam0``, ``cam1``, ...).
+
+    Returns:
+        A ``rerun.blueprint.Blueprint``; save it with ``.save(MCAP_APPLICATION_ID, path)``.
+    """
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    overrides = {t: rr.Points3D.from_fields(radii=r) for t, r in MCAP_POINT_RADII.items()}
+    hidden = [f"- {t}/**" for t in (TOPIC_TRAJECTORY, "/__mcap_metadata", "/__mcap_properties")]
+    views = [rrb.Spatial2DView(origin=camera_image_topic(c), name=c) for c in cameras]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            scene_view("/", contents=["+ /**", *hidden], overrides=overrides),
+            rrb.Grid(*views, name="cameras"),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="message_log_time", state="collapsed"),
         collapse_panels=True,
     )
 

@@ -16,12 +16,14 @@ import pytest
 
 from datagen.build import BuildConfig, BuildError, BuildReport, Executor, build, build_lock
 from datagen.verify import verify_corpus
+from datagen.viewers import VIEWER_FILES
 from schemas import stl
 from schemas.episode import read_episode, read_metadata
 from schemas.manifest import MANIFEST_NAME, load_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, in_val_share, split_spec
 
 STAGES = ("layout", "render", "plan", "stream", "encode", "write")
+DOCS = Path(__file__).resolve().parents[2] / "docs"
 
 
 def _metadata(root: Path, split: str) -> list[dict[str, str]]:
@@ -43,7 +45,12 @@ def test_session_build_report(kit, built: tuple[Path, BuildReport]) -> None:
     assert report.episodes_per_second > 0
     for stage in STAGES:
         assert report.stage_seconds[stage] > 0, stage
-    assert len(load_manifest(root).files) == total
+    files = load_manifest(root).files
+    assert len(files) == total + len(VIEWER_FILES)
+    viewers = {e.path: e for e in files if not e.split}
+    assert sorted(viewers) == sorted(VIEWER_FILES)
+    for name, entry in viewers.items():  # the shipped files, as in docs/
+        assert entry.sha256 == sha256_file(DOCS / name) == sha256_file(root / name)
 
 
 def test_rebuilding_a_complete_corpus_skips_everything(kit, corpus_copy: Path) -> None:
@@ -62,7 +69,7 @@ def test_same_seed_same_bytes_with_one_worker(kit, corpus: Path, tmp_path: Path)
     splits = ("train", "ood2")
     report = build(kit.config(tmp_path / "w1", splits=splits, workers=1))
     assert report.built == kit.episodes * len(splits)
-    assert kit.hashes(tmp_path / "w1") == kit.hashes(corpus, splits)
+    assert kit.hashes(tmp_path / "w1", splits) == kit.hashes(corpus, splits)
 
 
 def test_same_seed_same_bytes_on_ray(kit, corpus: Path, tmp_path: Path) -> None:
@@ -71,13 +78,13 @@ def test_same_seed_same_bytes_on_ray(kit, corpus: Path, tmp_path: Path) -> None:
     config = kit.config(tmp_path / "ray", splits=splits, workers=2, executor=Executor.RAY)
     report = build(config)
     assert report.built == kit.episodes * len(splits)
-    assert kit.hashes(tmp_path / "ray") == kit.hashes(corpus, splits)
+    assert kit.hashes(tmp_path / "ray", splits) == kit.hashes(corpus, splits)
 
 
 def test_another_seed_gives_other_bytes(kit, corpus: Path, tmp_path: Path) -> None:
     out = tmp_path / "seed"
     build(kit.config(out, splits=("train",), episodes=2, seed=kit.seed + 1))
-    ours, theirs = kit.hashes(out), kit.hashes(corpus, ("train",))
+    ours, theirs = kit.hashes(out, ("train",)), kit.hashes(corpus, ("train",))
     assert set(ours) == {"train/train_000000.mcap", "train/train_000001.mcap"}
     assert all(ours[p] != theirs[p] for p in ours)
     assert (

@@ -38,9 +38,10 @@ BAD_INPUT_CASES = (
 def test_info_counts_agree_with_the_manifest(kit, corpus: Path) -> None:
     manifest = load_manifest(corpus)
     info = corpus_info(corpus)
+    episodes = [e for e in manifest.files if e.split]
     assert list(info.splits) == list(SPLIT_NAMES)
-    assert info.total_episodes == len(manifest.files)
-    assert info.total_bytes == sum(e.bytes for e in manifest.files)
+    assert info.total_episodes == len(episodes)
+    assert info.total_bytes == sum(e.bytes for e in episodes)
     for split, stats in info.splits.items():
         per = manifest.splits[split]
         assert stats.episodes == per["all"] == kit.episodes
@@ -56,7 +57,7 @@ def test_info_cli_prints_the_same_figures(kit, corpus: Path) -> None:
     assert result.returncode == 0, result.stderr
     data = json.loads(result.stdout)
     manifest = load_manifest(corpus)
-    assert data["episodes"] == len(manifest.files)
+    assert data["episodes"] == len([e for e in manifest.files if e.split])
     assert data["config"]["config_hash"] == manifest.config["config_hash"]
     for split in SPLIT_NAMES:
         per = manifest.splits[split]

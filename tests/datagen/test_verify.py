@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from datagen.verify import verify_corpus
+from datagen.viewers import VIEWER_FILES
 from schemas.episode import read_episode, write_episode
 from schemas.manifest import MANIFEST_NAME
 from schemas.splits import SPLIT_NAMES
@@ -29,7 +30,8 @@ def test_a_clean_corpus_passes(kit, corpus: Path) -> None:
     report = verify_corpus(corpus)
     assert report.ok, report.format()
     total = kit.episodes * len(SPLIT_NAMES)
-    assert report.files_checked == report.episodes_decoded == total
+    assert report.episodes_decoded == total
+    assert report.files_checked == total + len(VIEWER_FILES)  # and the viewer files
     assert set(report.counts) == set(SPLIT_NAMES)
     assert all(sum(c.values()) == kit.episodes for c in report.counts.values())
     result = kit.cli("verify", str(corpus), "--workers", "2", "--quiet")
@@ -81,6 +83,19 @@ def test_a_missing_and_an_extra_file_are_found(corpus_copy: Path) -> None:
     assert "val/val_000099.mcap: on disk but not in the manifest" in report.problems
     assert any(p.startswith("split train is incomplete") for p in report.problems)
     assert not any("val" in p for p in report.problems[2:]), report.format()
+
+
+def test_a_changed_or_unlisted_viewer_file_is_found(kit, corpus_copy: Path) -> None:
+    layout, blueprint = VIEWER_FILES
+    text = (corpus_copy / layout).read_text()
+    (corpus_copy / layout).write_text(text.replace('"pointSize": 3', '"pointSize": 9'))
+    assert len(text) == len((corpus_copy / layout).read_text())
+    kit.drop_entry(corpus_copy, blueprint)
+    report = verify_corpus(corpus_copy)
+    assert report.problems == [
+        f"{layout}: sha256 differs from the manifest (file changed)",
+        f"{blueprint}: on disk but not in the manifest",
+    ], report.format()
 
 
 def test_a_gap_in_the_indices_is_found(kit, corpus_copy: Path) -> None:
