@@ -42,6 +42,8 @@ ARENA_WALL_HEIGHT = 0.5
 ZONE_Z, ZONE_EDGE_Z, LABEL_Z, PATH_Z, ROBOT_Z = 0.01, 0.015, 0.02, 0.05, 0.1
 #: Height of a zone's name (7 glyph rows), unless the zone is too small for it.
 LABEL_HEIGHT = 0.84
+#: Spacing of the grid searched for the inside point farthest from a zone's outline.
+LABEL_SEARCH_SPACING = 0.2
 #: Radius of the ring that marks each expert pose.
 POSE_MARK_RADIUS = 0.08
 #: Offsets (metres, across the path) of the three lines of points between two poses.
@@ -260,15 +262,18 @@ def zones_cloud(regions: Sequence[Region]) -> PointCloud:
     names: list[tuple[FloatArray, RGBA | NDArray[np.uint8]]] = []
     for region in regions:
         poly = region.as_polygon()
-        inside = fill(poly, FILL_SPACING)
-        layers.append((_with_z(inside, ZONE_Z), tuple(region.color)))  # type: ignore[arg-type]
+        layers.append((_with_z(fill(poly, FILL_SPACING), ZONE_Z), tuple(region.color)))  # type: ignore[arg-type]
         layers.append((_with_z(ring(poly, EDGE_SPACING / 2), ZONE_EDGE_Z), ZONE_EDGE_COLOR))
-        if len(inside):
-            depth = polygon_signed_distance(inside, poly)
-            k = int(np.argmax(depth))
-            half_width = (6 * len(region.name) - 1) / 14.0  # per metre of height
-            height = min(LABEL_HEIGHT, float(depth[k]) / math.hypot(0.5, half_width))
-            names.append((_with_z(label(region.name, inside[k], height), LABEL_Z), ZONE_EDGE_COLOR))
+        spots = fill(poly, LABEL_SEARCH_SPACING)
+        if not len(spots):  # a thin or hollow zone: search the fine grid
+            spots = fill(poly, FILL_SPACING)
+            if not len(spots):
+                continue
+        depth = polygon_signed_distance(spots, poly)
+        k = int(np.argmax(depth))
+        half_width = (6 * len(region.name) - 1) / 14.0  # per metre of height
+        height = min(LABEL_HEIGHT, float(depth[k]) / math.hypot(0.5, half_width))
+        names.append((_with_z(label(region.name, spots[k], height), LABEL_Z), ZONE_EDGE_COLOR))
     return _cloud("world", 0, layers + names)
 
 
