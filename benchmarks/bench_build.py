@@ -1,19 +1,25 @@
-"""Corpus build throughput: episodes per second with 1 and 2 workers, and time per stage.
+"""Corpus build throughput: episodes per second with 1 and 2 workers, time per stage, bytes
+per episode file.
 
 Run: ``python benchmarks/bench_build.py [--episodes N] [--split S] [--workers 1,2]``. Builds
 the same episodes (default settings: 4 views of 480×720, a stream frame every 10 steps, 8
 episodes per layout) once per worker count, each in a fresh temporary folder, checks that
-every run wrote identical bytes, and prints markdown tables.
+every run wrote identical bytes, and prints markdown tables. For format-3 episodes it also
+prints what the viewers' point clouds cost per file: their bytes and the time to build them.
+Run the same script with ``PYTHONPATH`` on an older checkout to measure that version.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import tempfile
+import time
 from pathlib import Path
 
 from datagen.build import BuildConfig, BuildReport, build
+from schemas import __version__
 from schemas.manifest import load_manifest
 
 STAGES = ("layout", "render", "plan", "stream", "encode", "write")
@@ -44,7 +50,10 @@ def main() -> None:
         for workers in counts:
             out = Path(tmp) / f"w{workers}"
             reports[workers] = _run(out, args.split, args.episodes, workers, args.seed)
-            digests[workers] = [e.sha256 for e in load_manifest(out).files]
+            digests[workers] = [e.sha256 for e in load_manifest(out).files if e.split]
+        files = [out / e.path for e in load_manifest(out).files if e.split]
+        sizes = [p.stat().st_size for p in files]
+        clouds = _cloud_costs(files)
     identical = all(d == digests[counts[0]] for d in digests.values())
     for workers, report in reports.items():
         if report.failed or report.built != args.episodes:
@@ -89,6 +98,52 @@ def main() -> None:
         f"dt = 1 s); the fastest run takes {best.seconds / best.built:.3f} s: "
         f"{REAL_TIME_EPISODE_S * best.episodes_per_second:.0f}× faster."
     )
+
+    mib = 1 << 20
+    print(
+        f"\nPer episode file (generator {__version__}): {statistics.mean(sizes) / mib:.3f} MiB "
+        f"mean ({min(sizes) / mib:.3f}–{max(sizes) / mib:.3f}), write stage "
+        f"{1000 * reports[counts[0]].stage_seconds['write'] / reports[counts[0]].built:.0f} ms "
+        f"with {counts[0]} worker(s)."
+    )
+    if clouds is None:
+        print("No point clouds for viewers in these files (format 2).")
+    else:
+        kib, ms = clouds
+        print(
+            f"Point clouds for viewers: their chunk {kib:.1f} KiB per file "
+            f"({100 * kib * 1024 / statistics.mean(sizes):.1f} % of it; the footprint at every "
+            f"step rides in the /tf chunks, so compare with an older build of the same seed for "
+            f"the whole cost); the four clouds are built in {ms:.1f} ms per episode."
+        )
+
+
+def _cloud_costs(files: list[Path]) -> tuple[float, float] | None:
+    """KiB per file of the chunk that holds the static clouds, and ms to build all four
+    clouds of an episode; None for files without them (format 2)."""
+    try:
+        from schemas import clouds
+        from schemas.episode import ROBOT_FRAME, VIEWER_TOPICS, read_episode
+    except ImportError:
+        return None
+    from mcap.reader import make_reader
+
+    chunk_kib, seconds = [], []
+    for path in files:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+        assert summary is not None
+        ours = {c.id for c in summary.channels.values() if c.topic in VIEWER_TOPICS}
+        own = [c for c in summary.chunk_indexes if set(c.message_index_offsets) <= ours]
+        chunk_kib.append(sum(c.compressed_size for c in own) / 1024)
+        ep = read_episode(path, stream=False)
+        t0 = time.perf_counter()
+        clouds.obstacles_cloud(ep.arena, ep.obstacles).SerializeToString()
+        clouds.zones_cloud(ep.regions).SerializeToString()
+        clouds.path_cloud(ep.trajectory).SerializeToString()
+        clouds.footprint_cloud(ep.robot_radius, 0, ROBOT_FRAME).SerializeToString()
+        seconds.append(time.perf_counter() - t0)
+    return statistics.mean(chunk_kib), 1000 * statistics.mean(seconds)
 
 
 if __name__ == "__main__":
