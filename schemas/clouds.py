@@ -175,13 +175,11 @@ def ring(polygon: ArrayLike, spacing: float) -> FloatArray:
     """Points ``[N, 2]`` along the closed outline of ``polygon``, every edge split into equal
     parts no longer than ``spacing`` (each vertex included once)."""
     p = np.asarray(polygon, dtype=np.float64)
-    q = np.roll(p, -1, axis=0)
-    parts = []
-    for a, b in zip(p, q, strict=True):
-        n = max(1, math.ceil(float(np.hypot(*(b - a))) / spacing))
-        s = np.arange(n)[:, None] / n
-        parts.append(a + s * (b - a))
-    return np.vstack(parts)
+    edges = np.roll(p, -1, axis=0) - p
+    n = np.maximum(1, np.ceil(np.hypot(edges[:, 0], edges[:, 1]) / spacing)).astype(int)
+    edge = np.repeat(np.arange(len(p)), n)
+    step = np.arange(len(edge)) - np.repeat(np.cumsum(n) - n, n)  # 0 .. n-1 along each edge
+    return p[edge] + (step / n[edge])[:, None] * edges[edge]
 
 
 def fill(polygon: ArrayLike, spacing: float) -> FloatArray:
