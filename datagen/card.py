@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 from datagen.info import CorpusInfo, corpus_info
+from datagen.viewers import VIEWER_FILES
 from schemas.manifest import write_atomic
 
 START, END = "<!-- statistics:start -->", "<!-- statistics:end -->"
@@ -27,13 +28,16 @@ def size_category(episodes: int) -> str:
 def statistics_markdown(info: CorpusInfo, recipe: str | None = None) -> str:
     """The statistics section: where the figures come from, then the tables of ``info``."""
     config = info.config
+    per_episode = info.total_bytes / max(info.total_episodes, 1) / (1 << 20)
+    viewers = [f"`{name}`" for name in VIEWER_FILES if (info.root / name).is_file()]
     lines = [
         f"Figures of a real build: `{recipe}`." if recipe else "Figures of a real build.",
         f"Seed {config.get('seed')}, {config.get('views')} views of "
         f"{config.get('height')}×{config.get('width')} ({config.get('image_format')}), "
         f"stream every {config.get('frame_stride')} steps, "
         f"blocks of {config.get('episodes_per_layout')} episodes per layout, "
-        f"{config.get('train_layouts')} training layouts.",
+        f"{config.get('train_layouts')} training layouts; {per_episode:.2f} MiB per episode "
+        f"file; viewer files in the root: {', '.join(viewers) or 'none'}.",
         "",
         info.to_markdown(name=info.root.name),
     ]

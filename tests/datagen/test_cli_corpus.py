@@ -83,6 +83,7 @@ def test_card_fills_the_statistics_block(kit, corpus: Path, tmp_path: Path) -> N
     block, tail = rest.split(END, 1)
     assert head == original.split(START, 1)[0] and tail == original.split(END, 1)[1]
     assert f"`{recipe}`" in block
+    assert "viewer files in the root: `foxglove_layout.json`, `rerun_blueprint.rbl`." in block
     manifest = load_manifest(corpus)
     rows = [ln for ln in block.splitlines() if ln.startswith("| ")]
     for split in SPLIT_NAMES:
