@@ -79,7 +79,7 @@ PROFILES: dict[str, Profile] = {
         ablation_epochs=4,
         image_sizes=("96x144", "64x96"),
         # About an hour per model on 2 CPU cores: two-pass sampling trains ~45 samples/s
-        # there, so 9,000 steps of 16 are 144k samples, ~360 passes over the 400 episodes.
+        # there, so 9,000 steps of 16 are 144k samples, 72 passes over the 2,000 episodes.
         steps=9000,
         ablation_steps=2000,
     ),
