@@ -1,7 +1,8 @@
 """``datagen verify``: check a corpus folder from scratch.
 
 Every file against the manifest (size, SHA-256, nothing missing or extra), every episode
-decoded, every certificate recomputed with the exact STL monitor and the swept collision
+decoded and its indexes (chunk index, message indexes, statistics) checked against its chunks
+and messages, every certificate recomputed with the exact STL monitor and the swept collision
 check, every layout recognised by its family predicate, the split rules held and every split
 complete (contiguous indices, balanced subsets). The split rules (see :mod:`schemas.splits`):
 
@@ -78,15 +79,19 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     """Decode one episode and recompute everything that can be checked locally."""
     from datagen.layouts import Layout, layout_family_of
     from schemas import stl
-    from schemas.episode import CorruptEpisodeError, read_episode
+    from schemas.episode import CorruptEpisodeError, check_index, read_episode
 
     summary = EpisodeSummary(path=rel_path)
     problems = summary.problems
     path = Path(root) / rel_path
     try:
         ep = read_episode(path)
+        check_index(path)  # what the loader follows: chunk and message indexes, statistics
     except CorruptEpisodeError as exc:
         problems.append(str(exc))
+        return summary
+    except OSError as exc:
+        problems.append(f"{rel_path}: cannot read: {exc}")
         return summary
     folder, name = rel_path.split("/", 1)
     # The cross-split checks go by where the file lives: that is the split consumers load.

@@ -61,6 +61,7 @@ from torch.utils.data import (
 from loaders.cache import ImageCache, cache_key
 from loaders.shm import WORKER_BLOCKS
 from schemas.episode import (
+    MAX_CHUNK_BYTES,
     PARSE_ERRORS,
     SUBSETS,
     TOPIC_MAP,
@@ -222,10 +223,21 @@ def _region(msg: pb.Region) -> Region:
     raise ValueError(f"region {msg.name!r} has unknown shape {msg.shape}")
 
 
+#: Largest side of a camera image an episode may declare (real ones are 480x720).
+MAX_IMAGE_SIDE = 16384
+#: Most padded obstacle vertices (``O * P``) an item may hold (real layouts: a few hundred).
+MAX_OBSTACLE_POINTS = 1 << 20
+
+
 def _obstacles(layout: pb.Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Footprints padded to ``[O, P, 2]`` with obstacle and vertex masks."""
+    n_vert = max((len(ob.polygon) for ob in layout.obstacles), default=0)
+    if len(layout.obstacles) * n_vert > MAX_OBSTACLE_POINTS:
+        raise ValueError(
+            f"{len(layout.obstacles)} obstacles of up to {n_vert} vertices: more than "
+            f"{MAX_OBSTACLE_POINTS} padded vertices"
+        )
     polys = [[(p.x, p.y) for p in ob.polygon] for ob in layout.obstacles]
-    n_vert = max((len(p) for p in polys), default=0)
     out = np.zeros((len(polys), n_vert, 2), dtype=np.float32)
     vmask = np.zeros((len(polys), n_vert), dtype=bool)
     for i, poly in enumerate(polys):
@@ -447,20 +459,28 @@ def _zstd() -> Any:
     return dctx
 
 
-def _chunk_records(blob: bytes, uncompressed_size: int, pool: _BufferPool) -> memoryview:
-    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob``
-    (zstd chunks are decompressed into a buffer from ``pool``)."""
-    op, _, _, _, size, crc = _CHUNK_HEAD.unpack_from(blob, 0)
-    if op != _OP_CHUNK or size != uncompressed_size:
+def _chunk_records(blob: bytes, ci: ChunkIndex, pool: _BufferPool) -> memoryview:
+    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob`` (its
+    ``ci.chunk_length`` bytes, then maybe its message indexes), which ``ci`` describes; zstd
+    chunks are decompressed into a buffer from ``pool``. Every length in the header is checked
+    against the index and the bytes there before it is used."""
+    if len(blob) < ci.chunk_length or ci.chunk_length < _CHUNK_HEAD.size + 4:
+        raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
+    op, length, _, _, size, crc = _CHUNK_HEAD.unpack_from(blob, 0)
+    if op != _OP_CHUNK or length != ci.chunk_length - 9 or size != ci.uncompressed_size:
         raise ValueError("chunk index does not point at a chunk")
+    if size > MAX_CHUNK_BYTES:
+        raise ValueError(f"chunk claims {size} uncompressed bytes (at most {MAX_CHUNK_BYTES})")
     at = _CHUNK_HEAD.size
     (n,) = _U32.unpack_from(blob, at)
-    compression = blob[at + 4 : at + 4 + n].decode()
+    if at + 4 + n + 8 > ci.chunk_length:
+        raise ValueError("chunk header runs past its chunk")
+    compression = bytes(blob[at + 4 : at + 4 + n]).decode()
     at += 4 + n
     (n,) = _U64.unpack_from(blob, at)
+    if n != ci.chunk_length - at - 8:
+        raise ValueError(f"chunk records of {n} bytes do not fill its {ci.chunk_length} bytes")
     data = memoryview(blob)[at + 8 : at + 8 + n]
-    if len(data) != n:
-        raise EOFError("chunk records are truncated")
     if compression == "zstd":
         records = memoryview(pool.get((size,), slack=0.25))
         with _zstd().stream_reader(data, closefd=False) as reader:
@@ -487,17 +507,26 @@ def _chunk_records(blob: bytes, uncompressed_size: int, pool: _BufferPool) -> me
     return records
 
 
-def _message_index(blob: bytes, at: int, channel: int) -> list[list[int]]:
-    """``(log_time, offset)`` pairs of the MessageIndex record at ``blob[at:]``."""
-    op, _, cid, n = _INDEX_HEAD.unpack_from(blob, at)
-    if op != _OP_MESSAGE_INDEX or cid != channel or n % 16:
+def _message_index(blob: bytes, at: int, channel: int, records: int) -> list[list[int]]:
+    """``(log_time, offset)`` pairs of the MessageIndex record at ``blob[at:]``; every offset
+    lies inside the chunk's ``records`` bytes."""
+    if not 0 <= at <= len(blob) - _INDEX_HEAD.size:
+        raise ValueError(f"message index of channel {channel} lies outside its chunk's indexes")
+    op, length, cid, n = _INDEX_HEAD.unpack_from(blob, at)
+    if op != _OP_MESSAGE_INDEX or cid != channel or n % 16 or length != n + 6:
         raise ValueError(f"bad message index record for channel {channel}")
+    if at + _INDEX_HEAD.size + n > len(blob):
+        raise ValueError(f"message index of channel {channel} runs past its chunk's indexes")
     pairs = np.frombuffer(blob, dtype="<u8", count=n // 8, offset=at + _INDEX_HEAD.size)
+    if pairs.size and int(pairs[1::2].max()) > records - _MESSAGE_HEAD.size:
+        raise ValueError(f"message index of channel {channel} points outside its chunk")
     return pairs.reshape(-1, 2).tolist()
 
 
 def _message_at(records: memoryview, at: int) -> tuple[int, int, memoryview]:
     """``(channel id, log time, data)`` of the Message record at ``records[at:]`` (no copy)."""
+    if not 0 <= at <= len(records) - _MESSAGE_HEAD.size:
+        raise ValueError(f"no message record at chunk offset {at}")
     op, length, cid, _, log_time, _ = _MESSAGE_HEAD.unpack_from(records, at)
     end = at + 9 + length
     if op != _OP_MESSAGE or end > len(records) or length < 22:
@@ -1335,9 +1364,10 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length + ci.message_index_length)
             if len(blob) != ci.chunk_length + ci.message_index_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = _chunk_records(blob, ci.uncompressed_size, self._records)
+            records = _chunk_records(blob, ci, self._records)
             for cid, offset in offsets.items():
-                for log_time, at in _message_index(blob, offset - ci.chunk_start_offset, cid):
+                at_index = offset - ci.chunk_start_offset
+                for log_time, at in _message_index(blob, at_index, cid, len(records)):
                     if (log_time == 0) != static:
                         continue
                     channel, stored_time, data = _message_at(records, at)
@@ -1357,7 +1387,7 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length)
             if len(blob) != ci.chunk_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = _chunk_records(blob, ci.uncompressed_size, self._records)
+            records = _chunk_records(blob, ci, self._records)
             for topic, at in images:
                 if at.chunk == position:
                     if at.stop > len(records):
@@ -1424,6 +1454,11 @@ class EpisodeDataset(Dataset):
             if calib is None or len(calib.K) != 9:
                 raise ValueError(f"camera {name} has no calibration")
             K[v] = np.asarray(calib.K).reshape(3, 3)
+            if not (0 < calib.height <= MAX_IMAGE_SIDE and 0 < calib.width <= MAX_IMAGE_SIDE):
+                raise ValueError(
+                    f"camera {name} has images of {calib.width}x{calib.height} (each side "
+                    f"1..{MAX_IMAGE_SIDE})"
+                )
             sizes.append((int(calib.height), int(calib.width)))
             tf = by_name[name]
             r = tf.rotation

@@ -963,6 +963,10 @@ def _check_summary(f: IO[bytes], size: int) -> tuple[int, bytes]:
         raise ValueError(f"summary offset {start} out of range")
     if crc == 0:
         raise ValueError("the summary section has no CRC")
+    if size - tail_size - start > MAX_SUMMARY_BYTES:
+        raise ValueError(
+            f"summary section of {size - tail_size - start} bytes (at most {MAX_SUMMARY_BYTES})"
+        )
     f.seek(start)
     summary = f.read(size - tail_size - start)
     if len(summary) != size - tail_size - start:
@@ -995,11 +999,6 @@ def _check_data_section(f: IO[bytes], summary_start: int) -> None:
         raise ValueError(f"data section CRC mismatch (stored {crc:#010x}, computed {actual:#010x})")
 
 
-def _episode_metadata(reader: SeekingReader) -> dict[str, str]:
-    records = [dict(m.metadata) for m in reader.iter_metadata() if m.name == METADATA_NAME]
-    return _checked_metadata(records)
-
-
 def _checked_metadata(records: list[dict[str, str]]) -> dict[str, str]:
     """The one ``episode`` metadata record among ``records``, its keys and version checked."""
     if len(records) != 1:
@@ -1025,29 +1024,55 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
         with open(path, "rb") as f:
             return read_summary(f).metadata
     except PARSE_ERRORS as exc:
-        raise CorruptEpisodeError(path, str(exc)) from exc
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
 
 
 @dataclass(frozen=True)
 class FileSummary:
-    """What an episode file's summary section says that a reader needs to find messages."""
+    """What an episode file's summary section says that a reader needs to find messages.
+
+    Every chunk index has been checked against the file (see :func:`read_summary`).
+    """
 
     channels: dict[str, int]  # topic -> channel id, of the channels that have a schema
     chunks: tuple[ChunkIndex, ...]  # chunk index records, in file order
     metadata: dict[str, str]  # the ``episode`` metadata record (keys and version checked)
+    size: int = 0  # bytes of the file
+    data_end: int = 0  # where the data section's DataEnd record starts (chunks lie before it)
 
 
 _OP_CHANNEL, _OP_CHUNK_INDEX, _OP_METADATA, _OP_METADATA_INDEX = 0x04, 0x08, 0x0C, 0x0D
+_OP_CHUNK, _OP_MESSAGE_INDEX, _OP_MESSAGE, _OP_STATISTICS = 0x06, 0x07, 0x05, 0x0B
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _CHANNEL_IDS = struct.Struct("<HH")  # channel id, schema id
 _CHUNK_INDEX = struct.Struct("<QQQQI")  # start, end time, chunk offset and length, offsets size
 _INDEX_OFFSET = struct.Struct("<HQ")  # channel id, message index offset
 _SIZES = struct.Struct("<QQ")  # (compressed, uncompressed) or (offset, length)
+_CHUNK_HEAD = struct.Struct("<BQQQQII")  # opcode, length, start, end, size, crc, compression
+_MESSAGE_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, records length
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log/publish time
+_RECORD_HEAD = struct.Struct("<BQ")  # opcode, length
+
+#: Compressions a chunk may use.
+CHUNK_COMPRESSIONS: tuple[str, ...] = ("zstd", "lz4", "")
+#: Largest uncompressed chunk a reader accepts. The writer closes a chunk once it holds
+#: :data:`CHUNK_SIZE` bytes and gives stream images chunks of their own, so real chunks are a
+#: few MiB at most; a claim beyond this is a damaged or forged file, refused before anything
+#: is allocated for it.
+MAX_CHUNK_BYTES = 256 << 20
+#: Largest summary section read (real ones are a few KiB).
+MAX_SUMMARY_BYTES = 16 << 20
+#: Largest ``episode`` metadata record read (real ones are well under 1 KiB).
+MAX_METADATA_BYTES = 1 << 20
+#: Most chunks an episode file may have (a v1 episode has about 20).
+MAX_CHUNKS = 100_000
 
 
 def _string(buf: bytes, at: int, end: int) -> tuple[str, int]:
     """The length-prefixed UTF-8 string at ``buf[at:]`` (within ``end``), and where it ends."""
+    if at + 4 > end:
+        raise ValueError("a string runs past its record")
     (n,) = _U32.unpack_from(buf, at)
     stop = at + 4 + n
     if stop > end:
@@ -1056,6 +1081,8 @@ def _string(buf: bytes, at: int, end: int) -> tuple[str, int]:
 
 
 def _string_map(buf: bytes, at: int, end: int) -> dict[str, str]:
+    if at + 4 > end:
+        raise ValueError("a map runs past its record")
     (n,) = _U32.unpack_from(buf, at)
     at, stop = at + 4, at + 4 + n
     if stop > end:
@@ -1067,53 +1094,168 @@ def _string_map(buf: bytes, at: int, end: int) -> dict[str, str]:
     return out
 
 
+def _chunk_header_size(compression: str) -> int:
+    """Bytes of a Chunk record before its compressed records (opcode and length included)."""
+    return _CHUNK_HEAD.size + len(compression.encode()) + 8
+
+
+def check_chunk_index(ci: ChunkIndex, data_end: int, previous_end: int = 0) -> None:
+    """Check one chunk index record against the file it came from, whose data section ends
+    (its DataEnd record starts) at ``data_end``; the previous chunk and its message indexes end
+    at ``previous_end``. Raises ``ValueError`` naming the first field out of range.
+
+    The chunk and its message index records must lie inside the data section, after the
+    previous chunk, the message index offsets inside those records, the sizes within
+    :data:`MAX_CHUNK_BYTES` and consistent with the chunk's length, the compression one of
+    :data:`CHUNK_COMPRESSIONS`, and the time range ordered.
+    """
+    start, length, index_length = ci.chunk_start_offset, ci.chunk_length, ci.message_index_length
+    where = f"chunk index of the chunk at {start}"
+    if ci.compression not in CHUNK_COMPRESSIONS:
+        raise ValueError(f"{where}: unsupported compression {ci.compression!r}")
+    head = _chunk_header_size(ci.compression)
+    if not max(len(_MAGIC), previous_end) <= start < data_end:
+        raise ValueError(
+            f"{where}: chunk start out of range (data section {max(len(_MAGIC), previous_end)}"
+            f"..{data_end})"
+        )
+    if not head <= length <= data_end - start:
+        raise ValueError(
+            f"{where}: chunk length {length} out of range (data section ends at {data_end})"
+        )
+    if index_length > data_end - start - length:
+        raise ValueError(f"{where}: message index length {index_length} runs past the data section")
+    if ci.compressed_size != length - head:
+        raise ValueError(
+            f"{where}: compressed size {ci.compressed_size} does not fit its chunk length {length}"
+        )
+    if ci.uncompressed_size > MAX_CHUNK_BYTES:
+        raise ValueError(
+            f"{where}: {ci.uncompressed_size} uncompressed bytes (at most {MAX_CHUNK_BYTES})"
+        )
+    if ci.compression == "" and ci.uncompressed_size != ci.compressed_size:
+        raise ValueError(f"{where}: an uncompressed chunk with two sizes")
+    if ci.message_start_time > ci.message_end_time:
+        raise ValueError(f"{where}: message start time after its end time")
+    first, last = start + length, start + length + index_length - _MESSAGE_INDEX_HEAD.size
+    for cid, offset in ci.message_index_offsets.items():
+        if not first <= offset <= last:
+            raise ValueError(
+                f"{where}: message index of channel {cid} at {offset} lies outside its "
+                f"message index records ({first}..{first + index_length})"
+            )
+
+
+def read_chunk_header(f: IO[bytes], ci: ChunkIndex) -> None:
+    """Check that the Chunk record ``ci`` points at is the chunk it describes (opcode, record
+    length, times, sizes, compression and, for zstd, the frame's content size).
+
+    Raises ``ValueError`` for a disagreement. ``ci`` must have passed :func:`check_chunk_index`.
+    """
+    where = f"chunk at {ci.chunk_start_offset}"
+    head = _chunk_header_size(ci.compression)
+    f.seek(ci.chunk_start_offset)
+    raw = f.read(head + 18)  # the header and the start of a zstd frame header
+    if len(raw) < head:
+        raise ValueError(f"{where} is truncated")
+    op, length, t0, t1, size, _, n = _CHUNK_HEAD.unpack_from(raw, 0)
+    if op != _OP_CHUNK or length != ci.chunk_length - 9:
+        raise ValueError(f"the chunk index does not point at a chunk of its length ({where})")
+    if (t0, t1, size) != (ci.message_start_time, ci.message_end_time, ci.uncompressed_size):
+        raise ValueError(f"{where} disagrees with its chunk index (times or uncompressed size)")
+    if raw[_CHUNK_HEAD.size : _CHUNK_HEAD.size + n] != ci.compression.encode():
+        raise ValueError(f"{where} disagrees with its chunk index (compression)")
+    (records,) = _U64.unpack_from(raw, head - 8)
+    if records != ci.compressed_size:
+        raise ValueError(
+            f"{where} holds {records} compressed bytes, its index says {ci.compressed_size}"
+        )
+    if ci.compression == "zstd":
+        _check_zstd_size(bytes(raw[head:]), size, where)
+
+
+def _check_zstd_size(frame: bytes, size: int, where: str) -> None:
+    """A zstd frame whose header gives a content size must give ``size``: a decompressor
+    allocates what the frame header says."""
+    try:
+        import zstandard
+
+        declared = zstandard.get_frame_parameters(frame).content_size
+    except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without it
+        return
+    except zstandard.ZstdError as exc:
+        raise ValueError(f"{where}: not a zstd frame ({exc})") from None
+    if declared not in (size, zstandard.CONTENTSIZE_UNKNOWN):
+        raise ValueError(f"{where}: its zstd frame holds {declared} bytes, the chunk says {size}")
+
+
 def read_summary(f: IO[bytes]) -> FileSummary:
     """The channels, chunk indexes and ``episode`` metadata of an open episode file.
 
     The summary section is read in one piece after the footer, its CRC checked, and only the
     records needed are parsed (schemas and statistics are skipped): many times faster than
-    ``mcap.reader.SeekingReader.get_summary``, for readers that open many files. Raises
-    ``ValueError`` (or ``struct.error``) for a damaged or foreign file.
+    ``mcap.reader.SeekingReader.get_summary``, for readers that open many files. Every offset,
+    length and count is checked against the file's length and the limits of this module
+    (:func:`check_chunk_index`) before it is used. Raises ``ValueError`` (or ``struct.error``)
+    for a damaged or foreign file.
     """
-    start, data = _check_summary(f, os.fstat(f.fileno()).st_size)
+    size = os.fstat(f.fileno()).st_size
+    start, data = _check_summary(f, size)
+    data_end = start - _DATA_END.size
     channels: dict[str, int] = {}
     chunks: list[ChunkIndex] = []
     metadata_at: list[tuple[int, int]] = []
     at = 0
+    previous_end = 0
     while at < len(data):
+        if at + 9 > len(data):
+            raise ValueError("a summary record runs past the footer")
         op = data[at]
         (length,) = _U64.unpack_from(data, at + 1)
         body, end = at + 9, at + 9 + length
         if end > len(data):
             raise ValueError("a summary record runs past the footer")
         if op == _OP_CHANNEL:
+            if body + _CHANNEL_IDS.size > end:
+                raise ValueError("a channel record is truncated")
             cid, schema_id = _CHANNEL_IDS.unpack_from(data, body)
             topic, _ = _string(data, body + _CHANNEL_IDS.size, end)
             if schema_id != 0:
                 channels[topic] = cid
         elif op == _OP_CHUNK_INDEX:
+            if body + _CHUNK_INDEX.size > end:
+                raise ValueError("a chunk index record is truncated")
             t0, t1, offset, chunk_length, n = _CHUNK_INDEX.unpack_from(data, body)
             k = body + _CHUNK_INDEX.size
-            if n % _INDEX_OFFSET.size or k + n > end:
+            if n % _INDEX_OFFSET.size or k + n + 8 > end:
                 raise ValueError("bad message index offsets in a chunk index")
             offsets = dict(_INDEX_OFFSET.iter_unpack(data[k : k + n]))
+            if len(offsets) != n // _INDEX_OFFSET.size:
+                raise ValueError("a chunk index lists a channel twice")
             (index_length,) = _U64.unpack_from(data, k + n)
             compression, k = _string(data, k + n + 8, end)
+            if k + _SIZES.size > end:
+                raise ValueError("a chunk index record is truncated")
             compressed, uncompressed = _SIZES.unpack_from(data, k)
-            chunks.append(
-                ChunkIndex(
-                    message_start_time=t0,
-                    message_end_time=t1,
-                    chunk_start_offset=offset,
-                    chunk_length=chunk_length,
-                    message_index_offsets=offsets,
-                    message_index_length=index_length,
-                    compression=compression,
-                    compressed_size=compressed,
-                    uncompressed_size=uncompressed,
-                )
+            ci = ChunkIndex(
+                message_start_time=t0,
+                message_end_time=t1,
+                chunk_start_offset=offset,
+                chunk_length=chunk_length,
+                message_index_offsets=offsets,
+                message_index_length=index_length,
+                compression=compression,
+                compressed_size=compressed,
+                uncompressed_size=uncompressed,
             )
+            check_chunk_index(ci, data_end, previous_end)
+            previous_end = offset + chunk_length + index_length
+            chunks.append(ci)
+            if len(chunks) > MAX_CHUNKS:
+                raise ValueError(f"more than {MAX_CHUNKS} chunks")
         elif op == _OP_METADATA_INDEX:
+            if body + _SIZES.size > end:
+                raise ValueError("a metadata index record is truncated")
             offset, record_length = _SIZES.unpack_from(data, body)
             name, _ = _string(data, body + _SIZES.size, end)
             if name == METADATA_NAME:
@@ -1121,18 +1263,298 @@ def read_summary(f: IO[bytes]) -> FileSummary:
         at = end
     records = []
     for offset, record_length in metadata_at:
-        if offset + record_length > start:
+        if not len(_MAGIC) <= offset <= data_end or record_length > data_end - offset:
             raise ValueError("a metadata index points outside the data section")
+        if not 9 <= record_length <= MAX_METADATA_BYTES:
+            raise ValueError(f"a metadata index has a bad record length ({record_length})")
         f.seek(offset)
         record = f.read(record_length)
-        if record_length < 9 or len(record) != record_length:
+        if len(record) != record_length:
             raise ValueError("a metadata index has a bad record length")
         if record[0] != _OP_METADATA or _U64.unpack_from(record, 1)[0] != record_length - 9:
             raise ValueError("a metadata index does not point at a metadata record")
         name, k = _string(record, 9, record_length)
         if name == METADATA_NAME:
             records.append(_string_map(record, k, record_length))
-    return FileSummary(channels, tuple(chunks), _checked_metadata(records))
+    return FileSummary(channels, tuple(chunks), _checked_metadata(records), size, data_end)
+
+
+class _BoundedFile:
+    """A read-only view of an open file that never seeks outside it nor reads past its end.
+
+    The MCAP reader follows lengths and offsets it finds in the file; through this view a
+    forged one gives a short read (which it reports as a truncated record) or a ``ValueError``
+    instead of an allocation of that many bytes or an ``OSError`` from the kernel.
+    """
+
+    def __init__(self, f: IO[bytes], size: int) -> None:
+        self._f = f
+        self._size = size
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        base = {os.SEEK_SET: 0, os.SEEK_CUR: self._f.tell(), os.SEEK_END: self._size}[whence]
+        target = base + offset
+        if not 0 <= target <= self._size:
+            raise ValueError(f"offset {target} is outside the file ({self._size} bytes)")
+        return self._f.seek(target)
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def read(self, n: int | None = -1) -> bytes:
+        left = max(0, self._size - self._f.tell())
+        return self._f.read(left if n is None or n < 0 else min(n, left))
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+
+_OP_HEADER, _OP_SCHEMA, _OP_SUMMARY_OFFSET = 0x01, 0x03, 0x0E
+_STATISTICS = struct.Struct("<QHIIIIQQ")  # messages, schemas, channels, attachments, ...
+_SUMMARY_OFFSET = struct.Struct("<BQQ")  # group opcode, group start, group length
+
+
+def _records(buf: bytes, start: int, stop: int, what: str) -> list[tuple[int, int, int]]:
+    """``(opcode, offset, body length)`` of the records that fill ``buf[start:stop]``."""
+    out = []
+    at = start
+    while at < stop:
+        if at + 9 > stop:
+            raise ValueError(f"a record header at {at} runs past the {what}")
+        op, length = _RECORD_HEAD.unpack_from(buf, at)
+        if length > stop - at - 9:
+            raise ValueError(f"a record at {at} runs past the {what} ({length} bytes)")
+        out.append((op, at, length))
+        at += 9 + length
+    return out
+
+
+def _decompressed(data: bytes, compression: str, size: int, crc: int, where: str) -> bytes:
+    """The records of a chunk, decompressed to exactly ``size`` bytes and CRC-checked."""
+    if size > MAX_CHUNK_BYTES:
+        raise ValueError(f"{where}: {size} uncompressed bytes (at most {MAX_CHUNK_BYTES})")
+    if compression == "zstd":
+        import zstandard
+
+        _check_zstd_size(data[:18], size, where)
+        with zstandard.ZstdDecompressor().stream_reader(data) as reader:
+            records = reader.read(size + 1)
+    elif compression == "lz4":
+        import lz4.frame
+
+        records = lz4.frame.decompress(data)
+    elif compression == "":
+        records = bytes(data)
+    else:
+        raise ValueError(f"{where}: unsupported compression {compression!r}")
+    if len(records) != size:
+        raise ValueError(f"{where} does not decompress to its {size} bytes")
+    if crc and zlib.crc32(records) != crc:
+        raise ValueError(f"{where}: chunk CRC mismatch")
+    return records
+
+
+def check_index(path: str | os.PathLike[str]) -> None:
+    """Check every index of an episode file against what it indexes (``datagen verify``).
+
+    The data section is walked record by record; each chunk is decompressed and its messages
+    listed. The summary's chunk index must list exactly these chunks (offsets, lengths,
+    times, sizes, compression, message index offsets and lengths), each chunk's message index
+    records must list exactly its messages, the statistics must count what is there and the
+    summary offsets must point at their groups. Raises :class:`CorruptEpisodeError` for the
+    first inconsistency.
+    """
+    try:
+        with open(path, "rb") as f:
+            summary = read_summary(f)
+            f.seek(0)
+            buf = f.read(summary.size)
+        if len(buf) != summary.size:
+            raise ValueError("the file changed while it was read")
+        _check_index(buf, summary)
+    except PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
+
+
+def _check_index(buf: bytes, summary: FileSummary) -> None:
+    data_end = summary.data_end
+    records = _records(buf, len(_MAGIC), data_end + _DATA_END.size, "data section")
+    if not records or records[0][0] != _OP_HEADER:
+        raise ValueError("the data section does not start with a Header record")
+    if records[-1][:2] != (_OP_DATA_END, data_end) or records[-1][2] != 4:
+        raise ValueError("the data section does not end with its DataEnd record")
+    chunks: list[ChunkIndex] = []
+    counts: dict[int, int] = {}
+    times: list[int] = []
+    metadata = 0
+    k = 0
+    while k < len(records):
+        op, at, length = records[k]
+        k += 1
+        if op == _OP_METADATA:
+            metadata += 1
+            continue
+        if op == _OP_MESSAGE_INDEX:
+            raise ValueError(f"a message index at {at} follows no chunk")
+        if op != _OP_CHUNK:
+            continue
+        where = f"chunk at {at}"
+        if length < _CHUNK_HEAD.size - 9:
+            raise ValueError(f"{where} is truncated")
+        _, _, t0, t1, size, crc, n = _CHUNK_HEAD.unpack_from(buf, at)
+        compression, head = _string(buf, at + _CHUNK_HEAD.size - 4, at + 9 + length)
+        if head + 8 > at + 9 + length:
+            raise ValueError(f"{where} is truncated")
+        (compressed,) = _U64.unpack_from(buf, head)
+        if compressed != at + 9 + length - head - 8:
+            raise ValueError(f"{where}: its records length disagrees with its record length")
+        records_bytes = _decompressed(
+            buf[head + 8 : at + 9 + length], compression, size, crc, where
+        )
+        messages: dict[int, set[tuple[int, int]]] = {}
+        for inner_op, inner_at, inner_length in _records(records_bytes, 0, size, where):
+            if inner_op != _OP_MESSAGE:
+                continue
+            if inner_length < _MESSAGE_HEAD.size - 9:
+                raise ValueError(f"{where}: a message record at {inner_at} is truncated")
+            _, _, cid, _, log_time, _ = _MESSAGE_HEAD.unpack_from(records_bytes, inner_at)
+            messages.setdefault(cid, set()).add((log_time, inner_at))
+            counts[cid] = counts.get(cid, 0) + 1
+            times.append(log_time)
+        stamps = [t for entries in messages.values() for t, _ in entries]
+        if not stamps or (min(stamps), max(stamps)) != (t0, t1):
+            raise ValueError(f"{where}: its time range is not that of its messages")
+        offsets: dict[int, int] = {}
+        index_start = at + 9 + length
+        index_end = index_start
+        while k < len(records) and records[k][0] == _OP_MESSAGE_INDEX:
+            _, index_at, index_length = records[k]
+            k += 1
+            if index_length < 6:
+                raise ValueError(f"a message index at {index_at} is truncated")
+            cid, n = struct.unpack_from("<HI", buf, index_at + 9)
+            if n != index_length - 6 or n % 16:
+                raise ValueError(f"the message index at {index_at} has a bad length")
+            entries = struct.unpack_from(f"<{n // 8}Q", buf, index_at + 15)
+            listed = set(zip(entries[::2], entries[1::2], strict=True))
+            if cid in offsets or listed != messages.get(cid, set()):
+                raise ValueError(
+                    f"the message index at {index_at} does not list the messages of channel "
+                    f"{cid} in the {where}"
+                )
+            offsets[cid] = index_at
+            index_end = index_at + 9 + index_length
+        if set(offsets) != set(messages):
+            raise ValueError(f"{where}: not every channel of its messages has a message index")
+        chunks.append(
+            ChunkIndex(
+                message_start_time=t0,
+                message_end_time=t1,
+                chunk_start_offset=at,
+                chunk_length=9 + length,
+                message_index_offsets=offsets,
+                message_index_length=index_end - index_start,
+                compression=compression,
+                compressed_size=compressed,
+                uncompressed_size=size,
+            )
+        )
+    if len(chunks) != len(summary.chunks):
+        raise ValueError(
+            f"the chunk index lists {len(summary.chunks)} chunks, the file holds {len(chunks)}"
+        )
+    for listed, found in zip(summary.chunks, chunks, strict=True):
+        if listed != found:
+            raise ValueError(
+                f"the chunk index disagrees with the chunk at {found.chunk_start_offset}"
+            )
+    _check_summary_records(buf, data_end + _DATA_END.size, summary, counts, times, metadata)
+
+
+def _check_summary_records(
+    buf: bytes,
+    start: int,
+    summary: FileSummary,
+    counts: dict[int, int],
+    times: list[int],
+    metadata: int,
+) -> None:
+    """The statistics count what the data section holds; the summary offsets point at their
+    groups; every message's channel is declared."""
+    footer_at = len(buf) - _FOOTER.size - len(_MAGIC)
+    records = _records(buf, start, footer_at, "summary section")
+    groups: dict[int, list[tuple[int, int]]] = {}
+    offsets: list[tuple[int, int, int]] = []
+    stats: tuple[int, ...] | None = None
+    channels: set[int] = set()
+    channel_schemas: set[int] = set()
+    schema_ids: set[int] = set()
+    schemas = 0
+    for op, at, length in records:
+        if op == _OP_SUMMARY_OFFSET:
+            if length < _SUMMARY_OFFSET.size:
+                raise ValueError(f"a summary offset at {at} is truncated")
+            offsets.append(_SUMMARY_OFFSET.unpack_from(buf, at + 9))
+            continue
+        groups.setdefault(op, []).append((at, at + 9 + length))
+        if op == _OP_STATISTICS:
+            if length < _STATISTICS.size + 4 or stats is not None:
+                raise ValueError("the statistics record is truncated or repeated")
+            stats = _STATISTICS.unpack_from(buf, at + 9)
+        elif op == _OP_CHANNEL:
+            end = at + 9 + length
+            if length < 4:
+                raise ValueError(f"the channel record at {at} is truncated")
+            cid, schema_id = _CHANNEL_IDS.unpack_from(buf, at + 9)
+            _, k = _string(buf, at + 13, end)  # topic
+            _, k = _string(buf, k, end)  # message encoding
+            _string_map(buf, k, end)
+            if k + 4 + _U32.unpack_from(buf, k)[0] != end:
+                raise ValueError(f"the channel record at {at} has bytes after its fields")
+            channels.add(cid)
+            channel_schemas.add(schema_id)
+        elif op == _OP_SCHEMA:
+            end = at + 9 + length
+            if length < 2:
+                raise ValueError(f"the schema record at {at} is truncated")
+            schema_ids.add(struct.unpack_from("<H", buf, at + 9)[0])
+            _, k = _string(buf, at + 11, end)  # name
+            _, k = _string(buf, k, end)  # encoding
+            if k + 4 > end or k + 4 + _U32.unpack_from(buf, k)[0] != end:
+                raise ValueError(f"the schema record at {at} has a bad data length")
+            schemas += 1
+    if channel_schemas - schema_ids - {0}:
+        raise ValueError(f"channels name undeclared schemas {sorted(channel_schemas - schema_ids)}")
+    first_offset = next((at for op, at, _ in records if op == _OP_SUMMARY_OFFSET), 0)
+    if _U64.unpack_from(buf, footer_at + 17)[0] != first_offset:
+        raise ValueError("the footer's summary offset start does not point at the summary offsets")
+    if set(counts) - channels:
+        raise ValueError(f"messages on undeclared channels {sorted(set(counts) - channels)}")
+    if stats is None:
+        raise ValueError("the summary has no statistics record")
+    n_messages, n_schemas, n_channels, _, n_metadata, n_chunks, t0, t1 = stats
+    expected = (
+        sum(counts.values()),
+        schemas,
+        len(channels),
+        metadata,
+        len(summary.chunks),
+        min(times, default=0),
+        max(times, default=0),
+    )
+    if (n_messages, n_schemas, n_channels, n_metadata, n_chunks, t0, t1) != expected:
+        raise ValueError("the statistics record does not count what the file holds")
+    for op, group_start, group_length in offsets:
+        spans = groups.get(op)
+        if spans is None:  # an empty group (the writer lists the attachment index's)
+            ok = group_length == 0 and start <= group_start <= footer_at
+        else:
+            ok = (group_start, group_length) == (spans[0][0], spans[-1][1] - spans[0][0])
+        if not ok:
+            raise ValueError(f"the summary offset of opcode {op:#04x} does not point at its group")
 
 
 class _Messages:
@@ -1264,7 +1686,7 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
     frames.sort(key=lambda f: (f.t, order[f.camera]))
 
     states = msgs.all(TOPIC_STATE)
-    if [s.t for _, s in states] != list(range(horizon + 1)):  # type: ignore[attr-defined]
+    if len(states) != horizon + 1 or any(s.t != t for t, (_, s) in enumerate(states)):  # type: ignore[attr-defined]
         raise ValueError(f"/expert/state must hold t = 0..{horizon} once each, in order")
     rows = np.array([[s.x, s.y, s.yaw, s.v, s.w] for _, s in states], dtype=np.float64)  # type: ignore[attr-defined]
     if len(msgs.all(TOPIC_TF)) != horizon + 1:
@@ -1310,22 +1732,24 @@ def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episod
 
     With ``stream=True`` every byte of the file is CRC-checked before decoding. With
     ``stream=False`` the stream frames are left out (``episode.stream == []``) and their
-    chunks are not read; the summary and every chunk that is read are CRC-checked.
+    chunks are not read; the summary and every chunk that is read are CRC-checked. Every
+    chunk index is checked against the file and against its chunk's header first.
     Raises :class:`CorruptEpisodeError` for a damaged, incomplete or foreign file.
     """
     try:
         with open(path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            summary_start, _ = _check_summary(f, size)
+            summary = read_summary(f)
             if stream:
-                _check_data_section(f, summary_start)
+                _check_data_section(f, summary.data_end + _DATA_END.size)
+            for ci in summary.chunks:
+                read_chunk_header(f, ci)
             f.seek(0)
-            reader = SeekingReader(f, validate_crcs=True)
-            meta = _episode_metadata(reader)
-            summary = reader.get_summary()
-            if summary is None:
+            reader = SeekingReader(_BoundedFile(f, summary.size), validate_crcs=True)  # type: ignore[arg-type]
+            meta = summary.metadata
+            mcap_summary = reader.get_summary()
+            if mcap_summary is None:
                 raise ValueError("the file has no summary section")
-            topics = {c.topic for c in summary.channels.values()}
+            topics = {c.topic for c in mcap_summary.channels.values()}
             msgs = _Messages()
             if stream:
                 _decode(reader.iter_messages(), msgs)
@@ -1337,4 +1761,4 @@ def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episod
                     _decode(static, msgs)
             return _build(msgs, meta, stream)
     except PARSE_ERRORS as exc:
-        raise CorruptEpisodeError(path, str(exc)) from exc
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc

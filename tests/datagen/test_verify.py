@@ -10,6 +10,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import fuzz_kit
 import numpy as np
 import pytest
 
@@ -71,6 +72,50 @@ def test_a_flipped_byte_is_found(kit, corpus_copy: Path) -> None:
     result = kit.cli("verify", str(corpus_copy), "--workers", "1", "--quiet")
     assert result.returncode == 1
     assert f"{TARGET}: sha256 differs" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "chunk_index[0].uncompressed_size",
+        "chunk_index[1].message_start_time",
+        "chunk_index[0].message_index_offsets[1].channel",
+        "message_index[0][0].offset",
+        "statistics[0].message_count",
+    ],
+)
+def test_a_forged_index_with_valid_checksums_is_found(kit, corpus_copy: Path, name: str) -> None:
+    """Index fields forged, every CRC and the manifest's SHA-256 recomputed: the file still
+    decodes with the MCAP reader, the indexes the loader follows are wrong."""
+    path = corpus_copy / TARGET
+    data = path.read_bytes()
+    field = fuzz_kit.field_named(data, name)
+    value = field.get(data) + (7 if field.fmt == "H" else 1 << 40)
+    path.write_bytes(fuzz_kit.forge(data, field, value))
+    kit.refresh_entry(corpus_copy, TARGET)
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, TARGET)
+    assert found and not report.ok, report.format()
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES) - 1
+
+
+def test_a_formula_the_parser_refuses_is_a_problem_not_a_crash(
+    kit, corpus_copy: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import schemas.episode
+
+    real = schemas.episode.read_episode
+    deep = "(" * 330 + "agent in A" + ")" * 330  # once a RecursionError that stopped verify
+
+    def read(path, **kw):  # type: ignore[no-untyped-def]
+        ep = real(path, **kw)
+        return replace(ep, formula=deep) if str(path).endswith(TARGET) else ep
+
+    monkeypatch.setattr(schemas.episode, "read_episode", read)
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, TARGET)
+    assert any("formula does not parse" in p and "nests deeper" in p for p in found), found
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES)
 
 
 def test_a_missing_and_an_extra_file_are_found(corpus_copy: Path) -> None:

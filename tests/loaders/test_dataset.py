@@ -13,6 +13,7 @@ import warnings
 from pathlib import Path
 
 import cv2
+import fuzz_kit
 import numpy as np
 import pytest
 import torch
@@ -262,6 +263,63 @@ def test_missing_file_is_an_episode_error(corpus: Path, tmp_path: Path) -> None:
         EpisodeDataset(root, "train")[9]
     with pytest.warns(UserWarning):
         assert EpisodeDataset(root, "train", on_error="skip")[9]["episode_id"] == "train_000000"
+
+
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [
+        ("uncompressed_size", 1 << 40),
+        ("both uncompressed_size", 1375 << 30),  # the reader once allocated 1.3 TiB for it
+        ("chunk_length", 1 << 40),  # once a MemoryError
+        ("chunk_start_offset", 1 << 62),  # once a raw OSError (EINVAL) from the seek
+        ("message_index_offsets[0].offset", 1 << 40),
+    ],
+)
+def test_forged_chunk_index_is_an_episode_error_and_skipped(
+    corpus: Path, tmp_path: Path, name: str, value: int
+) -> None:
+    """Sizes forged with every CRC (and the manifest's SHA-256) recomputed."""
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    victim = root / "train" / "train_000002.mcap"
+    data = victim.read_bytes()
+    if name.startswith("both "):  # the chunk's own header too (the data CRC recomputed)
+        name = name.removeprefix("both ")
+        header = (fuzz_kit.field_named(data, f"chunk[0].{name}"), value)
+        forged = fuzz_kit.forge(
+            data, fuzz_kit.field_named(data, f"chunk_index[0].{name}"), value, header
+        )
+    else:
+        forged = fuzz_kit.forge(data, fuzz_kit.field_named(data, f"chunk_index[0].{name}"), value)
+    victim.write_bytes(forged)
+    for frames in ("static", "stream"):
+        with pytest.raises(CorruptEpisodeError, match="train_000002.mcap"):
+            EpisodeDataset(root, "train", frames=frames)[2]
+        ds = EpisodeDataset(root, "train", frames=frames, on_error="skip")
+        with pytest.warns(UserWarning, match="train_000002.mcap"):
+            assert ds[2]["episode_id"] == "train_000003"
+        ds = EpisodeDataset(root, "train", frames=frames, on_error="skip")
+        with pytest.warns(UserWarning, match="train_000002.mcap"):
+            batch = ds.__getitems__([1, 2])
+        assert [it["episode_id"] for it in batch] == ["train_000001", "train_000003"]
+
+
+def test_forged_message_index_is_an_episode_error(corpus: Path, tmp_path: Path) -> None:
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    victim = root / "train" / "train_000001.mcap"
+    data = victim.read_bytes()
+    fields = [f for f in fuzz_kit.int_fields(data) if f.name.startswith("message_index[")]
+    refused = 0
+    for field in fields:
+        for value in (1 << 40, (1 << 64) - 1):
+            victim.write_bytes(fuzz_kit.forge(data, field, value))
+            try:
+                EpisodeDataset(root, "train", frames="stream")[1]
+            except CorruptEpisodeError as exc:
+                assert "train_000001.mcap" in str(exc)
+                refused += 1
+    assert refused > len(fields)  # the other forgeries hit indexes of topics never read
 
 
 # ----------------------------------------------------------------------------- workers

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import fuzz_kit
 import numpy as np
 import pytest
 from google.protobuf import descriptor_pool, message_factory
@@ -29,6 +30,7 @@ from schemas.episode import (
     EncodedImage,
     Episode,
     StreamFrame,
+    check_index,
     read_episode,
     read_metadata,
     read_summary,
@@ -618,6 +620,85 @@ def test_a_file_that_is_not_mcap(tmp_path: Path) -> None:
         read_episode(path)
     with pytest.raises(FileNotFoundError):
         read_episode(tmp_path / "absent.mcap")
+
+
+# --------------------------------------------------------------------------- forged indexes
+
+# Chunk index fields a reader takes sizes and offsets from, forged with every CRC recomputed.
+_FORGED_CHUNK_INDEX = [
+    (name, value)
+    for name in ("uncompressed_size", "compressed_size", "chunk_length", "chunk_start_offset")
+    for value in (1 << 40, 1 << 62)
+] + [("message_index_length", 1 << 40), ("message_index_offsets[0].offset", 1 << 62)]
+
+
+def _forged(small_file: bytes, name: str, value: int, record: str = "chunk_index[0]") -> bytes:
+    field = next(f for f in fuzz_kit.int_fields(small_file) if f.name == f"{record}.{name}")
+    return fuzz_kit.forge(small_file, field, value)
+
+
+@pytest.mark.parametrize(("name", "value"), _FORGED_CHUNK_INDEX)
+def test_forged_chunk_index_sizes_are_corrupt(
+    tmp_path: Path, small_file: bytes, name: str, value: int
+) -> None:
+    path = _damaged(tmp_path, _forged(small_file, name, value))
+    for read in (read_episode, lambda p: read_episode(p, stream=False), read_metadata, check_index):
+        with pytest.raises(CorruptEpisodeError, match="chunk") as err:
+            read(path)
+        assert str(path) in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("record", "name"),
+    [
+        ("chunk[0]", "records_length"),
+        ("chunk[0]", "compression.length"),
+        ("chunk[0]", "uncompressed_size"),
+        ("metadata_index[0]", "offset"),
+        ("metadata_index[0]", "record_length"),
+    ],
+)
+def test_forged_record_lengths_are_corrupt(
+    tmp_path: Path, small_file: bytes, record: str, name: str
+) -> None:
+    for value in (0, 1 << 32, 1 << 40, 1 << 62):
+        path = _damaged(tmp_path, _forged(small_file, name, value, record))
+        with pytest.raises(CorruptEpisodeError):
+            read_episode(path, stream=False)
+
+
+def test_check_index_finds_forged_message_indexes_and_statistics(
+    tmp_path: Path, small_file: bytes
+) -> None:
+    """What read_episode never follows (message indexes, statistics) the index check does."""
+    check_index(_damaged(tmp_path, small_file))
+    forged = [
+        ("message_index[0]", "records_bytes", 0),
+        ("message_index[1]", "[0].offset", 1 << 40),
+        ("message_index[2]", "[0].log_time", 12345),
+        ("statistics[0]", "message_count", 3),
+        ("statistics[0]", "chunk_count", 99),
+        ("chunk_index[0]", "message_index_offsets[0].channel", 77),
+        ("summary_offset[0]", "group_start", 8),
+    ]
+    for record, name, value in forged:
+        key = f"{record}.{name}" if not name.startswith("[") else f"{record}{name}"
+        field = next(f for f in fuzz_kit.int_fields(small_file) if f.name == key)
+        path = _damaged(tmp_path, fuzz_kit.forge(small_file, field, value))
+        read_episode(path)  # the episode itself still reads: only its indexes are wrong
+        with pytest.raises(CorruptEpisodeError, match=str(path)):
+            check_index(path)
+
+
+@pytest.mark.parametrize("horizon", ["1000000000000", "-1", "x"])
+def test_a_bad_horizon_in_the_metadata_is_corrupt_not_a_memory_error(
+    tmp_path: Path, small_file: bytes, horizon: str
+) -> None:
+    forged = fuzz_kit.rewrite_metadata(small_file, lambda meta: {**meta, "horizon": horizon})
+    path = _damaged(tmp_path, forged)
+    assert read_metadata(path)["horizon"] == horizon  # every CRC and index holds
+    with pytest.raises(CorruptEpisodeError):
+        read_episode(path)
 
 
 # --------------------------------------------------------------------------- writing
