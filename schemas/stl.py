@@ -268,8 +268,20 @@ _SYMBOLS: tuple[tuple[str, str], ...] = (
     (",", "COMMA"),
 )
 _WORD = re.compile(r"[^\W\d]\w*")
-_NUMBER = re.compile(r"[+-]?\d+(\.\d*)?([eE][+-]?\d+)?|[+-]?\.\d+([eE][+-]?\d+)?")
-_INTEGER = re.compile(r"[+-]?\d+")
+# Numbers are ASCII: int() would also read Arabic-Indic or fullwidth digits.
+_NUMBER = re.compile(
+    r"[+-]?[0-9]+(\.[0-9]*)?([eE][+-]?[0-9]+)?|[+-]?\.[0-9]+([eE][+-]?[0-9]+)?", re.ASCII
+)
+_INTEGER = re.compile(r"[+-]?[0-9]+", re.ASCII)
+_ASCII_DIGITS = frozenset("0123456789")
+
+#: Deepest nesting of parentheses and operators :func:`parse` accepts (the corpus's formulas
+#: nest 3 deep).
+MAX_NESTING = 64
+#: Most atoms (``agent in R``) a formula may hold (the corpus's formulas hold at most 8).
+MAX_ATOMS = 256
+#: Most digits of an interval bound (bounds are at most the horizon, 80 in the corpus).
+MAX_BOUND_DIGITS = 9
 
 
 def _temporal_op(word: str) -> str | None:
@@ -311,9 +323,9 @@ def _tokenize(text: str) -> list[_Tok]:
             continue
         m = _NUMBER.match(text, i)
         if m and (
-            ch.isdigit()
+            ch in _ASCII_DIGITS
             or ch == "."
-            or (i + 1 < n and (text[i + 1].isdigit() or text[i + 1] == "."))
+            or (i + 1 < n and (text[i + 1] in _ASCII_DIGITS or text[i + 1] == "."))
         ):
             num = m.group()
             toks.append(_Tok("INT" if _INTEGER.fullmatch(num) else "NUMBER", num, i))
@@ -340,6 +352,8 @@ class _Parser:
         self.regions = regions
         self.toks = _tokenize(text)
         self.i = 0
+        self.depth = 0  # open parentheses and operators around the current token
+        self.atoms = 0
 
     # token helpers
     def peek(self, offset: int = 0) -> _Tok:
@@ -391,6 +405,9 @@ class _Parser:
         self.reject_outside_fragment(tok)
         if tok.kind == "LPAREN":
             self.take()
+            self.depth += 1
+            if self.depth > MAX_NESTING:
+                raise self.fail(f"formula nests deeper than {MAX_NESTING} levels", tok)
             inner = self.disjunction(in_temporal)
             close = self.peek()
             if close.kind != "RPAREN":
@@ -400,6 +417,7 @@ class _Parser:
                     close,
                 )
             self.take()
+            self.depth -= 1
             return inner
         if tok.kind == "IDENT":
             nxt = self.peek(1)
@@ -447,6 +465,9 @@ class _Parser:
             raise self.fail(f"interval bounds must be integers, found '{tok.text}'", tok)
         if tok.kind != "INT":
             raise self.fail(f"expected integer {which} bound, found {tok.describe()}", tok)
+        digits = len(tok.text.lstrip("+-"))
+        if digits > MAX_BOUND_DIGITS:
+            raise self.fail(f"{which} bound has {digits} digits (at most {MAX_BOUND_DIGITS})", tok)
         return tok
 
     def atom(self) -> Formula:
@@ -462,6 +483,11 @@ class _Parser:
         if self.regions is not None and reg.text not in self.regions:
             known = ", ".join(sorted(self.regions))
             raise self.fail(f"unknown region '{reg.text}' (expected one of {known})", reg)
+        if not reg.text.isidentifier():
+            raise self.fail(f"region name '{reg.text}' is not an identifier", reg)
+        self.atoms += 1
+        if self.atoms > MAX_ATOMS:
+            raise self.fail(f"formula holds more than {MAX_ATOMS} atoms", agent)
         return Atom(reg.text)
 
 
@@ -474,8 +500,15 @@ def parse(
     """Parse STL text into a :class:`Formula`, checking the fragment.
 
     ``horizon`` bounds every interval (``b ≤ horizon``); ``regions`` lists the allowed region
-    names (``None`` accepts any identifier). Raises :class:`StlSyntaxError` with the position
-    of the first problem.
+    names (``None`` accepts any identifier). A formula may nest at most :data:`MAX_NESTING`
+    levels deep and hold at most :data:`MAX_ATOMS` atoms; a bound has at most
+    :data:`MAX_BOUND_DIGITS` ASCII digits.
+
+    Raises:
+        StlSyntaxError: for any text that is not a formula of the fragment within those
+            limits, with the position of the first problem (no other error comes from a text).
+        TypeError: ``text`` is not a ``str``.
+        ValueError: ``horizon`` or ``regions`` are not valid arguments.
     """
     if not isinstance(text, str):
         raise TypeError(f"formula text must be a str, got {type(text).__name__}")

@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 
 from schemas.geometry import Region
 from schemas.stl import (
+    MAX_ATOMS,
+    MAX_NESTING,
     PAPER_EXAMPLES,
     SUBSETS,
     TOKEN_VOCAB,
@@ -281,6 +283,47 @@ def test_malformed_formulas(text: str, marker: str | None, message: str) -> None
     assert message in str(err)
     assert str(err).startswith(f"position {expected}: ")
     assert "\n" not in str(err)
+
+
+DEEP = "(" * 330 + "agent in A" + ")" * 330
+
+# Inputs past the parser's limits: (text, keyword arguments, position, message). Each once
+# escaped as another error type or was accepted.
+LIMITS = [
+    (DEEP, {}, MAX_NESTING, "nests deeper than 64 levels"),  # once RecursionError
+    ("F[0," + "9" * 5000 + "](agent in A)", {}, 4, "upper bound has 5000 digits"),  # ValueError
+    ("F[" + "1" * 10 + ",20](agent in A)", {}, 2, "lower bound has 10 digits"),
+    ("F[0,\u0663](agent in A)", {}, 4, "unexpected character '\u0663'"),  # Arabic-Indic 3
+    ("F[0,\uff11\uff15](agent in A)", {}, 4, "unexpected character"),  # fullwidth 15
+    ("F[\u06f1,5](agent in A)", {}, 2, "unexpected character"),  # Persian 1
+    ("F[0,5](agent in \u00b2)", {"regions": None}, 16, "is not an identifier"),  # ValueError
+    (" and ".join(["agent in A"] * (MAX_ATOMS + 1)), {}, 15 * MAX_ATOMS, "more than 256 atoms"),
+]
+
+
+@pytest.mark.parametrize(("text", "kwargs", "position", "message"), LIMITS)
+def test_limits_are_syntax_errors_with_a_position(
+    text: str, kwargs: dict, position: int, message: str
+) -> None:
+    with pytest.raises(StlSyntaxError) as info:
+        parse(text, **kwargs)
+    assert info.value.position == position
+    assert message in info.value.reason
+
+
+def test_the_limits_themselves_are_accepted() -> None:
+    nested = "(" * MAX_NESTING + "agent in A" + ")" * MAX_NESTING
+    assert parse(nested) == Atom("A")
+    assert parse("F[0,000000080](agent in A)") == Eventually(0, 80, Atom("A"))
+    atoms = " or ".join(f"agent in {r}" for r in ["A", "B", "C", "D"] * (MAX_ATOMS // 4))
+    assert len(parse(atoms).children) == MAX_ATOMS  # type: ignore[attr-defined]
+    assert parse("F[0,5](agent in Zone_1)", regions=None) == Eventually(0, 5, Atom("Zone_1"))
+
+
+def test_a_deep_formula_is_refused_inside_temporal_operators_too() -> None:
+    text = "F[0,5](" + "(" * 200 + "agent in A" + ")" * 200 + ")"
+    with pytest.raises(StlSyntaxError, match="nests deeper"):
+        parse(text)
 
 
 def test_parse_rejects_non_text_and_bad_regions() -> None:
