@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from schemas.manifest import ManifestError, load_manifest
+from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
 from schemas.transfer import (
     DEFAULT_SOURCE,
     DownloadError,
@@ -44,23 +44,37 @@ def ensure_corpus(
     *,
     workers: int = 4,
     progress: bool = True,
+    verify: bool = False,
 ) -> Path:
     """Return ``to`` once it holds a complete, verified download of ``splits``.
 
-    When the local manifest already lists every wanted split the folder is used as is (a
-    manifest is only written after every listed file was verified). With ``splits=None`` the
-    source is always asked, and files already present are checked and skipped.
+    When the local manifest already lists every wanted split, and every file it lists for
+    them is there (a regular file inside the folder, of the listed size; with ``verify`` also
+    of the listed SHA-256), the folder is used as is. Otherwise, and always with
+    ``splits=None``, the source is asked: files already present are checked and skipped.
     """
     root = Path(to).expanduser()
-    if splits is not None:
-        try:
-            have = set(load_manifest(root).splits)
-        except ManifestError:
-            have = set()
-        if set(splits) <= have:
-            return root
+    if splits is not None and _complete(root, splits, verify):
+        return root
     download(source, root, splits=splits, workers=workers, progress=progress)
     return root
+
+
+def _complete(root: Path, splits: Sequence[str], verify: bool) -> bool:
+    """Whether the local manifest lists ``splits`` and its files of them are all intact."""
+    try:
+        manifest = load_manifest(root)
+    except (ManifestError, OSError):
+        return False
+    if not set(splits) <= set(manifest.splits):
+        return False
+    for entry in manifest.files:
+        if entry.split and entry.split not in splits:
+            continue
+        path, problem = entry_problem(root, entry)
+        if problem or path is None or (verify and sha256_file(path) != entry.sha256):
+            return False
+    return True
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -18,6 +18,9 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 MANIFEST_NAME = "manifest.json"
+#: Top-level names a manifest may not list as files: the manifest itself (a listed
+#: ``manifest.json`` would be fetched over the verified one a download writes last).
+RESERVED_NAMES: frozenset[str] = frozenset({MANIFEST_NAME})
 #: Version of the manifest and of the corpus format it describes (equal to the episode format).
 MANIFEST_FORMAT_VERSION = 2
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
@@ -95,10 +98,17 @@ class FileEntry:
 
     def __post_init__(self) -> None:
         safe_relative_path(self.path)
+        if self.path.casefold() in {n.casefold() for n in RESERVED_NAMES}:
+            raise ManifestError(f"{self.path!r} is a reserved name, not a corpus file")
         if not isinstance(self.bytes, int) or isinstance(self.bytes, bool) or self.bytes < 0:
             raise ManifestError(f"{self.path}: bytes must be a non-negative integer")
         if not isinstance(self.sha256, str) or not _SHA256.match(self.sha256):
             raise ManifestError(f"{self.path}: sha256 must be 64 lowercase hex digits")
+        for name in ("split", "subset"):
+            if not isinstance(getattr(self, name), str):
+                raise ManifestError(
+                    f"{self.path}: {name} must be a string, got {getattr(self, name)!r}"
+                )
 
 
 @dataclass
@@ -111,11 +121,22 @@ class Manifest:
     format_version: int = MANIFEST_FORMAT_VERSION  # version of the episode/manifest format
 
     def __post_init__(self) -> None:
-        seen: set[str] = set()
+        # Paths are compared case-folded: on a case-insensitive file system "A" and "a" would
+        # be one file. A path may not be a folder of another either.
+        seen: dict[str, str] = {}
         for entry in self.files:
-            if entry.path in seen:
-                raise ManifestError(f"duplicate manifest path {entry.path!r}")
-            seen.add(entry.path)
+            key = entry.path.casefold()
+            if key in seen:
+                raise ManifestError(f"duplicate manifest path {entry.path!r} ({seen[key]!r})")
+            seen[key] = entry.path
+        for key, path in seen.items():
+            parts = key.split("/")
+            for k in range(1, len(parts)):
+                folder = "/".join(parts[:k])
+                if folder in seen:
+                    raise ManifestError(
+                        f"manifest path {seen[folder]!r} is a file and a folder of {path!r}"
+                    )
 
     @property
     def splits(self) -> dict[str, dict[str, int]]:
@@ -171,19 +192,23 @@ class Manifest:
             files = data["files"]
             if not isinstance(files, list) or not isinstance(data.get("config", {}), dict):
                 raise ManifestError("manifest 'files' must be a list and 'config' an object")
+            if not all(isinstance(f, dict) for f in files):
+                raise ManifestError("manifest 'files' must hold objects")
             entries = [
                 FileEntry(
                     path=f["path"],
                     bytes=f["bytes"],
                     sha256=f["sha256"],
-                    split=str(f.get("split", "")),
-                    subset=str(f.get("subset", "")),
+                    split=f.get("split", ""),
+                    subset=f.get("subset", ""),
                 )
                 for f in files
             ]
         except (KeyError, TypeError) as exc:
             raise ManifestError(f"manifest is missing a field: {exc}") from None
-        if version != MANIFEST_FORMAT_VERSION:
+        if not isinstance(data.get("generator_version", ""), str):
+            raise ManifestError("manifest 'generator_version' must be a string")
+        if type(version) is not int or version != MANIFEST_FORMAT_VERSION:
             raise ManifestError(
                 f"manifest format_version {version!r} is not supported (expected "
                 f"{MANIFEST_FORMAT_VERSION})"
@@ -202,6 +227,8 @@ def loads_manifest(text: str | bytes) -> Manifest:
         data = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ManifestError(f"manifest is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise ManifestError("manifest JSON nests too deeply") from None
     return Manifest.from_json(data)
 
 

@@ -7,9 +7,13 @@ which resolves to the hub's ``resolve`` URLs so it goes through the same HTTP co
 Everything the source says is untrusted: the manifest is validated before any file moves,
 every path must stay inside the target folder (no links, no ``..``, no absolute paths), no
 file may grow past the size the manifest gives it, and every file is checked against its
-SHA-256 before it takes its final name. Files arrive as ``<path>.part`` and an interrupted
-download resumes from there with an HTTP ``Range`` request. The local ``manifest.json`` is
-written last, so a folder holding a manifest holds a complete, verified download.
+SHA-256 before it takes its final name. Files arrive as ``<folder>/.<name>.part`` (a hidden
+name no manifest entry can have, see :func:`part_path`) and an interrupted download resumes
+from there with an HTTP ``Range`` request. A transfer that stalls (no byte for
+``stall_timeout_s``) or trickles (less than ``min_rate`` bytes/s over ``rate_window_s``) ends
+with a clear error, its bytes kept for the next try. The local ``manifest.json`` is written
+last, once every file is verified and still in place, so a folder holding a manifest holds a
+complete, verified download.
 
 Only the standard library and :mod:`schemas.manifest` are used (tqdm for a progress bar when
 it is installed), so a consumer needs nothing else to fetch the corpus.
@@ -22,6 +26,7 @@ import http.client
 import os
 import re
 import shutil
+import stat
 import threading
 import time
 import urllib.error
@@ -50,8 +55,12 @@ DEFAULT_SOURCE = "hf://datasets/warehouse-stl/warehouse-stl-v1"
 HF_DEFAULT_ENDPOINT = "https://huggingface.co"
 PART_SUFFIX = ".part"
 MAX_MANIFEST_BYTES = 64 << 20  # a manifest larger than this is refused unread
+#: Seconds without a byte after which a transfer is given up (and resumed by the next try).
+STALL_TIMEOUT_S = 60.0
+#: Slowest transfer kept going, in bytes/s averaged over :data:`RATE_WINDOW_S` seconds.
+MIN_RATE = 1024.0
+RATE_WINDOW_S = 30.0
 _CHUNK = 1 << 20
-_TIMEOUT_S = 60.0
 _HF_SOURCE = re.compile(
     r"^hf://datasets/(?P<repo>[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*)"
     r"(?:@(?P<revision>[^\s@]+))?/?$"
@@ -140,8 +149,10 @@ class _HttpFetch:
     length: int | None
 
     def read(self, n: int) -> bytes:
+        # At most one receive: what arrived before a stall or a reset is never lost in a
+        # half-filled buffer.
         try:
-            return self.response.read(n)
+            return self.response.read1(n)
         except http.client.IncompleteRead as exc:
             # Keep what did arrive; the short length is noticed by the caller.
             return bytes(exc.partial)
@@ -155,6 +166,9 @@ class _SameOriginAuthRedirect(urllib.request.HTTPRedirectHandler):
     """
 
     def redirect_request(self, req, fp, code, msg, headers, newurl):  # type: ignore[override]
+        scheme = urllib.parse.urlsplit(urllib.parse.urljoin(req.full_url, newurl)).scheme
+        if scheme not in ("http", "https"):
+            raise _PermanentError(f"refusing a redirect to {scheme or 'no'} scheme: {newurl!r}")
         new = super().redirect_request(req, fp, code, msg, headers, newurl)
         auth = req.unredirected_hdrs.get("Authorization")
         if new is not None and auth:
@@ -165,11 +179,47 @@ class _SameOriginAuthRedirect(urllib.request.HTTPRedirectHandler):
         return new
 
 
+@dataclass(frozen=True)
+class _Pace:
+    """How slow a transfer may be before it is given up."""
+
+    stall_timeout_s: float = STALL_TIMEOUT_S  # longest wait for any byte
+    min_rate: float = MIN_RATE  # bytes/s, averaged over rate_window_s
+    rate_window_s: float = RATE_WINDOW_S
+
+
+class _RateCheck:
+    """Raises ``_TransientError`` once a transfer has averaged less than the pace's minimum
+    rate over a whole window."""
+
+    def __init__(self, pace: _Pace, what: str) -> None:
+        self.pace = pace
+        self.what = what
+        self.start = time.monotonic()
+        self.bytes = 0
+
+    def add(self, n: int, kept: int) -> None:
+        self.bytes += n
+        now = time.monotonic()
+        elapsed = now - self.start
+        if elapsed < self.pace.rate_window_s:
+            return
+        if self.bytes < self.pace.min_rate * elapsed:
+            raise _TransientError(
+                f"{self.what}: too slow ({self.bytes} bytes in {elapsed:.1f} s, the minimum is "
+                f"{self.pace.min_rate:g} bytes/s); {kept} bytes kept to resume from"
+            )
+        self.start, self.bytes = now, 0
+
+
 class _HttpSource:
-    def __init__(self, base: str, description: str, token: str | None = None) -> None:
+    def __init__(
+        self, base: str, description: str, token: str | None = None, pace: _Pace | None = None
+    ) -> None:
         self.base = base.rstrip("/")
         self.description = description
         self._token = token
+        self.pace = pace or _Pace()
         self._opener = urllib.request.build_opener(_SameOriginAuthRedirect)
 
     def _request(self, path: str, offset: int = 0) -> http.client.HTTPResponse:
@@ -180,7 +230,7 @@ class _HttpSource:
         if self._token:
             req.add_unredirected_header("Authorization", f"Bearer {self._token}")
         try:
-            return self._opener.open(req, timeout=_TIMEOUT_S)
+            return self._opener.open(req, timeout=self.pace.stall_timeout_s)
         except urllib.error.HTTPError as exc:
             exc.close()
             if exc.code == 416:
@@ -193,10 +243,20 @@ class _HttpSource:
 
     def read_manifest(self) -> bytes:
         with self._request(MANIFEST_NAME) as resp:
-            data = resp.read(MAX_MANIFEST_BYTES + 1)
+            check = _RateCheck(self.pace, MANIFEST_NAME)
+            data = bytearray()
+            try:
+                while len(data) <= MAX_MANIFEST_BYTES:
+                    block = resp.read1(min(_CHUNK, MAX_MANIFEST_BYTES + 1 - len(data)))
+                    if not block:
+                        break
+                    data += block
+                    check.add(len(block), 0)
+            except (OSError, http.client.HTTPException) as exc:
+                raise _TransientError(f"{MANIFEST_NAME}: transfer interrupted ({exc})") from None
         if len(data) > MAX_MANIFEST_BYTES:
             raise ManifestError(f"remote manifest is larger than {MAX_MANIFEST_BYTES} bytes")
-        return data
+        return bytes(data)
 
     @contextmanager
     def open(self, path: str, offset: int) -> Iterator[_Fetch]:
@@ -297,12 +357,12 @@ def resolve_source(source: str) -> tuple[str, dict[str, str]]:
     return source, {}
 
 
-def _open_source(source: str) -> _Source:
+def _open_source(source: str, pace: _Pace | None = None) -> _Source:
     base, headers = resolve_source(source)
     if base.startswith(("http://", "https://")):
         auth = headers.get("Authorization", "")
         token = auth.removeprefix("Bearer ") if auth else None
-        return _HttpSource(base, source, token)
+        return _HttpSource(base, source, token, pace)
     root = Path(base).expanduser()
     if not root.is_dir():
         raise DownloadError(f"source folder {root} does not exist")
@@ -339,14 +399,33 @@ class _Progress:
             self._bar.close()
 
 
-def _verified(path: Path, entry: FileEntry) -> bool:
+def part_path(target: Path) -> Path:
+    """Where the bytes of ``target`` arrive before they are verified: ``.<name>.part`` in the
+    same folder. Manifest paths never have a hidden segment, so no entry can name it."""
+    return target.with_name(f".{target.name}{PART_SUFFIX}")
+
+
+# (size, mtime_ns, inode) of a file when it was verified
+_Identity = tuple[int, int, int]
+
+
+def _identity(path: Path) -> _Identity:
+    st = path.lstat()
+    return (st.st_size, st.st_mtime_ns, st.st_ino)
+
+
+def _verified(path: Path, entry: FileEntry) -> _Identity | None:
+    """The identity of ``path`` when it is a regular file with the entry's size and SHA-256."""
     try:
         st = path.lstat()
     except FileNotFoundError:
-        return False
-    if not path.is_file() or path.is_symlink() or st.st_size != entry.bytes:
-        return False
-    return sha256_file(path) == entry.sha256
+        return None
+    if not stat.S_ISREG(st.st_mode) or st.st_size != entry.bytes:
+        return None
+    if sha256_file(path) != entry.sha256:
+        return None
+    ident = _identity(path)
+    return ident if ident == (st.st_size, st.st_mtime_ns, st.st_ino) else None
 
 
 def _open_part(part: Path, *, append: bool) -> BinaryIO:
@@ -370,24 +449,27 @@ def _hash_prefix(part: Path) -> tuple[Any, int]:
 
 
 def _transfer_once(
-    src: _Source, entry: FileEntry, target: Path, progress: _Progress
-) -> tuple[bool, int]:
-    """One try at fetching ``entry`` into ``target``: (resumed, bytes received).
+    src: _Source, entry: FileEntry, target: Path, progress: _Progress, pace: _Pace
+) -> tuple[bool, int, _Identity]:
+    """One try at fetching ``entry`` into ``target``: (resumed, bytes received, identity of
+    the verified file).
 
     Raises ``_TransientError`` when another try may succeed, ``_PermanentError`` otherwise.
     """
-    part = target.with_name(target.name + PART_SUFFIX)
+    part = part_path(target)
     if part.is_symlink():
         raise _PermanentError(f"refusing to write through a link: {part}")
     offset = part.stat().st_size if part.exists() else 0
     if offset >= entry.bytes and offset:
         # A complete part from an earlier run (stopped before its rename): check it here.
         if offset == entry.bytes and sha256_file(part) == entry.sha256:
+            ident = _identity(part)
             os.replace(part, target)
-            return True, 0
+            return True, 0, ident
         part.unlink()
         offset = 0
     received = 0
+    size = offset
     try:
         with src.open(entry.path, offset) as fetch:
             if fetch.start != offset:
@@ -404,38 +486,52 @@ def _transfer_once(
             else:
                 digest = hashlib.sha256()
             size = offset
+            check = _RateCheck(pace, entry.path)
             with _open_part(part, append=bool(offset)) as out:
-                while True:
-                    # Ask for one byte past the manifest size to notice an oversize body.
-                    block = fetch.read(min(_CHUNK, entry.bytes - size + 1))
-                    if not block:
-                        break
-                    if size + len(block) > entry.bytes:
-                        raise _PermanentError(
-                            f"{entry.path}: larger than manifest (more than {entry.bytes} bytes)"
-                        )
-                    out.write(block)
-                    digest.update(block)
-                    size += len(block)
-                    received += len(block)
-                    progress.advance(len(block), transferred=True)
-                out.flush()
-                os.fsync(out.fileno())
+                try:
+                    while True:
+                        # Ask for one byte past the manifest size to notice an oversize body.
+                        block = fetch.read(min(_CHUNK, entry.bytes - size + 1))
+                        if not block:
+                            break
+                        if size + len(block) > entry.bytes:
+                            raise _PermanentError(
+                                f"{entry.path}: larger than manifest (more than {entry.bytes} "
+                                "bytes)"
+                            )
+                        out.write(block)
+                        digest.update(block)
+                        size += len(block)
+                        received += len(block)
+                        progress.advance(len(block), transferred=True)
+                        check.add(len(block), size)
+                finally:
+                    # What arrived stays for the next try, even when this one stalled.
+                    out.flush()
+                    os.fsync(out.fileno())
     except _RangeNotSatisfiable:
         part.unlink(missing_ok=True)
         raise _TransientError(f"{entry.path}: server refused to resume; starting over") from None
     except _PermanentError:
         part.unlink(missing_ok=True)
         raise
+    except TimeoutError:
+        raise _TransientError(
+            f"{entry.path}: stalled (no data for {pace.stall_timeout_s:g} s); {size} bytes kept "
+            "to resume from"
+        ) from None
     except (OSError, http.client.HTTPException) as exc:
-        raise _TransientError(f"{entry.path}: transfer interrupted ({exc})") from None
+        raise _TransientError(
+            f"{entry.path}: transfer interrupted ({exc}); {size} bytes kept to resume from"
+        ) from None
     if size < entry.bytes:
         raise _TransientError(f"{entry.path}: connection ended at {size} of {entry.bytes} bytes")
     if digest.hexdigest() != entry.sha256:
         part.unlink(missing_ok=True)
         raise _TransientError(f"{entry.path}: sha256 mismatch (corrupted on the source?)")
+    ident = _identity(part)
     os.replace(part, target)
-    return offset > 0, received
+    return offset > 0, received, ident
 
 
 def _fetch_file(
@@ -445,24 +541,27 @@ def _fetch_file(
     retries: int,
     backoff_s: float,
     progress: _Progress,
-) -> tuple[str, bool, int]:
-    """Fetch one file with retries: ("skipped" | "downloaded", resumed, bytes received)."""
-    if _verified(target, entry):
+    pace: _Pace,
+) -> tuple[str, bool, int, _Identity]:
+    """Fetch one file with retries: ("skipped" | "downloaded", resumed, bytes received,
+    identity of the verified file)."""
+    ident = _verified(target, entry)
+    if ident is not None:
         progress.advance(entry.bytes, transferred=False)
-        return "skipped", False, 0
+        return "skipped", False, 0, ident
     target.parent.mkdir(parents=True, exist_ok=True)
     last = ""
     for attempt in range(retries + 1):
         if attempt:
             time.sleep(backoff_s * 2 ** (attempt - 1))
         try:
-            resumed, received = _transfer_once(src, entry, target, progress)
+            resumed, received, ident = _transfer_once(src, entry, target, progress, pace)
         except _TransientError as exc:
             last = str(exc)
             continue
         except _PermanentError as exc:
             raise DownloadError(str(exc)) from None
-        return "downloaded", resumed, received
+        return "downloaded", resumed, received, ident
     raise DownloadError(f"{last} (after {retries + 1} tries)")
 
 
@@ -489,22 +588,34 @@ def download(
     progress: bool = True,
     *,
     backoff_s: float = 0.5,
+    stall_timeout_s: float = STALL_TIMEOUT_S,
+    min_rate: float = MIN_RATE,
+    rate_window_s: float = RATE_WINDOW_S,
 ) -> DownloadReport:
     """Download (or complete, or check) a corpus from ``source`` into the folder ``to``.
 
     ``splits`` picks splits (all when None); corpus-level files always come along, and
     splits an earlier download put in ``to`` are kept listed and checked. Files already
-    present and intact are skipped. Raises :class:`ManifestError` for an unsafe manifest or an
-    unknown split (before anything is written) and :class:`DownloadError` naming every file
-    that could not be fetched after all others completed.
+    present and intact are skipped. A transfer that waits ``stall_timeout_s`` for a byte, or
+    averages less than ``min_rate`` bytes/s over ``rate_window_s``, is ended and tried again
+    from where it stopped (``retries`` times). The local manifest is written only once every
+    file is verified and still the file that was verified.
+
+    Raises:
+        ManifestError: an unsafe manifest or an unknown split (before anything is written).
+        DownloadError: naming every file that could not be fetched, after all others
+            completed (no local manifest is written then).
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if retries < 0:
         raise ValueError(f"retries must be >= 0, got {retries}")
+    if not (stall_timeout_s > 0 and min_rate >= 0 and rate_window_s > 0):
+        raise ValueError("stall_timeout_s and rate_window_s must be > 0 and min_rate >= 0")
+    pace = _Pace(float(stall_timeout_s), float(min_rate), float(rate_window_s))
     started = time.monotonic()
     target = Path(to).expanduser()
-    src = _open_source(source)
+    src = _open_source(source, pace)
     manifest = _read_remote_manifest(src, retries, backoff_s)
     if splits is None:
         entries = list(manifest.files)
@@ -526,19 +637,23 @@ def download(
     _check_free_space(target, entries, destinations)
 
     bar = _Progress(report.bytes_total, progress)
+    verified: dict[str, tuple[_Identity, str]] = {}
     try:
         with ThreadPoolExecutor(max_workers=workers) as pool:
             futures = {
-                pool.submit(_fetch_file, src, e, destinations[e.path], retries, backoff_s, bar): e
+                pool.submit(
+                    _fetch_file, src, e, destinations[e.path], retries, backoff_s, bar, pace
+                ): e
                 for e in entries
             }
             for future in as_completed(futures):
                 entry = futures[future]
                 try:
-                    outcome, resumed, _ = future.result()
+                    outcome, resumed, _, ident = future.result()
                 except (DownloadError, OSError) as exc:
                     report.failed[entry.path] = str(exc)
                     continue
+                verified[entry.path] = (ident, outcome)
                 if outcome == "skipped":
                     report.skipped += 1
                 else:
@@ -546,6 +661,18 @@ def download(
                     report.resumed += int(resumed)
     finally:
         bar.close()
+    # Nothing may have replaced a verified file since (another entry, another process).
+    for path, (ident, outcome) in verified.items():
+        try:
+            now: _Identity | None = _identity(destinations[path])
+        except OSError:
+            now = None
+        if now != ident:
+            report.failed[path] = f"{path}: changed after it was verified"
+            if outcome == "skipped":
+                report.skipped -= 1
+            else:
+                report.downloaded -= 1
     report.bytes_transferred = bar.transferred
     report.seconds = time.monotonic() - started
     if report.failed:
@@ -584,11 +711,16 @@ def _read_remote_manifest(src: _Source, retries: int, backoff_s: float) -> Manif
 
 
 def _check_free_space(target: Path, entries: list[FileEntry], dest: dict[str, Path]) -> None:
+    """Refuse to start when the bytes still to come do not fit: a file present with its size
+    needs nothing more, a ``.part`` being resumed only what it lacks."""
     needed = 0
     for e in entries:
         path = dest[e.path]
-        if not (path.is_file() and path.stat().st_size == e.bytes):
-            needed += e.bytes
+        if path.is_file() and not path.is_symlink() and path.stat().st_size == e.bytes:
+            continue
+        part = part_path(path)
+        have = part.stat().st_size if part.is_file() and not part.is_symlink() else 0
+        needed += e.bytes - have if have <= e.bytes else e.bytes
     free = shutil.disk_usage(target).free
     if needed > free:
         raise DownloadError(
@@ -607,10 +739,14 @@ def default_target(source: str) -> str:
 __all__ = [
     "DEFAULT_SOURCE",
     "HF_DEFAULT_ENDPOINT",
+    "MIN_RATE",
     "PART_SUFFIX",
+    "RATE_WINDOW_S",
+    "STALL_TIMEOUT_S",
     "DownloadError",
     "DownloadReport",
     "default_target",
     "download",
+    "part_path",
     "resolve_source",
 ]

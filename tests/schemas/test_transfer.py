@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import socket
+import struct
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -31,6 +34,7 @@ from schemas.transfer import (
     DownloadError,
     default_target,
     download,
+    part_path,
     resolve_source,
 )
 
@@ -76,9 +80,15 @@ class Server:
     ignore_range: bool = False  # answer Range requests with 200 and the whole file
     refuse_range: bool = False  # answer Range requests with 416
     redirect_to: str | None = None  # base URL to redirect file requests to (302)
+    trickle: dict[str, float] = field(default_factory=dict)  # path -> seconds between bytes
+    stall_after: dict[str, int] = field(default_factory=dict)  # path -> bytes, then silence
+    reset_after: dict[str, int] = field(default_factory=dict)  # path -> bytes, then a TCP reset
+    length_delta: dict[str, int] = field(default_factory=dict)  # path -> Content-Length error
+    manifests: list[bytes] = field(default_factory=list)  # served in turn, then the file's
     requests: list[tuple[str, str | None, str | None]] = field(default_factory=list)
     url: str = ""
     lock: threading.Lock = field(default_factory=threading.Lock)
+    stop: threading.Event = field(default_factory=threading.Event)  # ends stalls and trickles
 
     def fetched(self, path: str) -> list[str | None]:
         """Range headers of the requests for ``path`` (None for a plain GET)."""
@@ -105,10 +115,14 @@ def _handler(server: Server) -> type[BaseHTTPRequestHandler]:
                 self.end_headers()
                 return
             path = server.root / rel
-            if not path.is_file():
+            if rel == MANIFEST_NAME and server.manifests:
+                with server.lock:
+                    data = server.manifests.pop(0)
+            elif not path.is_file():
                 self.send_error(404)
                 return
-            data = path.read_bytes()
+            else:
+                data = path.read_bytes()
             if rel in server.corrupt:
                 data = bytes([data[0] ^ 0xFF]) + data[1:]
             data += b"\0" * server.oversize.get(rel, 0)
@@ -124,8 +138,31 @@ def _handler(server: Server) -> type[BaseHTTPRequestHandler]:
                 self.send_response(200)
             body = data[start:]
             if rel not in server.no_length:
-                self.send_header("Content-Length", str(len(body)))
+                length = len(body) + server.length_delta.get(rel, 0)
+                self.send_header("Content-Length", str(length))
             self.end_headers()
+            if rel in server.trickle:
+                for k in range(len(body)):
+                    if server.stop.wait(server.trickle[rel]):
+                        return
+                    self.wfile.write(body[k : k + 1])
+                    self.wfile.flush()
+                return
+            if rel in server.stall_after:
+                self.wfile.write(body[: server.stall_after[rel]])
+                self.wfile.flush()
+                server.stop.wait(30)
+                return
+            if rel in server.reset_after:
+                self.wfile.write(body[: server.reset_after[rel]])
+                self.wfile.flush()
+                # SO_LINGER with a zero timeout: close() sends a reset, not a FIN.
+                self.connection.setsockopt(
+                    socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0)
+                )
+                self.connection.close()
+                self.close_connection = True
+                return
             with server.lock:
                 cut = server.cuts_left.get(rel, 0) > 0
                 if cut:
@@ -142,19 +179,20 @@ def _handler(server: Server) -> type[BaseHTTPRequestHandler]:
 
 @pytest.fixture
 def serve() -> Iterator:
-    started: list[ThreadingHTTPServer] = []
+    started: list[tuple[Server, ThreadingHTTPServer]] = []
 
     def start(root: Path, prefix: str = "") -> Server:
         server = Server(root=root, prefix=prefix)
         httpd = ThreadingHTTPServer(("127.0.0.1", 0), _handler(server))
         httpd.daemon_threads = True
         threading.Thread(target=httpd.serve_forever, args=(0.05,), daemon=True).start()
-        started.append(httpd)
+        started.append((server, httpd))
         server.url = f"http://127.0.0.1:{httpd.server_address[1]}{prefix}"
         return server
 
     yield start
-    for httpd in started:
+    for server, httpd in started:
+        server.stop.set()
         httpd.shutdown()
         httpd.server_close()
 
@@ -249,7 +287,7 @@ def test_interrupted_run_is_resumed_by_the_next_run(serve, corpus, tmp_path):
     with pytest.raises(DownloadError, match=victim.path) as info:
         _quick(server.url, to, splits=["ood2"], retries=0)
     assert set(info.value.failures) == {victim.path}
-    part = to / (victim.path + PART_SUFFIX)
+    part = part_path(to / victim.path)
     assert part.stat().st_size == 12_345
     assert not (to / MANIFEST_NAME).exists(), "an incomplete download must not get a manifest"
     report = _quick(server.url, to, splits=["ood2"], retries=0)
@@ -267,7 +305,7 @@ def test_server_without_ranges_restarts_the_file(serve, corpus, tmp_path, mode):
     setattr(server, mode, True)
     entry = manifest.files[0]
     to = tmp_path / "copy"
-    part = to / (entry.path + PART_SUFFIX)
+    part = part_path(to / entry.path)
     part.parent.mkdir(parents=True)
     part.write_bytes((root / entry.path).read_bytes()[:5_000])
     _quick(server.url, to, splits=[entry.split])
@@ -285,7 +323,7 @@ def test_corrupted_file_on_the_server_is_reported_not_kept(serve, corpus, tmp_pa
         _quick(server.url, to, splits=["test"], retries=2)
     assert list(info.value.failures) == [bad.path]
     assert len(server.fetched(bad.path)) == 3, "a mismatch is retried, then reported"
-    assert not (to / bad.path).exists() and not (to / (bad.path + PART_SUFFIX)).exists()
+    assert not (to / bad.path).exists() and not part_path(to / bad.path).exists()
     assert not (to / MANIFEST_NAME).exists()
     # The other files of the split did complete.
     good = [e for e in manifest.files if e.split == "test" and e.path != bad.path]
@@ -298,7 +336,7 @@ def test_corrupted_local_part_is_discarded(serve, corpus, tmp_path):
     server = serve(root)
     entry = manifest.files[1]
     to = tmp_path / "copy"
-    part = to / (entry.path + PART_SUFFIX)
+    part = part_path(to / entry.path)
     part.parent.mkdir(parents=True)
     part.write_bytes(b"\xaa" * 4_000)  # not a prefix of the real file
     _quick(server.url, to, splits=[entry.split])
@@ -330,7 +368,7 @@ def test_file_larger_than_manifest_is_refused(serve, corpus, tmp_path, with_leng
     with pytest.raises(DownloadError, match="larger than manifest"):
         _quick(server.url, to, splits=[big.split], retries=3)
     assert len(server.fetched(big.path)) == 1, "an oversize file is not worth another try"
-    assert not (to / big.path).exists() and not (to / (big.path + PART_SUFFIX)).exists()
+    assert not (to / big.path).exists() and not part_path(to / big.path).exists()
 
 
 def _raw_manifest(root: Path, path: str) -> None:
@@ -374,7 +412,7 @@ def test_planted_part_link_is_not_written_through(serve, corpus, tmp_path):
     victim.write_bytes(b"keep me")
     to = tmp_path / "copy"
     (to / entry.path).parent.mkdir(parents=True)
-    (to / (entry.path + PART_SUFFIX)).symlink_to(victim)
+    (part_path(to / entry.path)).symlink_to(victim)
     with pytest.raises(DownloadError, match="link"):
         _quick(server.url, to, splits=[entry.split])
     assert victim.read_bytes() == b"keep me"
@@ -480,3 +518,225 @@ def test_consumer_entry_point_reuses_the_core_without_torch(serve, corpus, tmp_p
     assert "downloaded" in capsys.readouterr().out
     assert consumer.main([server.url, "--split", "ood7", "--to", str(to)]) == 2
     assert "ood7" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- hostile sources
+
+
+def _fast(**kw: object) -> dict[str, object]:
+    """Download options that give up on slow transfers within a second."""
+    return {"stall_timeout_s": 0.5, "min_rate": 2_000.0, "rate_window_s": 0.4, **kw}
+
+
+def _entry_for(root: Path, rel: str, data: bytes, split: str = "ood2") -> dict[str, object]:
+    path = root / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return {
+        "path": rel,
+        "bytes": len(data),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "split": split,
+        "subset": "",
+    }
+
+
+def _write_raw_manifest(root: Path, files: list[dict[str, object]]) -> bytes:
+    text = json.dumps({"format_version": 2, "generator_version": "x", "config": {}, "files": files})
+    (root / MANIFEST_NAME).write_text(text)
+    return text.encode()
+
+
+@pytest.mark.parametrize("workers", [1, 4])
+def test_entries_named_like_temporary_files_do_not_collide(serve, tmp_path, workers):
+    """Entries X.part (listed first) and X: the downloader's own temporary name of X once
+    was X.part, so X's transfer took the other entry's file for its partial download, deleted
+    it and reported '2 downloaded, 0 failed'."""
+    root = tmp_path / "published"
+    rng = np.random.default_rng(7)
+    a = rng.integers(0, 256, 30_000, dtype=np.uint8).tobytes()
+    b = rng.integers(0, 256, 30_000, dtype=np.uint8).tobytes()
+    files = [
+        _entry_for(root, "ood2/a.mcap.part", b),
+        _entry_for(root, "ood2/a.mcap", a),
+        _entry_for(root, "ood2/a.mcap.part.part", a[:5_000]),
+    ]
+    _write_raw_manifest(root, files)
+    server = serve(root)
+    to = tmp_path / "copy"
+    report = _quick(server.url, to, workers=workers)
+    assert report.downloaded == 3 and not report.failed
+    for f in files:
+        assert (to / str(f["path"])).read_bytes() == (root / str(f["path"])).read_bytes()
+    assert load_manifest(to).files  # and the local manifest lists them all
+    assert not [p for p in to.rglob("*") if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("name", ["manifest.json", "MANIFEST.json", "Manifest.JSON"])
+def test_a_manifest_listing_itself_is_refused(serve, corpus, tmp_path, name):
+    """A source that serves another manifest on a second request could plant the local
+    manifest through such an entry, and ensure_corpus then trusted the folder."""
+    root, _ = corpus
+    planted = _write_raw_manifest(tmp_path, [])  # what the second request would serve
+    entries = json.loads((root / MANIFEST_NAME).read_text())["files"]
+    entries.append(
+        {
+            "path": name,
+            "bytes": len(planted),
+            "sha256": hashlib.sha256(planted).hexdigest(),
+            "split": "",
+            "subset": "",
+        }
+    )
+    first = json.dumps(
+        {"format_version": 2, "generator_version": "x", "config": {}, "files": entries}
+    )
+    server = serve(root)
+    server.manifests = [first.encode(), planted]
+    to = tmp_path / "copy"
+    with pytest.raises(ManifestError, match="reserved"):
+        _quick(server.url, to)
+    assert [p for p, _, _ in server.requests] == [MANIFEST_NAME]
+    assert not (to / MANIFEST_NAME).exists()
+
+
+def test_case_and_folder_collisions_are_refused(tmp_path):
+    for files in (
+        [("train/A.mcap", "train"), ("train/a.mcap", "train")],
+        [("train", ""), ("train/a.mcap", "train")],
+    ):
+        entries = [FileEntry(p, 1, "0" * 64, split) for p, split in files]
+        with pytest.raises(ManifestError):
+            Manifest(generator_version="x", config={}, files=entries)
+
+
+def test_ensure_corpus_trusts_a_local_manifest_only_when_its_files_check(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    to = tmp_path / "copy"
+    ood2 = [e for e in manifest.files if e.split == "ood2"]
+    # A manifest planted without its files (or with a file cut short): the folder is not
+    # complete, so the source is asked and the files fetched.
+    save_manifest(to, Manifest(generator_version="x", config={}, files=ood2))
+    (to / ood2[0].path).parent.mkdir(parents=True)
+    (to / ood2[0].path).write_bytes(b"short")
+    assert consumer.ensure_corpus(to, ["ood2"], server.url, progress=False) == to
+    _assert_identical(root, to, ood2)
+    assert server.requests
+    # Complete now: no network. With verify=True a changed byte is noticed.
+    server.requests.clear()
+    consumer.ensure_corpus(to, ["ood2"], server.url, progress=False)
+    assert not server.requests
+    data = bytearray((to / ood2[1].path).read_bytes())
+    data[0] ^= 1
+    (to / ood2[1].path).write_bytes(bytes(data))
+    consumer.ensure_corpus(to, ["ood2"], server.url, progress=False)
+    assert not server.requests, "sizes alone are checked by default"
+    consumer.ensure_corpus(to, ["ood2"], server.url, progress=False, verify=True)
+    _assert_identical(root, to, ood2)
+
+
+def test_a_trickling_server_is_given_up_with_the_bytes_kept(serve, corpus, tmp_path):
+    """One byte every 50 ms kept a transfer open for ever (only a per-read timeout)."""
+    root, manifest = corpus
+    entry = manifest.files[0]
+    server = serve(root)
+    server.trickle[entry.path] = 0.05
+    to = tmp_path / "copy"
+    started = time.monotonic()
+    with pytest.raises(DownloadError, match="too slow") as info:
+        _quick(server.url, to, splits=[entry.split], retries=0, **_fast())
+    assert time.monotonic() - started < 10
+    assert "kept to resume from" in info.value.failures[entry.path]
+    kept = part_path(to / entry.path).stat().st_size
+    assert 0 < kept < entry.bytes
+    del server.trickle[entry.path]
+    _quick(server.url, to, splits=[entry.split], **_fast())
+    assert server.fetched(entry.path)[-1] == f"bytes={kept}-"
+    _assert_identical(root, to, [e for e in manifest.files if e.split == entry.split])
+
+
+def test_a_stall_after_half_a_file_keeps_the_half(serve, corpus, tmp_path):
+    """The half received was lost (a 0-byte .part) when a stall ended the transfer."""
+    root, manifest = corpus
+    entry = manifest.files[0]
+    half = entry.bytes // 2
+    server = serve(root)
+    server.stall_after[entry.path] = half
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError, match="stalled") as info:
+        _quick(server.url, to, splits=[entry.split], retries=0, **_fast(min_rate=0.0))
+    assert f"{half} bytes kept" in str(info.value)
+    assert part_path(to / entry.path).stat().st_size == half
+    del server.stall_after[entry.path]
+    report = _quick(server.url, to, splits=[entry.split], **_fast())
+    assert report.resumed == 1 and server.fetched(entry.path)[-1] == f"bytes={half}-"
+    _assert_identical(root, to, [e for e in manifest.files if e.split == entry.split])
+
+
+def test_a_reset_connection_keeps_the_bytes_and_resumes(serve, corpus, tmp_path):
+    root, manifest = corpus
+    entry = manifest.files[0]
+    server = serve(root)
+    server.reset_after[entry.path] = 9_000
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError, match="kept to resume from|connection ended"):
+        _quick(server.url, to, splits=[entry.split], retries=0, **_fast())
+    assert 0 < part_path(to / entry.path).stat().st_size <= 9_000
+    del server.reset_after[entry.path]
+    _quick(server.url, to, splits=[entry.split], **_fast())
+    _assert_identical(root, to, [e for e in manifest.files if e.split == entry.split])
+
+
+@pytest.mark.parametrize("delta", [-1000, 1000, 3 << 20])
+def test_a_wrong_content_length_ends_in_the_file_or_a_clear_error(serve, corpus, tmp_path, delta):
+    root, manifest = corpus
+    entry = manifest.files[0]
+    server = serve(root)
+    server.length_delta[entry.path] = delta
+    to = tmp_path / "copy"
+    try:
+        _quick(server.url, to, splits=[entry.split], retries=2, **_fast())
+    except DownloadError as exc:
+        assert entry.path in exc.failures and not (to / MANIFEST_NAME).exists()
+        assert "larger than manifest" in str(exc) or "connection ended" in str(exc)
+    else:
+        _assert_identical(root, to, [e for e in manifest.files if e.split == entry.split])
+
+
+@pytest.mark.parametrize("where", ["file:///etc/passwd", "ftp://127.0.0.1/x", "loop"])
+def test_redirects_elsewhere_than_http_are_refused(serve, corpus, tmp_path, where):
+    root, manifest = corpus
+    server = serve(root)
+    server.redirect_to = server.url if where == "loop" else where
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError) as info:
+        _quick(server.url, to, splits=["ood2"], retries=1, **_fast())
+    assert set(info.value.failures) == {e.path for e in manifest.files if e.split == "ood2"}
+    assert not (to / MANIFEST_NAME).exists()
+    assert not [p for p in to.rglob("*") if p.is_file()]
+
+
+def test_free_space_counts_the_bytes_already_received(serve, corpus, tmp_path, monkeypatch):
+    """Resuming on a nearly full disk was refused: the check ignored the .part on disk."""
+    root, manifest = corpus
+    entry = next(e for e in manifest.files if e.split == "ood2")
+    rest = sum(e.bytes for e in manifest.files if e.split == "ood2") - entry.bytes
+    to = tmp_path / "copy"
+    part = part_path(to / entry.path)
+    part.parent.mkdir(parents=True)
+    part.write_bytes((root / entry.path).read_bytes()[: entry.bytes - 100])
+    server = serve(root)
+    real = core.shutil.disk_usage
+
+    def nearly_full(path):  # type: ignore[no-untyped-def]
+        return real(path)._replace(free=rest + 100)
+
+    monkeypatch.setattr(core.shutil, "disk_usage", nearly_full)
+    report = _quick(server.url, to, splits=["ood2"])
+    assert report.resumed == 1
+    # The others are present now: only this file is needed, one byte more than is free.
+    monkeypatch.setattr(core.shutil, "disk_usage", lambda p: real(p)._replace(free=entry.bytes - 1))
+    (to / entry.path).unlink()
+    with pytest.raises(DownloadError, match="not enough free space"):
+        _quick(server.url, to, splits=["ood2"])
