@@ -89,6 +89,17 @@ def test_round_trip_and_counts(tmp_path):
         (lambda d: d.update(format_version=99), "format_version"),
         (lambda d: d["files"].append(dict(d["files"][0])), "duplicate"),
         (lambda d: d["files"][0].pop("sha256"), "missing"),
+        # Once stringified: a split "['x']" that no consumer asks for.
+        (lambda d: d["files"][0].update(split=["x"]), "split must be a string"),
+        (lambda d: d["files"][0].update(split=None), "split must be a string"),
+        (lambda d: d["files"][0].update(subset={"a": 1}), "subset must be a string"),
+        (lambda d: d["files"].append({**d["files"][0], "path": "manifest.json"}), "reserved"),
+        (lambda d: d["files"].append({**d["files"][0], "path": "train/A.mcap"}), "duplicate"),
+        (lambda d: d["files"].append({**d["files"][0], "path": "train/a.mcap/b"}), "folder"),
+        (lambda d: d.update(format_version=2.0), "format_version"),
+        (lambda d: d.update(files=[1]), "objects"),
+        (lambda d: d.update(generator_version=[1]), "generator_version"),
+        (lambda d: d["files"][0].update(split=json.loads("[" * 500 + "]" * 500)), "string"),
     ],
 )
 def test_bad_manifests_are_refused(mutate, message):
@@ -106,6 +117,8 @@ def test_bad_manifests_are_refused(mutate, message):
 def test_not_json_is_refused():
     with pytest.raises(ManifestError, match="JSON"):
         loads_manifest(b"\x80not json")
+    with pytest.raises(ManifestError, match="nests too deeply"):
+        loads_manifest(b'{"files": ' + b"[" * 200_000 + b"]" * 200_000 + b"}")
 
 
 def test_write_atomic_leaves_no_temp_files(tmp_path):
