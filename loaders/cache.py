@@ -1,7 +1,9 @@
 """A cache of decoded (and resized) episode images for fast repeated epochs.
 
-Entries are keyed by the SHA-256 of the episode file and the decoding options, so a changed
-file or other options never hit a stale entry. Two kinds:
+Entries are keyed by what is on disk — the episode file's size and the CRCs of its data and
+summary sections (:func:`schemas.episode.file_identity`, two small reads, no hashing) — and by
+the decoding options, so a file replaced in place or other options never hit a stale entry.
+The dataset also rebuilds an entry whose shape does not fit the item. Two kinds:
 
 - ``"memory"``: a dict in the process that decodes. With ``num_workers > 0`` every worker
   has its own cache, filled on the first epoch and kept with ``persistent_workers=True``.
@@ -21,16 +23,18 @@ from typing import Any
 
 import numpy as np
 
+from schemas.episode import CorruptEpisodeError, file_identity
 from schemas.manifest import sha256_file
 
 #: Array types an entry may hold: pixels, and the time steps of stream frames.
 CACHE_DTYPES = (np.dtype(np.uint8), np.dtype(np.int64))
 
 
-def cache_key(file_sha256: str, options: dict[str, Any]) -> str:
-    """Key of one episode's images: the file digest and the options that shape the pixels."""
+def cache_key(file_identity: str, options: dict[str, Any]) -> str:
+    """Key of one episode's images: the file's identity (see :meth:`ImageCache.file_identity`)
+    and the options that shape the pixels."""
     text = json.dumps(options, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(f"{file_sha256}|{text}".encode()).hexdigest()
+    return hashlib.sha256(f"{file_identity}|{text}".encode()).hexdigest()
 
 
 class ImageCache:
@@ -42,7 +46,7 @@ class ImageCache:
         if self.folder is not None and self.folder.exists() and not self.folder.is_dir():
             raise ValueError(f"cache must be 'memory' or a folder, {self.folder} is a file")
         self._store: dict[str, np.ndarray] = {}
-        self._digests: dict[tuple[str, int, int], str] = {}
+        self._digests: dict[tuple[str, int, int, int], str] = {}
         self.hits = 0  # lookups answered from the cache (in this process)
         self.misses = 0  # lookups that had to decode (in this process)
 
@@ -53,15 +57,20 @@ class ImageCache:
         state["hits"] = state["misses"] = 0
         return state
 
-    def file_digest(self, path: str | os.PathLike[str], known: str = "") -> str:
-        """SHA-256 of an episode file: ``known`` (from the manifest) or hashed once per process."""
-        if known:
-            return known
+    def file_identity(self, path: str | os.PathLike[str]) -> str:
+        """What the images of an episode file are cached under: its size and section CRCs
+        (:func:`schemas.episode.file_identity`), read afresh at every call, so a file replaced
+        in place is noticed. A file without CRCs is hashed (SHA-256), once per process and file
+        version (size, mtime, inode). Raises ``OSError`` when the file cannot be read."""
+        try:
+            return file_identity(path)
+        except CorruptEpisodeError:
+            pass
         st = os.stat(path)
-        ident = (os.fspath(path), st.st_size, st.st_mtime_ns)
+        ident = (os.fspath(path), st.st_size, st.st_mtime_ns, st.st_ino)
         digest = self._digests.get(ident)
         if digest is None:
-            digest = sha256_file(path)
+            digest = "sha256-" + sha256_file(path)
             self._digests[ident] = digest
         return digest
 

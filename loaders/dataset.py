@@ -1206,17 +1206,41 @@ class EpisodeDataset(Dataset):
         cached_t: np.ndarray | None = None
         if self.cache is not None:
             try:
-                digest = self.cache.file_digest(f.path, f.sha256)
+                identity = self.cache.file_identity(f.path)
             except OSError as exc:
                 raise CorruptEpisodeError(f.path, f"cannot read: {exc}") from exc
-            key = cache_key(digest, self._pixel_options())
+            key = cache_key(identity, self._pixel_options())
             cached = self.cache.get(key)
             if cached is not None and self.frames == "stream":
                 cached_t = self.cache.get(key + "-t")
                 if cached_t is None:
                     cached = None
         raw = self._read(f.path, images=cached is None)
+        if cached is not None and not self._cached_fits(raw, cached, cached_t):
+            # A damaged or foreign entry: decode afresh (and store the result over it).
+            cached = cached_t = None
+            raw = self._read(f.path, images=True)
         return raw, cached, cached_t, key
+
+    def _cached_fits(self, raw: _Raw, cached: np.ndarray, cached_t: np.ndarray | None) -> bool:
+        """Whether cached arrays have the shapes and types this item's images would have."""
+        try:
+            H, W = self._out_size(raw.sizes)
+        except ValueError:
+            return False
+        V = len(raw.cameras)
+        view = (V, H, W, 3) if self.channels_last else (V, 3, H, W)
+        if cached.dtype != np.uint8:
+            return False
+        if self.frames != "stream":
+            return cached.shape == view
+        return (
+            cached_t is not None
+            and cached.ndim == 5
+            and cached.shape[1:] == view
+            and cached_t.dtype == np.int64
+            and cached_t.shape == (cached.shape[0] - 1,)
+        )
 
     def _finish(self, index: int, parts: _Fetched, out: torch.Tensor | None) -> Item:
         """Decode the fetched episode into an item (its images into ``out`` when given)."""

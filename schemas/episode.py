@@ -1027,6 +1027,36 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
         raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
 
 
+def file_identity(path: str | os.PathLike[str]) -> str:
+    """A cheap identity of an episode file's bytes: its size and the CRCs of its data section
+    and of its summary section, read from its DataEnd record and footer (two small reads).
+
+    Every byte of a file this module writes is covered by one of the two CRCs, so another
+    content gives another identity (up to CRC collisions); nothing is hashed. Raises
+    :class:`CorruptEpisodeError` for a file without both CRCs (truncated, foreign, or written
+    without CRCs).
+    """
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            tail_size = _FOOTER.size + len(_MAGIC)
+            if size < len(_MAGIC) + _DATA_END.size + tail_size:
+                raise ValueError(f"file too short for an MCAP file ({size} bytes)")
+            f.seek(size - tail_size)
+            start, _, summary_crc, _ = _footer(f.read(tail_size))
+            if not len(_MAGIC) + _DATA_END.size <= start <= size - tail_size:
+                raise ValueError(f"summary offset {start} out of range")
+            f.seek(start - _DATA_END.size)
+            opcode, length, data_crc = _DATA_END.unpack(f.read(_DATA_END.size))
+            if opcode != _OP_DATA_END or length != 4:
+                raise ValueError("no DataEnd record before the summary")
+            if not (data_crc and summary_crc):
+                raise ValueError("the file has no data or summary CRC")
+    except PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
+    return f"{size}-{data_crc:08x}-{summary_crc:08x}"
+
+
 @dataclass(frozen=True)
 class FileSummary:
     """What an episode file's summary section says that a reader needs to find messages.

@@ -407,6 +407,55 @@ def test_folder_cache_is_shared_keyed_and_really_read(corpus: Path, tmp_path: Pa
     assert repaired.cache.misses == 1
 
 
+def test_a_file_replaced_in_place_is_not_served_stale_images(corpus: Path, tmp_path: Path) -> None:
+    """The cache was keyed by the manifest's SHA-256: an episode replaced in place (manifest
+    untouched) came back with the new trajectory and the old images."""
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    folder = tmp_path / "cache"
+    a, b = root / "train" / "train_000001.mcap", root / "train" / "train_000002.mcap"
+    for cache in ("memory", folder):
+        ds = EpisodeDataset(root, "train", cache=cache)
+        old = ds[1]
+        saved = a.read_bytes()
+        shutil.copyfile(b, a)  # same manifest, other bytes
+        new = ds[1]
+        want = EpisodeDataset(root, "train")[1]
+        assert torch.equal(new["trajectory"], want["trajectory"])
+        assert torch.equal(new["images"], want["images"])
+        assert not torch.equal(new["images"], old["images"])
+        a.write_bytes(saved)
+        _assert_items_equal(ds[1], old)  # and back: the first entry is still good
+        assert ds.cache.hits >= 1
+
+
+@pytest.mark.parametrize("frames", ["static", "stream"])
+def test_a_cache_entry_of_the_wrong_shape_is_rebuilt(
+    corpus: Path, tmp_path: Path, frames: str
+) -> None:
+    folder = tmp_path / "cache"
+    split = "val"  # the split with stream frames
+    ds = EpisodeDataset(corpus, split, frames=frames, cache=folder)
+    want = ds[0]
+    entries = sorted(folder.rglob("*.npy"), key=lambda p: p.stat().st_size)
+    images = entries[-1]  # the pixels (the stream times are the small entry)
+    shape = np.load(images).shape
+    bad = [
+        np.zeros((1, 2, 3), np.uint8),
+        np.zeros(np.load(images).shape[:-1] + (4,), np.uint8),
+        np.zeros(np.load(images).shape, np.int64),
+    ]
+    for wrong in bad:
+        np.save(images, wrong)
+        again = EpisodeDataset(corpus, split, frames=frames, cache=folder)
+        _assert_items_equal(again[0], want)
+        rebuilt = np.load(images)  # the entry was written again, right
+        assert rebuilt.shape == shape and rebuilt.dtype == np.uint8 and rebuilt.any()
+    if frames == "stream":  # stream times that do not fit the frames
+        np.save(entries[0], np.zeros(7, np.int64))
+        _assert_items_equal(EpisodeDataset(corpus, split, frames=frames, cache=folder)[0], want)
+
+
 # ----------------------------------------------------------------------------- collate
 
 
