@@ -277,9 +277,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
+    from schemas.episode import CorruptEpisodeError
+
     try:
         return int(args.run(args))
-    except (CliError, ValueError, OSError, RuntimeError) as exc:
+    except (CliError, CorruptEpisodeError, ValueError, OSError, RuntimeError) as exc:
         print(f"datagen {args.verb}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from schemas.manifest import load_manifest
+from schemas.manifest import entry_problem, load_manifest
 from schemas.splits import SPLIT_NAMES
 from schemas.stl import SUBSETS
 
@@ -126,7 +126,13 @@ def _human_bytes(n: float) -> str:
 
 
 def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
-    """Read every episode's task, layout and certificate (images are not decoded)."""
+    """Read every episode's task, layout and certificate (images are not decoded).
+
+    Raises:
+        ManifestError: the corpus has no readable manifest.
+        ValueError: an episode is missing, a link, of another size than listed, or (a
+            :class:`schemas.episode.CorruptEpisodeError`) unreadable.
+    """
     from schemas.episode import read_episode
 
     root = Path(root)
@@ -142,7 +148,10 @@ def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
         except ImportError:
             pass
     for entry in iterator:
-        ep = read_episode(root / entry.path, stream=False)
+        path, problem = entry_problem(root, entry)
+        if problem or path is None:
+            raise ValueError(f"{root}: {problem} (datagen verify lists every problem)")
+        ep = read_episode(path, stream=False)
         s = splits[ep.split]
         s.episodes += 1
         s.bytes += entry.bytes

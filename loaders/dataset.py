@@ -1025,6 +1025,34 @@ class EpisodeDataset(Dataset):
     def __len__(self) -> int:
         return len(self.files)
 
+    @property
+    def skipped(self) -> list[int]:
+        """Indices of the episodes this process found unreadable and skipped (``on_error``
+        ``"skip"``; each ``DataLoader`` worker keeps its own)."""
+        return sorted(self._bad)
+
+    def drop_unreadable(self) -> list[tuple[str, str]]:
+        """Check every file's summary and ``episode`` metadata (the footer, the summary
+        section and its CRC: a truncated, empty or foreign file fails) and leave out those
+        that fail; ``(path, reason)`` of each one left out. Damage inside a chunk is found
+        when the chunk is read."""
+        kept: list[EpisodeFile] = []
+        dropped: list[tuple[str, str]] = []
+        for f in self.files:
+            try:
+                read_metadata(f.path)
+            except CorruptEpisodeError as exc:
+                dropped.append((f.path, exc.reason))
+                continue
+            except OSError as exc:
+                dropped.append((f.path, f"cannot read: {exc}"))
+                continue
+            kept.append(f)
+        if dropped:
+            self.files = kept
+            self._bad = set()
+        return dropped
+
     def __getitem__(self, index: int) -> Item:
         for i in self._candidates(index):
             try:

@@ -41,6 +41,11 @@ def _add_train(p: argparse.ArgumentParser) -> None:
         help="images (default), or geometry: obstacles and zones as tokens, a diagnostic bound",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--skip-unreadable",
+        action="store_true",
+        help="train without episodes that cannot be read (counted), instead of stopping",
+    )
 
 
 def _image_size(text: str) -> tuple[int, int]:
@@ -79,12 +84,15 @@ def _run_train(args: argparse.Namespace) -> int:
         device=args.device,
         resume=args.resume,
         progress=not args.no_progress,
+        skip_unreadable=args.skip_unreadable,
     )
     unit = " %" if result.selected_on.endswith("success") else ""
+    skipped = f"; skipped {result.skipped} unreadable episode(s)" if result.skipped else ""
     print(
         f"trained {args.model} for {result.step} steps: last loss {result.last_loss:.4f}; "
         f"best.pt from step {result.best_step} ({result.selected_on} "
         f"{result.best_metric:.4g}{unit}); checkpoints in {result.run_dir / 'checkpoints'}"
+        f"{skipped}"
     )
     return 0
 
@@ -132,12 +140,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         runners[name] = run
     args = parser.parse_args(argv)
     from models.train import TrainingError
+    from schemas.episode import CorruptEpisodeError
 
     try:
         return runners[args.verb](args)
-    except (TrainingError, ValueError, FileNotFoundError) as exc:
-        print(f"smsp {args.verb}: error: {exc}", file=sys.stderr)
+    except (TrainingError, CorruptEpisodeError, ValueError, OSError) as exc:
+        print(f"smsp {args.verb}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        if "CorruptEpisodeError" not in str(exc):
+            raise
+        # A DataLoader worker's error comes back as a RuntimeError holding its traceback,
+        # whose last line is the error itself.
+        print(f"smsp {args.verb}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line: its last line when it holds a traceback."""
+    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    if len(lines) <= 1:
+        return lines[0] if lines else type(exc).__name__
+    return lines[-1].removeprefix("schemas.episode.CorruptEpisodeError: ")
 
 
 if __name__ == "__main__":

@@ -663,10 +663,32 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def check_out_folder(out: str | os.PathLike[str]) -> Path:
+    """``out`` if :meth:`EvalResult.write` can write into it: a folder, or a path whose
+    nearest existing ancestor is a writable folder, holding no folder under a result name.
+    Checked before an evaluation starts, so that its results are not lost at the end."""
+    folder = Path(out)
+    if folder.exists() and not folder.is_dir():
+        raise EvalError(f"--out {folder} is a file, not a folder")
+    probe = folder
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise EvalError(f"--out {folder}: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise EvalError(f"--out {folder}: {probe} is not writable")
+    for name in ("results.md", "results.csv", "results.json"):
+        if (folder / name).is_dir():
+            raise EvalError(f"--out {folder}: {folder / name} is a folder")
+    return folder
+
+
 def run_eval(args: argparse.Namespace) -> int:
     """Score a predictor on the evaluation splits (the paper's Table I)."""
     if args.limit is not None and args.limit < 1:
         raise EvalError(f"--limit must be a positive integer, got {args.limit}")
+    if args.out is not None:
+        check_out_folder(args.out)
     predictor = make_predictor(args.predictor, args.checkpoint, args.device, data_root=args.data)
     splits = [s.strip() for s in args.splits.split(",") if s.strip()]
     result = evaluate(

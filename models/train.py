@@ -23,6 +23,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -188,11 +189,35 @@ class _SkipSampler(Sampler[int]):
         return max(0, len(self.base) - self.skip)  # type: ignore[arg-type]
 
 
-def open_split(root: str | os.PathLike[str], split: str, cfg: RunConfig) -> Dataset | None:
+def open_split(
+    root: str | os.PathLike[str], split: str, cfg: RunConfig, *, on_error: str = "raise"
+) -> EpisodeDataset | None:
     """``loaders.EpisodeDataset`` of ``split`` at the model's image size, None when absent."""
     if not (Path(root) / split).is_dir():
         return None
-    return EpisodeDataset(root, split, image_size=cfg.model.image_size)
+    return EpisodeDataset(root, split, image_size=cfg.model.image_size, on_error=on_error)
+
+
+def check_readable(data: EpisodeDataset, split: str, skip: bool) -> int:
+    """Check every episode of ``data`` before training (:meth:`EpisodeDataset.drop_unreadable`):
+    with ``skip`` the unreadable ones are left out (a warning names each) and counted, else
+    the first one is a :class:`TrainingError`.
+    """
+    total = len(data)
+    dropped = data.drop_unreadable()
+    if not dropped:
+        return 0
+    first = f"{dropped[0][0]}: {dropped[0][1]}"
+    if not skip:
+        raise TrainingError(
+            f"{len(dropped)} of {total} {split} episode(s) cannot be read, first {first}; "
+            "--skip-unreadable trains without them"
+        )
+    for path, reason in dropped:
+        warnings.warn(f"skipping unreadable {split} episode {path}: {reason}", stacklevel=2)
+    if not len(data):
+        raise TrainingError(f"none of the {total} {split} episodes can be read, first {first}")
+    return len(dropped)
 
 
 # -- training ------------------------------------------------------------------------------------
@@ -209,6 +234,7 @@ class TrainResult:
     best_step: int  # the step best.pt was saved at (0: none yet)
     selected_on: str  # what best.pt was selected on, e.g. "val success"
     history: list[dict[str, float]]  # the logged training rows
+    skipped: int = 0  # unreadable episodes left out (found before training or in this process)
 
 
 def train_step(
@@ -650,21 +676,35 @@ def train(
     device: str = "cpu",
     resume: bool = False,
     progress: bool = True,
+    skip_unreadable: bool = False,
 ) -> TrainResult:
-    """Train ``model_name`` on the corpus at ``data_dir`` (its ``train`` and ``val`` splits)."""
+    """Train ``model_name`` on the corpus at ``data_dir`` (its ``train`` and ``val`` splits).
+
+    Every episode's summary is checked first: an unreadable one (truncated, empty, foreign)
+    is a :class:`TrainingError` before any step, or with ``skip_unreadable`` left out and
+    counted in ``TrainResult.skipped``; so is damage found later, while training, in this
+    process (``DataLoader`` workers warn about what they skip).
+    """
     cfg = get_config(config) if isinstance(config, str) else config
     root = Path(data_dir)
     if not root.is_dir():
         raise TrainingError(f"data folder {root} does not exist")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainingError("--device cuda asked for, but torch sees no CUDA device")
-    train_data = open_split(root, "train", cfg)
+    on_error = "skip" if skip_unreadable else "raise"
+    train_data = open_split(root, "train", cfg, on_error=on_error)
     if train_data is None:
         raise TrainingError(f"{root} has no train split (expected {root / 'train'})")
-    val_data = open_split(root, "val", cfg)
+    val_data = open_split(root, "val", cfg, on_error=on_error)
+    skipped = check_readable(train_data, "train", skip_unreadable)
+    if val_data is not None:
+        skipped += check_readable(val_data, "val", skip_unreadable)
     out = Path(run_dir) if run_dir is not None else Path("runs") / f"{model_name}-{cfg.name}"
     trainer = Trainer(model_name, cfg, out, device=device, resume=resume, progress=progress)
-    return trainer.fit(train_data, val_data)
+    result = trainer.fit(train_data, val_data)
+    found = len(train_data.skipped) + (len(val_data.skipped) if val_data is not None else 0)
+    result.skipped = skipped + found
+    return result
 
 
 __all__: Sequence[str] = (
@@ -672,6 +712,7 @@ __all__: Sequence[str] = (
     "Trainer",
     "TrainingError",
     "WarmupCosine",
+    "check_readable",
     "load_checkpoint",
     "load_model",
     "make_optimizer",

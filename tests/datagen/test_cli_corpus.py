@@ -181,6 +181,51 @@ def test_bad_input_is_one_line_and_exit_code_2(
     assert sorted(tmp_path.rglob("*")) == before  # nothing written
 
 
+DAMAGES = ["truncated", "empty", "not mcap", "link to /dev/zero", "link to a folder", "listed size"]
+
+
+def _damage(root: Path, rel: str, how: str, kit) -> None:  # type: ignore[no-untyped-def]
+    path = root / rel
+    data = path.read_bytes()
+    path.unlink()
+    if how == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "empty":
+        path.write_bytes(b"")
+    elif how == "not mcap":
+        path.write_text("hello, not an episode\n")
+    elif how == "link to /dev/zero":
+        path.symlink_to("/dev/zero")
+    elif how == "link to a folder":
+        path.symlink_to(root, target_is_directory=True)
+    else:  # cut short and listed with its new size: only reading it finds the damage
+        path.write_bytes(data[: len(data) - 200])
+        kit.refresh_entry(root, rel)
+
+
+@pytest.mark.parametrize("how", DAMAGES)
+def test_info_and_view_on_a_damaged_episode_are_one_line(
+    kit, corpus_copy: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], how: str
+) -> None:
+    """``datagen info`` (and ``view --save``) once gave a traceback for a truncated, empty,
+    foreign or linked episode."""
+    rel = "train/train_000001.mcap"
+    _damage(corpus_copy, rel, how, kit)
+    assert main(["info", str(corpus_copy)]) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("datagen info: error: "), err
+    assert rel in lines[0] and "Traceback" not in err
+    if how.startswith("link"):
+        return
+    out = tmp_path / "ep.rrd"
+    assert main(["view", str(corpus_copy / rel), "--save", str(out)]) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("datagen view: error: "), err
+    assert rel in lines[0] and not list(tmp_path.glob("*.rrd")) and not out.exists()
+
+
 def test_the_console_script_reports_bad_input_without_a_traceback(kit, tmp_path: Path) -> None:
     result = kit.cli("build", "--episodes", "0", "--out", str(tmp_path / "out"))
     assert result.returncode == 2

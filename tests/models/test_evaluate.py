@@ -358,6 +358,29 @@ def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
         bad.func(bad)
 
 
+@pytest.mark.parametrize("kind", ["file", "file_parent", "results_folder"])
+def test_cli_out_is_checked_before_the_evaluation(corpus, tmp_path, capsys, monkeypatch, kind):
+    """``--out`` naming a file once ran the whole evaluation and then lost it on a
+    FileExistsError traceback."""
+    from models import cli
+
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_text("not a folder")
+    elif kind == "file_parent":
+        (tmp_path / "f").write_text("")
+        out = tmp_path / "f" / "out"
+    else:
+        (out / "results.json").mkdir(parents=True)
+    ran = []
+    monkeypatch.setattr("models.evaluate.evaluate", lambda *a, **k: ran.append(1))
+    argv = ["eval", "--data", str(corpus), "--predictor", "expert", "--out", str(out)]
+    assert cli.main([*argv, "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("smsp eval: error: --out") and "\n" not in err, err
+    assert not ran, "nothing is evaluated before --out is known to be usable"
+
+
 def test_eval_result_rejects_tsp_queries_without_tsp(corpus):
     result = evaluate(ExpertPredictor(), corpus, splits=["ood1"], progress=False)
     assert isinstance(result, EvalResult) and result.to_dict()["tsp"] is None

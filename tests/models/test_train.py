@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
@@ -199,6 +201,37 @@ def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
     (tmp_path / "corpus").mkdir()
     assert main(["train", "--data", str(tmp_path / "corpus")]) == 2
     assert "no train split" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def real_corpus(tmp_path_factory) -> Path:
+    """Four real train episodes (tiny rendering), built once for this module."""
+    from datagen.build import BuildConfig, build
+
+    root = tmp_path_factory.mktemp("real") / "corpus"
+    tiny = dict(views=4, height=96, width=144, frame_stride=40, episodes_per_layout=4)
+    build(BuildConfig(out=root, splits=("train",), episodes=4, seed=3, progress=False, **tiny))
+    return root
+
+
+def test_a_truncated_training_episode_is_one_line_or_skipped(real_corpus, tmp_path, capsys):
+    """One truncated training episode once stopped ``smsp train`` with a traceback, and
+    there was no way to train without it."""
+    root = tmp_path / "corpus"
+    shutil.copytree(real_corpus, root)
+    victim = root / "train" / "train_000002.mcap"
+    victim.write_bytes(victim.read_bytes()[:20_000])
+    argv = ["train", "--data", str(root), "--out", str(tmp_path / "run"), "--max-steps", "1"]
+    argv += ["--batch-size", "1", "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "train_000002.mcap" in err and "--skip-unreadable" in err
+    assert not (tmp_path / "run" / "checkpoints").exists()
+    with pytest.warns(UserWarning, match="train_000002.mcap"):
+        assert main([*argv, "--skip-unreadable"]) == 0
+    out = capsys.readouterr().out
+    assert "skipped 1 unreadable episode(s)" in out
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["step"] == 1
 
 
 def test_too_few_episodes_for_a_batch(tmp_path):
