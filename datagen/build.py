@@ -331,6 +331,54 @@ def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], int, int]:
     return jobs, complete, total
 
 
+def _die_with_parent(parent_alive: Any) -> None:
+    """Pool worker initializer: end this worker as soon as the builder is gone, so that no
+    worker writes on after a ``kill -9`` of the builder has released the corpus lock.
+
+    ``parent_alive`` is the read end of a pipe whose write end only the builder holds: a
+    thread waits on it and ends the process at its end of file. On Linux the kernel also
+    sends SIGKILL when the worker's parent (the fork server, which exits with the builder)
+    dies, which stops a worker even inside C code that holds the GIL.
+    """
+    import ctypes
+    import signal
+    import sys
+    import threading
+
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+    def watch() -> None:
+        with contextlib.suppress(EOFError, OSError):
+            parent_alive.recv()
+        os._exit(1)  # a temporary file may stay behind: the next build removes it
+
+    threading.Thread(target=watch, name="datagen-parent-watch", daemon=True).start()
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int) -> Iterator[Any]:
+    """A pool of ``workers`` build processes (forkserver) that stop when this process dies."""
+    import multiprocessing as mp
+
+    # forkserver: pybullet and OMPL keep process-global state that must not be forked mid-use.
+    ctx = mp.get_context("forkserver")
+    alive_r, alive_w = ctx.Pipe(duplex=False)
+    try:
+        with ctx.Pool(
+            processes=workers,
+            maxtasksperchild=64,
+            initializer=_die_with_parent,
+            initargs=(alive_r,),
+        ) as pool:
+            yield pool
+    finally:
+        alive_w.close()
+        alive_r.close()
+
+
 def _run_local(jobs: Sequence[GroupJob], workers: int) -> Iterator[GroupResult]:
     from datagen.episodes import run_group
 
@@ -338,11 +386,7 @@ def _run_local(jobs: Sequence[GroupJob], workers: int) -> Iterator[GroupResult]:
         for job in jobs:
             yield run_group(job)
         return
-    import multiprocessing as mp
-
-    # forkserver: pybullet and OMPL keep process-global state that must not be forked mid-use.
-    ctx = mp.get_context("forkserver")
-    with ctx.Pool(processes=workers, maxtasksperchild=64) as pool:
+    with worker_pool(workers) as pool:
         yield from pool.imap_unordered(run_group, jobs)
 
 
@@ -513,4 +557,5 @@ __all__ = [
     "build",
     "episode_id",
     "episode_path",
+    "worker_pool",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -166,6 +167,35 @@ def test_resume_after_sigkill_gives_the_clean_build(kit, corpus: Path, tmp_path:
     assert _temp_files(root) == []
     assert (root / MANIFEST_NAME).read_bytes() == (corpus / MANIFEST_NAME).read_bytes()
     assert kit.hashes(root) == kit.hashes(corpus)
+
+
+def test_workers_stop_when_the_builder_is_killed(kit, tmp_path: Path) -> None:
+    """kill -9 of the builder alone (not its process group): its workers once went on
+    writing episodes for about 2 s while the corpus lock was already free."""
+    root = tmp_path / "orphaned"
+    args = ["build", "--split", "all", "--episodes", str(kit.episodes), "--out", str(root)]
+    args += ["--seed", str(kit.seed), "--workers", "2", "--quiet", *kit.tiny_args]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "datagen.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        _wait_for_episodes(root, proc, time.monotonic() + 240)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        at_kill = sorted(root.glob("*/*.mcap"))
+        _wait_group_gone(proc.pid, time.monotonic() + 1.0)
+        time.sleep(0.5)
+        assert sorted(root.glob("*/*.mcap")) == at_kill, "an episode was written after the kill"
+    finally:
+        for pid in _live_members(proc.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 @pytest.mark.slow
