@@ -40,6 +40,7 @@ from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
 from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
+from schemas.manifest import sync_folder, write_atomic
 
 CHECKPOINT_FORMAT = 2
 METRIC_FIELDS = (
@@ -133,16 +134,21 @@ class WarmupCosine:
 
 
 def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> None:
-    """``torch.save`` to a temporary file in the same folder, then ``os.replace``."""
+    """``torch.save`` to a temporary file in the same folder, synced, then renamed into place
+    (and the folder synced): a crash leaves the previous checkpoint or the new one, whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
-        torch.save(dict(state), tmp)
+        with open(tmp, "wb") as fh:
+            torch.save(dict(state), fh)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+    sync_folder(path.parent)
 
 
 def load_checkpoint(
@@ -417,11 +423,8 @@ class Trainer:
             self.model = DistributedDataParallel(self.model, device_ids=ids)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
-            tmp = self.run_dir / ".config.json.tmp"
-            tmp.write_text(
-                json.dumps({"model_name": self.model_name, **self.cfg.to_dict()}, indent=2)
-            )
-            os.replace(tmp, self.run_dir / "config.json")
+            config = {"model_name": self.model_name, **self.cfg.to_dict()}
+            write_atomic(self.run_dir / "config.json", json.dumps(config, indent=2).encode())
         cuda = [self.device.index or 0] if self.device.type == "cuda" else []
         with torch.random.fork_rng(devices=cuda):
             torch.manual_seed(t.seed * 1000 + self.rank)

@@ -194,6 +194,43 @@ def test_checkpoints_cannot_run_code(tmp_path):
     assert torch.equal(load_checkpoint(tmp_path / "ok.pt")["w"], torch.ones(2))
 
 
+def _record_syncs(monkeypatch) -> list[tuple[str, str]]:
+    """Record every fsync (of which file or folder) and rename, in order."""
+    import os
+
+    events: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):  # type: ignore[no-untyped-def]
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(src, dst):  # type: ignore[no-untyped-def]
+        events.append(("replace", str(src)))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    return events
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to name the fds")
+def test_checkpoints_and_manifests_are_synced_before_the_rename(tmp_path, monkeypatch):
+    """Checkpoints were renamed into place without an fsync: a crash could leave a
+    checkpoint of the right name and no content."""
+    from schemas.manifest import Manifest, save_manifest
+
+    events = _record_syncs(monkeypatch)
+    save_checkpoint(tmp_path / "last.pt", {"format": CHECKPOINT_FORMAT, "w": torch.ones(2)})
+    save_manifest(tmp_path, Manifest(generator_version="x", config={}))
+    renames = [i for i, (kind, _) in enumerate(events) if kind == "replace"]
+    assert len(renames) == 2
+    for i in renames:
+        src = events[i][1]
+        assert ("fsync", src) in events[:i], f"{src} renamed before it was synced: {events}"
+        assert ("fsync", str(tmp_path)) in events[i + 1 :], "the folder is synced after"
+
+
 def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
     assert main(["train", "--data", str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err.strip()
