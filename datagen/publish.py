@@ -149,11 +149,20 @@ def _copy_hashing(src: Path, write: Callable[[bytes], Any]) -> tuple[str, int]:
     return digest.hexdigest(), size
 
 
+def _check_folder_target(root: Path, target: Path) -> None:
+    """Refuse a target folder that is the corpus or lies inside it: its files would become
+    files of the corpus (``publish c --to c/ood2`` wrote ``c/ood2/manifest.json``)."""
+    base, dest = root.resolve(), target.resolve()
+    if dest == base:
+        raise PublishError(f"target {target} is the corpus folder itself")
+    if base in dest.parents:
+        raise PublishError(f"target {target} lies inside the corpus folder {root}")
+
+
 def _publish_to_folder(
     root: Path, items: list[tuple[str, Path, str | None]], target: Path, progress: bool
 ) -> tuple[int, int, int]:
-    if target.resolve() == root.resolve():
-        raise PublishError(f"target {target} is the corpus folder itself")
+    _check_folder_target(root, target)
     target.mkdir(parents=True, exist_ok=True)
     uploaded = skipped = sent = 0
     with _ProgressBar(sum(p.stat().st_size for _, p, _ in items), progress) as advance:
@@ -382,12 +391,15 @@ def publish(
     base = Path(root).expanduser()
     if not isinstance(to, str) or not to.strip():
         raise PublishError(f"publish target must be a non-empty string, got {to!r}")
+    folder_target = to.startswith("file://") or "://" not in to
+    if folder_target:  # before the corpus is verified: that takes long
+        _check_folder_target(base, Path(to.removeprefix("file://")).expanduser())
     manifest = _checked_manifest(base, verify, deep)
     items = _published_files(base, manifest)
     if to.startswith("hf://"):
         sent = _publish_to_hf(base, manifest, to, token)
         uploaded, skipped = len(items), 0
-    elif to.startswith("file://") or "://" not in to:
+    elif folder_target:
         folder = Path(to.removeprefix("file://")).expanduser()
         uploaded, skipped, sent = _publish_to_folder(base, items, folder, progress)
     else:

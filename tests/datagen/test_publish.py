@@ -292,6 +292,20 @@ def test_link_in_the_target_folder_is_refused(corpus, tmp_path):
     assert not list(outside.iterdir())
 
 
+@pytest.mark.parametrize("where", ["itself", "ood2", "deeper/still", "file_url"])
+def test_a_target_inside_the_corpus_is_refused(corpus, where):
+    """``publish c --to c/ood2`` once published the corpus into itself."""
+    root, _ = corpus
+    before = sorted(p.relative_to(root) for p in root.rglob("*"))
+    target = root if where in ("itself", "file_url") else root / where
+    to = target.as_uri() if where == "file_url" else str(target)
+    with pytest.raises(PublishError, match="corpus folder"):
+        publish(root, to, progress=False, deep=False)
+    assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
+    args = _cli().parse_args(["publish", str(root), "--to", str(root / "ood2"), "--quiet"])
+    assert args.run(args) == 2
+
+
 def _cli() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="datagen")
     register_cli(parser.add_subparsers(dest="verb", required=True))
