@@ -1453,11 +1453,11 @@ class EpisodeDataset(Dataset):
         head = self._heads.get(path)
         if head is not None and head.ident == index.ident:
             return head, {}
-        head, static = self._parse_head(fh, index)
+        head, static = self._parse_head(fh, path, index)
         _remember(self._heads, path, head)
         return head, static
 
-    def _parse_head(self, fh: Any, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
+    def _parse_head(self, fh: Any, path: str, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
         meta = index.meta
         topics = index.channels
         static_topics = [t for t in _STATIC_TOPICS if t in topics]
@@ -1489,10 +1489,27 @@ class EpisodeDataset(Dataset):
             if topic not in msgs:
                 raise ValueError(f"no message on {topic} at t=0")
         task: pb.Task = msgs[TOPIC_TASK]
+        layout: pb.Layout = msgs[TOPIC_MAP]
         tf_static: FrameTransforms = msgs[TOPIC_TF_STATIC]
         horizon = int(meta["horizon"])
-        if task.horizon != horizon or task.formula != meta["formula"]:
+        # The metadata record has no CRC of its own (the summary's covers only its place):
+        # every value an item carries is checked against a CRC-checked message or the file's
+        # place in the corpus.
+        if (task.horizon, task.formula, task.subset, task.template_id, task.dt) != (
+            horizon,
+            meta["formula"],
+            meta["subset"],
+            meta["template_id"],
+            float(meta["dt"]),
+        ):
             raise ValueError("/task disagrees with the metadata record")
+        if (layout.layout_id, layout.family) != (meta["layout_id"], meta["layout_family"]):
+            raise ValueError("/map disagrees with the metadata record")
+        if meta["split"] != self.split or meta["episode_id"] != Path(path).stem:
+            raise ValueError(
+                f"the metadata record names episode {meta['episode_id']!r} of split "
+                f"{meta['split']!r}, the file is {self.split}/{Path(path).name}"
+            )
 
         names = [tf.child_frame_id for tf in tf_static.transforms]
         cameras = self._select_cameras(names)
@@ -1527,7 +1544,7 @@ class EpisodeDataset(Dataset):
         poses = np.stack([q[:, 0], q[:, 1], _yaw(q[:, 2], q[:, 3])], axis=-1)
         for arr in (K, pose, poses):
             arr.setflags(write=False)  # shared by every item of this file
-        arrays, values = _item_fields(task, msgs[TOPIC_MAP], pose, poses)
+        arrays, values = _item_fields(task, layout, pose, poses)
         if self.image_size is not None:  # the intrinsics of the resized views, once per file
             K_item = _scaled_intrinsics(K, sizes, self.image_size).astype(np.float32)
         else:
@@ -1537,7 +1554,7 @@ class EpisodeDataset(Dataset):
         head = _Head(
             ident=index.ident,
             task=task,
-            layout=msgs[TOPIC_MAP],
+            layout=layout,
             cameras=tuple(cameras),
             sizes=tuple(sizes),
             K=K,

@@ -1018,7 +1018,10 @@ def _checked_metadata(records: list[dict[str, str]]) -> dict[str, str]:
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
     """The ``episode`` metadata record of an episode file (all values strings).
 
-    Reads only the summary and the record itself; the summary's CRC is checked.
+    Reads only the summary and the record itself: the summary's CRC is checked, the record's
+    place, length, keys and format version too, but its values are covered only by the data
+    section's CRC, which :func:`read_episode` checks (and ``EpisodeDataset`` checks them
+    against the task and layout messages and the file's place).
     """
     try:
         with open(path, "rb") as f:
@@ -1760,17 +1763,16 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
 def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episode:
     """Read an episode file written by :func:`write_episode`.
 
-    With ``stream=True`` every byte of the file is CRC-checked before decoding. With
-    ``stream=False`` the stream frames are left out (``episode.stream == []``) and their
-    chunks are not read; the summary and every chunk that is read are CRC-checked. Every
-    chunk index is checked against the file and against its chunk's header first.
+    Every byte of the file is CRC-checked before decoding (the data section's CRC also
+    covers the metadata record, which nothing else does), and every chunk index is checked
+    against the file and against its chunk's header. With ``stream=False`` the stream frames
+    are left out (``episode.stream == []``) and their chunks are not decompressed.
     Raises :class:`CorruptEpisodeError` for a damaged, incomplete or foreign file.
     """
     try:
         with open(path, "rb") as f:
             summary = read_summary(f)
-            if stream:
-                _check_data_section(f, summary.data_end + _DATA_END.size)
+            _check_data_section(f, summary.data_end + _DATA_END.size)
             for ci in summary.chunks:
                 read_chunk_header(f, ci)
             f.seek(0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import shutil
@@ -30,7 +31,7 @@ from loaders.cache import ImageCache
 from loaders.collate import CollateError
 from loaders.dataset import BATCH_POOL_SIZE, jpeg_size, reduction_factor
 from schemas import stl
-from schemas.episode import CorruptEpisodeError, read_episode
+from schemas.episode import CorruptEpisodeError, read_episode, write_episode
 from schemas.manifest import load_manifest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -304,6 +305,40 @@ def test_forged_chunk_index_is_an_episode_error_and_skipped(
         assert [it["episode_id"] for it in batch] == ["train_000001", "train_000003"]
 
 
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("episode_id", "train_000007"),
+        ("split", "val"),
+        ("subset", "only-OR"),
+        ("layout_id", "elsewhere"),
+        ("template_id", "tpl-9"),
+        ("dt", "2.0"),
+    ],
+)
+def test_metadata_values_are_checked_against_the_file(
+    corpus: Path, tmp_path: Path, key: str, value: str
+) -> None:
+    """The metadata record has no CRC of its own: a changed value once reached the item."""
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    victim = root / "train" / "train_000002.mcap"
+    data = victim.read_bytes()
+    victim.write_bytes(fuzz_kit.rewrite_metadata(data, lambda meta: {**meta, key: value}))
+    with pytest.raises(CorruptEpisodeError, match="train_000002.mcap.*metadata record"):
+        EpisodeDataset(root, "train")[2]
+    # A byte changed in place (the data section's CRC now wrong) fails read_episode too.
+    record = next(r for r in fuzz_kit.data_records(data) if r.op == fuzz_kit.OP_METADATA)
+    at = data.index(b"train_000002", record.at)
+    flipped = bytearray(data)
+    flipped[at + len("train_00000")] ^= 0x01  # train_000002 -> train_000003
+    victim.write_bytes(bytes(flipped))
+    with pytest.raises(CorruptEpisodeError, match="names episode 'train_000003'"):
+        EpisodeDataset(root, "train")[2]
+    with pytest.raises(CorruptEpisodeError, match="data section CRC"):
+        read_episode(victim, stream=False)
+
+
 def test_forged_message_index_is_an_episode_error(corpus: Path, tmp_path: Path) -> None:
     root = tmp_path / "c"
     shutil.copytree(corpus, root)
@@ -414,11 +449,12 @@ def test_a_file_replaced_in_place_is_not_served_stale_images(corpus: Path, tmp_p
     shutil.copytree(corpus, root)
     folder = tmp_path / "cache"
     a, b = root / "train" / "train_000001.mcap", root / "train" / "train_000002.mcap"
+    other = dataclasses.replace(read_episode(b), episode_id="train_000001")
     for cache in ("memory", folder):
         ds = EpisodeDataset(root, "train", cache=cache)
         old = ds[1]
         saved = a.read_bytes()
-        shutil.copyfile(b, a)  # same manifest, other bytes
+        write_episode(a, other)  # same name and manifest, other bytes
         new = ds[1]
         want = EpisodeDataset(root, "train")[1]
         assert torch.equal(new["trajectory"], want["trajectory"])
@@ -688,8 +724,17 @@ def test_changed_file_is_read_again_and_crcs_are_checked_on_cached_reads(
     shutil.copytree(corpus, root)
     ds = EpisodeDataset(root, "train")
     assert ds[0]["episode_id"] == "train_000000"
+    one = read_episode(root / "train" / "train_000001.mcap")
+    write_episode(
+        root / "train" / "train_000000.mcap", dataclasses.replace(one, episode_id="train_000000")
+    )
+    changed, want = ds[0], ds[1]
+    assert torch.equal(changed["images"], want["images"])
+    assert torch.equal(changed["trajectory"], want["trajectory"])
+    # A copy under another name is not that episode: its metadata names another.
     shutil.copyfile(root / "train" / "train_000001.mcap", root / "train" / "train_000000.mcap")
-    _assert_items_equal(ds[0], ds[1])
+    with pytest.raises(CorruptEpisodeError, match="names episode 'train_000001'"):
+        ds[0]
     # Damage image bytes in place and keep size, inode and mtime: the parsed t = 0 messages
     # stay cached, the chunk CRC still catches the damage.
     path = root / "train" / "train_000002.mcap"

@@ -533,8 +533,15 @@ def test_stream_chunks_are_skipped_without_stream(tmp_path: Path, small_file: by
     data = bytearray(small_file)
     data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
     path.write_bytes(bytes(data))
+    # The data section's CRC (which also covers the metadata record) is always checked.
+    for stream in (True, False):
+        with pytest.raises(CorruptEpisodeError, match="data section CRC"):
+            read_episode(path, stream=stream)
+    # With that CRC recomputed only the chunk's own CRC tells: the chunk is not even
+    # decompressed without the stream.
+    path.write_bytes(fuzz_kit.fix_crcs(bytes(data)))
     assert read_episode(path, stream=False).stream == []
-    with pytest.raises(CorruptEpisodeError, match="CRC"):
+    with pytest.raises(CorruptEpisodeError, match="crc|CRC"):
         read_episode(path)
 
 
