@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from schemas.splits import SPLIT_NAMES
+
 MANIFEST_NAME = "manifest.json"
 #: Top-level names a manifest may not list as files: the manifest itself (a listed
 #: ``manifest.json`` would be fetched over the verified one a download writes last).
@@ -32,16 +34,29 @@ class ManifestError(ValueError):
     """A manifest is malformed or unsafe."""
 
 
+#: Longest manifest path and path segment, in bytes (file systems refuse longer names).
+MAX_PATH_BYTES = 1024
+MAX_SEGMENT_BYTES = 255
+
+
 def safe_relative_path(path: str) -> PurePosixPath:
-    """Validate a manifest path: relative, POSIX, no ``..``, no hidden or odd segments."""
+    """Validate a manifest path: relative, POSIX, no ``..``, no hidden or odd segments, no
+    segment longer than :data:`MAX_SEGMENT_BYTES` nor path than :data:`MAX_PATH_BYTES`."""
     if not isinstance(path, str) or not path:
         raise ManifestError(f"manifest path must be a non-empty string, got {path!r}")
+    if len(path.encode("utf-8", "replace")) > MAX_PATH_BYTES:
+        raise ManifestError(f"manifest path longer than {MAX_PATH_BYTES} bytes: {path[:60]!r}...")
     if "\\" in path or "\x00" in path or path.startswith("/") or re.match(r"^[A-Za-z]:", path):
         raise ManifestError(f"manifest path must be relative POSIX: {path!r}")
     parts = path.split("/")
     for part in parts:
         if part in ("", ".", "..") or not _SEGMENT.match(part):
             raise ManifestError(f"unsafe manifest path {path!r} (segment {part!r})")
+        if len(part.encode()) > MAX_SEGMENT_BYTES:
+            raise ManifestError(
+                f"manifest path {path[:60]!r}... has a segment longer than "
+                f"{MAX_SEGMENT_BYTES} bytes"
+            )
     return PurePosixPath(path)
 
 
@@ -109,6 +124,11 @@ class FileEntry:
                 raise ManifestError(
                     f"{self.path}: {name} must be a string, got {getattr(self, name)!r}"
                 )
+        if self.split and self.split not in SPLIT_NAMES:
+            raise ManifestError(
+                f"{self.path}: unknown split {self.split[:40]!r} (expected one of "
+                f"{', '.join(SPLIT_NAMES)}, or none for a corpus-level file)"
+            )
 
 
 @dataclass

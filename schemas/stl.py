@@ -282,6 +282,8 @@ MAX_NESTING = 64
 MAX_ATOMS = 256
 #: Most digits of an interval bound (bounds are at most the horizon, 80 in the corpus).
 MAX_BOUND_DIGITS = 9
+#: Longest formula text (the corpus's are under 200 characters; MAX_ATOMS atoms fit).
+MAX_FORMULA_CHARS = 16384
 
 
 def _temporal_op(word: str) -> str | None:
@@ -306,6 +308,10 @@ class _Tok:
 
 
 def _tokenize(text: str) -> list[_Tok]:
+    if len(text) > MAX_FORMULA_CHARS:
+        raise StlSyntaxError(
+            f"formula text is longer than {MAX_FORMULA_CHARS} characters", MAX_FORMULA_CHARS, text
+        )
     toks: list[_Tok] = []
     i, n = 0, len(text)
     while i < n:
@@ -501,8 +507,8 @@ def parse(
 
     ``horizon`` bounds every interval (``b ≤ horizon``); ``regions`` lists the allowed region
     names (``None`` accepts any identifier). A formula may nest at most :data:`MAX_NESTING`
-    levels deep and hold at most :data:`MAX_ATOMS` atoms; a bound has at most
-    :data:`MAX_BOUND_DIGITS` ASCII digits.
+    levels deep, hold at most :data:`MAX_ATOMS` atoms and :data:`MAX_FORMULA_CHARS`
+    characters; a bound has at most :data:`MAX_BOUND_DIGITS` ASCII digits.
 
     Raises:
         StlSyntaxError: for any text that is not a formula of the fragment within those

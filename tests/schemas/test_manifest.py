@@ -100,6 +100,9 @@ def test_round_trip_and_counts(tmp_path):
         (lambda d: d.update(files=[1]), "objects"),
         (lambda d: d.update(generator_version=[1]), "generator_version"),
         (lambda d: d["files"][0].update(split=json.loads("[" * 500 + "]" * 500)), "string"),
+        (lambda d: d["files"][0].update(split="12"), "unknown split '12'"),
+        (lambda d: d["files"][0].update(path="train/" + "x" * 300), "longer than 255"),
+        (lambda d: d["files"][0].update(path="a/" * 600 + "x"), "longer than 1024"),
     ],
 )
 def test_bad_manifests_are_refused(mutate, message):

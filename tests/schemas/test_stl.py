@@ -298,6 +298,7 @@ LIMITS = [
     ("F[\u06f1,5](agent in A)", {}, 2, "unexpected character"),  # Persian 1
     ("F[0,5](agent in \u00b2)", {"regions": None}, 16, "is not an identifier"),  # ValueError
     (" and ".join(["agent in A"] * (MAX_ATOMS + 1)), {}, 15 * MAX_ATOMS, "more than 256 atoms"),
+    ("agent in A" + " " * 20_000, {}, 16384, "longer than 16384 characters"),
 ]
 
 
