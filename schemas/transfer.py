@@ -254,6 +254,10 @@ class _HttpSource:
                     check.add(len(block), 0)
             except (OSError, http.client.HTTPException) as exc:
                 raise _TransientError(f"{MANIFEST_NAME}: transfer interrupted ({exc})") from None
+            if getattr(resp, "length", None):  # bytes the server announced and never sent
+                raise _TransientError(
+                    f"{MANIFEST_NAME}: connection ended {resp.length} bytes early"
+                )
         if len(data) > MAX_MANIFEST_BYTES:
             raise ManifestError(f"remote manifest is larger than {MAX_MANIFEST_BYTES} bytes")
         return bytes(data)

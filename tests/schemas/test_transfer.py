@@ -740,3 +740,12 @@ def test_free_space_counts_the_bytes_already_received(serve, corpus, tmp_path, m
     (to / entry.path).unlink()
     with pytest.raises(DownloadError, match="not enough free space"):
         _quick(server.url, to, splits=["ood2"])
+
+
+def test_a_manifest_cut_short_is_fetched_again(serve, corpus, tmp_path):
+    root, manifest = corpus
+    server = serve(root)
+    server.cut_after[MANIFEST_NAME] = 100
+    server.cuts_left[MANIFEST_NAME] = 1
+    report = _quick(server.url, tmp_path / "copy", splits=["ood2"])
+    assert server.fetched(MANIFEST_NAME) == [None, None] and report.manifest_written
