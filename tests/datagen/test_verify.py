@@ -74,29 +74,28 @@ def test_a_flipped_byte_is_found(kit, corpus_copy: Path) -> None:
     assert f"{TARGET}: sha256 differs" in result.stdout
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        "chunk_index[0].uncompressed_size",
-        "chunk_index[1].message_start_time",
-        "chunk_index[0].message_index_offsets[1].channel",
-        "message_index[0][0].offset",
-        "statistics[0].message_count",
-    ],
-)
-def test_a_forged_index_with_valid_checksums_is_found(kit, corpus_copy: Path, name: str) -> None:
-    """Index fields forged, every CRC and the manifest's SHA-256 recomputed: the file still
-    decodes with the MCAP reader, the indexes the loader follows are wrong."""
-    path = corpus_copy / TARGET
-    data = path.read_bytes()
-    field = fuzz_kit.field_named(data, name)
-    value = field.get(data) + (7 if field.fmt == "H" else 1 << 40)
-    path.write_bytes(fuzz_kit.forge(data, field, value))
-    kit.refresh_entry(corpus_copy, TARGET)
-    report = verify_corpus(corpus_copy)
-    found = _problems_naming(report, TARGET)
-    assert found and not report.ok, report.format()
-    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES) - 1
+def test_forged_indexes_with_valid_checksums_are_found(kit, corpus_copy: Path) -> None:
+    """Index fields forged, every CRC and the manifest's SHA-256 recomputed: each file still
+    decodes with the MCAP reader, but the indexes the loader follows are wrong (verify once
+    reported 0 problems and publish published)."""
+    forged = {
+        "train/train_000001.mcap": "chunk_index[0].uncompressed_size",
+        "train/train_000002.mcap": "chunk_index[1].message_start_time",
+        "train/train_000003.mcap": "chunk_index[0].message_index_offsets[1].channel",
+        "train/train_000004.mcap": "message_index[0][0].offset",
+        "train/train_000005.mcap": "statistics[0].message_count",
+    }
+    for rel, name in forged.items():
+        path = corpus_copy / rel
+        data = path.read_bytes()
+        field = fuzz_kit.field_named(data, name)
+        value = field.get(data) + (7 if field.fmt == "H" else 1 << 40)
+        path.write_bytes(fuzz_kit.forge(data, field, value))
+        kit.refresh_entry(corpus_copy, rel)
+    report = verify_corpus(corpus_copy, workers=2)
+    for rel, name in forged.items():
+        assert _problems_naming(report, rel), f"{name} forged in {rel}: {report.format()}"
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES) - len(forged)
 
 
 def test_a_formula_the_parser_refuses_is_a_problem_not_a_crash(
