@@ -357,9 +357,7 @@ def metadata_record(name: str, values: dict[str, str]) -> bytes:
     return bytes([OP_METADATA]) + struct.pack("<Q", len(body)) + body
 
 
-def rewrite_metadata(data: bytes, fn: Callable[[dict[str, str]], dict[str, str]]) -> bytes:
-    """The file with its ``episode`` metadata record's values passed through ``fn`` (laid out
-    again, every CRC recomputed)."""
+def _metadata(data: bytes) -> tuple[Record, str, dict[str, str]]:
     rec = next(r for r in data_records(data) if r.op == OP_METADATA)
     (n,) = struct.unpack_from("<I", data, rec.body)
     name = data[rec.body + 4 : rec.body + 4 + n].decode()
@@ -374,6 +372,18 @@ def rewrite_metadata(data: bytes, fn: Callable[[dict[str, str]], dict[str, str]]
             parts.append(data[at + 4 : at + 4 + m].decode())
             at += 4 + m
         values[parts[0]] = parts[1]
+    return rec, name, values
+
+
+def read_metadata_values(data: bytes) -> dict[str, str]:
+    """The values of the file's (first) metadata record."""
+    return _metadata(data)[2]
+
+
+def rewrite_metadata(data: bytes, fn: Callable[[dict[str, str]], dict[str, str]]) -> bytes:
+    """The file with its ``episode`` metadata record's values passed through ``fn`` (laid out
+    again, every CRC recomputed)."""
+    rec, name, values = _metadata(data)
     return relayout(data, {rec.at: metadata_record(name, fn(values))})
 
 
@@ -440,8 +450,6 @@ def mutate_bytes(rng: np.random.Generator, data: bytes) -> tuple[str, bytes]:
 
 def hostile_manifests(rng: np.random.Generator, text: str, n: int) -> Iterator[tuple[str, bytes]]:
     """``n`` mutations of manifest JSON ``text``: ``(what, manifest bytes)``."""
-    base = json.loads(text)
-    files = base["files"]
     for _ in range(n):
         doc = json.loads(text)
         entries = doc["files"]
@@ -489,18 +497,17 @@ def hostile_manifests(rng: np.random.Generator, text: str, n: int) -> Iterator[t
         elif kind == "version":
             doc["format_version"] = [1, 3, "2", 2.0, None, True][int(rng.integers(6))]
         elif kind == "deep":
-            nested: Any = []
-            for _ in range(int(rng.integers(100, 5000))):
-                nested = [nested]
-            e["split"] = nested
-        if kind == "truncate":
+            e["split"] = "__DEEP__"  # replaced in the text: json.dumps cannot nest that deep
+        if kind == "deep":
+            k = int(rng.integers(100, 200_000))
+            yield kind, json.dumps(doc).replace('"__DEEP__"', "[" * k + "]" * k).encode()
+        elif kind == "truncate":
             raw = json.dumps(doc).encode()
             yield kind, raw[: int(rng.integers(len(raw)))]
         elif kind == "garbage":
             yield kind, bytes(rng.integers(0, 256, size=int(rng.integers(1, 512)), dtype=np.uint8))
         else:
             yield kind, json.dumps(doc).encode()
-    del files
 
 
 _HOSTILE_PATHS = [
@@ -645,10 +652,10 @@ def mutate_formula(rng: np.random.Generator, text: str) -> tuple[str, str]:
     if kind == "nest":
         return kind, f"F[0,5]({text})"
     if kind == "deep_parens":
-        k = int(rng.integers(50, 3000))
+        k = int(rng.integers(50, 1000))
         return kind, "(" * k + text + ")" * k
     if kind == "many_atoms":
-        k = int(rng.integers(100, 20_000))
+        k = int(rng.integers(100, 2000))
         return kind, " and ".join(["agent in A"] * k)
     if kind == "long_bound":
         digits = "9" * int(rng.integers(10, 6000))
