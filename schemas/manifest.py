@@ -17,7 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from schemas.splits import SPLIT_NAMES
+
 MANIFEST_NAME = "manifest.json"
+#: Top-level names a manifest may not list as files: the manifest itself (a listed
+#: ``manifest.json`` would be fetched over the verified one a download writes last).
+RESERVED_NAMES: frozenset[str] = frozenset({MANIFEST_NAME})
 #: Version of the manifest and of the corpus format it describes (equal to the episode format).
 MANIFEST_FORMAT_VERSION = 3
 #: Manifest versions read here (2: a corpus of format-2 episodes, read as before).
@@ -31,16 +36,29 @@ class ManifestError(ValueError):
     """A manifest is malformed or unsafe."""
 
 
+#: Longest manifest path and path segment, in bytes (file systems refuse longer names).
+MAX_PATH_BYTES = 1024
+MAX_SEGMENT_BYTES = 255
+
+
 def safe_relative_path(path: str) -> PurePosixPath:
-    """Validate a manifest path: relative, POSIX, no ``..``, no hidden or odd segments."""
+    """Validate a manifest path: relative, POSIX, no ``..``, no hidden or odd segments, no
+    segment longer than :data:`MAX_SEGMENT_BYTES` nor path than :data:`MAX_PATH_BYTES`."""
     if not isinstance(path, str) or not path:
         raise ManifestError(f"manifest path must be a non-empty string, got {path!r}")
+    if len(path.encode("utf-8", "replace")) > MAX_PATH_BYTES:
+        raise ManifestError(f"manifest path longer than {MAX_PATH_BYTES} bytes: {path[:60]!r}...")
     if "\\" in path or "\x00" in path or path.startswith("/") or re.match(r"^[A-Za-z]:", path):
         raise ManifestError(f"manifest path must be relative POSIX: {path!r}")
     parts = path.split("/")
     for part in parts:
         if part in ("", ".", "..") or not _SEGMENT.match(part):
             raise ManifestError(f"unsafe manifest path {path!r} (segment {part!r})")
+        if len(part.encode()) > MAX_SEGMENT_BYTES:
+            raise ManifestError(
+                f"manifest path {path[:60]!r}... has a segment longer than "
+                f"{MAX_SEGMENT_BYTES} bytes"
+            )
     return PurePosixPath(path)
 
 
@@ -97,10 +115,22 @@ class FileEntry:
 
     def __post_init__(self) -> None:
         safe_relative_path(self.path)
+        if self.path.casefold() in {n.casefold() for n in RESERVED_NAMES}:
+            raise ManifestError(f"{self.path!r} is a reserved name, not a corpus file")
         if not isinstance(self.bytes, int) or isinstance(self.bytes, bool) or self.bytes < 0:
             raise ManifestError(f"{self.path}: bytes must be a non-negative integer")
         if not isinstance(self.sha256, str) or not _SHA256.match(self.sha256):
             raise ManifestError(f"{self.path}: sha256 must be 64 lowercase hex digits")
+        for name in ("split", "subset"):
+            if not isinstance(getattr(self, name), str):
+                raise ManifestError(
+                    f"{self.path}: {name} must be a string, got {getattr(self, name)!r}"
+                )
+        if self.split and self.split not in SPLIT_NAMES:
+            raise ManifestError(
+                f"{self.path}: unknown split {self.split[:40]!r} (expected one of "
+                f"{', '.join(SPLIT_NAMES)}, or none for a corpus-level file)"
+            )
 
 
 @dataclass
@@ -113,11 +143,22 @@ class Manifest:
     format_version: int = MANIFEST_FORMAT_VERSION  # version of the episode/manifest format
 
     def __post_init__(self) -> None:
-        seen: set[str] = set()
+        # Paths are compared case-folded: on a case-insensitive file system "A" and "a" would
+        # be one file. A path may not be a folder of another either.
+        seen: dict[str, str] = {}
         for entry in self.files:
-            if entry.path in seen:
-                raise ManifestError(f"duplicate manifest path {entry.path!r}")
-            seen.add(entry.path)
+            key = entry.path.casefold()
+            if key in seen:
+                raise ManifestError(f"duplicate manifest path {entry.path!r} ({seen[key]!r})")
+            seen[key] = entry.path
+        for key, path in seen.items():
+            parts = key.split("/")
+            for k in range(1, len(parts)):
+                folder = "/".join(parts[:k])
+                if folder in seen:
+                    raise ManifestError(
+                        f"manifest path {seen[folder]!r} is a file and a folder of {path!r}"
+                    )
 
     @property
     def splits(self) -> dict[str, dict[str, int]]:
@@ -173,19 +214,23 @@ class Manifest:
             files = data["files"]
             if not isinstance(files, list) or not isinstance(data.get("config", {}), dict):
                 raise ManifestError("manifest 'files' must be a list and 'config' an object")
+            if not all(isinstance(f, dict) for f in files):
+                raise ManifestError("manifest 'files' must hold objects")
             entries = [
                 FileEntry(
                     path=f["path"],
                     bytes=f["bytes"],
                     sha256=f["sha256"],
-                    split=str(f.get("split", "")),
-                    subset=str(f.get("subset", "")),
+                    split=f.get("split", ""),
+                    subset=f.get("subset", ""),
                 )
                 for f in files
             ]
         except (KeyError, TypeError) as exc:
             raise ManifestError(f"manifest is missing a field: {exc}") from None
-        if version not in READ_MANIFEST_VERSIONS:
+        if not isinstance(data.get("generator_version", ""), str):
+            raise ManifestError("manifest 'generator_version' must be a string")
+        if type(version) is not int or version not in READ_MANIFEST_VERSIONS:
             raise ManifestError(
                 f"manifest format_version {version!r} is not supported (expected one of "
                 f"{', '.join(map(str, READ_MANIFEST_VERSIONS))})"
@@ -204,6 +249,8 @@ def loads_manifest(text: str | bytes) -> Manifest:
         data = json.loads(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ManifestError(f"manifest is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise ManifestError("manifest JSON nests too deeply") from None
     return Manifest.from_json(data)
 
 
@@ -221,7 +268,8 @@ def dumps_manifest(manifest: Manifest) -> str:
 
 
 def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder: the file is
+    synced before it is renamed into place, and the folder after."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -235,6 +283,23 @@ def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    sync_folder(target.parent)
+
+
+def sync_folder(folder: str | os.PathLike[str]) -> None:
+    """Make renames in ``folder`` durable, where the platform can sync a directory."""
+    if not hasattr(os, "O_DIRECTORY"):
+        return
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def _umask() -> int:

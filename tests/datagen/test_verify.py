@@ -10,6 +10,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import fuzz_kit
 import numpy as np
 import pytest
 
@@ -73,6 +74,49 @@ def test_a_flipped_byte_is_found(kit, corpus_copy: Path) -> None:
     result = kit.cli("verify", str(corpus_copy), "--workers", "1", "--quiet")
     assert result.returncode == 1
     assert f"{TARGET}: sha256 differs" in result.stdout
+
+
+def test_forged_indexes_with_valid_checksums_are_found(kit, corpus_copy: Path) -> None:
+    """Index fields forged, every CRC and the manifest's SHA-256 recomputed: each file still
+    decodes with the MCAP reader, but the indexes the loader follows are wrong (verify once
+    reported 0 problems and publish published)."""
+    forged = {
+        "train/train_000001.mcap": "chunk_index[0].uncompressed_size",
+        "train/train_000002.mcap": "chunk_index[1].message_start_time",
+        "train/train_000003.mcap": "chunk_index[0].message_index_offsets[1].channel",
+        "train/train_000004.mcap": "message_index[0][0].offset",
+        "train/train_000005.mcap": "statistics[0].message_count",
+    }
+    for rel, name in forged.items():
+        path = corpus_copy / rel
+        data = path.read_bytes()
+        field = fuzz_kit.field_named(data, name)
+        value = field.get(data) + (7 if field.fmt == "H" else 1 << 40)
+        path.write_bytes(fuzz_kit.forge(data, field, value))
+        kit.refresh_entry(corpus_copy, rel)
+    report = verify_corpus(corpus_copy, workers=2)
+    for rel, name in forged.items():
+        assert _problems_naming(report, rel), f"{name} forged in {rel}: {report.format()}"
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES) - len(forged)
+
+
+def test_a_formula_the_parser_refuses_is_a_problem_not_a_crash(
+    kit, corpus_copy: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import schemas.episode
+
+    real = schemas.episode.read_episode
+    deep = "(" * 330 + "agent in A" + ")" * 330  # once a RecursionError that stopped verify
+
+    def read(path, **kw):  # type: ignore[no-untyped-def]
+        ep = real(path, **kw)
+        return replace(ep, formula=deep) if str(path).endswith(TARGET) else ep
+
+    monkeypatch.setattr(schemas.episode, "read_episode", read)
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, TARGET)
+    assert any("formula does not parse" in p and "nests deeper" in p for p in found), found
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES)
 
 
 def test_a_missing_and_an_extra_file_are_found(corpus_copy: Path) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import shutil
@@ -13,6 +14,7 @@ import warnings
 from pathlib import Path
 
 import cv2
+import fuzz_kit
 import numpy as np
 import pytest
 import torch
@@ -29,7 +31,7 @@ from loaders.cache import ImageCache
 from loaders.collate import CollateError
 from loaders.dataset import BATCH_POOL_SIZE, jpeg_size, reduction_factor
 from schemas import stl
-from schemas.episode import CorruptEpisodeError, read_episode
+from schemas.episode import CorruptEpisodeError, read_episode, write_episode
 from schemas.manifest import load_manifest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -264,6 +266,97 @@ def test_missing_file_is_an_episode_error(corpus: Path, tmp_path: Path) -> None:
         assert EpisodeDataset(root, "train", on_error="skip")[9]["episode_id"] == "train_000000"
 
 
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [
+        ("uncompressed_size", 1 << 40),
+        ("both uncompressed_size", 1375 << 30),  # the reader once allocated 1.3 TiB for it
+        ("chunk_length", 1 << 40),  # once a MemoryError
+        ("chunk_start_offset", 1 << 62),  # once a raw OSError (EINVAL) from the seek
+        ("message_index_offsets[0].offset", 1 << 40),
+    ],
+)
+def test_forged_chunk_index_is_an_episode_error_and_skipped(
+    corpus: Path, tmp_path: Path, name: str, value: int
+) -> None:
+    """Sizes forged with every CRC (and the manifest's SHA-256) recomputed."""
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    victim = root / "train" / "train_000002.mcap"
+    data = victim.read_bytes()
+    if name.startswith("both "):  # the chunk's own header too (the data CRC recomputed)
+        name = name.removeprefix("both ")
+        header = (fuzz_kit.field_named(data, f"chunk[0].{name}"), value)
+        forged = fuzz_kit.forge(
+            data, fuzz_kit.field_named(data, f"chunk_index[0].{name}"), value, header
+        )
+    else:
+        forged = fuzz_kit.forge(data, fuzz_kit.field_named(data, f"chunk_index[0].{name}"), value)
+    victim.write_bytes(forged)
+    for frames in ("static", "stream"):
+        with pytest.raises(CorruptEpisodeError, match="train_000002.mcap"):
+            EpisodeDataset(root, "train", frames=frames)[2]
+        ds = EpisodeDataset(root, "train", frames=frames, on_error="skip")
+        with pytest.warns(UserWarning, match="train_000002.mcap"):
+            assert ds[2]["episode_id"] == "train_000003"
+        ds = EpisodeDataset(root, "train", frames=frames, on_error="skip")
+        with pytest.warns(UserWarning, match="train_000002.mcap"):
+            batch = ds.__getitems__([1, 2])
+        assert [it["episode_id"] for it in batch] == ["train_000001", "train_000003"]
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("episode_id", "train_000007"),
+        ("split", "val"),
+        ("subset", "only-OR"),
+        ("layout_id", "elsewhere"),
+        ("template_id", "tpl-9"),
+        ("dt", "2.0"),
+    ],
+)
+def test_metadata_values_are_checked_against_the_file(
+    corpus: Path, tmp_path: Path, key: str, value: str
+) -> None:
+    """The metadata record has no CRC of its own: a changed value once reached the item."""
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    victim = root / "train" / "train_000002.mcap"
+    data = victim.read_bytes()
+    victim.write_bytes(fuzz_kit.rewrite_metadata(data, lambda meta: {**meta, key: value}))
+    with pytest.raises(CorruptEpisodeError, match="train_000002.mcap.*metadata record"):
+        EpisodeDataset(root, "train")[2]
+    # A byte changed in place (the data section's CRC now wrong) fails read_episode too.
+    record = next(r for r in fuzz_kit.data_records(data) if r.op == fuzz_kit.OP_METADATA)
+    at = data.index(b"train_000002", record.at)
+    flipped = bytearray(data)
+    flipped[at + len("train_00000")] ^= 0x01  # train_000002 -> train_000003
+    victim.write_bytes(bytes(flipped))
+    with pytest.raises(CorruptEpisodeError, match="names episode 'train_000003'"):
+        EpisodeDataset(root, "train")[2]
+    with pytest.raises(CorruptEpisodeError, match="data section CRC"):
+        read_episode(victim, stream=False)
+
+
+def test_forged_message_index_is_an_episode_error(corpus: Path, tmp_path: Path) -> None:
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    victim = root / "train" / "train_000001.mcap"
+    data = victim.read_bytes()
+    fields = [f for f in fuzz_kit.int_fields(data) if f.name.startswith("message_index[")]
+    refused = 0
+    for field in fields:
+        for value in (1 << 40, (1 << 64) - 1):
+            victim.write_bytes(fuzz_kit.forge(data, field, value))
+            try:
+                EpisodeDataset(root, "train", frames="stream")[1]
+            except CorruptEpisodeError as exc:
+                assert "train_000001.mcap" in str(exc)
+                refused += 1
+    assert refused > len(fields)  # the other forgeries hit indexes of topics never read
+
+
 # ----------------------------------------------------------------------------- workers
 
 
@@ -347,6 +440,56 @@ def test_folder_cache_is_shared_keyed_and_really_read(corpus: Path, tmp_path: Pa
     repaired = EpisodeDataset(corpus, "val", image_size=(24, 36), cache=folder)
     _assert_items_equal(repaired[0], EpisodeDataset(corpus, "val", image_size=(24, 36))[0])
     assert repaired.cache.misses == 1
+
+
+def test_a_file_replaced_in_place_is_not_served_stale_images(corpus: Path, tmp_path: Path) -> None:
+    """The cache was keyed by the manifest's SHA-256: an episode replaced in place (manifest
+    untouched) came back with the new trajectory and the old images."""
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    folder = tmp_path / "cache"
+    a, b = root / "train" / "train_000001.mcap", root / "train" / "train_000002.mcap"
+    other = dataclasses.replace(read_episode(b), episode_id="train_000001")
+    for cache in ("memory", folder):
+        ds = EpisodeDataset(root, "train", cache=cache)
+        old = ds[1]
+        saved = a.read_bytes()
+        write_episode(a, other)  # same name and manifest, other bytes
+        new = ds[1]
+        want = EpisodeDataset(root, "train")[1]
+        assert torch.equal(new["trajectory"], want["trajectory"])
+        assert torch.equal(new["images"], want["images"])
+        assert not torch.equal(new["images"], old["images"])
+        a.write_bytes(saved)
+        _assert_items_equal(ds[1], old)  # and back: the first entry is still good
+        assert ds.cache.hits >= 1
+
+
+@pytest.mark.parametrize("frames", ["static", "stream"])
+def test_a_cache_entry_of_the_wrong_shape_is_rebuilt(
+    corpus: Path, tmp_path: Path, frames: str
+) -> None:
+    folder = tmp_path / "cache"
+    split = "val"  # the split with stream frames
+    ds = EpisodeDataset(corpus, split, frames=frames, cache=folder)
+    want = ds[0]
+    entries = sorted(folder.rglob("*.npy"), key=lambda p: p.stat().st_size)
+    images = entries[-1]  # the pixels (the stream times are the small entry)
+    shape = np.load(images).shape
+    bad = [
+        np.zeros((1, 2, 3), np.uint8),
+        np.zeros(np.load(images).shape[:-1] + (4,), np.uint8),
+        np.zeros(np.load(images).shape, np.int64),
+    ]
+    for wrong in bad:
+        np.save(images, wrong)
+        again = EpisodeDataset(corpus, split, frames=frames, cache=folder)
+        _assert_items_equal(again[0], want)
+        rebuilt = np.load(images)  # the entry was written again, right
+        assert rebuilt.shape == shape and rebuilt.dtype == np.uint8 and rebuilt.any()
+    if frames == "stream":  # stream times that do not fit the frames
+        np.save(entries[0], np.zeros(7, np.int64))
+        _assert_items_equal(EpisodeDataset(corpus, split, frames=frames, cache=folder)[0], want)
 
 
 # ----------------------------------------------------------------------------- collate
@@ -581,8 +724,17 @@ def test_changed_file_is_read_again_and_crcs_are_checked_on_cached_reads(
     shutil.copytree(corpus, root)
     ds = EpisodeDataset(root, "train")
     assert ds[0]["episode_id"] == "train_000000"
+    one = read_episode(root / "train" / "train_000001.mcap")
+    write_episode(
+        root / "train" / "train_000000.mcap", dataclasses.replace(one, episode_id="train_000000")
+    )
+    changed, want = ds[0], ds[1]
+    assert torch.equal(changed["images"], want["images"])
+    assert torch.equal(changed["trajectory"], want["trajectory"])
+    # A copy under another name is not that episode: its metadata names another.
     shutil.copyfile(root / "train" / "train_000001.mcap", root / "train" / "train_000000.mcap")
-    _assert_items_equal(ds[0], ds[1])
+    with pytest.raises(CorruptEpisodeError, match="names episode 'train_000001'"):
+        ds[0]
     # Damage image bytes in place and keep size, inode and mtime: the parsed t = 0 messages
     # stay cached, the chunk CRC still catches the damage.
     path = root / "train" / "train_000002.mcap"

@@ -185,12 +185,14 @@ def test_episode_files_carry_the_clouds_and_readers_skip_them(
     assert messages["/map/zones"].data == clouds.zones_cloud(episode.regions).SerializeToString(
         deterministic=True
     )
-    # The static clouds have a chunk of their own: damaging it leaves a stream-less read intact.
+    assert read_episode(path, stream=False) == dataclasses.replace(episode, stream=[])
+    # The static clouds have a chunk of their own, and the data section's CRC covers it:
+    # damaging it fails every read, with or without the stream.
     ids = {c.id for c in summary.channels.values() if c.topic in VIEWER_TOPICS}
     (chunk,) = [c for c in summary.chunk_indexes if set(c.message_index_offsets) <= ids]
     data = bytearray(path.read_bytes())
     data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF
     path.write_bytes(bytes(data))
-    assert read_episode(path, stream=False) == dataclasses.replace(episode, stream=[])
-    with pytest.raises(CorruptEpisodeError, match="CRC"):
-        read_episode(path)
+    for stream in (False, True):
+        with pytest.raises(CorruptEpisodeError, match="CRC"):
+            read_episode(path, stream=stream)
