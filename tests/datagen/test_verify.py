@@ -14,6 +14,7 @@ import fuzz_kit
 import numpy as np
 import pytest
 
+from datagen.publish import PublishError, publish
 from datagen.verify import verify_corpus
 from schemas.episode import read_episode, write_episode
 from schemas.manifest import MANIFEST_NAME
@@ -96,6 +97,9 @@ def test_forged_indexes_with_valid_checksums_are_found(kit, corpus_copy: Path) -
     for rel, name in forged.items():
         assert _problems_naming(report, rel), f"{name} forged in {rel}: {report.format()}"
     assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES) - len(forged)
+    with pytest.raises(PublishError, match="refusing to publish"):
+        publish(corpus_copy, str(corpus_copy.parent / "public"), progress=False)
+    assert not (corpus_copy.parent / "public").exists()
 
 
 def test_a_formula_the_parser_refuses_is_a_problem_not_a_crash(
