@@ -267,9 +267,6 @@ class RunConfig:
         parts: dict[str, Any] = {"name": data.get("name", "custom")}
         for key, kind in (("model", ModelConfig), ("loss", LossConfig), ("train", TrainConfig)):
             values = dict(data.get(key, {}))
-            if key == "model" and "model" in data:
-                # Configs written before parallel decoding existed decoded autoregressively.
-                values.setdefault("decoding", "autoregressive")
             known = {f.name for f in dataclasses.fields(kind)}
             unknown = sorted(set(values) - known)
             if unknown:

@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from models.config import ModelConfig
+from models.config import SAMPLING_MODES, ModelConfig
 from models.decoder import TrajectoryDecoder
 from models.encoders import (
     GeometryEncoder,
@@ -198,7 +198,7 @@ class SMSP(nn.Module):
         d_max, dpsi_max = d_max * (1 - 1e-5), dpsi_max * (1 - 1e-5)
         dxy = step * torch.clamp(d_max / norm, max=1.0)
         turn = wrap_angle_torch(yaw[:, 1:] - yaw[:, :-1])
-        return dxy, torch.maximum(torch.minimum(turn, dpsi_max), -dpsi_max)
+        return dxy, torch.clamp(turn, -dpsi_max, dpsi_max)
 
     def _parallel(self, batch: Mapping[str, Any], mem: Memory) -> ModelOutput:
         """All ``T`` steps in one pass, each fed ``p0`` and its time; poses are ``p0`` plus
@@ -235,8 +235,8 @@ class SMSP(nn.Module):
         """
         if not 0.0 <= teacher_forcing <= 1.0:
             raise ValueError(f"teacher_forcing must be in [0, 1], got {teacher_forcing}")
-        if sampling not in ("sequential", "two_pass"):
-            raise ValueError(f"sampling must be 'sequential' or 'two_pass', got {sampling!r}")
+        if sampling not in SAMPLING_MODES:
+            raise ValueError(f"sampling must be one of {SAMPLING_MODES}, got {sampling!r}")
         mem = self.encode(batch) if memory is None else memory
         if self.cfg.decoding == "parallel":
             return self._parallel(batch, mem)

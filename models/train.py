@@ -471,6 +471,8 @@ class Trainer:
         bar = _progress(total, self.step, self.progress)
         val_every = t.val_every or max(1, total // 20)
         held_out = _has_episodes(val_data)
+        # Parallel decoding feeds nothing back: every step is the rollout's own (ρ logged as 0).
+        feeds_back = float(self.cfg.model.decoding != "parallel")
         last_loss = math.nan
         tic, seen = time.perf_counter(), 0
         try:
@@ -482,8 +484,7 @@ class Trainer:
                         break
                     batch = batch_to(raw, self.device)
                     tf_prob, warm = schedule(self.step / total, t)
-                    if self.cfg.model.decoding == "parallel":
-                        tf_prob = 0.0  # nothing is fed back: every step is the rollout's own
+                    tf_prob *= feeds_back
                     loss = train_step(
                         self.model, batch, self.optimizer, self.cfg, tf_prob, warm, self.generator
                     )
