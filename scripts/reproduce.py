@@ -23,6 +23,7 @@ import shutil
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,9 +79,9 @@ PROFILES: dict[str, Profile] = {
         batch_size=16,
         ablation_epochs=4,
         image_sizes=("96x144", "64x96"),
-        # About an hour per model on 2 CPU cores: two-pass sampling trains ~45 samples/s
-        # there, so 9,000 steps of 16 are 144k samples, 72 passes over the 2,000 episodes.
-        steps=9000,
+        # About 35 min per model alone on 2 CPU cores (two-pass sampling trains ~45 samples/s
+        # there): 6,000 steps of 16 are 96k samples, 48 passes over the 2,000 episodes.
+        steps=6000,
         ablation_steps=2000,
     ),
     "paper": Profile(
@@ -96,21 +97,34 @@ PROFILES: dict[str, Profile] = {
 }
 
 
-def run(cmd: list[str], log: Path) -> None:
-    """Run one step, tee its output to ``log``, stop the reproduction if it fails."""
+class StepFailed(RuntimeError):
+    """A step of the reproduction exited non-zero."""
+
+
+def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
+    """Run one step, tee its output to ``log``, raise :class:`StepFailed` if it fails.
+
+    Args:
+        cmd: the command line.
+        log: file the step's output is appended to.
+        threads: CPU threads the step may use (``OMP_NUM_THREADS``); None: torch's default.
+    """
     print(f"$ {' '.join(cmd)}", flush=True)
     log.parent.mkdir(parents=True, exist_ok=True)
+    env = None
+    if threads is not None:
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     start = time.perf_counter()
     with open(log, "a", encoding="utf-8") as fh:
         fh.write(f"$ {' '.join(cmd)}\n")
         fh.flush()
-        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False)
+        proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False, env=env)
     print(
         f"  -> exit {proc.returncode} in {time.perf_counter() - start:.0f} s (log {log})",
         flush=True,
     )
     if proc.returncode != 0:
-        sys.exit(f"step failed: {' '.join(cmd)} (see {log})")
+        raise StepFailed(f"step failed: {' '.join(cmd)} (see {log})")
 
 
 def tool(name: str) -> str:
@@ -129,6 +143,7 @@ def train(
     epochs: int,
     steps: int | None,
     extra: list[str],
+    threads: int | None = None,
 ) -> Path:
     ckpt = out / "checkpoints" / "last.pt"
     done = out / "DONE"
@@ -158,7 +173,7 @@ def train(
             cmd += ["--max-steps", str(steps)]
         if ckpt.exists():
             cmd.append("--resume")
-        run(cmd, log)
+        run(cmd, log, threads)
         done.write_text("ok\n")
     best = out / "checkpoints" / "best.pt"
     return best if best.exists() else ckpt
@@ -174,6 +189,7 @@ def evaluate(
     splits: str,
     device: str,
     tsp: bool,
+    threads: int | None = None,
 ) -> dict:
     """``smsp eval`` of one predictor into ``out``, reused when it is there already for the
     same splits in the current results format."""
@@ -207,7 +223,7 @@ def evaluate(
         cmd.append("--tsp")
     if profile.eval_limit is not None:
         cmd += ["--limit", str(profile.eval_limit)]
-    run(cmd, log)
+    run(cmd, log, threads)
     return load_results(results)
 
 
@@ -241,8 +257,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="corpus build workers"
     )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="models trained side by side, each on cores/jobs threads (1: one at a time)",
+    )
     parser.add_argument("--no-ablations", action="store_true", help="skip Table II")
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error("--jobs must be at least 1")
     profile = PROFILES[args.profile]
     out = Path(args.out or f"results/{args.profile}")
     corpus, logs = out / "corpus", out / "logs"
@@ -282,12 +306,21 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
     # The learning ladder: the image models, then S-MSP given the map as tokens (privileged:
-    # the upper bound of the planning head alone).
-    for model, tag, extra in (
+    # the upper bound of the planning head alone). With --jobs N they train side by side, each
+    # on its share of the cores; each is evaluated as soon as it has trained.
+    ladder = (
         ("baseline", "baseline", []),
         ("smsp", "smsp", []),
         ("smsp", "smsp-geometry", ["--encoder", "geometry"]),
-    ):
+    )
+    names = {
+        "smsp": "S-MSP",
+        "baseline": "Baseline (no-MoE)",
+        "smsp-geometry": "S-MSP, geometry tokens (privileged)",
+    }
+    threads = None if args.jobs == 1 else max(1, (os.cpu_count() or 1) // args.jobs)
+
+    def rung(model: str, tag: str, extra: list[str]) -> dict:
         ckpt = train(
             profile,
             corpus,
@@ -298,24 +331,25 @@ def main(argv: list[str] | None = None) -> int:
             profile.epochs,
             profile.steps,
             extra,
+            threads,
         )
         data = evaluate(
             profile,
             corpus,
             out / "eval" / tag,
-            logs / "eval.log",
+            logs / f"eval-{tag}.log",
             "model",
             ckpt,
             eval_splits,
             args.device,
             tsp=True,
+            threads=threads,
         )
-        data["predictor"] = {
-            "smsp": "S-MSP",
-            "baseline": "Baseline (no-MoE)",
-            "smsp-geometry": "S-MSP, geometry tokens (privileged)",
-        }[tag]
-        evals.append(data)
+        data["predictor"] = names[tag]
+        return data
+
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        evals += list(pool.map(lambda r: rung(*r), ladder))
 
     from models.evaluate import markdown_table, plot_comparison  # the project's own tables
 
@@ -353,45 +387,48 @@ def main(argv: list[str] | None = None) -> int:
             ("b) sharpness k", [(f"k = {k:g}", ["--stl-k", str(k)]) for k in profile.ks]),
             ("c) image resolution", [(f"{s}", ["--image-size", s]) for s in profile.image_sizes]),
         ]
+
+        def ablation_tag(extra: list[str]) -> str:
+            # The default setting of each factor is the same run: train it once.
+            if extra in (
+                ["--gamma", "0.2"],
+                ["--stl-k", "300.0"],
+                ["--image-size", profile.image_sizes[0]],
+            ):
+                return "ablation-default"
+            return "ablation-" + "-".join(extra).replace("--", "").replace(".", "p")
+
+        def ablation(tag: str, extra: list[str]) -> dict:
+            ckpt = train(
+                profile,
+                corpus,
+                out / "runs" / tag,
+                "smsp",
+                args.device,
+                logs / f"train-{tag}.log",
+                profile.ablation_epochs,
+                profile.ablation_steps,
+                extra,
+                threads,
+            )
+            return evaluate(
+                profile,
+                corpus,
+                out / "eval" / tag,
+                logs / f"eval-{tag}.log",
+                "model",
+                ckpt,
+                "val,test",
+                args.device,
+                tsp=False,
+                threads=threads,
+            )
+
+        runs = {ablation_tag(extra): extra for _, settings in groups for _, extra in settings}
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            done = dict(zip(runs, pool.map(lambda kv: ablation(*kv), runs.items()), strict=True))
         for title, settings in groups:
-            rows = []
-            for name, extra in settings:
-                # The default setting of each factor is the same run: train it once.
-                is_default = extra in (
-                    ["--gamma", "0.2"],
-                    ["--stl-k", "300.0"],
-                    ["--image-size", profile.image_sizes[0]],
-                )
-                tag = "ablation-" + (
-                    "default" if is_default else "-".join(extra).replace("--", "").replace(".", "p")
-                )
-                ckpt = train(
-                    profile,
-                    corpus,
-                    out / "runs" / tag,
-                    "smsp",
-                    args.device,
-                    logs / f"train-{tag}.log",
-                    profile.ablation_epochs,
-                    profile.ablation_steps,
-                    extra,
-                )
-                rows.append(
-                    (
-                        name,
-                        evaluate(
-                            profile,
-                            corpus,
-                            out / "eval" / tag,
-                            logs / "eval.log",
-                            "model",
-                            ckpt,
-                            "val,test",
-                            args.device,
-                            tsp=False,
-                        ),
-                    )
-                )
+            rows = [(name, done[ablation_tag(extra)]) for name, extra in settings]
             lines += ablation_table(title, rows)
         (out / "table2.md").write_text("\n".join(lines))
         print("\n".join(lines))
@@ -402,4 +439,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except StepFailed as exc:
+        sys.exit(str(exc))
