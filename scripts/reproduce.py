@@ -79,9 +79,10 @@ PROFILES: dict[str, Profile] = {
         batch_size=16,
         ablation_epochs=4,
         image_sizes=("96x144", "64x96"),
-        # About 35 min per model alone on 2 CPU cores (two-pass sampling trains ~45 samples/s
-        # there): 6,000 steps of 16 are 96k samples, 48 passes over the 2,000 episodes.
-        steps=6000,
+        # About 25 min per model alone on 2 CPU cores (two-pass sampling trains ~45 samples/s
+        # there), 80 min for the three with --jobs 3: 4,000 steps of 16 are 64k samples,
+        # 32 passes over the 2,000 episodes.
+        steps=4000,
         ablation_steps=2000,
     ),
     "paper": Profile(
@@ -97,6 +98,12 @@ PROFILES: dict[str, Profile] = {
 }
 
 
+def say(line: str) -> None:
+    """Print one whole line (steps running side by side do not interleave their lines)."""
+    sys.stdout.write(line + "\n")
+    sys.stdout.flush()
+
+
 class StepFailed(RuntimeError):
     """A step of the reproduction exited non-zero."""
 
@@ -109,7 +116,7 @@ def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
         log: file the step's output is appended to.
         threads: CPU threads the step may use (``OMP_NUM_THREADS``); None: torch's default.
     """
-    print(f"$ {' '.join(cmd)}", flush=True)
+    say(f"$ {' '.join(cmd)}")
     log.parent.mkdir(parents=True, exist_ok=True)
     env = None
     if threads is not None:
@@ -119,10 +126,7 @@ def run(cmd: list[str], log: Path, threads: int | None = None) -> None:
         fh.write(f"$ {' '.join(cmd)}\n")
         fh.flush()
         proc = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False, env=env)
-    print(
-        f"  -> exit {proc.returncode} in {time.perf_counter() - start:.0f} s (log {log})",
-        flush=True,
-    )
+    say(f"  -> exit {proc.returncode} in {time.perf_counter() - start:.0f} s (log {log})")
     if proc.returncode != 0:
         raise StepFailed(f"step failed: {' '.join(cmd)} (see {log})")
 
