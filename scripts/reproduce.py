@@ -196,13 +196,15 @@ def evaluate(
     threads: int | None = None,
 ) -> dict:
     """``smsp eval`` of one predictor into ``out``, reused when it is there already for the
-    same splits in the current results format."""
+    same splits in the current results format and newer than the checkpoint."""
     from models.evaluate import EvalError, load_results
 
     results = out / "results.json"
     try:
         done = load_results(results)
-        if done["splits"] == splits.split(","):
+        # Reused for the same splits, unless the checkpoint changed since (a resumed run).
+        stale = checkpoint is not None and results.stat().st_mtime < checkpoint.stat().st_mtime
+        if done["splits"] == splits.split(",") and not stale:
             return done
     except EvalError:  # not there yet, or written in an older format: (re)run it
         pass
