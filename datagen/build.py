@@ -452,12 +452,37 @@ def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> P
             entries.append(
                 FileEntry(path=name, bytes=path.stat().st_size, sha256=sha256_file(path))
             )
+    entries += _exported_entries(config.out, {e.path for e in entries})
     manifest = Manifest(
         generator_version=GENERATOR_VERSION,
         config={**config.content(), "config_hash": config.config_hash},
         files=entries,
     )
     return save_manifest(config.out, manifest)
+
+
+def _exported_entries(root: Path, taken: set[str]) -> list[FileEntry]:
+    """Entries of the existing manifest that are neither episodes nor viewer files (a Parquet
+    export and its Croissant description, :mod:`datagen.export`) whose files are still there
+    at their listed size. They are kept as they are: ``datagen verify`` tells whether they
+    still match the episodes."""
+    from datagen.viewers import VIEWER_FILES
+    from schemas.manifest import MANIFEST_NAME, ManifestError, entry_problem, load_manifest
+
+    if not (root / MANIFEST_NAME).is_file():
+        return []
+    try:
+        old = load_manifest(root)
+    except ManifestError:
+        return []
+    return [
+        e
+        for e in old.files
+        if e.path not in taken
+        and not e.path.endswith(".mcap")
+        and e.path not in VIEWER_FILES
+        and not entry_problem(root, e)[1]
+    ]
 
 
 def check_compatible(config: BuildConfig) -> None:

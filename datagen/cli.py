@@ -244,6 +244,12 @@ def _run_card(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    from datagen.export import register_cli
+
+    register_cli(sub)
+
+
 def _add_transfer(sub: argparse._SubParsersAction) -> None:
     from datagen.publish import register_cli
 
@@ -257,6 +263,7 @@ VERBS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_info,
     _add_view,
     _add_card,
+    _add_export,
     _add_transfer,
 ]
 

@@ -21,6 +21,7 @@ in a note instead of a problem.
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Iterator
@@ -28,8 +29,25 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from datagen.croissant import CROISSANT_NAME
+from datagen.export import (
+    DATA_DIR,
+    episodes_digest,
+    is_episode,
+    iter_shards,
+    parse_shard_name,
+    read_source,
+    shard_entries,
+)
 from datagen.viewers import VIEWER_FILES
-from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
+from schemas.manifest import (
+    FileEntry,
+    Manifest,
+    ManifestError,
+    entry_problem,
+    load_manifest,
+    sha256_file,
+)
 from schemas.splits import SPLIT_NAMES, SPLITS, split_spec
 
 #: Stored and recomputed robustness may differ by float rounding only.
@@ -166,8 +184,9 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     return summary
 
 
-def _files_problems(root: Path, workers: int) -> tuple[list[str], list[str], int]:
-    """Manifest-level problems, the episode paths to decode, and the files checked."""
+def _files_problems(root: Path, workers: int, notes: list[str]) -> tuple[list[str], list[str], int]:
+    """Manifest-level problems, the episode paths to decode, and the files checked; what
+    could not be checked goes to ``notes``."""
     problems: list[str] = []
     try:
         manifest = load_manifest(root)
@@ -188,13 +207,89 @@ def _files_problems(root: Path, workers: int) -> tuple[list[str], list[str], int
         digest = by_path.get(entry.path)
         if digest is not None and digest != entry.sha256:
             problems.append(f"{entry.path}: sha256 differs from the manifest (file changed)")
-    on_disk = [name for name in VIEWER_FILES if (root / name).is_file()]
+    on_disk = [name for name in (*VIEWER_FILES, CROISSANT_NAME) if (root / name).is_file()]
     for split in SPLIT_NAMES:
         if (root / split).is_dir():
             on_disk += [f"{split}/{path.name}" for path in sorted((root / split).glob("*.mcap"))]
+    on_disk += [f"{DATA_DIR}/{path.name}" for path in iter_shards(root / DATA_DIR)]
     problems += [f"{rel}: on disk but not in the manifest" for rel in on_disk if rel not in listed]
+    problems += _export_problems(root, manifest, set(present), notes)
     episodes = [p for p in present if p.endswith(".mcap")]
     return problems, episodes, len(manifest.files)
+
+
+def _export_problems(
+    root: Path, manifest: Manifest, present: set[str], notes: list[str]
+) -> list[str]:
+    """Whether the listed Parquet shards (:mod:`datagen.export`) are complete and were made
+    from the episodes the manifest lists, and ``croissant.json`` describes exactly them."""
+    shards = shard_entries(manifest)
+    problems: list[str] = []
+    sets: dict[tuple[str, str], set[tuple[int, int]]] = defaultdict(set)
+    for entry in shards:
+        folder = entry.path.rsplit("/", 1)[0] if "/" in entry.path else ""
+        parsed = parse_shard_name(entry.path.rsplit("/", 1)[-1])
+        assert parsed is not None  # shard_entries lists shards only
+        split, index, count = parsed
+        if split != entry.split:
+            problems.append(f"{entry.path}: a shard of {split} listed as a file of {entry.split}")
+        sets[(folder, split)].add((index, count))
+    for (folder, split), found in sorted(sets.items()):
+        counts = {count for _, count in found}
+        want = {(i, c) for c in counts for i in range(c)}
+        if len(counts) > 1 or found != want:
+            where = f"{folder}/" if folder else ""
+            problems.append(
+                f"{where}{split}-*.parquet: the listed shards are not one complete set "
+                f"(shards {', '.join(f'{i:05d}-of-{c:05d}' for i, c in sorted(found))}); "
+                "re-run datagen export"
+            )
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        if shards:
+            notes.append("pyarrow is not installed: Parquet shards not compared with the episodes")
+        return problems + _croissant_problems(root, manifest, shards)
+    digests = {
+        split: episodes_digest(e for e in manifest.files if is_episode(e) and e.split == split)
+        for split in {e.split for e in shards}
+    }
+    for entry in shards:
+        if entry.path not in present:
+            continue  # reported as missing or changed
+        try:
+            source = read_source(root / entry.path)
+        except ValueError as exc:
+            problems.append(str(exc))
+            continue
+        if source.get("episodes_sha256") != digests[entry.split]:
+            problems.append(
+                f"{entry.path}: exported from other episodes of {entry.split} than the manifest "
+                "lists; re-run datagen export"
+            )
+    return problems + _croissant_problems(root, manifest, shards)
+
+
+def _croissant_problems(root: Path, manifest: Manifest, shards: list[FileEntry]) -> list[str]:
+    listed = {e.path for e in manifest.files}
+    path = root / CROISSANT_NAME
+    if CROISSANT_NAME not in listed or not path.is_file():
+        return []
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        described = {
+            (d["contentUrl"], d["sha256"])
+            for d in data.get("distribution", [])
+            if d.get("@type") == "cr:FileObject"
+        }
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, KeyError, TypeError):
+        return [f"{CROISSANT_NAME}: not a Croissant description written by datagen export"]
+    if described != {(e.path, e.sha256) for e in shards}:
+        return [
+            f"{CROISSANT_NAME}: describes other Parquet shards than the manifest lists; "
+            "re-run datagen export --format croissant"
+        ]
+    return []
 
 
 def _map(fn, items: list, workers: int) -> Iterator:  # type: ignore[no-untyped-def]
@@ -291,7 +386,7 @@ def verify_corpus(root: str | Path, *, workers: int = 1, progress: bool = False)
     if not root.is_dir():
         raise FileNotFoundError(f"no corpus folder at {root}")
     report = VerifyReport(root=root)
-    file_problems, episodes, report.files_checked = _files_problems(root, workers)
+    file_problems, episodes, report.files_checked = _files_problems(root, workers, report.notes)
     report.problems.extend(file_problems)
     results = _map(_check_one, [(str(root), p) for p in episodes], workers)
     if progress:

@@ -20,6 +20,8 @@ from typing import Any
 from schemas.splits import SPLIT_NAMES
 
 MANIFEST_NAME = "manifest.json"
+#: File name suffix of an episode file.
+EPISODE_SUFFIX = ".mcap"
 #: Top-level names a manifest may not list as files: the manifest itself (a listed
 #: ``manifest.json`` would be fetched over the verified one a download writes last).
 RESERVED_NAMES: frozenset[str] = frozenset({MANIFEST_NAME})
@@ -162,10 +164,11 @@ class Manifest:
 
     @property
     def splits(self) -> dict[str, dict[str, int]]:
-        """Episode counts per split and subset (plus ``"all"`` per split)."""
+        """Episode counts per split and subset (plus ``"all"`` per split); the other files
+        of a split (its Parquet shards) are not episodes and are not counted."""
         counts: dict[str, dict[str, int]] = {}
         for entry in self.files:
-            if not entry.split:
+            if not entry.split or not entry.path.endswith(EPISODE_SUFFIX):
                 continue
             per = counts.setdefault(entry.split, {"all": 0})
             per["all"] += 1
