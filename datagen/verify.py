@@ -278,13 +278,20 @@ def _croissant_problems(root: Path, manifest: Manifest, shards: list[FileEntry])
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
         described = {
-            (d["contentUrl"], d["sha256"])
+            d["contentUrl"]: d["sha256"]
             for d in data.get("distribution", [])
             if d.get("@type") == "cr:FileObject"
         }
     except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, KeyError, TypeError):
         return [f"{CROISSANT_NAME}: not a Croissant description written by datagen export"]
-    if described != {(e.path, e.sha256) for e in shards}:
+    here = {e.split for e in manifest.files if e.split}
+    # A download of some splits lists only their shards: the others are described, not here.
+    unlisted = {
+        url
+        for url in set(described) - {e.path for e in shards}
+        if (parsed := parse_shard_name(str(url).rsplit("/", 1)[-1])) is None or parsed[0] in here
+    }
+    if unlisted or any(described.get(e.path) != e.sha256 for e in shards):
         return [
             f"{CROISSANT_NAME}: describes other Parquet shards than the manifest lists; "
             "re-run datagen export --format croissant"
