@@ -132,9 +132,23 @@ def _run_rollout(args: argparse.Namespace) -> int:
     return run_rollout(args)
 
 
+def _add_predict(p: argparse.ArgumentParser) -> None:
+    from models.predictions import add_predict_arguments
+
+    add_predict_arguments(p)
+
+
+def _run_predict(args: argparse.Namespace) -> int:
+    """Write a predictor's trajectories as a predictions file for smsp eval --predictions."""
+    from models.predictions import run_predict
+
+    return run_predict(args)
+
+
 VERBS: list[Verb] = [
     ("train", _add_train, _run_train),
     ("eval", _add_eval, _run_eval),
+    ("predict", _add_predict, _run_predict),
     ("rollout", _add_rollout, _run_rollout),
 ]
 

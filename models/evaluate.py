@@ -551,7 +551,11 @@ def evaluate(
         raise EvalError(f"batch_size must be a positive integer, got {batch_size!r}")
     if tsp is not None and not isinstance(tsp, TspConfig):
         raise EvalError(f"tsp must be a TspConfig or None, got {type(tsp).__name__}")
-    files = {s: _episode_files(root, s)[:limit] for s in dict.fromkeys(splits)}
+    in_splits = {s: _episode_files(root, s) for s in dict.fromkeys(splits)}
+    files = {s: paths[:limit] for s, paths in in_splits.items()}
+    check_coverage = getattr(predictor, "check_coverage", None)
+    if callable(check_coverage):  # a predictions file: refuse a missing episode before scoring
+        check_coverage(files, [p.stem for paths in in_splits.values() for p in paths])
     result = EvalResult(
         predictor=predictor.name,
         checkpoint=getattr(predictor, "checkpoint", "") or "",
@@ -652,9 +656,19 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--predictor",
         choices=PREDICTORS,
-        default="model",
-        help="what to score: a checkpoint, the expert, standing still, or retrieval of the "
-        "nearest training expert (<data>/train)",
+        default=None,
+        help="what to score: a checkpoint (the default), the expert, standing still, or "
+        "retrieval of the nearest training expert (<data>/train)",
+    )
+    p.add_argument(
+        "--predictions",
+        default=None,
+        metavar="FILE",
+        help="score the trajectories of a predictions file (.npz or .parquet, see "
+        "models.predictions) instead of a predictor",
+    )
+    p.add_argument(
+        "--name", default=None, help="method name in the tables (default: the predictor's)"
     )
     p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (model predictor)")
@@ -683,13 +697,31 @@ def check_out_folder(out: str | os.PathLike[str]) -> Path:
     return folder
 
 
+def _predictor(args: argparse.Namespace) -> Predictor:
+    """The predictor ``smsp eval`` scores: a predictions file, or one made by name."""
+    predictions = getattr(args, "predictions", None)
+    name = getattr(args, "name", None)
+    if predictions is not None:
+        if args.predictor is not None or args.checkpoint is not None:
+            raise EvalError("--predictions scores a file: give no --predictor or --checkpoint")
+        from models.predictions import PredictionsPredictor
+
+        return PredictionsPredictor(predictions, name=name)
+    predictor = make_predictor(
+        args.predictor or "model", args.checkpoint, args.device, data_root=args.data
+    )
+    if name:
+        predictor.name = name
+    return predictor
+
+
 def run_eval(args: argparse.Namespace) -> int:
     """Score a predictor on the evaluation splits (the paper's Table I)."""
     if args.limit is not None and args.limit < 1:
         raise EvalError(f"--limit must be a positive integer, got {args.limit}")
     if args.out is not None:
         check_out_folder(args.out)
-    predictor = make_predictor(args.predictor, args.checkpoint, args.device, data_root=args.data)
+    predictor = _predictor(args)
     splits = [s.strip() for s in args.splits.split(",") if s.strip()]
     result = evaluate(
         predictor,

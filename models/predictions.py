@@ -1,0 +1,384 @@
+"""Predictions files: trajectories made by any planner, scored by ``smsp eval --predictions``
+with exactly the criteria and tables of the built-in predictors.
+
+A predictions file maps every evaluated episode to its predicted trajectory:
+
+- ``.npz`` (``numpy.savez``): one array per episode, named by its ``episode_id``
+  (``test_000012``), of shape ``(T + 1, 3)`` = ``(81, 3)``: the poses ``(x, y, yaw)`` at
+  t = 0..T in the world frame, metres and radians, exactly like the episode's expert
+  trajectory (``schemas.episode.Episode.trajectory``); pose 0 is the episode's start pose.
+- ``.parquet``: one row per episode, columns ``episode_id`` (string) and ``poses`` (a list of
+  T + 1 lists of 3 floats, the same poses).
+
+Values are float64 or float32 (widened to float64) and finite. The file must hold one entry
+for every episode evaluated (every episode of ``--splits``, or the first ``--limit`` of each)
+and none for an episode outside those splits; :class:`PredictionsError` names what is missing,
+extra, duplicated or malformed. :func:`write_predictions` writes either format and
+``smsp predict`` writes the predictions of any built-in predictor, so that the round trip
+``smsp predict --predictor retrieval --out p.npz`` then ``smsp eval --predictions p.npz``
+reproduces ``smsp eval --predictor retrieval`` figure for figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import sys
+import tempfile
+import zipfile
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from models.predictors import PREDICTORS, Predictor, PredictorError, make_predictor
+from schemas.episode import CorruptEpisodeError, Episode, read_episode, read_metadata
+from schemas.manifest import sync_folder
+from schemas.splits import EVAL_SPLITS, split_spec
+
+FloatArray = NDArray[np.float64]
+#: File name suffixes of the two formats.
+FORMATS: tuple[str, ...] = (".npz", ".parquet")
+#: Pose components per step.
+POSE_SIZE = 3
+#: Names listed per kind of problem in an error.
+NAMED = 4
+_DTYPES = (np.float32, np.float64)
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed member times: the same predictions, the same bytes
+
+
+class PredictionsError(PredictorError):
+    """A predictions file that cannot be scored (unreadable, incomplete or malformed)."""
+
+
+def _names(items: Iterable[str]) -> str:
+    items = sorted(items)
+    shown = ", ".join(items[:NAMED])
+    return shown + (f", … ({len(items) - NAMED} more)" if len(items) > NAMED else "")
+
+
+def _format_of(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix not in FORMATS:
+        raise PredictionsError(
+            f"{path}: predictions must be a {' or '.join(FORMATS)} file, got {suffix or 'none'}"
+        )
+    return suffix
+
+
+def _check_array(value: Any, what: str) -> str:
+    """What is wrong with one prediction ("" when nothing is): dtype, shape, values."""
+    if not isinstance(value, np.ndarray) or value.dtype.type not in _DTYPES:
+        dtype = getattr(value, "dtype", type(value).__name__)
+        return f"{what} (dtype {dtype}, expected float32 or float64)"
+    if value.ndim != 2 or value.shape[1] != POSE_SIZE or value.shape[0] < 2:
+        return f"{what} (shape {value.shape}, expected (T+1, 3))"
+    if not np.all(np.isfinite(value)):
+        return f"{what} (non-finite values)"
+    return ""
+
+
+def _read_npz(path: Path) -> tuple[list[str], dict[str, Any], list[str]]:
+    """Names in file order, arrays by name, and the unreadable entries."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = archive.namelist()
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
+    names = [m.removesuffix(".npy") for m in members]
+    arrays: dict[str, Any] = {}
+    bad: list[str] = []
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            for name in dict.fromkeys(names):
+                try:
+                    arrays[name] = data[name]
+                except (ValueError, OSError, KeyError, zipfile.BadZipFile) as exc:
+                    bad.append(f"{name} ({str(exc).splitlines()[0][:60]})")
+    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+        raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
+    return names, arrays, bad
+
+
+def _read_parquet(path: Path) -> tuple[list[str], dict[str, Any], list[str]]:
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise PredictionsError(
+            "reading .parquet predictions needs pyarrow: pip install 'warehouse-stl[export]'"
+        ) from None
+    try:
+        table = pq.read_table(path)
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        raise PredictionsError(f"{path}: not a readable Parquet file ({exc})") from None
+    missing = {"episode_id", "poses"} - set(table.column_names)
+    if missing:
+        raise PredictionsError(
+            f"{path}: needs the columns episode_id and poses (missing {', '.join(sorted(missing))})"
+        )
+    ids = table.column("episode_id").to_pylist()
+    if not all(isinstance(i, str) for i in ids):
+        raise PredictionsError(f"{path}: episode_id must be a string column without nulls")
+    arrays: dict[str, Any] = {}
+    bad: list[str] = []
+    for episode_id, poses in zip(ids, table.column("poses").to_pylist(), strict=True):
+        if episode_id in arrays:
+            continue
+        try:
+            value = np.array(poses, dtype=np.float64)
+        except (TypeError, ValueError):
+            bad.append(f"{episode_id} (poses are not a (T+1, 3) list of numbers)")
+            continue
+        arrays[episode_id] = value
+    return ids, arrays, bad
+
+
+def load_predictions(path: str | os.PathLike[str]) -> dict[str, FloatArray]:
+    """Read and check a predictions file: ``episode_id`` → poses ``[T+1, 3]`` (float64).
+
+    Raises:
+        PredictionsError: the file is unreadable, or names an episode twice, or holds an
+            entry of another dtype or shape or with non-finite values (up to :data:`NAMED` of
+            each named).
+    """
+    file = Path(path)
+    kind = _format_of(file)
+    if not file.is_file():
+        raise PredictionsError(f"no predictions file at {file}")
+    names, arrays, bad = (_read_npz if kind == ".npz" else _read_parquet)(file)
+    duplicated = [n for n, k in Counter(names).items() if k > 1]
+    bad += [p for n, a in arrays.items() if (p := _check_array(a, n))]
+    problems = []
+    if duplicated:
+        problems.append(f"{len(duplicated)} duplicated: {_names(duplicated)}")
+    if bad:
+        problems.append(f"{len(bad)} malformed: {_names(bad)}")
+    if problems:
+        raise PredictionsError(f"{file}: {'; '.join(problems)}")
+    return {n: np.asarray(a, dtype=np.float64) for n, a in arrays.items()}
+
+
+def _atomic(target: Path, write: Any) -> None:
+    """Write ``target`` through a hidden temporary file in its folder, then rename it."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    sync_folder(target.parent)
+
+
+def write_predictions(path: str | os.PathLike[str], predictions: Mapping[str, ArrayLike]) -> Path:
+    """Write ``episode_id`` → poses ``[T+1, 3]`` as a predictions file (``.npz`` or
+    ``.parquet``, by the suffix of ``path``), sorted by episode id, as float64.
+
+    The same predictions give the same bytes. Returns the path written.
+    """
+    target = Path(path)
+    kind = _format_of(target)
+    arrays = {k: np.asarray(predictions[k], dtype=np.float64) for k in sorted(predictions)}
+    bad = [p for n, a in arrays.items() if (p := _check_array(a, n))]
+    if bad:
+        raise PredictionsError(f"cannot write {target}: {len(bad)} malformed: {_names(bad)}")
+
+    def write_npz(tmp: str) -> None:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
+            for name, array in arrays.items():
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(array), allow_pickle=False)
+                archive.writestr(zipfile.ZipInfo(f"{name}.npy", _ZIP_TIME), buf.getvalue())
+
+    def write_parquet(tmp: str) -> None:
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError:
+            raise PredictionsError(
+                "writing .parquet predictions needs pyarrow: pip install 'warehouse-stl[export]'"
+            ) from None
+        poses = pa.list_(pa.list_(pa.float64(), POSE_SIZE))
+        table = pa.table(
+            {
+                "episode_id": pa.array(list(arrays), pa.string()),
+                "poses": pa.array([a.tolist() for a in arrays.values()], poses),
+            }
+        )
+        pq.write_table(table, tmp, compression="zstd")
+
+    _atomic(target, write_npz if kind == ".npz" else write_parquet)
+    return target
+
+
+class PredictionsPredictor:
+    """The trajectories of a predictions file, as a :class:`models.predictors.Predictor`.
+
+    :func:`models.evaluate.evaluate` calls :meth:`check_coverage` with the episodes it is about
+    to score before the first prediction, so an incomplete file fails at once.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], name: str | None = None) -> None:
+        self.checkpoint = str(path)  # where the trajectories came from
+        self.name = name or Path(path).stem
+        self.predictions = load_predictions(path)
+
+    def check_coverage(
+        self, evaluated: Mapping[str, Sequence[Path]], in_splits: Iterable[str]
+    ) -> None:
+        """Refuse a file that lacks an evaluated episode, names an episode outside the
+        evaluated splits or has a trajectory of another length than its episode's horizon.
+
+        Args:
+            evaluated: split → episode files to score.
+            in_splits: ids of every episode of the evaluated splits (with ``--limit``, the
+                episodes past it may be in the file; they are not scored).
+        """
+        wanted = {p.stem: p for paths in evaluated.values() for p in paths}
+        missing = [i for i in wanted if i not in self.predictions]
+        extra = [i for i in self.predictions if i not in set(in_splits)]
+        wrong = []
+        for episode_id, path in wanted.items():
+            poses = self.predictions.get(episode_id)
+            if poses is None:
+                continue
+            try:
+                steps = int(read_metadata(path)["horizon"]) + 1
+            except (CorruptEpisodeError, KeyError, ValueError) as exc:
+                raise PredictionsError(str(exc)) from None
+            if poses.shape[0] != steps:
+                wrong.append(f"{episode_id} (shape {poses.shape}, expected ({steps}, 3))")
+        problems = []
+        if missing:
+            problems.append(f"{len(missing)} missing: {_names(missing)}")
+        if extra:
+            problems.append(
+                f"{len(extra)} not in the evaluated splits {', '.join(evaluated)}: {_names(extra)}"
+            )
+        if wrong:
+            problems.append(f"{len(wrong)} malformed: {_names(wrong)}")
+        if problems:
+            raise PredictionsError(f"{self.checkpoint}: {'; '.join(problems)}")
+
+    def predict(self, episodes: Sequence[Episode], paths: Sequence[Path]) -> FloatArray:
+        """The file's poses of ``episodes``, ``[B, T+1, 3]``."""
+        try:
+            return np.stack([self.predictions[ep.episode_id] for ep in episodes])
+        except KeyError as exc:
+            raise PredictionsError(f"{self.checkpoint}: no prediction for {exc}") from None
+
+
+def episode_files(
+    data_root: str | os.PathLike[str], splits: Sequence[str], limit: int | None = None
+) -> dict[str, list[Path]]:
+    """The episode files :func:`models.evaluate.evaluate` scores: per split, sorted by name,
+    the first ``limit`` of each."""
+    from models.evaluate import EvalError, _episode_files
+
+    root = Path(data_root)
+    if not root.is_dir():
+        raise EvalError(f"corpus folder does not exist: {root}")
+    for split in splits:
+        try:
+            split_spec(split)
+        except ValueError as exc:
+            raise EvalError(str(exc)) from None
+    return {s: _episode_files(root, s)[:limit] for s in dict.fromkeys(splits)}
+
+
+def predict_to_file(
+    predictor: Predictor,
+    data_root: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    splits: Sequence[str] = EVAL_SPLITS,
+    *,
+    limit: int | None = None,
+    batch_size: int = 8,
+    progress: bool = False,
+) -> Path:
+    """Write ``predictor``'s trajectories for the episodes that :func:`models.evaluate.evaluate`
+    would score (the same splits and ``limit``) as a predictions file at ``out``."""
+    files = episode_files(data_root, splits, limit)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=sum(map(len, files.values())), desc="predict", unit="ep", file=sys.stderr)
+    predictions: dict[str, FloatArray] = {}
+    try:
+        for paths in files.values():
+            for start in range(0, len(paths), batch_size):
+                chunk = paths[start : start + batch_size]
+                episodes = [read_episode(p, stream=False) for p in chunk]
+                # Episodes of one call share a horizon, as the evaluator's batches do.
+                i = 0
+                while i < len(episodes):
+                    j = i + 1
+                    while j < len(episodes) and episodes[j].horizon == episodes[i].horizon:
+                        j += 1
+                    preds = np.asarray(predictor.predict(episodes[i:j], chunk[i:j]), np.float64)
+                    for ep, poses in zip(episodes[i:j], preds, strict=True):
+                        predictions[ep.episode_id] = poses
+                    i = j
+                if bar is not None:
+                    bar.update(len(chunk))
+    finally:
+        if bar is not None:
+            bar.close()
+    return write_predictions(out, predictions)
+
+
+# -- command line ------------------------------------------------------------------------------
+
+
+def add_predict_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``smsp predict``."""
+    p.add_argument("--data", required=True, help="corpus folder (<data>/<split>/*.mcap)")
+    p.add_argument("--out", required=True, help="predictions file to write (.npz or .parquet)")
+    p.add_argument(
+        "--predictor",
+        choices=PREDICTORS,
+        default="model",
+        help="a checkpoint, the expert, standing still, or retrieval (<data>/train)",
+    )
+    p.add_argument("--checkpoint", default=None, help="checkpoint of the model predictor")
+    p.add_argument(
+        "--splits", default=",".join(EVAL_SPLITS), help="comma-separated splits to predict"
+    )
+    p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (model predictor)")
+    p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_predict(args: argparse.Namespace) -> int:
+    """Write a predictor's trajectories as a predictions file for ``smsp eval``."""
+    out = Path(args.out)
+    _format_of(out)
+    if args.limit is not None and args.limit < 1:
+        raise PredictionsError(f"--limit must be a positive integer, got {args.limit}")
+    if args.batch_size < 1:
+        raise PredictionsError(f"--batch-size must be a positive integer, got {args.batch_size}")
+    predictor = make_predictor(args.predictor, args.checkpoint, args.device, data_root=args.data)
+    splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+    path = predict_to_file(
+        predictor,
+        args.data,
+        out,
+        splits,
+        limit=args.limit,
+        batch_size=args.batch_size,
+        progress=not args.no_progress,
+    )
+    count = len(load_predictions(path))
+    print(f"wrote {count} {predictor.name} trajectories of {', '.join(splits)} to {path}")
+    return 0
