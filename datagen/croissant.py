@@ -31,7 +31,7 @@ from datagen.export import (
     shard_entries,
 )
 from schemas import __version__
-from schemas.manifest import FileEntry, Manifest, write_atomic
+from schemas.manifest import MANIFEST_FORMAT_VERSION, FileEntry, Manifest, write_atomic
 from schemas.splits import SPLIT_NAMES, SPLITS
 
 CROISSANT_NAME = "croissant.json"
@@ -57,7 +57,8 @@ def bibtex(version: str = __version__) -> str:
         f"  year    = {{{DATE_RELEASED[:4]}}},\n"
         f"  version = {{{version}}},\n"
         f"  url     = {{{HUB_URL}}},\n"
-        f"  note    = {{Version {version}, released {DATE_RELEASED}}}\n"
+        f"  note    = {{Version {version} (corpus format {MANIFEST_FORMAT_VERSION}), released "
+        f"{DATE_RELEASED}}}\n"
         "}"
     )
 

@@ -97,12 +97,16 @@ _POSE = "(x, y, yaw) in the world frame: metres, metres, radians"
 _POLYGON = "footprint polygon, counter-clockwise, (x, y) in metres"
 #: Every column before the image columns, in table order.
 COLUMNS: tuple[Column, ...] = (
-    _c("episode_id", "text", "episode id, <split>_<index:06d>; the MCAP file is <split>/<id>.mcap"),
+    _c(
+        "episode_id",
+        "text",
+        "episode id, e.g. test_000012 (split and index); its file is test/test_000012.mcap",
+    ),
     _c("split", "text", "corpus split: train, val, test, ood0, ood1, ood2 or ood3"),
     _c("subset", "text", "STL subset: single-F, single-G, only-AND, only-OR or and-or"),
     _c("layout_family", "text", "generator family of the layout: id, ood1, ood2 or ood3"),
     _c("layout_id", "text", "layout instance; equal ids mean equal geometry and views"),
-    _c("template_id", "text", "STL template the formula was drawn from, <pool>/<subset>/<nn>"),
+    _c("template_id", "text", "STL template the formula was drawn from: pool/subset/number"),
     _c("formula", "text", "the STL task in canonical text, e.g. F[11,15](agent in C)"),
     _c("seed", "int", "seed the episode was generated from"),
     _c("generator_version", "text", "warehouse-stl version that built the episode"),
@@ -136,7 +140,7 @@ COLUMNS: tuple[Column, ...] = (
     ),
     _struct(
         "zones",
-        "the task regions the formula names",
+        "the four floor zones the formulas name (A, B, C, D)",
         [
             _c("name", "text", "region name used in formulas: A, B, C or D"),
             _c("shape", "text", "circle, rect (axis-aligned) or polygon"),
