@@ -1,0 +1,64 @@
+"""Parquet export cost: CPU and wall time per episode, bytes per row against the MCAP files.
+
+Run: ``python benchmarks/bench_export.py --corpus CORPUS [--rounds 3]``, or without
+``--corpus`` to build 8 ``test`` episodes with the default settings (4 views of 480×720, one
+layout) in a temporary folder first. Exports every split of the corpus ``--rounds`` times into
+a temporary folder outside it (the corpus is not changed), checks that every round wrote the
+same bytes, and prints a markdown table; the first round also pays for importing pyarrow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from datagen.build import BuildConfig, build
+from datagen.export import export_parquet
+from schemas.manifest import load_manifest
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--corpus", type=Path, default=None, help="corpus to export (default: build)")
+    ap.add_argument("--rounds", type=int, default=3, help="exports to time")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = args.corpus
+        if root is None:
+            root = Path(tmp) / "corpus"
+            build(BuildConfig(out=root, splits=("test",), episodes=8, workers=1, progress=False))
+        episodes = [e for e in load_manifest(root).files if e.path.endswith(".mcap")]
+        cpu, wall, digests = [], [], set()
+        for i in range(args.rounds):
+            c, w = time.process_time(), time.perf_counter()
+            report = export_parquet(root, Path(tmp) / f"out{i}", croissant=False)
+            cpu.append(time.process_time() - c)
+            wall.append(time.perf_counter() - w)
+            digests.add(tuple(s.sha256 for s in report.shards))
+        rows = report.rows
+        later = slice(1, None) if args.rounds > 1 else slice(None)
+        print(
+            f"{rows} episodes, {len(report.shards)} shard(s), load average {os.getloadavg()[0]:.1f}"
+        )
+        print(
+            "| per episode | CPU ms (later rounds) | wall ms (later rounds) | first round CPU ms |"
+        )
+        print("| --- | ---: | ---: | ---: |")
+        print(
+            f"| export | {1e3 * statistics.median(cpu[later]) / rows:.1f} | "
+            f"{1e3 * statistics.median(wall[later]) / rows:.1f} | {1e3 * cpu[0] / rows:.1f} |"
+        )
+        row_bytes = sum(s.bytes for s in report.shards) / rows
+        mcap_bytes = sum(e.bytes for e in episodes) / len(episodes)
+        print(
+            f"\nParquet {row_bytes / 1024:.1f} KiB per row, MCAP {mcap_bytes / 1024:.1f} KiB per "
+            f"episode file; identical bytes in every round: {len(digests) == 1}"
+        )
+
+
+if __name__ == "__main__":
+    main()
