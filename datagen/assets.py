@@ -21,7 +21,7 @@ from schemas.geometry import Arena, Obstacle, Region, Shape
 from schemas.manifest import write_atomic
 
 if TYPE_CHECKING:
-    from datagen.layouts import Layout, Style
+    from datagen.layout_types import Layout, Style
 
 RGBA = tuple[float, float, float, float]
 
@@ -68,7 +68,7 @@ def _placed(
 
 
 def _frame(ob: Obstacle) -> tuple[tuple[float, float], float, float, float]:
-    from datagen.layouts import box_frame
+    from datagen.layout_types import box_frame
 
     f = box_frame(ob)
     return f.center, f.length, f.depth, f.yaw

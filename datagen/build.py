@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from datagen.episodes import GroupJob, GroupResult, episode_id, episode_path, run_group
 from schemas import __version__ as GENERATOR_VERSION
 from schemas.manifest import FileEntry, Manifest, save_manifest, sha256_file
 from schemas.splits import SPLIT_NAMES, split_spec
@@ -206,39 +207,6 @@ class BuildConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def episode_id(split: str, index: int) -> str:
-    """``<split>_<index:06d>``."""
-    return f"{split}_{index:06d}"
-
-
-def episode_path(root: Path, split: str, index: int) -> Path:
-    return root / split / f"{episode_id(split, index)}.mcap"
-
-
-@dataclass(frozen=True)
-class GroupJob:
-    """One unit of work: the episodes of one split on one layout."""
-
-    split: str  # split name
-    group: int  # layout group (BuildConfig.layout_group): training layout or block index
-    indices: tuple[int, ...]  # episode indices still to build
-    content: dict[str, Any] = field(hash=False)  # BuildConfig.content()
-    config_hash: str = ""  # recorded in every episode
-    root: str = ""  # corpus root
-
-
-@dataclass
-class GroupResult:
-    """What a group produced."""
-
-    split: str
-    group: int
-    written: list[tuple[int, str]] = field(default_factory=list)  # (index, sha256)
-    failed: list[tuple[int, str]] = field(default_factory=list)  # (index, last rejection reason)
-    rejections: Counter[str] = field(default_factory=Counter)  # rejected task draws by reason
-    stage_seconds: Counter[str] = field(default_factory=Counter)  # time per stage
-
-
 @dataclass
 class BuildReport:
     """The outcome of :func:`build`."""
@@ -380,8 +348,6 @@ def worker_pool(workers: int) -> Iterator[Any]:
 
 
 def _run_local(jobs: Sequence[GroupJob], workers: int) -> Iterator[GroupResult]:
-    from datagen.episodes import run_group
-
     if workers == 1:
         for job in jobs:
             yield run_group(job)
@@ -395,8 +361,6 @@ def _run_ray(jobs: Sequence[GroupJob], workers: int, address: str | None) -> Ite
         import ray
     except ImportError:
         raise BuildError("--executor ray needs Ray: pip install 'warehouse-stl[ray]'") from None
-    from datagen.episodes import run_group
-
     started = False
     if not ray.is_initialized():
         kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}

@@ -54,8 +54,9 @@ def _run_layout(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from datagen.assets import export_glb
+    from datagen.cameras import CameraRigConfig
     from datagen.layouts import LayoutConfig, generate_layout
-    from datagen.render import CameraRigConfig, preview_image, render_static, write_png
+    from datagen.render import preview_image, render_static, write_png
 
     if args.seed < 0:
         raise CliError(f"--seed must be non-negative, got {args.seed}")

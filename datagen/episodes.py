@@ -1,19 +1,20 @@
 """Generation of one layout group: layout, static render, tasks, experts, stream, MCAP files.
 
 :func:`run_group` is what the builder's executors run; it only depends on its
-:class:`~datagen.build.GroupJob`, so it gives the same bytes in any process.
+:class:`GroupJob`, so it gives the same bytes in any process.
 """
 
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from datagen.build import GroupJob, GroupResult, episode_id, episode_path
 from datagen.seeding import Purpose, derive_int, derive_rng
 from schemas import __version__ as GENERATOR_VERSION
 from schemas.episode import Camera, EncodedImage, Episode, StreamFrame, write_episode
@@ -24,6 +25,39 @@ from schemas.stl import SUBSETS
 
 #: Seconds per time step of every episode.
 DT = 1.0
+
+
+def episode_id(split: str, index: int) -> str:
+    """``<split>_<index:06d>``."""
+    return f"{split}_{index:06d}"
+
+
+def episode_path(root: Path, split: str, index: int) -> Path:
+    return root / split / f"{episode_id(split, index)}.mcap"
+
+
+@dataclass(frozen=True)
+class GroupJob:
+    """One unit of work: the episodes of one split on one layout."""
+
+    split: str  # split name
+    group: int  # layout group (BuildConfig.layout_group): training layout or block index
+    indices: tuple[int, ...]  # episode indices still to build
+    content: dict[str, Any] = field(hash=False)  # BuildConfig.content()
+    config_hash: str = ""  # recorded in every episode
+    root: str = ""  # corpus root
+
+
+@dataclass
+class GroupResult:
+    """What a group produced."""
+
+    split: str
+    group: int
+    written: list[tuple[int, str]] = field(default_factory=list)  # (index, sha256)
+    failed: list[tuple[int, str]] = field(default_factory=list)  # (index, last rejection reason)
+    rejections: Counter[str] = field(default_factory=Counter)  # rejected task draws by reason
+    stage_seconds: Counter[str] = field(default_factory=Counter)  # time per stage
 
 
 def subset_of(index: int) -> str:
@@ -56,8 +90,8 @@ def velocities(trajectory: np.ndarray, dt: float = DT) -> tuple[np.ndarray, np.n
 
 
 def _layout_config(content: dict[str, Any]) -> Any:
+    from datagen.cameras import CameraRigConfig
     from datagen.layouts import LayoutConfig
-    from datagen.render import CameraRigConfig
 
     rig = CameraRigConfig(
         num_cameras=content["views"], width=content["width"], height=content["height"]

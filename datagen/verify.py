@@ -79,7 +79,8 @@ class VerifyReport:
 
 def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     """Decode one episode and recompute everything that can be checked locally."""
-    from datagen.layouts import Layout, layout_family_of
+    from datagen.layout_checks import layout_family_of
+    from datagen.layout_types import Layout
     from schemas import stl
     from schemas.episode import CorruptEpisodeError, check_index, read_episode
 

@@ -7,18 +7,20 @@ import dataclasses
 import numpy as np
 import pytest
 
+from datagen.layout_checks import (
+    free_grid,
+    geometric_coverage,
+    layout_family_of,
+    zone_clearance,
+    zones_gap,
+)
 from datagen.layouts import (
     FAMILIES,
     Layout,
     LayoutConfig,
     LayoutError,
-    free_grid,
     generate_layout,
-    geometric_coverage,
-    layout_family_of,
     layout_problems,
-    zone_clearance,
-    zones_gap,
 )
 from schemas.geometry import Obstacle, Region, Shape
 
@@ -153,8 +155,8 @@ def test_free_grid_respects_radius() -> None:
 
 
 def test_too_few_cameras_fail_with_a_hint():
+    from datagen.cameras import CameraRigConfig
     from datagen.layouts import LayoutConfig, LayoutError, generate_layout
-    from datagen.render import CameraRigConfig
 
     cfg = LayoutConfig(max_attempts=5, cameras=CameraRigConfig(num_cameras=1))
     with pytest.raises(LayoutError, match="use 4 or more"):

@@ -7,22 +7,18 @@ import pytest
 import trimesh
 
 from datagen.assets import ROBOT_BODY_COLOR, ZONE_THICKNESS, export_glb
+from datagen.cameras import CameraModel, intrinsics
+from datagen.layout_checks import (
+    free_grid,
+    geometric_coverage,
+)
+from datagen.layout_types import box_frame
 from datagen.layouts import (
     FAMILIES,
     LayoutConfig,
-    box_frame,
-    free_grid,
     generate_layout,
-    geometric_coverage,
 )
-from datagen.render import (
-    CameraModel,
-    SceneRenderer,
-    View,
-    intrinsics,
-    render_static,
-    visible_in_views,
-)
+from datagen.render import SceneRenderer, View, render_static, visible_in_views
 
 
 @pytest.fixture(scope="module")
