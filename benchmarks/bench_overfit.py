@@ -64,9 +64,10 @@ def run_one(corpus: str, model: str, seed: int, steps: int, run_dir: str) -> dic
     from torch.utils.data import DataLoader
 
     from loaders.collate import collate_episodes
+    from models.checkpoint import load_model
     from models.config import get_config
     from models.scoring import batch_certificates
-    from models.train import Trainer, load_model, open_split
+    from models.train import Trainer, open_split
 
     torch.set_num_threads(1)
     cfg = get_config("tiny").replace(train={"max_steps": steps, "seed": seed})

@@ -148,12 +148,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         add(sub.add_parser(name, help=(run.__doc__ or name).strip().splitlines()[0]))
         runners[name] = run
     args = parser.parse_args(argv)
+    from models.checkpoint import CheckpointError
     from models.train import TrainingError
     from schemas.episode import CorruptEpisodeError
 
     try:
         return runners[args.verb](args)
-    except (TrainingError, CorruptEpisodeError, ValueError, OSError) as exc:
+    except (TrainingError, CheckpointError, CorruptEpisodeError, ValueError, OSError) as exc:
         print(f"smsp {args.verb}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except RuntimeError as exc:

@@ -79,7 +79,7 @@ class StandStillPredictor:
 class ModelPredictor:
     """A trained S-MSP or baseline checkpoint, decoding free-running from the start pose.
 
-    The model is loaded with ``models.train.load_model(path, device)``; episodes are turned
+    The model is loaded with ``models.checkpoint.load_model(path, device)``; episodes are turned
     into the model's input batch by :class:`loaders.EpisodeDataset` (at the model's image
     size) and :func:`loaders.collate.collate_episodes`.
     """
@@ -91,7 +91,7 @@ class ModelPredictor:
         if not path.is_file():
             raise PredictorError(f"no checkpoint at {path}")
         try:
-            from models.train import load_model
+            from models.checkpoint import load_model
         except ImportError as exc:  # the training module is what knows the checkpoint format
             raise PredictorError(f"cannot load checkpoints: {exc}") from exc
         self.checkpoint = str(path)

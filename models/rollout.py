@@ -375,8 +375,8 @@ def rollout(
     Raises :class:`RolloutError` for missing or unreadable inputs.
     """
     from loaders.collate import collate_episodes
+    from models.checkpoint import CheckpointError, load_model
     from models.smsp import batch_to
-    from models.train import TrainingError, load_model
 
     ckpt, ep_path = Path(checkpoint), Path(episode_path)
     if not ckpt.is_file():
@@ -399,7 +399,7 @@ def rollout(
         raise RolloutError(_one_line(exc)) from None
     try:
         model = load_model(ckpt, dev)
-    except TrainingError as exc:
+    except CheckpointError as exc:
         raise RolloutError(_one_line(exc)) from None
     except Exception as exc:  # a state dict that does not fit its config, an unusable device
         raise RolloutError(f"cannot load model from {ckpt}: {_one_line(exc)}") from None

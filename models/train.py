@@ -36,13 +36,13 @@ from torch.utils.data import BatchSampler, DataLoader, Dataset, DistributedSampl
 
 from loaders.collate import collate_episodes
 from loaders.dataset import EpisodeDataset, LookaheadBatches
+from models.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
 from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
 from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
-from schemas.manifest import sync_folder, write_atomic
+from schemas.manifest import write_atomic
 
-CHECKPOINT_FORMAT = 2
 METRIC_FIELDS = (
     "step",
     "epoch",
@@ -128,52 +128,6 @@ class WarmupCosine:
         span = max(self.total - self.warmup, 1)
         frac = min(1.0, (step - self.warmup) / span)
         return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * frac))
-
-
-# -- checkpoints ---------------------------------------------------------------------------------
-
-
-def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> None:
-    """``torch.save`` to a temporary file in the same folder, synced, then renamed into place
-    (and the folder synced): a crash leaves the previous checkpoint or the new one, whole."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save(dict(state), fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    sync_folder(path.parent)
-
-
-def load_checkpoint(
-    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
-) -> dict[str, Any]:
-    """A checkpoint dict, loaded with ``weights_only=True`` (it cannot run code)."""
-    path = Path(path)
-    if not path.is_file():
-        raise TrainingError(f"no checkpoint at {path}")
-    try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # unpickling errors of many kinds
-        raise TrainingError(f"cannot read checkpoint {path}: {exc}") from exc
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise TrainingError(f"{path} is not a format-{CHECKPOINT_FORMAT} S-MSP checkpoint")
-    return state
-
-
-def load_model(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> SMSP:
-    """The model stored in a checkpoint, in eval mode."""
-    state = load_checkpoint(path, device)
-    cfg = RunConfig.from_dict(state["config"])
-    model = build_model(state["model_name"], cfg.model, seed=None)
-    model.load_state_dict(state["model"])
-    return model.to(device).eval()
 
 
 # -- data ----------------------------------------------------------------------------------------
@@ -719,12 +673,9 @@ __all__: Sequence[str] = (
     "TrainingError",
     "WarmupCosine",
     "check_readable",
-    "load_checkpoint",
-    "load_model",
     "make_optimizer",
     "open_split",
     "parameter_groups",
-    "save_checkpoint",
     "train",
     "train_step",
 )

@@ -390,9 +390,9 @@ def test_eval_result_rejects_tsp_queries_without_tsp(corpus):
 
 @pytest.mark.filterwarnings("ignore:.*no manifest.json")
 def test_model_predictor_runs_a_real_checkpoint(one_episode, tmp_path):
+    from models.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
     from models.config import get_config
     from models.smsp import build_model
-    from models.train import CHECKPOINT_FORMAT, save_checkpoint
 
     cfg = get_config("tiny")
     state = {

@@ -10,9 +10,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from loaders.collate import collate_episodes
+from models.checkpoint import load_model
 from models.config import get_config
 from models.scoring import batch_certificates
-from models.train import Trainer, load_model, open_split
+from models.train import Trainer, open_split
 
 pytestmark = pytest.mark.slow
 

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from loaders.collate import collate_episodes
+from models.checkpoint import CHECKPOINT_FORMAT, load_model, save_checkpoint
 from models.config import get_config
 from models.moe import RoutingInfo, compute_buckets
 from models.rollout import (
@@ -29,7 +30,6 @@ from models.rollout import (
     step_routing,
 )
 from models.smsp import build_model
-from models.train import CHECKPOINT_FORMAT, load_model, save_checkpoint
 from schemas import stl
 from schemas.episode import read_episode
 

@@ -11,21 +11,19 @@ import pytest
 import torch
 from test_model import make_batch, make_items, small_config
 
+from models.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CheckpointError,
+    load_checkpoint,
+    load_model,
+    save_checkpoint,
+)
 from models.cli import main
 from models.config import RunConfig, TrainConfig
 from models.curves import plot_learning_curves, validation_curve
 from models.losses import composite_loss
 from models.smsp import build_model
-from models.train import (
-    CHECKPOINT_FORMAT,
-    Trainer,
-    TrainingError,
-    load_checkpoint,
-    load_model,
-    make_optimizer,
-    save_checkpoint,
-    train_step,
-)
+from models.train import Trainer, TrainingError, make_optimizer, train_step
 
 torch.set_num_threads(1)
 
@@ -187,7 +185,7 @@ def test_checkpoints_cannot_run_code(tmp_path):
 
     path = tmp_path / "evil.pt"
     torch.save({"format": CHECKPOINT_FORMAT, "payload": Payload()}, path)
-    with pytest.raises(TrainingError, match="cannot read checkpoint"):
+    with pytest.raises(CheckpointError, match="cannot read checkpoint"):
         load_checkpoint(path)
     save_checkpoint(tmp_path / "ok.pt", {"format": CHECKPOINT_FORMAT, "w": torch.ones(2)})
     assert list(tmp_path.glob(".*tmp*")) == []
