@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from datagen.export import (
+from datagen.parquet_columns import (
     Column,
     columns_for,
     parse_shard_name,

@@ -30,15 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from datagen.croissant import CROISSANT_NAME
-from datagen.export import (
-    DATA_DIR,
-    episodes_digest,
-    is_episode,
-    iter_shards,
-    parse_shard_name,
-    read_source,
-    shard_entries,
-)
+from datagen.export import DATA_DIR, episodes_digest, is_episode, iter_shards, read_source
+from datagen.parquet_columns import parse_shard_name, shard_entries
 from datagen.viewers import VIEWER_FILES
 from schemas.manifest import (
     FileEntry,

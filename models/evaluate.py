@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from models.predictors import PREDICTORS, Predictor, make_predictor
+from models.predictors import PREDICTORS, Predictor, make_predictor, split_episode_files
 from models.tsp import TspConfig, TspTask, repair
 from schemas import stl
 from schemas.certify import (
@@ -496,10 +496,9 @@ _CHART_TITLES: dict[str, str] = {
 
 
 def _episode_files(root: Path, split: str) -> list[Path]:
-    folder = root / split
-    files = sorted(folder.glob("*.mcap")) if folder.is_dir() else []
+    files = split_episode_files(root, split)
     if not files:
-        raise EvalError(f"no episode files (*.mcap) in {folder}")
+        raise EvalError(f"no episode files (*.mcap) in {root / split}")
     return files
 
 

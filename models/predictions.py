@@ -35,7 +35,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.predictors import PREDICTORS, Predictor, PredictorError, make_predictor
+from models.predictors import (
+    PREDICTORS,
+    Predictor,
+    PredictorError,
+    make_predictor,
+    split_episode_files,
+)
 from schemas.episode import CorruptEpisodeError, Episode, read_episode, read_metadata
 from schemas.manifest import sync_folder
 from schemas.splits import EVAL_SPLITS, split_spec
@@ -282,17 +288,19 @@ def episode_files(
 ) -> dict[str, list[Path]]:
     """The episode files :func:`models.evaluate.evaluate` scores: per split, sorted by name,
     the first ``limit`` of each."""
-    from models.evaluate import EvalError, _episode_files
-
     root = Path(data_root)
     if not root.is_dir():
-        raise EvalError(f"corpus folder does not exist: {root}")
-    for split in splits:
+        raise PredictionsError(f"corpus folder does not exist: {root}")
+    files = {}
+    for split in dict.fromkeys(splits):
         try:
             split_spec(split)
         except ValueError as exc:
-            raise EvalError(str(exc)) from None
-    return {s: _episode_files(root, s)[:limit] for s in dict.fromkeys(splits)}
+            raise PredictionsError(str(exc)) from None
+        files[split] = split_episode_files(root, split)[:limit]
+        if not files[split]:
+            raise PredictionsError(f"no episode files (*.mcap) in {root / split}")
+    return files
 
 
 def predict_to_file(

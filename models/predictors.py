@@ -32,6 +32,13 @@ class PredictorError(ValueError):
     """A predictor that cannot be built or run (missing checkpoint, unknown name, ...)."""
 
 
+def split_episode_files(root: str | os.PathLike[str], split: str) -> list[Path]:
+    """The episode files of ``root/split`` sorted by name (empty when there are none): the
+    order every evaluation scores them in."""
+    folder = Path(root) / split
+    return sorted(folder.glob("*.mcap")) if folder.is_dir() else []
+
+
 @runtime_checkable
 class Predictor(Protocol):
     """Anything that predicts trajectories for a batch of episodes."""

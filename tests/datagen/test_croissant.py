@@ -18,7 +18,8 @@ from datagen.croissant import (
     RAI,
     update_croissant,
 )
-from datagen.export import COLUMNS, export_parquet
+from datagen.export import export_parquet
+from datagen.parquet_columns import COLUMNS
 from schemas import __version__
 from schemas.episode import read_episode
 from schemas.manifest import load_manifest, sha256_file

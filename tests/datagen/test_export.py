@@ -16,13 +16,8 @@ import pytest
 from datagen.build import build
 from datagen.cli import main
 from datagen.croissant import CROISSANT_NAME
-from datagen.export import (
-    SOURCE_KEY,
-    ExportError,
-    export_parquet,
-    parse_shard_name,
-    shard_name,
-)
+from datagen.export import SOURCE_KEY, ExportError, export_parquet
+from datagen.parquet_columns import parse_shard_name, shard_name
 from datagen.verify import verify_corpus
 from schemas.episode import read_episode
 from schemas.manifest import load_manifest, save_manifest, sha256_file
