@@ -231,7 +231,9 @@ def _add_card(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--card", default="DATASET_CARD.md", help="card to update")
     p.add_argument("--recipe", default=None, help="the command that built the corpus")
     p.add_argument(
-        "--set-size", action="store_true", help="also set the size category from this corpus"
+        "--set-size",
+        action="store_true",
+        help="also set the YAML size_categories and configs from this corpus",
     )
     p.set_defaults(run=_run_card)
 

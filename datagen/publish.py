@@ -1,10 +1,13 @@
-"""Publish a built corpus to a folder, an fsspec URL or a Hugging Face dataset repo.
+"""Publish a built corpus to a folder, an fsspec URL (``s3://``, ``gs://``, …) or a Hugging
+Face dataset repo (:mod:`datagen.hub`).
 
 Publishing starts by checking the corpus against its manifest and refuses a corpus with
 problems. Files go up one by one under a temporary name and take their final name only when
-complete; files already at the target with the same content are skipped, so running the same
-command again finishes an interrupted publish. ``manifest.json`` goes last: a target that
-holds a manifest holds the whole corpus.
+complete (object stores make a put visible only once complete: there files go straight to
+their name); files already at the target with the same content are skipped, so running the
+same command again finishes an interrupted publish. On S3 each object carries its SHA-256 as
+``x-amz-meta-sha256``, so a rerun compares content, not only sizes. ``manifest.json`` goes
+last: a target that holds a manifest holds the whole corpus.
 
 Also home of the ``datagen publish`` and ``datagen download`` verbs (:func:`register_cli`).
 """
@@ -13,19 +16,18 @@ from __future__ import annotations
 
 import argparse
 import base64
-import errno
 import hashlib
 import os
 import re
-import shutil
 import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from datagen.hub import HF_CARD_NAME, HubPublishError, parse_hf_target, publish_to_hub
 from schemas.manifest import (
     MANIFEST_NAME,
     Manifest,
@@ -38,15 +40,11 @@ from schemas.manifest import (
 from schemas.transfer import DEFAULT_SOURCE, DownloadError, default_target, download
 
 CARD_NAME = "DATASET_CARD.md"
-HF_CARD_NAME = "README.md"
-HF_STAGING_NAME = ".hf-staging"
 _CHUNK = 1 << 20
-_HF_TARGET = re.compile(
-    r"^hf://datasets/(?P<repo>[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*)"
-    r"(?:@(?P<revision>[^\s@]+))?/?$"
-)
 # Object stores make a put visible only once complete, and "rename" there is a full copy.
 _ATOMIC_PUT_PROTOCOLS = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "oci"})
+_S3_PROTOCOLS = frozenset({"s3", "s3a"})
+_SHA256_METADATA = "sha256"  # S3 user metadata key (x-amz-meta-sha256)
 _MAX_PROBLEMS_SHOWN = 5
 
 
@@ -68,14 +66,19 @@ class PublishReport:
     skipped: int  # files already at the target with the same content
     bytes_uploaded: int  # bytes sent in this run
     seconds: float  # wall time of the call
+    notes: list[str] = field(default_factory=list)  # what else a person should know
 
     def summary(self) -> str:
-        """One line for people."""
+        """One line for people (the notes follow, one per line, in :meth:`lines`)."""
         mib = self.bytes_uploaded / (1 << 20)
         return (
             f"published {self.files} files to {self.target}: {self.uploaded} sent "
             f"({mib:.1f} MiB), {self.skipped} already there, in {self.seconds:.1f} s"
         )
+
+    def lines(self) -> list[str]:
+        """The summary, then each note."""
+        return [self.summary(), *(f"note: {note}" for note in self.notes)]
 
 
 # --------------------------------------------------------------------------- verification
@@ -205,6 +208,9 @@ def _remote_sha256(fs: Any, path: str, info: dict[str, Any]) -> str | None:
             except ValueError:
                 return None
     protocols = fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,)
+    if _S3_PROTOCOLS & set(protocols):
+        value = (fs.metadata(path) or {}).get(_SHA256_METADATA)
+        return value if isinstance(value, str) and re.fullmatch(r"[0-9a-f]{64}", value) else None
     if {"memory", "file", "local"} & set(protocols):
         digest = hashlib.sha256()
         with fs.open(path, "rb") as fh:
@@ -230,6 +236,7 @@ def _publish_to_fsspec(
     base = base.rstrip("/")
     protocols = fs.protocol if isinstance(fs.protocol, tuple) else (fs.protocol,)
     direct = bool(_ATOMIC_PUT_PROTOCOLS & set(protocols))
+    s3 = bool(_S3_PROTOCOLS & set(protocols))
     uploaded = skipped = sent = 0
     with _ProgressBar(sum(p.stat().st_size for _, p, _ in items), progress) as advance:
         for rel, src, expected in items:
@@ -247,7 +254,10 @@ def _publish_to_fsspec(
                     continue
             parent = remote.rsplit("/", 1)[0]
             fs.makedirs(parent, exist_ok=True)
-            if direct:
+            if s3:
+                want = expected or sha256_file(src)
+                fs.put_file(str(src), remote, Metadata={_SHA256_METADATA: want})
+            elif direct:
                 fs.put_file(str(src), remote)
             else:
                 tmp = f"{parent}/.{rel.rsplit('/', 1)[-1]}.uploading"
@@ -261,94 +271,6 @@ def _publish_to_fsspec(
             sent += size
             advance(size)
     return uploaded, skipped, sent
-
-
-def parse_hf_target(target: str) -> tuple[str, str | None]:
-    """``hf://datasets/ORG/NAME[@revision]`` -> (``ORG/NAME``, revision or None)."""
-    match = _HF_TARGET.match(target)
-    if not match:
-        raise PublishError(
-            f"bad Hugging Face target {target!r} (expected hf://datasets/ORG/NAME[@revision])"
-        )
-    return match.group("repo"), match.group("revision")
-
-
-def stage_hf_folder(
-    root: str | os.PathLike[str], staging: str | os.PathLike[str] | None = None
-) -> Path:
-    """Build the folder handed to the hub: the corpus files as hard links, the card as README.
-
-    The manifest is not staged (it is uploaded on its own, last). Hard links cost no space;
-    where the staging folder is on another device, symbolic links are used instead. The
-    hub client's resume state (``.cache/``) in the staging folder is kept between runs.
-    """
-    base = Path(root)
-    manifest = load_manifest(base)
-    stage = Path(staging) if staging is not None else base / HF_STAGING_NAME
-    stage.mkdir(parents=True, exist_ok=True)
-    wanted: dict[str, Path] = {e.path: resolve_inside(base, e.path) for e in manifest.files}
-    card = base / CARD_NAME
-    if card.is_file() and not card.is_symlink():
-        wanted[HF_CARD_NAME] = card
-    for rel, src in wanted.items():
-        dest = resolve_inside(stage, rel)
-        if dest.exists() and os.path.samefile(dest, src):
-            continue
-        dest.unlink(missing_ok=True)
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.link(src, dest)
-        except OSError as exc:
-            if exc.errno not in (errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP):
-                raise
-            os.symlink(src.resolve(), dest)
-    for path in sorted(stage.rglob("*"), reverse=True):
-        rel = path.relative_to(stage).as_posix()
-        if rel == ".cache" or rel.startswith(".cache/"):
-            continue
-        if path.is_dir() and not path.is_symlink():
-            if not any(path.iterdir()):
-                path.rmdir()
-        elif rel not in wanted:
-            path.unlink()
-    return stage
-
-
-def _publish_to_hf(root: Path, manifest: Manifest, target: str, token: str | None) -> int:
-    repo_id, revision = parse_hf_target(target)
-    try:
-        from huggingface_hub import HfApi
-    except ImportError:
-        raise PublishError(
-            "publishing to the hub needs huggingface_hub: pip install 'warehouse-stl[publish]'"
-        ) from None
-    stage = stage_hf_folder(root)
-    api = HfApi(token=token)
-    api.create_repo(repo_id, repo_type="dataset", exist_ok=True)
-    if revision:
-        api.create_branch(repo_id, branch=revision, repo_type="dataset", exist_ok=True)
-    large = getattr(api, "upload_large_folder", None)
-    if large is not None:
-        large(repo_id=repo_id, folder_path=stage, repo_type="dataset", revision=revision)
-    else:
-        # huggingface_hub >= 1.x: upload_folder itself is multi-commit and resumable.
-        api.upload_folder(
-            repo_id=repo_id,
-            folder_path=stage,
-            repo_type="dataset",
-            revision=revision,
-            commit_message=f"Upload WarehouseSTL corpus {manifest.generator_version}",
-        )
-    api.upload_file(
-        path_or_fileobj=str(root / MANIFEST_NAME),
-        path_in_repo=MANIFEST_NAME,
-        repo_id=repo_id,
-        repo_type="dataset",
-        revision=revision,
-        commit_message="Add manifest.json",
-    )
-    shutil.rmtree(stage, ignore_errors=True)
-    return sum(e.bytes for e in manifest.files)
 
 
 class _ProgressBar:
@@ -379,44 +301,76 @@ def publish(
     deep: bool = True,
     token: str | None = None,
     progress: bool = True,
+    card: str | os.PathLike[str] | None = None,
+    tag: str | None = None,
 ) -> PublishReport:
     """Publish the corpus at ``root`` to a folder, ``file://``, an fsspec URL or ``hf://``.
 
     ``verify`` checks every file's SHA-256 first (sizes are always checked); with ``deep`` it
     runs the whole of ``datagen verify`` (episodes decoded, certificates and splits re-checked)
-    — use ``deep=False`` for a folder of files that are not episodes; ``token`` is the
-    Hugging Face token (default: the logged-in one). Re-running finishes an interrupted publish.
+    — use ``deep=False`` for a folder of files that are not episodes. For ``hf://`` targets
+    (see :mod:`datagen.hub`): ``token`` is the Hugging Face token (default: ``HF_TOKEN``, else
+    the one of ``hf auth login``), ``card`` the dataset card that becomes ``README.md``
+    (default: the project's ``DATASET_CARD.md``), ``tag`` the release tag (default:
+    ``v<generator_version>``). Re-running finishes an interrupted publish.
     """
     started = time.monotonic()
     base = Path(root).expanduser()
     if not isinstance(to, str) or not to.strip():
         raise PublishError(f"publish target must be a non-empty string, got {to!r}")
+    hub_target = to.startswith("hf://")
     folder_target = to.startswith("file://") or "://" not in to
-    if folder_target:  # before the corpus is verified: that takes long
-        _check_folder_target(base, Path(to.removeprefix("file://")).expanduser())
+    try:  # before the corpus is verified: that takes long
+        if hub_target:
+            parse_hf_target(to)
+        elif folder_target:
+            _check_folder_target(base, Path(to.removeprefix("file://")).expanduser())
+    except HubPublishError as exc:
+        raise PublishError(str(exc)) from None
     manifest = _checked_manifest(base, verify, deep)
-    items = _published_files(base, manifest)
-    if to.startswith("hf://"):
-        sent = _publish_to_hf(base, manifest, to, token)
-        uploaded, skipped = len(items), 0
-    elif folder_target:
-        folder = Path(to.removeprefix("file://")).expanduser()
-        uploaded, skipped, sent = _publish_to_folder(base, items, folder, progress)
+    notes: list[str] = []
+    if hub_target:
+        try:
+            hub = publish_to_hub(
+                base, manifest, to, token=token, card=card, tag=tag, progress=progress
+            )
+        except HubPublishError as exc:
+            raise PublishError(str(exc)) from None
+        files, uploaded, skipped, sent = hub.files, hub.uploaded, hub.skipped, hub.bytes_uploaded
+        notes = hub.notes
     else:
-        uploaded, skipped, sent = _publish_to_fsspec(items, to, progress)
+        items = _published_files(base, manifest)
+        files = len(items)
+        if folder_target:
+            folder = Path(to.removeprefix("file://")).expanduser()
+            uploaded, skipped, sent = _publish_to_folder(base, items, folder, progress)
+        else:
+            uploaded, skipped, sent = _publish_to_fsspec(items, to, progress)
     return PublishReport(
         target=to,
-        files=len(items),
+        files=files,
         uploaded=uploaded,
         skipped=skipped,
         bytes_uploaded=sent,
         seconds=time.monotonic() - started,
+        notes=notes,
     )
 
 
 # --------------------------------------------------------------------------- CLI
 
 _CLI_ERRORS = (PublishError, ManifestError, DownloadError, OSError, ValueError)
+
+__all__ = [
+    "CARD_NAME",
+    "HF_CARD_NAME",
+    "PublishError",
+    "PublishReport",
+    "check_corpus_files",
+    "parse_hf_target",
+    "publish",
+    "register_cli",
+]
 
 
 def _cmd_publish(args: argparse.Namespace) -> int:
@@ -427,11 +381,13 @@ def _cmd_publish(args: argparse.Namespace) -> int:
             verify=not args.no_verify,
             deep=not args.files_only,
             progress=not args.quiet,
+            card=args.card,
+            tag=args.tag,
         )
     except _CLI_ERRORS as exc:
         print(f"datagen publish: error: {exc}", file=sys.stderr)
         return 2
-    print(report.summary())
+    print("\n".join(report.lines()))
     return 0
 
 
@@ -464,6 +420,16 @@ def register_cli(subparsers: Any) -> None:
         "--files-only",
         action="store_true",
         help="check files against the manifest only, not episodes, certificates and splits",
+    )
+    pub.add_argument(
+        "--card",
+        type=Path,
+        default=None,
+        help="hf:// only: the dataset card to publish as README.md, filled from this corpus "
+        "(default: the project's DATASET_CARD.md)",
+    )
+    pub.add_argument(
+        "--tag", default=None, help="hf:// only: release tag (default: v<generator version>)"
     )
     pub.add_argument("--quiet", action="store_true", help="no progress bar")
     pub.set_defaults(run=_cmd_publish)

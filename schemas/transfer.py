@@ -1,8 +1,10 @@
 """Download a published corpus: verified, resumable, parallel, and safe against its source.
 
 A source is an HTTP(S) base URL (``<url>/manifest.json``, ``<url>/<path>``), a local folder
-(or ``file://`` URL), or a Hugging Face dataset repo ``hf://datasets/ORG/NAME[@revision]``,
-which resolves to the hub's ``resolve`` URLs so it goes through the same HTTP code.
+(or ``file://`` URL), an fsspec URL such as ``s3://bucket/prefix`` (fsspec and the protocol's
+package, e.g. s3fs, installed; credentials and endpoint from the usual environment, e.g.
+``AWS_ENDPOINT_URL``), or a Hugging Face dataset repo ``hf://datasets/ORG/NAME[@revision]``,
+read through ``huggingface_hub`` at one resolved commit (:mod:`schemas.hub_source`).
 
 Everything the source says is untrusted: the manifest is validated before any file moves,
 every path must stay inside the target folder (no links, no ``..``, no absolute paths), no
@@ -15,8 +17,9 @@ with a clear error, its bytes kept for the next try. The local ``manifest.json``
 last, once every file is verified and still in place, so a folder holding a manifest holds a
 complete, verified download.
 
-Only the standard library and :mod:`schemas.manifest` are used (tqdm for a progress bar when
-it is installed), so a consumer needs nothing else to fetch the corpus.
+HTTP(S) and folder sources use only the standard library and :mod:`schemas.manifest` (tqdm for
+a progress bar when it is installed); ``hf://`` needs ``huggingface_hub`` and other URLs
+``fsspec``, imported only when such a source is opened.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from schemas.manifest import (
     load_manifest,
     loads_manifest,
     resolve_inside,
+    safe_relative_path,
     save_manifest,
     sha256_file,
 )
@@ -68,6 +72,9 @@ _HF_SOURCE = re.compile(
 # HTTP statuses worth another try; any other 4xx is final for that file.
 _TRANSIENT_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
 _USER_AGENT = "warehouse-stl-download/1"
+# Protocols fsspec knows that make no sense as a corpus source.
+_REFUSED_PROTOCOLS = frozenset({"ftp", "sftp", "ssh", "git", "github", "zip", "tar", "data"})
+_FSSPEC_HINT_PROTOCOLS = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "memory"})
 
 
 class DownloadError(OSError):
@@ -158,25 +165,14 @@ class _HttpFetch:
             return bytes(exc.partial)
 
 
-class _SameOriginAuthRedirect(urllib.request.HTTPRedirectHandler):
-    """Follows redirects but sends the token only back to the origin that was asked.
-
-    Hugging Face answers ``resolve`` URLs with a redirect to a CDN holding a signed URL; the
-    CDN must never see the user's token.
-    """
+class _HttpRedirect(urllib.request.HTTPRedirectHandler):
+    """Follows redirects to HTTP(S) URLs only."""
 
     def redirect_request(self, req, fp, code, msg, headers, newurl):  # type: ignore[override]
         scheme = urllib.parse.urlsplit(urllib.parse.urljoin(req.full_url, newurl)).scheme
         if scheme not in ("http", "https"):
             raise _PermanentError(f"refusing a redirect to {scheme or 'no'} scheme: {newurl!r}")
-        new = super().redirect_request(req, fp, code, msg, headers, newurl)
-        auth = req.unredirected_hdrs.get("Authorization")
-        if new is not None and auth:
-            old = urllib.parse.urlsplit(req.full_url)
-            nxt = urllib.parse.urlsplit(new.full_url)
-            if (old.scheme, old.netloc) == (nxt.scheme, nxt.netloc):
-                new.add_unredirected_header("Authorization", auth)
-        return new
+        return super().redirect_request(req, fp, code, msg, headers, newurl)
 
 
 @dataclass(frozen=True)
@@ -213,22 +209,17 @@ class _RateCheck:
 
 
 class _HttpSource:
-    def __init__(
-        self, base: str, description: str, token: str | None = None, pace: _Pace | None = None
-    ) -> None:
+    def __init__(self, base: str, description: str, pace: _Pace | None = None) -> None:
         self.base = base.rstrip("/")
         self.description = description
-        self._token = token
         self.pace = pace or _Pace()
-        self._opener = urllib.request.build_opener(_SameOriginAuthRedirect)
+        self._opener = urllib.request.build_opener(_HttpRedirect)
 
     def _request(self, path: str, offset: int = 0) -> http.client.HTTPResponse:
         url = f"{self.base}/{urllib.parse.quote(path)}"
         req = urllib.request.Request(url, headers={"User-Agent": _USER_AGENT})
         if offset:
             req.add_header("Range", f"bytes={offset}-")
-        if self._token:
-            req.add_unredirected_header("Authorization", f"Bearer {self._token}")
         try:
             return self._opener.open(req, timeout=self.pace.stall_timeout_s)
         except urllib.error.HTTPError as exc:
@@ -329,23 +320,102 @@ class _LocalSource:
             yield _FileFetch(fh, start, size)
 
 
-def resolve_source(source: str) -> tuple[str, dict[str, str]]:
-    """The HTTP base URL (or local folder) a source names, and the headers to send.
+@dataclass
+class _FsspecFetch:
+    fh: Any
+    start: int
+    length: int | None
 
-    ``hf://datasets/ORG/NAME[@revision]`` becomes
-    ``{HF_ENDPOINT}/datasets/ORG/NAME/resolve/{revision}`` with ``HF_TOKEN`` as bearer token.
+    def read(self, n: int) -> bytes:
+        try:
+            return self.fh.read(n)
+        except OSError:
+            raise
+        except Exception as exc:  # a store client's own errors (botocore, aiohttp, …)
+            raise ConnectionError(f"{type(exc).__name__}: {exc}") from None
+
+
+class _FsspecSource:
+    """A corpus under an fsspec URL (``s3://bucket/prefix``, ``gs://…``, ``memory://…``)."""
+
+    def __init__(self, url: str, description: str) -> None:
+        try:
+            import fsspec
+        except ImportError:
+            raise DownloadError(
+                f"{url}: fsspec URLs need fsspec (and the protocol's package, e.g. s3fs): "
+                "pip install 'warehouse-stl[publish]'"
+            ) from None
+        try:
+            self.fs, base = fsspec.core.url_to_fs(url)
+        except (ValueError, ImportError) as exc:
+            raise DownloadError(f"cannot open {url}: {exc}") from None
+        self.base = base.rstrip("/")
+        self.description = description
+
+    def _remote(self, path: str) -> str:
+        try:
+            safe_relative_path(path)
+        except ManifestError as exc:
+            raise _PermanentError(str(exc)) from None
+        return f"{self.base}/{path}"
+
+    def _info(self, path: str) -> dict[str, Any]:
+        try:
+            info = self.fs.info(path)
+        except FileNotFoundError:
+            raise _PermanentError(f"{path} is missing from {self.description}") from None
+        except PermissionError as exc:
+            raise _PermanentError(f"{path}: access denied by {self.description} ({exc})") from None
+        except Exception as exc:  # OSError or a store client's own errors
+            raise _TransientError(f"cannot reach {self.description}: {exc}") from None
+        if info.get("type") != "file":
+            raise _PermanentError(f"{path} is not a file in {self.description}")
+        return info
+
+    def read_manifest(self) -> bytes:
+        remote = self._remote(MANIFEST_NAME)
+        size = self._info(remote).get("size")
+        if isinstance(size, int) and size > MAX_MANIFEST_BYTES:
+            raise ManifestError(f"remote manifest is larger than {MAX_MANIFEST_BYTES} bytes")
+        try:
+            with self.fs.open(remote, "rb") as fh:
+                data = fh.read(MAX_MANIFEST_BYTES + 1)
+        except Exception as exc:  # OSError or a store client's own errors
+            raise _TransientError(f"{MANIFEST_NAME}: transfer interrupted ({exc})") from None
+        if len(data) > MAX_MANIFEST_BYTES:
+            raise ManifestError(f"remote manifest is larger than {MAX_MANIFEST_BYTES} bytes")
+        return bytes(data)
+
+    @contextmanager
+    def open(self, path: str, offset: int) -> Iterator[_Fetch]:
+        remote = self._remote(path)
+        size = self._info(remote).get("size")
+        length = size if isinstance(size, int) else None
+        try:
+            fh = self.fs.open(remote, "rb", block_size=_CHUNK)
+        except FileNotFoundError:
+            raise _PermanentError(f"{path} is missing from {self.description}") from None
+        except Exception as exc:  # OSError or a store client's own errors
+            raise _TransientError(f"cannot open {path} on {self.description}: {exc}") from None
+        with fh:
+            start = min(offset, length) if length is not None else offset
+            fh.seek(start)
+            yield _FsspecFetch(fh, start, length)
+
+
+def resolve_source(source: str) -> tuple[str, dict[str, str]]:
+    """The HTTP base URL, local folder or fsspec URL a source names, and the headers to send.
+
+    ``hf://datasets/ORG/NAME[@revision]`` maps to
+    ``{HF_ENDPOINT}/datasets/ORG/NAME/resolve/{revision}`` for display only: such sources are
+    read through ``huggingface_hub``, which sends the token itself.
     """
     if source.startswith("hf://"):
-        match = _HF_SOURCE.match(source)
-        if not match:
-            raise DownloadError(
-                f"bad Hugging Face source {source!r} (expected hf://datasets/ORG/NAME[@revision])"
-            )
+        repo, revision = _parse_hf_source(source)
         endpoint = os.environ.get("HF_ENDPOINT", "").strip() or HF_DEFAULT_ENDPOINT
-        revision = urllib.parse.quote(match.group("revision") or "main", safe="")
-        base = f"{endpoint.rstrip('/')}/datasets/{match.group('repo')}/resolve/{revision}"
-        token = os.environ.get("HF_TOKEN", "").strip()
-        return base, ({"Authorization": f"Bearer {token}"} if token else {})
+        quoted = urllib.parse.quote(revision or "main", safe="")
+        return f"{endpoint.rstrip('/')}/datasets/{repo}/resolve/{quoted}", {}
     if source.startswith(("http://", "https://")):
         return source.rstrip("/"), {}
     if source.startswith("file://"):
@@ -354,19 +424,46 @@ def resolve_source(source: str) -> tuple[str, dict[str, str]]:
             raise DownloadError(f"file:// source must name a local path: {source!r}")
         return urllib.parse.unquote(parsed.path), {}
     if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*://", source):
-        raise DownloadError(
-            f"unsupported source {source!r} (use an http(s):// URL, a folder, file:// or "
-            "hf://datasets/ORG/NAME)"
-        )
+        protocol = source.split("://", 1)[0]
+        if not _known_fsspec_protocol(protocol):
+            raise DownloadError(
+                f"unsupported source {source!r} (use an http(s):// URL, a folder, file://, "
+                "hf://datasets/ORG/NAME or an fsspec URL such as s3://bucket/prefix)"
+            )
+        return source.rstrip("/"), {}
     return source, {}
 
 
+def _parse_hf_source(source: str) -> tuple[str, str | None]:
+    match = _HF_SOURCE.match(source)
+    if not match:
+        raise DownloadError(
+            f"bad Hugging Face source {source!r} (expected hf://datasets/ORG/NAME[@revision])"
+        )
+    return match.group("repo"), match.group("revision")
+
+
+def _known_fsspec_protocol(protocol: str) -> bool:
+    """Whether fsspec (when installed) knows ``protocol``; ``ftp`` and the like are refused."""
+    if protocol in _REFUSED_PROTOCOLS:
+        return False
+    try:
+        from fsspec.registry import known_implementations, registry
+    except ImportError:
+        return protocol in _FSSPEC_HINT_PROTOCOLS  # opened later, with the install hint
+    return protocol in known_implementations or protocol in registry
+
+
 def _open_source(source: str, pace: _Pace | None = None) -> _Source:
-    base, headers = resolve_source(source)
+    base, _ = resolve_source(source)
+    if source.startswith("hf://"):
+        from schemas.hub_source import HubSource
+
+        return HubSource(*_parse_hf_source(source), source)
     if base.startswith(("http://", "https://")):
-        auth = headers.get("Authorization", "")
-        token = auth.removeprefix("Bearer ") if auth else None
-        return _HttpSource(base, source, token, pace)
+        return _HttpSource(base, source, pace)
+    if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*://", base):
+        return _FsspecSource(base, source)
     root = Path(base).expanduser()
     if not root.is_dir():
         raise DownloadError(f"source folder {root} does not exist")
@@ -397,6 +494,11 @@ class _Progress:
                 self.transferred += n
             if self._bar is not None:
                 self._bar.update(n)
+
+    def add_transferred(self, n: int) -> None:
+        """Count ``n`` bytes received elsewhere (the bar already moved for them)."""
+        with self._lock:
+            self.transferred += n
 
     def close(self) -> None:
         if self._bar is not None:
@@ -554,11 +656,18 @@ def _fetch_file(
         progress.advance(entry.bytes, transferred=False)
         return "skipped", False, 0, ident
     target.parent.mkdir(parents=True, exist_ok=True)
+    place = getattr(src, "place", None)  # sources with a local copy of the file (the Hub's cache)
     last = ""
     for attempt in range(retries + 1):
         if attempt:
             time.sleep(backoff_s * 2 ** (attempt - 1))
         try:
+            placed = place(entry, target) if place is not None else None
+            if placed is not None:
+                ident, received = placed
+                progress.advance(entry.bytes, transferred=False)
+                progress.add_transferred(received)
+                return "downloaded", False, received, ident
             resumed, received, ident = _transfer_once(src, entry, target, progress, pace)
         except _TransientError as exc:
             last = str(exc)

@@ -1,4 +1,4 @@
-"""Publishing to a folder, to fsspec memory://, and the hub staging view; then downloading back."""
+"""Publishing to a folder and to fsspec memory://, then downloading back."""
 
 from __future__ import annotations
 
@@ -16,13 +16,11 @@ from fsspec.implementations.memory import MemoryFileSystem
 
 from datagen.publish import (
     CARD_NAME,
-    HF_CARD_NAME,
     PublishError,
     check_corpus_files,
     parse_hf_target,
     publish,
     register_cli,
-    stage_hf_folder,
 )
 from schemas.manifest import (
     MANIFEST_NAME,
@@ -245,28 +243,6 @@ def test_interrupted_fsspec_publish_finishes_on_rerun(corpus, memory_url):
     assert fs.cat_file(f"{base}/{MANIFEST_NAME}") == (root / MANIFEST_NAME).read_bytes()
 
 
-def test_hub_staging_view_links_files_and_renames_the_card(corpus):
-    root, manifest = corpus
-    stage = stage_hf_folder(root, root.parent / "stage")
-    staged = sorted(p.relative_to(stage).as_posix() for p in stage.rglob("*") if p.is_file())
-    assert staged == sorted([e.path for e in manifest.files] + [HF_CARD_NAME])
-    for e in manifest.files:
-        assert (stage / e.path).stat().st_ino == (root / e.path).stat().st_ino, "no copies"
-    assert (stage / HF_CARD_NAME).read_text() == CARD
-    assert not (stage / MANIFEST_NAME).exists(), "the manifest is uploaded last, on its own"
-
-    # A re-run keeps the hub client's resume state and drops files the corpus no longer has.
-    (stage / ".cache" / "huggingface").mkdir(parents=True)
-    (stage / ".cache" / "huggingface" / "state").write_text("x")
-    (stage / "train" / "stale.mcap").write_bytes(b"old")
-    stage_hf_folder(root, root.parent / "stage")
-    assert (stage / ".cache" / "huggingface" / "state").exists()
-    assert not (stage / "train" / "stale.mcap").exists()
-    assert (stage / manifest.files[0].path).stat().st_ino == (
-        (root / manifest.files[0].path).stat().st_ino
-    )
-
-
 def test_hub_targets_are_validated_before_any_network(corpus):
     root, _ = corpus
     assert parse_hf_target("hf://datasets/warehouse-stl/warehouse-stl-v1") == (
@@ -277,7 +253,6 @@ def test_hub_targets_are_validated_before_any_network(corpus):
     for bad in ["hf://datasets/org", "hf://models/org/name", "hf://datasets/o/n/extra"]:
         with pytest.raises(PublishError, match="expected hf://datasets/ORG/NAME"):
             publish(root, bad, progress=False, deep=False)
-    assert not (root / ".hf-staging").exists()
 
 
 def test_link_in_the_target_folder_is_refused(corpus, tmp_path):

@@ -439,32 +439,6 @@ def test_link_in_a_local_source_is_not_followed(corpus, tmp_path):
     assert list(info.value.failures) == [entry.path]
 
 
-def test_hf_source_goes_through_hf_endpoint_with_the_token(serve, corpus, tmp_path, monkeypatch):
-    root, manifest = corpus
-    server = serve(root, prefix="/datasets/warehouse-stl/mini/resolve/refs%2Fpr%2F3")
-    endpoint = server.url.split("/datasets/")[0]
-    monkeypatch.setenv("HF_ENDPOINT", endpoint)
-    monkeypatch.setenv("HF_TOKEN", "hf_secret")
-    to = tmp_path / "copy"
-    _quick("hf://datasets/warehouse-stl/mini@refs/pr/3", to, splits=["ood2"])
-    _assert_identical(root, to, [e for e in manifest.files if e.split == "ood2"])
-    assert {auth for _, _, auth in server.requests} == {"Bearer hf_secret"}
-
-
-def test_token_is_not_sent_to_another_origin_after_a_redirect(serve, corpus, tmp_path, monkeypatch):
-    root, manifest = corpus
-    cdn = serve(root)
-    hub = serve(root, prefix="/datasets/org/name/resolve/main")
-    hub.redirect_to = cdn.url
-    monkeypatch.setenv("HF_ENDPOINT", hub.url.split("/datasets/")[0])
-    monkeypatch.setenv("HF_TOKEN", "hf_secret")
-    to = tmp_path / "copy"
-    _quick("hf://datasets/org/name", to, splits=["train"])
-    _assert_identical(root, to, [e for e in manifest.files if e.split == "train"])
-    assert {auth for _, _, auth in hub.requests} == {"Bearer hf_secret"}
-    assert cdn.requests and {auth for _, _, auth in cdn.requests} == {None}
-
-
 def test_resolve_source(monkeypatch):
     monkeypatch.delenv("HF_ENDPOINT", raising=False)
     monkeypatch.delenv("HF_TOKEN", raising=False)
@@ -477,6 +451,7 @@ def test_resolve_source(monkeypatch):
     assert base == "http://mirror.local/datasets/a/b/resolve/v1.0" and headers == {}
     assert resolve_source("https://x.org/corpus/") == ("https://x.org/corpus", {})
     assert resolve_source("file:///data/c") == ("/data/c", {})
+    assert resolve_source("s3://bucket/corpus/") == ("s3://bucket/corpus", {})
     for bad in ["hf://models/a/b", "hf://datasets/a", "hf://datasets/a/../b", "ftp://x/y"]:
         with pytest.raises(DownloadError):
             resolve_source(bad)
