@@ -240,37 +240,54 @@ def _publish_to_fsspec(
     uploaded = skipped = sent = 0
     with _ProgressBar(sum(p.stat().st_size for _, p, _ in items), progress) as advance:
         for rel, src, expected in items:
-            remote = f"{base}/{rel}"
             size = src.stat().st_size
             try:
-                info = fs.info(remote)
-            except FileNotFoundError:
-                info = None
-            if info is not None and info.get("type") == "file" and info.get("size") == size:
-                have = _remote_sha256(fs, remote, info)
-                if have is None or have == (expected or sha256_file(src)):
-                    skipped += 1
-                    advance(size)
-                    continue
-            parent = remote.rsplit("/", 1)[0]
-            fs.makedirs(parent, exist_ok=True)
-            if s3:
-                want = expected or sha256_file(src)
-                fs.put_file(str(src), remote, Metadata={_SHA256_METADATA: want})
-            elif direct:
-                fs.put_file(str(src), remote)
+                put = _put_unless_there(fs, f"{base}/{rel}", src, expected, direct=direct, s3=s3)
+            except Exception as exc:  # the store client's errors are not all OSErrors
+                reason = " ".join(str(exc).split())[:300]
+                raise PublishError(
+                    f"{rel}: cannot upload to {url} ({type(exc).__name__}: {reason}); "
+                    f"{uploaded} file(s) sent in this run: run the same command again to finish"
+                ) from None
+            if put:
+                uploaded += 1
+                sent += size
             else:
-                tmp = f"{parent}/.{rel.rsplit('/', 1)[-1]}.uploading"
-                fs.put_file(str(src), tmp)
-                try:
-                    fs.mv(tmp, remote)
-                except NotImplementedError:
-                    fs.put_file(str(src), remote)
-                    fs.rm(tmp)
-            uploaded += 1
-            sent += size
+                skipped += 1
             advance(size)
     return uploaded, skipped, sent
+
+
+def _put_unless_there(
+    fs: Any, remote: str, src: Path, expected: str | None, *, direct: bool, s3: bool
+) -> bool:
+    """Upload ``src`` to ``remote`` unless a file of the same content is there: whether it
+    was sent."""
+    size = src.stat().st_size
+    try:
+        info = fs.info(remote)
+    except FileNotFoundError:
+        info = None
+    if info is not None and info.get("type") == "file" and info.get("size") == size:
+        have = _remote_sha256(fs, remote, info)
+        if have is None or have == (expected or sha256_file(src)):
+            return False
+    parent = remote.rsplit("/", 1)[0]
+    if not direct:  # object stores have no folders (and makedirs would create a bucket)
+        fs.makedirs(parent, exist_ok=True)
+    if s3:
+        fs.put_file(str(src), remote, Metadata={_SHA256_METADATA: expected or sha256_file(src)})
+    elif direct:
+        fs.put_file(str(src), remote)
+    else:
+        tmp = f"{parent}/.{remote.rsplit('/', 1)[-1]}.uploading"
+        fs.put_file(str(src), tmp)
+        try:
+            fs.mv(tmp, remote)
+        except NotImplementedError:
+            fs.put_file(str(src), remote)
+            fs.rm(tmp)
+    return True
 
 
 class _ProgressBar:

@@ -176,6 +176,17 @@ def test_publish_to_the_hub_then_download_back(hub, corpus, card, tmp_path):
     assert "](figs/plot.png)" in readme and "](notes.md#splits)" in readme
     assert "](https://example.org)" in readme and "](#top)" in readme
 
+    # The `datasets` library reads the repository as the Hub viewer would: rows of train.
+    import datasets
+
+    mirror = tmp_path / "mirror"
+    for path, blob in remote.items():
+        (mirror / path).parent.mkdir(parents=True, exist_ok=True)
+        (mirror / path).write_bytes(blob.data)
+    rows = datasets.load_dataset(str(mirror), split="train", cache_dir=str(tmp_path / "ds"))
+    assert rows.num_rows == sum(e.split == "train" for e in manifest.files) - 1
+    assert rows.column_names == ["episode", "split"]
+
     # Published again: nothing is sent, the tag is kept.
     again = publish(hub, home, root, "--card", str(card))
     assert again.returncode == 0, again.stderr

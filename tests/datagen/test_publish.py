@@ -230,7 +230,7 @@ def test_interrupted_fsspec_publish_finishes_on_rerun(corpus, memory_url):
     fsspec.register_implementation("flakymem", FlakyMemoryFileSystem, clobber=True)
     url = memory_url.replace("memory://", "flakymem://")
     FlakyMemoryFileSystem.puts_left = 2
-    with pytest.raises(ConnectionError):
+    with pytest.raises(PublishError, match="ConnectionError: connection to the store dropped"):
         publish(root, url, progress=False, deep=False)
     fs = fsspec.filesystem("memory")
     base = memory_url.removeprefix("memory://")
