@@ -453,7 +453,10 @@ def register_cli(subparsers: Any) -> None:
 
     dl = subparsers.add_parser("download", help="download (or complete) a published corpus")
     dl.add_argument(
-        "source", nargs="?", default=DEFAULT_SOURCE, help=f"URL, folder or hf:// ({DEFAULT_SOURCE})"
+        "source",
+        nargs="?",
+        default=DEFAULT_SOURCE,
+        help=f"folder, http(s):// or s3:// URL, or hf:// ({DEFAULT_SOURCE})",
     )
     dl.add_argument(
         "--split",

@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m loaders.download", description="Download the WarehouseSTL corpus."
     )
-    parser.add_argument("source", nargs="?", default=DEFAULT_SOURCE, help="URL, folder or hf://")
+    parser.add_argument("source", nargs="?", default=DEFAULT_SOURCE, help="folder, URL or hf://")
     parser.add_argument("--split", dest="splits", action="extend", nargs="+", metavar="SPLIT")
     parser.add_argument("--to", default=None, help="target folder (default: source name)")
     parser.add_argument("--workers", type=int, default=4)
