@@ -26,7 +26,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -47,7 +46,7 @@ from schemas.manifest import (
     load_manifest,
     save_manifest,
     sha256_file,
-    sync_folder,
+    write_atomic_with,
 )
 from schemas.splits import SPLIT_NAMES
 
@@ -258,10 +257,9 @@ def _write_parquet(target: Path, table: Any) -> None:
     """Write ``table`` to ``target`` through a hidden temporary file, synced, then renamed."""
     import pyarrow.parquet as pq
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        pq.write_table(
+    write_atomic_with(
+        target,
+        lambda tmp: pq.write_table(
             table,
             tmp,
             row_group_size=ROW_GROUP_ROWS,
@@ -271,17 +269,8 @@ def _write_parquet(target: Path, table: Any) -> None:
             write_statistics=True,
             store_schema=True,
             write_page_index=False,
-        )
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    sync_folder(target.parent)
+        ),
+    )
 
 
 def _table(rows: list[dict[str, Any]], schema: Any, source: dict[str, Any]) -> Any:

@@ -17,7 +17,7 @@ import torch
 
 from models.config import RunConfig
 from models.smsp import SMSP, build_model
-from schemas.manifest import sync_folder
+from schemas.manifest import write_atomic_with
 
 #: Version of the checkpoint layout; files of another version are refused.
 CHECKPOINT_FORMAT = 2
@@ -30,19 +30,7 @@ class CheckpointError(RuntimeError):
 def save_checkpoint(path: str | os.PathLike[str], state: Mapping[str, Any]) -> None:
     """``torch.save`` to a temporary file in the same folder, synced, then renamed into place
     (and the folder synced): a crash leaves the previous checkpoint or the new one, whole."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save(dict(state), fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    sync_folder(path.parent)
+    write_atomic_with(path, lambda tmp: torch.save(dict(state), tmp))
 
 
 def load_checkpoint(

@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from models.train import SCORE_FIELDS
+from schemas.manifest import write_atomic_with
 
 
 def validation_curve(run_dir: str | os.PathLike[str]) -> dict[str, list[tuple[int, float]]]:
@@ -63,11 +64,10 @@ def plot_learning_curves(
     ax.legend(fontsize=7)
     fig.tight_layout()
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, out)
+    try:
+        write_atomic_with(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    finally:
+        plt.close(fig)
     return out
 
 

@@ -25,7 +25,6 @@ import argparse
 import io
 import os
 import sys
-import tempfile
 import zipfile
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
@@ -43,7 +42,7 @@ from models.predictors import (
     split_episode_files,
 )
 from schemas.episode import CorruptEpisodeError, Episode, read_episode, read_metadata
-from schemas.manifest import sync_folder
+from schemas.manifest import write_atomic_with
 from schemas.splits import EVAL_SPLITS, split_spec
 
 FloatArray = NDArray[np.float64]
@@ -170,19 +169,7 @@ def load_predictions(path: str | os.PathLike[str]) -> dict[str, FloatArray]:
 
 def _atomic(target: Path, write: Any) -> None:
     """Write ``target`` through a hidden temporary file in its folder, then rename it."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        mask = os.umask(0)
-        os.umask(mask)
-        os.chmod(tmp, 0o666 & ~mask)
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    sync_folder(target.parent)
+    write_atomic_with(target, write)
 
 
 def write_predictions(path: str | os.PathLike[str], predictions: Mapping[str, ArrayLike]) -> Path:

@@ -12,7 +12,7 @@ import json
 import os
 import re
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -273,13 +273,26 @@ def dumps_manifest(manifest: Manifest) -> str:
 def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file in the same folder: the file is
     synced before it is renamed into place, and the folder after."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+
+    write_atomic_with(path, write)
+
+
+def write_atomic_with(path: str | os.PathLike[str], write: Callable[[str], object]) -> None:
+    """:func:`write_atomic` for writers that take a file name (pyarrow, numpy):
+    ``write(tmp)`` fills a hidden temporary file in the same folder, which is then synced,
+    given the mode ``open`` would give and renamed into place; the folder is synced after.
+    A failure leaves ``path`` as it was and no temporary file behind."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
+        write(tmp)
+        with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; follow the umask like open()
         os.replace(tmp, target)
