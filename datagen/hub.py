@@ -32,6 +32,7 @@ from schemas.manifest import (
     safe_relative_path,
     sha256_file,
 )
+from schemas.transfer import match_hf_url
 
 HF_CARD_NAME = "README.md"
 #: The Hub recommends commits of under 100 files.
@@ -40,10 +41,6 @@ COMMIT_FILES = 100
 FIGURES_FOLDER = "figures"
 NO_PARQUET_NOTE = (
     "no Parquet export: the Hub viewer will not show rows; run `datagen export --format parquet`"
-)
-_HF_TARGET = re.compile(
-    r"^hf://datasets/(?P<repo>[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*)"
-    r"(?:@(?P<revision>[^\s@]+))?/?$"
 )
 # Inline Markdown links and images: [text](target "title") and ![alt](<target>).
 _LINK = re.compile(
@@ -81,12 +78,12 @@ class HubResult:
 
 def parse_hf_target(target: str) -> tuple[str, str | None]:
     """``hf://datasets/ORG/NAME[@revision]`` -> (``ORG/NAME``, revision or None)."""
-    match = _HF_TARGET.match(target)
-    if not match:
+    parsed = match_hf_url(target)
+    if parsed is None:
         raise HubPublishError(
             f"bad Hugging Face target {target!r} (expected hf://datasets/ORG/NAME[@revision])"
         )
-    return match.group("repo"), match.group("revision")
+    return parsed
 
 
 def default_card() -> Path:

@@ -434,13 +434,20 @@ def resolve_source(source: str) -> tuple[str, dict[str, str]]:
     return source, {}
 
 
+def match_hf_url(url: str) -> tuple[str, str | None] | None:
+    """``hf://datasets/ORG/NAME[@revision]`` -> (``ORG/NAME``, revision or None); None for
+    any other text."""
+    match = _HF_SOURCE.match(url)
+    return None if match is None else (match.group("repo"), match.group("revision"))
+
+
 def _parse_hf_source(source: str) -> tuple[str, str | None]:
-    match = _HF_SOURCE.match(source)
-    if not match:
+    parsed = match_hf_url(source)
+    if parsed is None:
         raise DownloadError(
             f"bad Hugging Face source {source!r} (expected hf://datasets/ORG/NAME[@revision])"
         )
-    return match.group("repo"), match.group("revision")
+    return parsed
 
 
 def _known_fsspec_protocol(protocol: str) -> bool:
