@@ -326,7 +326,16 @@ def main(argv: list[str] | None = None) -> int:
     }
     threads = None if args.jobs == 1 else max(1, (os.cpu_count() or 1) // args.jobs)
 
-    def rung(model: str, tag: str, extra: list[str]) -> dict:
+    def train_and_evaluate(
+        model: str,
+        tag: str,
+        extra: list[str],
+        epochs: int,
+        steps: int | None,
+        splits: str,
+        tsp: bool,
+    ) -> dict:
+        """Train run ``tag`` (or finish it) and evaluate its checkpoint."""
         ckpt = train(
             profile,
             corpus,
@@ -334,22 +343,27 @@ def main(argv: list[str] | None = None) -> int:
             model,
             args.device,
             logs / f"train-{tag}.log",
-            profile.epochs,
-            profile.steps,
+            epochs,
+            steps,
             extra,
             threads,
         )
-        data = evaluate(
+        return evaluate(
             profile,
             corpus,
             out / "eval" / tag,
             logs / f"eval-{tag}.log",
             "model",
             ckpt,
-            eval_splits,
+            splits,
             args.device,
-            tsp=True,
+            tsp=tsp,
             threads=threads,
+        )
+
+    def rung(model: str, tag: str, extra: list[str]) -> dict:
+        data = train_and_evaluate(
+            model, tag, extra, profile.epochs, profile.steps, eval_splits, tsp=True
         )
         data["predictor"] = names[tag]
         return data
@@ -405,29 +419,14 @@ def main(argv: list[str] | None = None) -> int:
             return "ablation-" + "-".join(extra).replace("--", "").replace(".", "p")
 
         def ablation(tag: str, extra: list[str]) -> dict:
-            ckpt = train(
-                profile,
-                corpus,
-                out / "runs" / tag,
+            return train_and_evaluate(
                 "smsp",
-                args.device,
-                logs / f"train-{tag}.log",
+                tag,
+                extra,
                 profile.ablation_epochs,
                 profile.ablation_steps,
-                extra,
-                threads,
-            )
-            return evaluate(
-                profile,
-                corpus,
-                out / "eval" / tag,
-                logs / f"eval-{tag}.log",
-                "model",
-                ckpt,
                 "val,test",
-                args.device,
                 tsp=False,
-                threads=threads,
             )
 
         runs = {ablation_tag(extra): extra for _, settings in groups for _, extra in settings}
