@@ -9,8 +9,8 @@ is judged against seed noise (one episode of 8 is 12.5 points)::
     python benchmarks/bench_overfit.py [--steps 400] [--seeds 0 1 2] [--models smsp baseline]
         [--corpus DIR] [--jobs 2]
 
-``--jobs`` trains that many runs at once, one thread each. The figures of the README's
-learning section come from this script.
+``--jobs`` trains that many runs at once, one thread each. The figures of
+``docs/training.md`` ("Do the models learn?") come from this script.
 """
 
 from __future__ import annotations
