@@ -31,6 +31,7 @@ from typing import Any
 
 from datagen.episodes import GroupJob, GroupResult, episode_id, episode_path, run_group
 from schemas import __version__ as GENERATOR_VERSION
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import FileEntry, Manifest, save_manifest, sha256_file
 from schemas.splits import SPLIT_NAMES, split_spec
 
@@ -73,7 +74,7 @@ PRESET_TRAIN_LAYOUTS: dict[str, int] = {"v1": 100, "mini": 3, "cpu": 20}
 LOCK_NAME = ".build.lock"
 
 
-class BuildError(RuntimeError):
+class BuildError(WarehouseSTLError, RuntimeError):
     """A build cannot start or cannot finish."""
 
 

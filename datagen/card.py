@@ -14,6 +14,7 @@ from typing import Any
 
 from datagen.info import CorpusInfo, corpus_info
 from datagen.viewers import VIEWER_FILES
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import Manifest, load_manifest, write_atomic
 from schemas.splits import SPLIT_NAMES
 
@@ -27,7 +28,7 @@ _FRONT_MATTER = re.compile(r"\A---[ \t]*\r?\n(?P<yaml>.*?)^---[ \t]*(?:\r?\n|\Z)
 _TOP_LEVEL_KEY = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_-]*)[ \t]*:")
 
 
-class CardError(ValueError):
+class CardError(WarehouseSTLError, ValueError):
     """The card cannot be filled (markers missing, corpus unreadable)."""
 
 

@@ -12,6 +12,8 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from schemas.errors import WarehouseSTLError
+
 EXIT_USAGE = 2
 
 
@@ -22,7 +24,7 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-class CliError(Exception):
+class CliError(WarehouseSTLError):
     """A user error reported as one line on stderr with exit code 2."""
 
 

@@ -39,6 +39,7 @@ from datagen.parquet_columns import (
     shard_name,
 )
 from schemas.episode import Episode, read_episode
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import Shape
 from schemas.manifest import (
     FileEntry,
@@ -66,7 +67,7 @@ SOURCE_KEY = "warehouse_stl"
 _EXTENSIONS = {"jpeg": "jpg", "png": "png"}
 
 
-class ExportError(ValueError):
+class ExportError(WarehouseSTLError, ValueError):
     """The corpus cannot be exported as asked (unknown split, mixed cameras, bad options)."""
 
 

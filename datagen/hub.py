@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.card import card_for_corpus, hub_configs
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import (
     MANIFEST_NAME,
     Manifest,
@@ -50,7 +51,7 @@ _SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
 _TEMPLATE = Path(__file__).resolve().parent.parent / "DATASET_CARD.md"
 
 
-class HubPublishError(RuntimeError):
+class HubPublishError(WarehouseSTLError, RuntimeError):
     """The corpus cannot go to the Hub as asked (bad target, card, or a Hub refusal)."""
 
 

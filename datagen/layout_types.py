@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datagen.cameras import CameraModel, CameraRigConfig
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import Arena, Obstacle, Region
 
 FAMILIES: tuple[str, ...] = ("id", "ood1", "ood2", "ood3")
@@ -25,7 +26,7 @@ RGB = tuple[float, float, float]
 Range = tuple[float, float]
 
 
-class LayoutError(RuntimeError):
+class LayoutError(WarehouseSTLError, RuntimeError):
     """No valid layout could be drawn within the attempt budget."""
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.hub import HF_CARD_NAME, HubPublishError, parse_hf_target, publish_to_hub
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import (
     MANIFEST_NAME,
     Manifest,
@@ -48,7 +49,7 @@ _SHA256_METADATA = "sha256"  # S3 user metadata key (x-amz-meta-sha256)
 _MAX_PROBLEMS_SHOWN = 5
 
 
-class PublishError(RuntimeError):
+class PublishError(WarehouseSTLError, RuntimeError):
     """The corpus cannot be published as asked; ``problems`` lists what is wrong."""
 
     def __init__(self, message: str, problems: list[str] | None = None) -> None:

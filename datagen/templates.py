@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from schemas import stl
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import ObstacleField, wrap_angle
 from schemas.stl import SUBSETS, Formula
 
@@ -47,7 +48,7 @@ Pose = tuple[float, float, float]
 Binding = dict[Any, Any]
 
 
-class TemplateError(ValueError):
+class TemplateError(WarehouseSTLError, ValueError):
     """A template, pool or sampling request that cannot produce a task."""
 
 

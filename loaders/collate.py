@@ -43,6 +43,7 @@ import torch
 from torch.utils.data import get_worker_info
 
 from loaders.shm import INLINE_MAX_BYTES, WORKER_BLOCKS, WorkerBatch, memory_order
+from schemas.errors import WarehouseSTLError
 from schemas.stl import TOKEN_VOCAB, StlToken, token_id
 
 #: Keys stacked into one tensor (every item must give the same shape).
@@ -78,7 +79,7 @@ if TOKEN_VOCAB.get("<pad>") != PAD_ID or PAD_ID in [
     raise ImportError("schemas.stl.TOKEN_VOCAB must reserve id 0 for '<pad>' alone")
 
 
-class CollateError(ValueError):
+class CollateError(WarehouseSTLError, ValueError):
     """Items that cannot be batched together (different shapes, horizons or missing keys)."""
 
 

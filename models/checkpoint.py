@@ -17,13 +17,14 @@ import torch
 
 from models.config import RunConfig
 from models.smsp import SMSP, build_model
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import write_atomic_with
 
 #: Version of the checkpoint layout; files of another version are refused.
 CHECKPOINT_FORMAT = 2
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(WarehouseSTLError, RuntimeError):
     """A checkpoint that is missing, unreadable or of another format."""
 
 

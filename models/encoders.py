@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.config import ModelConfig
+from schemas.errors import WarehouseSTLError
 from schemas.stl import TOKEN_VOCAB
 
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -36,7 +37,7 @@ def pre_norm_encoder(d: int, heads: int, dropout: float, layers: int) -> nn.Tran
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
 
-class BackboneUnavailableError(RuntimeError):
+class BackboneUnavailableError(WarehouseSTLError, RuntimeError):
     """An optional pretrained backbone was asked for but cannot be built here."""
 
 

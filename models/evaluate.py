@@ -46,6 +46,7 @@ from schemas.certify import (
     certify_authors,
 )
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import write_atomic
 from schemas.splits import EVAL_SPLITS, split_index, split_spec
 
@@ -94,7 +95,7 @@ CRITERIA_DEFINITIONS: dict[str, dict[str, Any]] = {
 TSP_STATS: tuple[str, ...] = ("triggered", "repaired", "mean_displacement", "max_displacement")
 
 
-class EvalError(ValueError):
+class EvalError(WarehouseSTLError, ValueError):
     """Evaluation input that cannot be used (missing folder, unknown split, bad prediction)."""
 
 

@@ -23,12 +23,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import wrap_angle
 
 FloatArray = NDArray[np.float64]
 
 
-class PredictorError(ValueError):
+class PredictorError(WarehouseSTLError, ValueError):
     """A predictor that cannot be built or run (missing checkpoint, unknown name, ...)."""
 
 

@@ -37,6 +37,7 @@ from models.moe import FREE_BUCKET, RoutingInfo, batch_buckets
 from schemas import stl
 from schemas.certify import Certificate
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.errors import WarehouseSTLError
 from schemas.viz import (
     TIMELINE,
     camera_grid,
@@ -59,7 +60,7 @@ COLORS: dict[str, tuple[int, int, int]] = {
 }
 
 
-class RolloutError(ValueError):
+class RolloutError(WarehouseSTLError, ValueError):
     """A rollout that cannot run: missing or unreadable checkpoint or episode, bad input."""
 
 

@@ -41,6 +41,7 @@ from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
 from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import write_atomic
 
 METRIC_FIELDS = (
@@ -71,7 +72,7 @@ METRIC_FIELDS = (
 SCORE_FIELDS = ("success", "stl_ok", "collision_free", "feasible")
 
 
-class TrainingError(RuntimeError):
+class TrainingError(WarehouseSTLError, RuntimeError):
     """A run that cannot start or continue (bad data folder, mismatching checkpoint, ...)."""
 
 

@@ -5,3 +5,7 @@ downloads and reads the corpus never installs a simulator or a planner.
 """
 
 __version__ = "0.3.0"
+
+from schemas.errors import ConfigError, WarehouseSTLError
+
+__all__ = ["ConfigError", "WarehouseSTLError", "__version__"]

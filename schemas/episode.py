@@ -54,6 +54,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas import __version__, clouds, stl
 from schemas.certify import Certificate, certify
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import Arena, Obstacle, Region, Shape
 from schemas.proto import warehouse_stl_pb2 as pb
 from schemas.splits import SPLIT_NAMES
@@ -127,7 +128,7 @@ _OP_FOOTER, _OP_DATA_END = 0x02, 0x0F
 _ROTATION_TOLERANCE = 1e-6
 
 
-class CorruptEpisodeError(Exception):
+class CorruptEpisodeError(WarehouseSTLError):
     """An episode file is truncated, damaged, incomplete or of another format version."""
 
     def __init__(self, path: str | os.PathLike[str], reason: str) -> None:

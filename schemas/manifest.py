@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from schemas.errors import WarehouseSTLError
 from schemas.splits import SPLIT_NAMES
 
 MANIFEST_NAME = "manifest.json"
@@ -34,7 +35,7 @@ _SEGMENT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _HASH_BLOCK = 1 << 20
 
 
-class ManifestError(ValueError):
+class ManifestError(WarehouseSTLError, ValueError):
     """A manifest is malformed or unsafe."""
 
 

@@ -34,6 +34,7 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import Region
 
 FloatArray = NDArray[np.float64]
@@ -51,7 +52,7 @@ SUBSETS: tuple[str, ...] = ("single-F", "single-G", "only-AND", "only-OR", "and-
 _KEYWORDS = frozenset({"and", "or", "not", "in", "implies", "until"})
 
 
-class StlSyntaxError(ValueError):
+class StlSyntaxError(WarehouseSTLError, ValueError):
     """A formula text that is malformed or outside the STL fragment.
 
     ``position`` is the 0-based character offset of the offending token in ``text``;

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol
 
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import (
     MANIFEST_NAME,
     FileEntry,
@@ -77,7 +78,7 @@ _REFUSED_PROTOCOLS = frozenset({"ftp", "sftp", "ssh", "git", "github", "zip", "t
 _FSSPEC_HINT_PROTOCOLS = frozenset({"s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "memory"})
 
 
-class DownloadError(OSError):
+class DownloadError(WarehouseSTLError, OSError):
     """A download could not complete; ``failures`` maps each failed path to its reason."""
 
     def __init__(
