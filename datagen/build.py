@@ -31,7 +31,7 @@ from typing import Any
 
 from datagen.episodes import GroupJob, GroupResult, episode_id, episode_path, run_group
 from schemas import __version__ as GENERATOR_VERSION
-from schemas.errors import WarehouseSTLError
+from schemas.errors import ConfigError, WarehouseSTLError
 from schemas.manifest import FileEntry, Manifest, save_manifest, sha256_file
 from schemas.splits import SPLIT_NAMES, split_spec
 
@@ -110,41 +110,41 @@ class BuildConfig:
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r} (expected {', '.join(PRESETS)})")
+            raise ConfigError(f"unknown preset {self.preset!r} (expected {', '.join(PRESETS)})")
         for split in self.splits:
             split_spec(split)
         if not self.splits:
-            raise ValueError("no split to build")
+            raise ConfigError("no split to build")
         if self.episodes is not None and self.episodes < 1:
-            raise ValueError("--episodes must be at least 1")
+            raise ConfigError("--episodes must be at least 1")
         if self.seed < 0:
-            raise ValueError("--seed must be non-negative")
+            raise ConfigError("--seed must be non-negative")
         if not 1 <= self.views <= 16:
-            raise ValueError("--views must be in 1..16")
+            raise ConfigError("--views must be in 1..16")
         if not (32 <= self.height <= 4096 and 32 <= self.width <= 4096):
-            raise ValueError("image size must be within 32..4096 pixels")
+            raise ConfigError("image size must be within 32..4096 pixels")
         if self.frame_stride < 1:
-            raise ValueError("--frame-stride must be at least 1")
+            raise ConfigError("--frame-stride must be at least 1")
         if self.episodes_per_layout < 1:
-            raise ValueError("episodes per layout must be at least 1")
+            raise ConfigError("episodes per layout must be at least 1")
         if self.train_layouts is not None:
             self._check_train_layouts(self.train_layouts)
         if self.image_format not in ("jpeg", "png"):
-            raise ValueError("image format must be 'jpeg' or 'png'")
+            raise ConfigError("image format must be 'jpeg' or 'png'")
         if not 1 <= self.jpeg_quality <= 100:
-            raise ValueError("JPEG quality must be in 1..100")
+            raise ConfigError("JPEG quality must be in 1..100")
         if self.workers < 1:
-            raise ValueError("--workers must be at least 1")
+            raise ConfigError("--workers must be at least 1")
         if self.max_attempts < 1:
-            raise ValueError("max attempts must be at least 1")
+            raise ConfigError("max attempts must be at least 1")
 
     def _check_train_layouts(self, n: int) -> None:
         if n < 1:
-            raise ValueError(f"--train-layouts must be at least 1, got {n}")
+            raise ConfigError(f"--train-layouts must be at least 1, got {n}")
         blocks = self.train_blocks
         if n > blocks:
             n_train, per = self.count("train"), self.episodes_per_layout
-            raise ValueError(
+            raise ConfigError(
                 f"--train-layouts {n} is more than {n_train} train episode(s) fill at "
                 f"{per} per layout (at most {blocks}); lower it, or --episodes-per-layout"
             )

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from schemas.errors import ConfigError
+
 if TYPE_CHECKING:
     from schemas.geometry import Arena
 
@@ -140,19 +142,19 @@ class CameraRigConfig:
 
     def __post_init__(self) -> None:
         if not 1 <= self.num_cameras <= 16:
-            raise ValueError(f"num_cameras must be in 1..16, got {self.num_cameras}")
+            raise ConfigError(f"num_cameras must be in 1..16, got {self.num_cameras}")
         if self.width < 8 or self.height < 8:
-            raise ValueError("image width and height must be at least 8 pixels")
+            raise ConfigError("image width and height must be at least 8 pixels")
         if not 10.0 <= self.fov_v_deg <= 120.0:
-            raise ValueError(f"fov_v_deg must be in [10, 120], got {self.fov_v_deg}")
+            raise ConfigError(f"fov_v_deg must be in [10, 120], got {self.fov_v_deg}")
         if not 3.0 <= self.mount_height < self.far:
-            raise ValueError("mount_height must be at least 3 m and below the far plane")
+            raise ConfigError("mount_height must be at least 3 m and below the far plane")
         if not all(0.0 <= f <= 1.0 for f in self.spread) or len(self.spread) != 2:
-            raise ValueError(f"spread must be two fractions in [0, 1], got {self.spread}")
+            raise ConfigError(f"spread must be two fractions in [0, 1], got {self.spread}")
         if self.position_jitter < 0 or not 0 <= self.angle_jitter_deg <= 15:
-            raise ValueError("jitters must be non-negative (angles at most 15°)")
+            raise ConfigError("jitters must be non-negative (angles at most 15°)")
         if not 0 < self.near < self.mount_height - 3.0:
-            raise ValueError("near must be positive and well below the mount height")
+            raise ConfigError("near must be positive and well below the mount height")
 
 
 def intrinsics(width: int, height: int, fov_v_deg: float) -> np.ndarray:

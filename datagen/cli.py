@@ -1,7 +1,8 @@
 """The ``datagen`` command line: one subcommand per verb, each a thin wrapper over the library.
 
-A verb is a pair of functions: ``_add_<verb>(subparsers)`` declares its arguments and sets
-``run=_run_<verb>``; list the adder in ``VERBS``.
+A verb is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its arguments and
+sets ``run=run_<verb>``; list the adder in :func:`verbs`. :func:`schemas.cli.run_command` runs
+the verb and prints a project error as one line.
 """
 
 from __future__ import annotations
@@ -12,12 +13,13 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from schemas.cli import EXIT_ERROR, ArgumentParser, add_quiet_argument, run_command
 from schemas.errors import WarehouseSTLError
 
-EXIT_USAGE = 2
+EXIT_USAGE = EXIT_ERROR
 
 
-class _Parser(argparse.ArgumentParser):
+class _Parser(ArgumentParser):
     """An argument parser whose errors are one line on stderr and exit code 2."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
@@ -40,7 +42,8 @@ def _writable_file(path: str) -> Path:
     return out
 
 
-def _add_layout(sub: argparse._SubParsersAction) -> None:
+def add_layout_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``datagen layout``."""
     from datagen.layouts import FAMILIES
 
     p = sub.add_parser("layout", help="generate one layout and write a preview PNG")
@@ -49,10 +52,12 @@ def _add_layout(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="preview PNG path")
     p.add_argument("--cameras", type=int, default=4, help="number of ceiling cameras")
     p.add_argument("--glb", default=None, help="also export the 3-D scene as GLB to this path")
-    p.set_defaults(run=_run_layout)
+    p.set_defaults(run=run_layout)
+    return p
 
 
-def _run_layout(args: argparse.Namespace) -> int:
+def run_layout(args: argparse.Namespace) -> int:
+    """Write a layout's preview PNG (and GLB)."""
     from dataclasses import replace
 
     from datagen.assets import export_glb
@@ -74,7 +79,8 @@ def _run_layout(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_build(sub: argparse._SubParsersAction) -> None:
+def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``datagen build``."""
     from datagen.build import PRESETS
     from schemas.splits import SPLIT_NAMES
 
@@ -83,13 +89,13 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
         "--split",
         default="all",
         choices=[*SPLIT_NAMES, "all"],
-        help="split to build (default: all)",
+        help="split to build",
     )
     p.add_argument(
         "--preset",
         default="v1",
         choices=sorted(PRESETS),
-        help="episode counts per split (default: v1)",
+        help="episode counts per split",
     )
     p.add_argument(
         "--episodes",
@@ -97,36 +103,36 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="episodes per requested split (overrides the preset)",
     )
-    p.add_argument("--out", default="corpus", help="corpus folder (default: ./corpus)")
-    p.add_argument("--seed", type=int, default=0, help="build seed (default: 0)")
+    p.add_argument("--out", default="corpus", help="corpus folder")
+    p.add_argument("--seed", type=int, default=0, help="build seed")
     p.add_argument(
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
-        help="worker processes (default: all cores)",
+        help="worker processes",
     )
     p.add_argument(
         "--executor",
         default="local",
         choices=["local", "ray"],
-        help="run groups in local processes or on Ray (default: local)",
+        help="run groups in local processes or on Ray",
     )
     p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
-    p.add_argument("--views", type=int, default=4, help="ceiling cameras (default: 4)")
-    p.add_argument("--height", type=int, default=480, help="image height (default: 480)")
-    p.add_argument("--width", type=int, default=720, help="image width (default: 720)")
+    p.add_argument("--views", type=int, default=4, help="ceiling cameras")
+    p.add_argument("--height", type=int, default=480, help="image height")
+    p.add_argument("--width", type=int, default=720, help="image width")
     p.add_argument(
         "--frame-stride",
         type=int,
         default=10,
-        help="log the stream with the robot every N steps (default: 10)",
+        help="log the stream with the robot every N steps",
     )
     p.add_argument(
         "--episodes-per-layout",
         type=int,
         default=8,
         help="consecutive episodes on one layout; ood0-ood3 draw a new layout for each such "
-        "block, train/val/test cycle the blocks through the training layouts (default: 8)",
+        "block, train/val/test cycle the blocks through the training layouts",
     )
     p.add_argument(
         "--train-layouts",
@@ -136,12 +142,16 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
         help="distinct training layouts, shared by train, val and test (default: the "
         "preset's, at most one per block of train episodes)",
     )
-    p.add_argument("--image-format", default="jpeg", choices=["jpeg", "png"])
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(run=_run_build)
+    p.add_argument(
+        "--image-format", default="jpeg", choices=["jpeg", "png"], help="compressed images"
+    )
+    add_quiet_argument(p)
+    p.set_defaults(run=run_build)
+    return p
 
 
-def _run_build(args: argparse.Namespace) -> int:
+def run_build(args: argparse.Namespace) -> int:
+    """Build the requested splits; exit 1 when an episode failed."""
     from datagen.build import BuildConfig, Executor, build
     from schemas.splits import SPLIT_NAMES
 
@@ -176,15 +186,18 @@ def _run_build(args: argparse.Namespace) -> int:
     return 1 if report.failed else 0
 
 
-def _add_verify(sub: argparse._SubParsersAction) -> None:
+def add_verify_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``datagen verify``."""
     p = sub.add_parser("verify", help="check a corpus: files, episodes, certificates, splits")
     p.add_argument("dir", help="corpus folder")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(run=_run_verify)
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
+    add_quiet_argument(p)
+    p.set_defaults(run=run_verify)
+    return p
 
 
-def _run_verify(args: argparse.Namespace) -> int:
+def run_verify(args: argparse.Namespace) -> int:
+    """Print the verification report; exit 1 when the corpus has a problem."""
     from datagen.verify import verify_corpus
 
     report = verify_corpus(args.dir, workers=args.workers, progress=not args.quiet)
@@ -192,14 +205,17 @@ def _run_verify(args: argparse.Namespace) -> int:
     return 0 if report.ok else 1
 
 
-def _add_info(sub: argparse._SubParsersAction) -> None:
+def add_info_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``datagen info``."""
     p = sub.add_parser("info", help="counts, bytes, robustness and path statistics")
     p.add_argument("dir", help="corpus folder")
     p.add_argument("--json", action="store_true", help="print JSON instead of tables")
-    p.set_defaults(run=_run_info)
+    p.set_defaults(run=run_info)
+    return p
 
 
-def _run_info(args: argparse.Namespace) -> int:
+def run_info(args: argparse.Namespace) -> int:
+    """Print the corpus statistics."""
     import json
 
     from datagen.info import corpus_info
@@ -209,14 +225,17 @@ def _run_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_view(sub: argparse._SubParsersAction) -> None:
+def add_view_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``datagen view``."""
     p = sub.add_parser("view", help="show an episode in Rerun")
     p.add_argument("episode", help="episode .mcap file")
     p.add_argument("--save", default=None, help="write an .rrd recording instead of viewing")
-    p.set_defaults(run=_run_view)
+    p.set_defaults(run=run_view)
+    return p
 
 
-def _run_view(args: argparse.Namespace) -> int:
+def run_view(args: argparse.Namespace) -> int:
+    """Show an episode in Rerun, or save its recording."""
     from datagen.view import view_episode
 
     if not Path(args.episode).is_file():
@@ -228,7 +247,8 @@ def _run_view(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_card(sub: argparse._SubParsersAction) -> None:
+def add_card_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``datagen card``."""
     p = sub.add_parser("card", help="fill the statistics section of the dataset card")
     p.add_argument("dir", help="corpus folder")
     p.add_argument("--card", default="DATASET_CARD.md", help="card to update")
@@ -238,10 +258,12 @@ def _add_card(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also set the YAML size_categories and configs from this corpus",
     )
-    p.set_defaults(run=_run_card)
+    p.set_defaults(run=run_card)
+    return p
 
 
-def _run_card(args: argparse.Namespace) -> int:
+def run_card(args: argparse.Namespace) -> int:
+    """Fill the dataset card from a corpus."""
     from datagen.card import fill_card
 
     path = fill_card(args.dir, args.card, args.recipe, set_size=args.set_size)
@@ -249,35 +271,29 @@ def _run_card(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_export(sub: argparse._SubParsersAction) -> None:
-    from datagen.export import register_cli
+def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentParser]]:
+    """The adders of every verb, in the order of ``datagen --help``."""
+    from datagen.export import add_export_parser
+    from datagen.publish import add_download_parser, add_publish_parser
 
-    register_cli(sub)
-
-
-def _add_transfer(sub: argparse._SubParsersAction) -> None:
-    from datagen.publish import register_cli
-
-    register_cli(sub)
-
-
-VERBS: list[Callable[[argparse._SubParsersAction], None]] = [
-    _add_layout,
-    _add_build,
-    _add_verify,
-    _add_info,
-    _add_view,
-    _add_card,
-    _add_export,
-    _add_transfer,
-]
+    return [
+        add_layout_parser,
+        add_build_parser,
+        add_verify_parser,
+        add_info_parser,
+        add_view_parser,
+        add_card_parser,
+        add_export_parser,
+        add_publish_parser,
+        add_download_parser,
+    ]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``datagen`` parser with every verb registered."""
     parser = _Parser(prog="datagen", description="WarehouseSTL corpus generator")
     sub = parser.add_subparsers(dest="verb", required=True, parser_class=_Parser)
-    for add in VERBS:
+    for add in verbs():
         add(sub)
     return parser
 
@@ -289,13 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
-    from schemas.episode import CorruptEpisodeError
-
-    try:
-        return int(args.run(args))
-    except (CliError, CorruptEpisodeError, ValueError, OSError, RuntimeError) as exc:
-        print(f"datagen {args.verb}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_command(f"{parser.prog} {args.verb}", args.run, args)
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ from datagen.roadmap import (
 from datagen.templates import TaskSpec
 from schemas import stl
 from schemas.certify import MIN_EXPERT_ROBUSTNESS, Certificate, certify
+from schemas.errors import ConfigError
 from schemas.geometry import ObstacleField, Region, wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -105,13 +106,13 @@ class ExpertConfig:
 
     def __post_init__(self) -> None:
         if not self.grid_resolution > 0:
-            raise ValueError(f"grid_resolution must be positive, got {self.grid_resolution}")
+            raise ConfigError(f"grid_resolution must be positive, got {self.grid_resolution}")
         if self.clearance_margin < 0 or self.target_margin < 0:
-            raise ValueError("clearance margins must be non-negative")
+            raise ConfigError("clearance margins must be non-negative")
         if not (0 < self.speed_fraction <= 1 and 0 < self.turn_fraction <= 1):
-            raise ValueError("speed_fraction and turn_fraction must be in (0, 1]")
+            raise ConfigError("speed_fraction and turn_fraction must be in (0, 1]")
         if self.min_depth <= 0:
-            raise ValueError(f"min_depth must be positive, got {self.min_depth}")
+            raise ConfigError(f"min_depth must be positive, got {self.min_depth}")
         if (
             min(
                 self.max_iterations,
@@ -122,13 +123,13 @@ class ExpertConfig:
             )
             < 1
         ):
-            raise ValueError(
+            raise ConfigError(
                 "iteration, attempt, alternative, order and candidate caps must be >= 1"
             )
         if self.min_robustness <= 0:
-            raise ValueError(f"min_robustness must be positive, got {self.min_robustness}")
+            raise ConfigError(f"min_robustness must be positive, got {self.min_robustness}")
         if not self.preferred_clearance >= 0:
-            raise ValueError(
+            raise ConfigError(
                 f"preferred_clearance must be non-negative, got {self.preferred_clearance}"
             )
         fallbacks = tuple(float(c) for c in self.clearance_fallbacks)
@@ -136,7 +137,7 @@ class ExpertConfig:
         if any(not c >= 0 for c in fallbacks) or any(
             a <= b for a, b in itertools.pairwise(fallbacks)
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"clearance_fallbacks must be non-negative and decreasing, got {fallbacks}"
             )
 

@@ -38,6 +38,7 @@ from datagen.parquet_columns import (
     shard_entries,
     shard_name,
 )
+from schemas.cli import add_quiet_argument
 from schemas.episode import Episode, read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.geometry import Shape
@@ -489,7 +490,8 @@ def _split_list(text: str) -> list[str]:
     return [s.strip() for s in text.split(",") if s.strip()]
 
 
-def _run_export(args: argparse.Namespace) -> int:
+def run_export(args: argparse.Namespace) -> int:
+    """Write the Parquet shards and ``croissant.json``, or only ``croissant.json``."""
     try:
         import pyarrow  # noqa: F401
     except ImportError:
@@ -512,8 +514,8 @@ def _run_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_cli(subparsers: Any) -> None:
-    """Add ``export`` to the ``datagen`` CLI."""
+def add_export_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``datagen export``."""
     p = subparsers.add_parser(
         "export", help="export a corpus as Parquet shards (datasets, the Hub viewer) + Croissant"
     )
@@ -523,7 +525,7 @@ def register_cli(subparsers: Any) -> None:
         default="parquet",
         choices=[*EXPORT_FORMATS, "croissant"],
         help="parquet: the shards and croissant.json; croissant: only croissant.json, for the "
-        "shards the manifest lists (default: parquet)",
+        "shards the manifest lists",
     )
     p.add_argument(
         "--out", type=Path, default=None, help=f"folder of the shards (default: DIR/{DATA_DIR})"
@@ -534,7 +536,8 @@ def register_cli(subparsers: Any) -> None:
         type=int,
         default=DEFAULT_SHARD_ROWS,
         metavar="ROWS",
-        help=f"episodes per shard (default: {DEFAULT_SHARD_ROWS})",
+        help="episodes per shard",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(run=_run_export)
+    add_quiet_argument(p)
+    p.set_defaults(run=run_export)
+    return p

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datagen.cameras import CameraModel, CameraRigConfig
-from schemas.errors import WarehouseSTLError
+from schemas.errors import ConfigError, WarehouseSTLError
 from schemas.geometry import Arena, Obstacle, Region
 
 FAMILIES: tuple[str, ...] = ("id", "ood1", "ood2", "ood3")
@@ -66,11 +66,11 @@ class LayoutConfig:
 
     def __post_init__(self) -> None:
         if not (len(self.arena_size) == 2 and min(self.arena_size) >= 8.0):
-            raise ValueError(f"arena_size must be two extents >= 8 m, got {self.arena_size}")
+            raise ConfigError(f"arena_size must be two extents >= 8 m, got {self.arena_size}")
         if not 0.0 < self.robot_radius < 1.0:
-            raise ValueError(f"robot_radius must be in (0, 1) m, got {self.robot_radius}")
+            raise ConfigError(f"robot_radius must be in (0, 1) m, got {self.robot_radius}")
         if self.zone_margin < 0.0 or self.zone_gap < 0.0:
-            raise ValueError("zone_margin and zone_gap must be non-negative")
+            raise ConfigError("zone_margin and zone_gap must be non-negative")
         for name in (
             "circle_radius",
             "square_side",
@@ -88,19 +88,19 @@ class LayoutConfig:
         _check_range("rotated_length", self.rotated_length, lo=LONG_RACK_M + 1.0)
         _check_range("island_length", self.island_length, lo=0.5)
         if self.island_length[1] >= LONG_RACK_M:
-            raise ValueError(f"island_length must stay below {LONG_RACK_M} m")
+            raise ConfigError(f"island_length must stay below {LONG_RACK_M} m")
         if self.circle_radius[0] < 0.7 or self.square_side[0] < 1.4 or self.rect_short[0] < 1.4:
-            raise ValueError("zones must be at least 0.7 m in radius / half-side")
+            raise ConfigError("zones must be at least 0.7 m in radius / half-side")
         if self.rect_short[1] >= self.rect_long[0]:
-            raise ValueError("rect_short must stay below rect_long so that zone D is not square")
+            raise ConfigError("rect_short must stay below rect_long so that zone D is not square")
         if not 0 <= self.pallets[0] <= self.pallets[1]:
-            raise ValueError(f"pallets must be a (min, max) count range, got {self.pallets}")
+            raise ConfigError(f"pallets must be a (min, max) count range, got {self.pallets}")
         if not 0.02 <= self.grid_cell <= 0.25 or not 0.05 <= self.coverage_cell <= 1.0:
-            raise ValueError("grid_cell must be in [0.02, 0.25] and coverage_cell in [0.05, 1]")
+            raise ConfigError("grid_cell must be in [0.02, 0.25] and coverage_cell in [0.05, 1]")
         if self.max_attempts < 1 or self.zone_attempts < 1:
-            raise ValueError("max_attempts and zone_attempts must be >= 1")
+            raise ConfigError("max_attempts and zone_attempts must be >= 1")
         if self.coverage not in ("geometric", "rendered"):
-            raise ValueError(f"coverage must be 'geometric' or 'rendered', got {self.coverage!r}")
+            raise ConfigError(f"coverage must be 'geometric' or 'rendered', got {self.coverage!r}")
 
 
 @dataclass(frozen=True)

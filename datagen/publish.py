@@ -9,7 +9,8 @@ same command again finishes an interrupted publish. On S3 each object carries it
 ``x-amz-meta-sha256``, so a rerun compares content, not only sizes. ``manifest.json`` goes
 last: a target that holds a manifest holds the whole corpus.
 
-Also home of the ``datagen publish`` and ``datagen download`` verbs (:func:`register_cli`).
+Also home of the ``datagen publish`` and ``datagen download`` verbs (:func:`add_publish_parser`,
+:func:`add_download_parser`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ import base64
 import hashlib
 import os
 import re
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.hub import HF_CARD_NAME, HubPublishError, parse_hf_target, publish_to_hub
+from schemas.cli import add_quiet_argument
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import (
     MANIFEST_NAME,
@@ -38,7 +39,7 @@ from schemas.manifest import (
     resolve_inside,
     sha256_file,
 )
-from schemas.transfer import DEFAULT_SOURCE, DownloadError, default_target, download
+from schemas.transfer import add_download_arguments, default_target, download
 
 CARD_NAME = "DATASET_CARD.md"
 _CHUNK = 1 << 20
@@ -377,57 +378,52 @@ def publish(
 
 # --------------------------------------------------------------------------- CLI
 
-_CLI_ERRORS = (PublishError, ManifestError, DownloadError, OSError, ValueError)
-
 __all__ = [
     "CARD_NAME",
     "HF_CARD_NAME",
     "PublishError",
     "PublishReport",
+    "add_download_parser",
+    "add_publish_parser",
     "check_corpus_files",
     "parse_hf_target",
     "publish",
-    "register_cli",
+    "run_download",
+    "run_publish",
 ]
 
 
-def _cmd_publish(args: argparse.Namespace) -> int:
-    try:
-        report = publish(
-            args.dir,
-            args.to,
-            verify=not args.no_verify,
-            deep=not args.files_only,
-            progress=not args.quiet,
-            card=args.card,
-            tag=args.tag,
-        )
-    except _CLI_ERRORS as exc:
-        print(f"datagen publish: error: {exc}", file=sys.stderr)
-        return 2
+def run_publish(args: argparse.Namespace) -> int:
+    """Publish a corpus and print what was sent."""
+    report = publish(
+        args.dir,
+        args.to,
+        verify=not args.no_verify,
+        deep=not args.files_only,
+        progress=not args.quiet,
+        card=args.card,
+        tag=args.tag,
+    )
     print("\n".join(report.lines()))
     return 0
 
 
-def _cmd_download(args: argparse.Namespace) -> int:
-    try:
-        report = download(
-            args.source,
-            args.to or default_target(args.source),
-            splits=args.splits,
-            workers=args.workers,
-            retries=args.retries,
-            progress=not args.quiet,
-        )
-    except _CLI_ERRORS as exc:
-        print(f"datagen download: error: {exc}", file=sys.stderr)
-        return 2
+def run_download(args: argparse.Namespace) -> int:
+    """Download (or complete) a published corpus and print a summary line."""
+    report = download(
+        args.source,
+        args.to or default_target(args.source),
+        splits=args.splits,
+        workers=args.workers,
+        retries=args.retries,
+        progress=not args.quiet,
+    )
     print(report.summary())
     return 0
 
 
-def register_cli(subparsers: Any) -> None:
-    """Add ``publish`` and ``download`` to the ``datagen`` CLI; handlers return an exit code."""
+def add_publish_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``datagen publish``."""
     pub = subparsers.add_parser(
         "publish", help="publish a corpus to a folder, an fsspec URL or hf://datasets/ORG/NAME"
     )
@@ -449,26 +445,14 @@ def register_cli(subparsers: Any) -> None:
     pub.add_argument(
         "--tag", default=None, help="hf:// only: release tag (default: v<generator version>)"
     )
-    pub.add_argument("--quiet", action="store_true", help="no progress bar")
-    pub.set_defaults(run=_cmd_publish)
+    add_quiet_argument(pub)
+    pub.set_defaults(run=run_publish)
+    return pub
 
+
+def add_download_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``datagen download``."""
     dl = subparsers.add_parser("download", help="download (or complete) a published corpus")
-    dl.add_argument(
-        "source",
-        nargs="?",
-        default=DEFAULT_SOURCE,
-        help=f"folder, http(s):// or s3:// URL, or hf:// ({DEFAULT_SOURCE})",
-    )
-    dl.add_argument(
-        "--split",
-        dest="splits",
-        action="extend",
-        nargs="+",
-        metavar="SPLIT",
-        help="split(s) to fetch (default: all)",
-    )
-    dl.add_argument("--to", default=None, help="target folder (default: the source's name)")
-    dl.add_argument("--workers", type=int, default=4, help="parallel transfers")
-    dl.add_argument("--retries", type=int, default=3, help="tries per file after the first")
-    dl.add_argument("--quiet", action="store_true", help="no progress bar")
-    dl.set_defaults(run=_cmd_download)
+    add_download_arguments(dl)
+    dl.set_defaults(run=run_download)
+    return dl

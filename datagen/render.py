@@ -26,6 +26,7 @@ import trimesh
 
 from datagen import assets
 from datagen.cameras import CameraModel
+from schemas.errors import ConfigError
 from schemas.manifest import write_atomic
 
 if TYPE_CHECKING:
@@ -62,7 +63,7 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         if not self.light_distance > 0:
-            raise ValueError("light_distance must be positive")
+            raise ConfigError("light_distance must be positive")
 
 
 def _flat(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from schemas.cli import HelpFormatter, run_command
 from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
 from schemas.transfer import (
     DEFAULT_SOURCE,
     DownloadError,
     DownloadReport,
+    add_download_arguments,
     default_target,
     download,
     resolve_source,
@@ -80,28 +81,23 @@ def _complete(root: Path, splits: Sequence[str], verify: bool) -> bool:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: download SOURCE into a folder; one summary line, exit 2 on errors."""
     parser = argparse.ArgumentParser(
-        prog="python -m loaders.download", description="Download the WarehouseSTL corpus."
+        prog="python -m loaders.download",
+        description="Download the WarehouseSTL corpus.",
+        formatter_class=HelpFormatter,
     )
-    parser.add_argument("source", nargs="?", default=DEFAULT_SOURCE, help="folder, URL or hf://")
-    parser.add_argument("--split", dest="splits", action="extend", nargs="+", metavar="SPLIT")
-    parser.add_argument("--to", default=None, help="target folder (default: source name)")
-    parser.add_argument("--workers", type=int, default=4)
-    parser.add_argument("--retries", type=int, default=3)
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
-    to = args.to or default_target(args.source)
-    try:
-        report = download(
-            args.source,
-            to,
-            splits=args.splits,
-            workers=args.workers,
-            retries=args.retries,
-            progress=not args.no_progress,
-        )
-    except (ManifestError, DownloadError, OSError, ValueError) as exc:
-        print(f"download: error: {exc}", file=sys.stderr)
-        return 2
+    add_download_arguments(parser)
+    return run_command("download", _run, parser.parse_args(argv))
+
+
+def _run(args: argparse.Namespace) -> int:
+    report = download(
+        args.source,
+        args.to or default_target(args.source),
+        splits=args.splits,
+        workers=args.workers,
+        retries=args.retries,
+        progress=not args.quiet,
+    )
     print(report.summary())
     return 0
 

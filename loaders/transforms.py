@@ -13,6 +13,7 @@ from typing import Any
 import torch
 
 from loaders.stats import Normalization
+from schemas.errors import ConfigError
 
 Item = dict[str, Any]
 #: Standard deviations below this are treated as this, so constant components stay finite.
@@ -47,9 +48,9 @@ class ImagesToFloat:
 
     def __post_init__(self) -> None:
         if len(self.mean) != 3 or len(self.std) != 3:
-            raise ValueError("mean and std need one value per RGB channel")
+            raise ConfigError("mean and std need one value per RGB channel")
         if min(self.std) <= 0:
-            raise ValueError(f"std must be positive, got {tuple(self.std)}")
+            raise ConfigError(f"std must be positive, got {tuple(self.std)}")
 
     def __call__(self, item: Item) -> Item:
         std = torch.tensor(self.std, dtype=torch.float32).view(3, 1, 1)

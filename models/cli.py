@@ -1,7 +1,8 @@
 """The ``smsp`` command line: ``smsp train ...`` (one sub-command per verb).
 
-A verb is a pair (``add_arguments(parser)``, ``run(args) -> int``) registered in
-:data:`VERBS`; adding one is a few lines.
+A verb is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its arguments and
+sets ``run=run_<verb>``; list the adder in :func:`verbs`. :func:`schemas.cli.run_command` runs
+the verb and prints a project error as one line.
 """
 
 from __future__ import annotations
@@ -9,18 +10,20 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from models.config import DECODINGS, ENCODERS, PRESETS, get_config
 from models.smsp import MODEL_NAMES
+from schemas.cli import ArgumentParser, add_quiet_argument, run_command
 
-Verb = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 
-
-def _add_train(p: argparse.ArgumentParser) -> None:
+def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``smsp train``."""
+    p = subparsers.add_parser("train", help="train S-MSP or the baseline on a corpus")
     p.add_argument("--model", choices=MODEL_NAMES, default="smsp", help="S-MSP or the baseline")
     p.add_argument("--data", required=True, help="corpus folder (with train/ and optional val/)")
     p.add_argument("--config", choices=sorted(PRESETS), default="tiny", help="preset")
-    p.add_argument("--out", default=None, help="run folder (default runs/<model>-<config>)")
+    p.add_argument("--out", default=None, help="run folder (default: runs/<model>-<config>)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps")
     p.add_argument("--epochs", type=int, default=None, help="epochs of the schedule")
     p.add_argument("--batch-size", type=int, default=None, help="episodes per step per process")
@@ -47,12 +50,14 @@ def _add_train(p: argparse.ArgumentParser) -> None:
         help="autoregressive (the paper's: each step fed the previous pose) or parallel "
         "(all steps at once from the start pose)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_quiet_argument(p)
     p.add_argument(
         "--skip-unreadable",
         action="store_true",
         help="train without episodes that cannot be read (counted), instead of stopping",
     )
+    p.set_defaults(run=run_train)
+    return p
 
 
 def _image_size(text: str) -> tuple[int, int]:
@@ -63,7 +68,7 @@ def _image_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def _run_train(args: argparse.Namespace) -> int:
+def run_train(args: argparse.Namespace) -> int:
     """Train S-MSP or the baseline on a corpus."""
     from models.train import train
 
@@ -92,7 +97,7 @@ def _run_train(args: argparse.Namespace) -> int:
         run_dir=args.out,
         device=args.device,
         resume=args.resume,
-        progress=not args.no_progress,
+        progress=not args.quiet,
         skip_unreadable=args.skip_unreadable,
     )
     unit = " %" if result.selected_on.endswith("success") else ""
@@ -106,86 +111,35 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_eval(p: argparse.ArgumentParser) -> None:
-    from models.evaluate import add_eval_arguments
+def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
+    """The adders of every verb, in the order of ``smsp --help``."""
+    from models.evaluate import add_eval_parser
+    from models.predictions import add_predict_parser
+    from models.rollout import add_rollout_parser
 
-    add_eval_arguments(p)
-
-
-def _run_eval(args: argparse.Namespace) -> int:
-    """Success rates per split and subset (the paper's Table I)."""
-    from models.evaluate import run_eval
-
-    return run_eval(args)
+    return [add_train_parser, add_eval_parser, add_predict_parser, add_rollout_parser]
 
 
-def _add_rollout(p: argparse.ArgumentParser) -> None:
-    from models.rollout import add_rollout_arguments
-
-    add_rollout_arguments(p)
-
-
-def _run_rollout(args: argparse.Namespace) -> int:
-    """One episode's expert, prediction and TSP repair in Rerun."""
-    from models.rollout import run_rollout
-
-    return run_rollout(args)
+def build_parser() -> argparse.ArgumentParser:
+    """The ``smsp`` parser with every verb registered."""
+    parser = ArgumentParser(prog="smsp", description="S-MSP planner tools")
+    sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
+    for add in verbs():
+        add(sub)
+    return parser
 
 
-def _add_predict(p: argparse.ArgumentParser) -> None:
-    from models.predictions import add_predict_arguments
-
-    add_predict_arguments(p)
-
-
-def _run_predict(args: argparse.Namespace) -> int:
-    """Write a predictor's trajectories as a predictions file for smsp eval --predictions."""
-    from models.predictions import run_predict
-
-    return run_predict(args)
-
-
-VERBS: list[Verb] = [
-    ("train", _add_train, _run_train),
-    ("eval", _add_eval, _run_eval),
-    ("predict", _add_predict, _run_predict),
-    ("rollout", _add_rollout, _run_rollout),
-]
+def _worker_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is a DataLoader worker's CorruptEpisodeError: it comes back as a
+    RuntimeError holding the worker's traceback, whose last line is the error itself."""
+    return isinstance(exc, RuntimeError) and "CorruptEpisodeError" in str(exc)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``smsp`` console script."""
-    parser = argparse.ArgumentParser(prog="smsp", description="S-MSP planner tools")
-    sub = parser.add_subparsers(dest="verb", required=True)
-    runners = {}
-    for name, add, run in VERBS:
-        add(sub.add_parser(name, help=(run.__doc__ or name).strip().splitlines()[0]))
-        runners[name] = run
+    parser = build_parser()
     args = parser.parse_args(argv)
-    from models.checkpoint import CheckpointError
-    from models.train import TrainingError
-    from schemas.episode import CorruptEpisodeError
-
-    try:
-        return runners[args.verb](args)
-    except (TrainingError, CheckpointError, CorruptEpisodeError, ValueError, OSError) as exc:
-        print(f"smsp {args.verb}: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
-    except RuntimeError as exc:
-        if "CorruptEpisodeError" not in str(exc):
-            raise
-        # A DataLoader worker's error comes back as a RuntimeError holding its traceback,
-        # whose last line is the error itself.
-        print(f"smsp {args.verb}: error: {_one_line(exc)}", file=sys.stderr)
-        return 2
-
-
-def _one_line(exc: BaseException) -> str:
-    """The message of ``exc`` on one line: its last line when it holds a traceback."""
-    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
-    if len(lines) <= 1:
-        return lines[0] if lines else type(exc).__name__
-    return lines[-1].removeprefix("schemas.episode.CorruptEpisodeError: ")
+    return run_command(f"smsp {args.verb}", args.run, args, user_errors=_worker_error)
 
 
 if __name__ == "__main__":

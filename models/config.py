@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from schemas.errors import ConfigError
+
 BACKBONES = ("cnn", "swin")
 ENCODERS = ("images", "geometry")
 TEXT_ENCODERS = ("char", "hf")
@@ -26,20 +28,20 @@ def _positive(obj: object, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
         if isinstance(value, bool) or not value > 0:
-            raise ValueError(f"{type(obj).__name__}.{name} must be positive, got {value!r}")
+            raise ConfigError(f"{type(obj).__name__}.{name} must be positive, got {value!r}")
 
 
 def _non_negative(obj: object, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
         if isinstance(value, bool) or not value >= 0:
-            raise ValueError(f"{type(obj).__name__}.{name} must be >= 0, got {value!r}")
+            raise ConfigError(f"{type(obj).__name__}.{name} must be >= 0, got {value!r}")
 
 
 def _choice(obj: object, name: str, options: tuple[str, ...]) -> None:
     value = getattr(obj, name)
     if value not in options:
-        raise ValueError(f"{type(obj).__name__}.{name} must be one of {options}, got {value!r}")
+        raise ConfigError(f"{type(obj).__name__}.{name} must be one of {options}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -112,21 +114,21 @@ class ModelConfig:
         )
         _non_negative(self, "text_layers", "struct_layers", "moe_layers", "dropout")
         if len(self.image_size) != 2 or min(self.image_size) < 32:
-            raise ValueError(f"image_size must be (H, W) with both >= 32, got {self.image_size}")
+            raise ConfigError(f"image_size must be (H, W) with both >= 32, got {self.image_size}")
         if len(self.cnn_widths) != 4 or min(self.cnn_widths) < 1:
-            raise ValueError(f"cnn_widths must be 4 positive ints, got {self.cnn_widths}")
+            raise ConfigError(f"cnn_widths must be 4 positive ints, got {self.cnn_widths}")
         if self.d_model % self.num_heads:
-            raise ValueError(f"d_model {self.d_model} not divisible by num_heads {self.num_heads}")
+            raise ConfigError(f"d_model {self.d_model} not divisible by num_heads {self.num_heads}")
         if self.moe_layers > self.decoder_layers:
-            raise ValueError(
+            raise ConfigError(
                 f"moe_layers {self.moe_layers} exceeds decoder_layers {self.decoder_layers}"
             )
         if self.top_k > self.experts_per_bucket:
-            raise ValueError(f"top_k {self.top_k} exceeds experts_per_bucket")
+            raise ConfigError(f"top_k {self.top_k} exceeds experts_per_bucket")
         if not self.dropout < 1:
-            raise ValueError(f"dropout must be < 1, got {self.dropout}")
+            raise ConfigError(f"dropout must be < 1, got {self.dropout}")
         if not math.isfinite(self.alpha_init):
-            raise ValueError("alpha_init must be finite")
+            raise ConfigError("alpha_init must be finite")
         _choice(self, "encoder", ENCODERS)
         _choice(self, "backbone", BACKBONES)
         _choice(self, "text_encoder", TEXT_ENCODERS)
@@ -134,7 +136,7 @@ class ModelConfig:
         _choice(self, "head", HEADS)
         _choice(self, "decoding", DECODINGS)
         if self.head == "waypoints" and self.decoding != "parallel":
-            raise ValueError("head 'waypoints' needs decoding 'parallel'")
+            raise ConfigError("head 'waypoints' needs decoding 'parallel'")
 
     @property
     def num_buckets(self) -> int:
@@ -237,13 +239,13 @@ class TrainConfig:
         )
         for name in ("lr_warmup", "tf_free_from", "loss_warmup"):
             if getattr(self, name) > 1:
-                raise ValueError(
+                raise ConfigError(
                     f"TrainConfig.{name} is a fraction of the run, got {getattr(self, name)}"
                 )
         if self.loss_warmup_min > 1:
-            raise ValueError(f"loss_warmup_min must be in (0, 1], got {self.loss_warmup_min}")
+            raise ConfigError(f"loss_warmup_min must be in (0, 1], got {self.loss_warmup_min}")
         if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
-            raise ValueError(f"betas must be two values in [0, 1), got {self.betas}")
+            raise ConfigError(f"betas must be two values in [0, 1), got {self.betas}")
         _choice(self, "select_by", SELECTION_METRICS)
         _choice(self, "scheduled_sampling", SAMPLING_MODES)
 
@@ -263,18 +265,18 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        """Inverse of :meth:`to_dict`; unknown keys raise :class:`~schemas.errors.ConfigError`."""
         parts: dict[str, Any] = {"name": data.get("name", "custom")}
         for key, kind in (("model", ModelConfig), ("loss", LossConfig), ("train", TrainConfig)):
             values = dict(data.get(key, {}))
             known = {f.name for f in dataclasses.fields(kind)}
             unknown = sorted(set(values) - known)
             if unknown:
-                raise ValueError(f"unknown {key} config keys: {unknown}")
+                raise ConfigError(f"unknown {key} config keys: {unknown}")
             parts[key] = kind(**values)
         extra = sorted(set(data) - {"name", "model", "loss", "train"})
         if extra:
-            raise ValueError(f"unknown config sections: {extra}")
+            raise ConfigError(f"unknown config sections: {extra}")
         return cls(**parts)
 
     def replace(self, **sections: Any) -> RunConfig:
@@ -285,7 +287,7 @@ class RunConfig:
                 out[key] = value
                 continue
             if key not in ("model", "loss", "train"):
-                raise ValueError(f"unknown config section {key!r}")
+                raise ConfigError(f"unknown config section {key!r}")
             out[key] = dataclasses.replace(getattr(self, key), **value)
         return dataclasses.replace(self, **out)
 
@@ -348,4 +350,4 @@ def get_config(name: str) -> RunConfig:
     try:
         return PRESETS[name]()
     except KeyError:
-        raise ValueError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}") from None
+        raise ConfigError(f"unknown config {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -45,6 +45,7 @@ from schemas.certify import (
     Certificate,
     certify_authors,
 )
+from schemas.cli import add_quiet_argument
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import write_atomic
@@ -644,8 +645,11 @@ def _evaluate_one(
 # -- command line ------------------------------------------------------------------------------
 
 
-def add_eval_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``smsp eval``."""
+def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``smsp eval``."""
+    p = subparsers.add_parser(
+        "eval", help="success rates per split and subset (the paper's Table I)"
+    )
     p.add_argument("--checkpoint", default=None, help="checkpoint of the model predictor")
     p.add_argument("--data", required=True, help="corpus folder (<data>/<split>/*.mcap)")
     p.add_argument(
@@ -671,10 +675,12 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
         "--name", default=None, help="method name in the tables (default: the predictor's)"
     )
     p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
-    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (model predictor)")
+    p.add_argument("--device", default="cpu", help="model predictor device: cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
     p.add_argument("--seed", type=int, default=0, help="seed of the TSP samplers")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_quiet_argument(p)
+    p.set_defaults(run=run_eval)
+    return p
 
 
 def check_out_folder(out: str | os.PathLike[str]) -> Path:
@@ -729,7 +735,7 @@ def run_eval(args: argparse.Namespace) -> int:
         splits=splits,
         tsp=TspConfig() if args.tsp else None,
         limit=args.limit,
-        progress=not args.no_progress,
+        progress=not args.quiet,
         batch_size=args.batch_size,
         seed=args.seed,
     )
@@ -738,11 +744,3 @@ def run_eval(args: argparse.Namespace) -> int:
         written = result.write(args.out)
         print(f"wrote {', '.join(str(p) for p in written.values())}")
     return 0
-
-
-def register_cli(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``eval`` verb to an ``argparse`` sub-parser set (sets ``func=run_eval``)."""
-    p = subparsers.add_parser("eval", help=(run_eval.__doc__ or "eval").splitlines()[0])
-    add_eval_arguments(p)
-    p.set_defaults(func=run_eval)
-    return p

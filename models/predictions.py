@@ -41,6 +41,7 @@ from models.predictors import (
     make_predictor,
     split_episode_files,
 )
+from schemas.cli import add_quiet_argument
 from schemas.episode import CorruptEpisodeError, Episode, read_episode, read_metadata
 from schemas.manifest import write_atomic_with
 from schemas.splits import EVAL_SPLITS, split_spec
@@ -335,8 +336,11 @@ def predict_to_file(
 # -- command line ------------------------------------------------------------------------------
 
 
-def add_predict_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``smsp predict``."""
+def add_predict_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``smsp predict``."""
+    p = subparsers.add_parser(
+        "predict", help="write a predictor's trajectories as a predictions file for smsp eval"
+    )
     p.add_argument("--data", required=True, help="corpus folder (<data>/<split>/*.mcap)")
     p.add_argument("--out", required=True, help="predictions file to write (.npz or .parquet)")
     p.add_argument(
@@ -350,9 +354,11 @@ def add_predict_arguments(p: argparse.ArgumentParser) -> None:
         "--splits", default=",".join(EVAL_SPLITS), help="comma-separated splits to predict"
     )
     p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
-    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (model predictor)")
+    p.add_argument("--device", default="cpu", help="model predictor device: cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_quiet_argument(p)
+    p.set_defaults(run=run_predict)
+    return p
 
 
 def run_predict(args: argparse.Namespace) -> int:
@@ -372,7 +378,7 @@ def run_predict(args: argparse.Namespace) -> int:
         splits,
         limit=args.limit,
         batch_size=args.batch_size,
-        progress=not args.no_progress,
+        progress=not args.quiet,
     )
     count = len(load_predictions(path))
     print(f"wrote {count} {predictor.name} trajectories of {', '.join(splits)} to {path}")

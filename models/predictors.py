@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
-from schemas.errors import WarehouseSTLError
+from schemas.errors import ConfigError, WarehouseSTLError
 from schemas.geometry import wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -209,7 +209,7 @@ class RetrievalWeights:
             value = getattr(self, name)
             number = isinstance(value, (int, float)) and not isinstance(value, bool)
             if not (number and value >= 0 and (math.isfinite(value) or name == "skeleton")):
-                raise ValueError(f"retrieval weight {name} must be >= 0, got {value!r}")
+                raise ConfigError(f"retrieval weight {name} must be >= 0, got {value!r}")
 
 
 #: Penalty, in m², of a zone that one of the two episodes lacks.

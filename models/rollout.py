@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import warnings
 from collections.abc import Sequence
@@ -457,30 +456,31 @@ def rollout(
 # -- command line --------------------------------------------------------------------------------
 
 
-def add_rollout_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``smsp rollout``."""
+def add_rollout_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``smsp rollout``."""
+    p = subparsers.add_parser(
+        "rollout", help="one episode's expert, prediction and TSP repair in Rerun"
+    )
     p.add_argument("--checkpoint", required=True, help="model checkpoint (.pt)")
     p.add_argument("--episode", required=True, help="episode file (.mcap)")
     p.add_argument("--save", default=None, help="write an .rrd recording instead of a viewer")
     p.add_argument("--tsp", action="store_true", help="also show the TSP-repaired trajectory")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--seed", type=int, default=0, help="seed of the TSP repair")
+    p.set_defaults(run=run_rollout)
+    return p
 
 
 def run_rollout(args: argparse.Namespace) -> int:
     """Show a model's rollout on one episode in Rerun."""
-    try:
-        path = rollout(
-            args.checkpoint,
-            args.episode,
-            save=args.save,
-            tsp=args.tsp,
-            device=args.device,
-            seed=args.seed,
-        )
-    except RolloutError as exc:
-        print(f"smsp rollout: error: {exc}", file=sys.stderr)
-        return 2
+    path = rollout(
+        args.checkpoint,
+        args.episode,
+        save=args.save,
+        tsp=args.tsp,
+        device=args.device,
+        seed=args.seed,
+    )
     if path is not None:
         print(f"saved {path}")
     return 0
@@ -490,7 +490,7 @@ __all__ = [
     "COLORS",
     "RolloutError",
     "StepRouting",
-    "add_rollout_arguments",
+    "add_rollout_parser",
     "bucket_label",
     "certificate_markdown",
     "load_item",

@@ -51,6 +51,7 @@ from numpy.typing import ArrayLike, NDArray
 from models import stl_torch
 from schemas import stl
 from schemas.certify import LIMIT_TOLERANCE
+from schemas.errors import ConfigError
 from schemas.geometry import Arena, ObstacleField, Region, swept_check, wrap_angle
 
 FloatArray = NDArray[np.float64]
@@ -79,17 +80,17 @@ class TspConfig:
         for name in ("H", "M", "max_repairs", "batch"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"TspConfig.{name} must be an integer >= 1, got {value!r}")
+                raise ConfigError(f"TspConfig.{name} must be an integer >= 1, got {value!r}")
         if not 0.0 <= self.beta <= 1.0:
-            raise ValueError(f"TspConfig.beta must be in [0, 1], got {self.beta!r}")
+            raise ConfigError(f"TspConfig.beta must be in [0, 1], got {self.beta!r}")
         for name in ("lambda1", "lambda2", "lambda3", "smoothing", "clearance_margin"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0.0):
-                raise ValueError(f"TspConfig.{name} must be finite and >= 0, got {value!r}")
+                raise ConfigError(f"TspConfig.{name} must be finite and >= 0, got {value!r}")
         for name in ("k", "anchor_std", "connect_std", "box_margin"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0.0):
-                raise ValueError(f"TspConfig.{name} must be finite and > 0, got {value!r}")
+                raise ConfigError(f"TspConfig.{name} must be finite and > 0, got {value!r}")
 
     def to_dict(self) -> dict[str, float | int]:
         """The configuration as JSON-able values."""

@@ -24,6 +24,7 @@ a progress bar when it is installed); ``hf://`` needs ``huggingface_hub`` and ot
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import http.client
 import os
@@ -42,7 +43,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol
 
-from schemas.errors import WarehouseSTLError
+from schemas.cli import add_quiet_argument
+from schemas.errors import ConfigError, WarehouseSTLError
 from schemas.manifest import (
     MANIFEST_NAME,
     FileEntry,
@@ -728,11 +730,11 @@ def download(
             completed (no local manifest is written then).
     """
     if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+        raise ConfigError(f"workers must be >= 1, got {workers}")
     if retries < 0:
-        raise ValueError(f"retries must be >= 0, got {retries}")
+        raise ConfigError(f"retries must be >= 0, got {retries}")
     if not (stall_timeout_s > 0 and min_rate >= 0 and rate_window_s > 0):
-        raise ValueError("stall_timeout_s and rate_window_s must be > 0 and min_rate >= 0")
+        raise ConfigError("stall_timeout_s and rate_window_s must be > 0 and min_rate >= 0")
     pace = _Pace(float(stall_timeout_s), float(min_rate), float(rate_window_s))
     started = time.monotonic()
     target = Path(to).expanduser()
@@ -857,6 +859,29 @@ def default_target(source: str) -> str:
     return name or "warehouse-stl"
 
 
+def add_download_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of a download command line: ``[SOURCE] --split --to --workers --retries
+    --quiet`` (``datagen download`` and ``python -m loaders.download``)."""
+    parser.add_argument(
+        "source",
+        nargs="?",
+        default=DEFAULT_SOURCE,
+        help="folder, http(s):// or s3:// URL, or hf://",
+    )
+    parser.add_argument(
+        "--split",
+        dest="splits",
+        action="extend",
+        nargs="+",
+        metavar="SPLIT",
+        help="split(s) to fetch (default: all)",
+    )
+    parser.add_argument("--to", default=None, help="target folder (default: the source's name)")
+    parser.add_argument("--workers", type=int, default=4, help="parallel transfers")
+    parser.add_argument("--retries", type=int, default=3, help="tries per file after the first")
+    add_quiet_argument(parser)
+
+
 __all__ = [
     "DEFAULT_SOURCE",
     "HF_DEFAULT_ENDPOINT",
@@ -866,6 +891,7 @@ __all__ = [
     "STALL_TIMEOUT_S",
     "DownloadError",
     "DownloadReport",
+    "add_download_arguments",
     "default_target",
     "download",
     "part_path",

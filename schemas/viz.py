@@ -23,6 +23,7 @@ from schemas.episode import (
     Episode,
     camera_image_topic,
 )
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import Arena, Obstacle, Region
 
 TIMELINE = "t"
@@ -35,12 +36,18 @@ _OBSTACLE_COLORS = {
 }
 
 
+class ViewerUnavailableError(WarehouseSTLError, RuntimeError):
+    """Rerun, which the viewers need, is not installed."""
+
+
 def rerun_module() -> Any:
     """The ``rerun`` module, with a clear error when the ``viz`` extra is missing."""
     try:
         import rerun as rr
     except ImportError:
-        raise RuntimeError("viewing needs Rerun: pip install 'warehouse-stl[viz]'") from None
+        raise ViewerUnavailableError(
+            "viewing needs Rerun: pip install 'warehouse-stl[viz]'"
+        ) from None
     return rr
 
 

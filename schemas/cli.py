@@ -1,0 +1,118 @@
+"""What every command line of the project shares: help format, ``--quiet``, error reporting.
+
+A verb of a CLI is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its
+parser and sets ``run=run_<verb>`` with ``set_defaults``; ``run_<verb>(args)`` is a thin
+entry point over the library that returns the exit code. :func:`run_command` runs it and
+turns the errors a user causes into one line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from schemas.errors import WarehouseSTLError
+
+__all__ = [
+    "EXIT_ERROR",
+    "EXIT_INTERRUPTED",
+    "USER_ERRORS",
+    "ArgumentParser",
+    "HelpFormatter",
+    "add_quiet_argument",
+    "one_line",
+    "run_command",
+]
+
+#: Exit code of a refused input or a failed command (argparse's usage errors use it too).
+EXIT_ERROR = 2
+#: Exit code after Ctrl-C (128 + SIGINT), as shells report it.
+EXIT_INTERRUPTED = 130
+
+#: Errors reported in one line: the project's own, and the OS errors that name a path the
+#: user gave (missing, not permitted, a folder for a file or the other way round).
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    WarehouseSTLError,
+    FileNotFoundError,
+    FileExistsError,
+    PermissionError,
+    IsADirectoryError,
+    NotADirectoryError,
+)
+
+_EXCEPTION_PREFIX = re.compile(r"^(?:[A-Za-z_]\w*\.)*[A-Za-z_]\w*(?:Error|Exception): ")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Help that appends ``(default: ...)`` to each option with a default, keeping the
+    description's line breaks.
+
+    Flags (``store_true``) and options whose default is ``None`` print no default: their
+    help says what happens without them.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or isinstance(action, argparse._StoreConstAction):
+            return action.help
+        return super()._get_help_string(action)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """An argument parser whose help is formatted by :class:`HelpFormatter`; pass it as
+    ``parser_class`` to ``add_subparsers`` so that each verb's help is too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--quiet`` (no progress bar) to ``parser``; sets ``args.quiet``.
+
+    ``--no-progress``, its former name, is still accepted and not listed in the help.
+    """
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)
+
+
+def one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line.
+
+    An error re-raised from a worker process holds the worker's traceback; its last line
+    is the error itself, printed without the exception's class name.
+    """
+    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    if not lines:
+        return type(exc).__name__
+    if len(lines) == 1:
+        return lines[0]
+    return _EXCEPTION_PREFIX.sub("", lines[-1])
+
+
+def run_command(
+    prog: str,
+    run: Callable[[argparse.Namespace], int],
+    args: argparse.Namespace,
+    *,
+    user_errors: Callable[[BaseException], bool] | None = None,
+) -> int:
+    """``run(args)``, with the errors a user causes printed as ``PROG: error: ...``.
+
+    Returns ``run``'s exit code, :data:`EXIT_ERROR` after a project error
+    (:class:`~schemas.errors.WarehouseSTLError`) or an OS error on a user's path, and
+    :data:`EXIT_INTERRUPTED` after Ctrl-C. Any other exception is a bug and propagates with
+    its traceback, unless ``user_errors`` (a further test) accepts it.
+    """
+    try:
+        return int(run(args))
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        if not isinstance(exc, USER_ERRORS) and not (user_errors and user_errors(exc)):
+            raise
+        print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_ERROR
