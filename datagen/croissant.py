@@ -31,6 +31,7 @@ from datagen.parquet_columns import (
     shard_entries,
 )
 from schemas import __version__
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import MANIFEST_FORMAT_VERSION, FileEntry, Manifest, write_atomic
 from schemas.splits import SPLIT_NAMES, SPLITS
 
@@ -46,6 +47,10 @@ TITLE = (
     "WarehouseSTL: a procedurally generated corpus for end-to-end planning from multi-view "
     "images and Signal Temporal Logic"
 )
+
+
+class CroissantError(WarehouseSTLError, ValueError):
+    """``croissant.json`` cannot be written: the manifest lists no Parquet shards."""
 
 
 def bibtex(version: str = __version__) -> str:
@@ -321,7 +326,7 @@ def write_croissant(folder: str | os.PathLike[str], manifest: Manifest) -> Path:
     base = Path(folder)
     shards = shard_entries(manifest)
     if not shards:
-        raise ValueError(f"no Parquet shards listed for {base}: run datagen export first")
+        raise CroissantError(f"no Parquet shards listed for {base}: run datagen export first")
     cameras = shard_cameras(base / shards[0].path)
     target = base / CROISSANT_NAME
     write_atomic(target, croissant_text(manifest, cameras).encode("utf-8"))

@@ -457,22 +457,22 @@ def _progress(total: int, enabled: bool) -> Any:
 
 def read_source(path: str | os.PathLike[str]) -> dict[str, Any]:
     """What a shard records under :data:`SOURCE_KEY` (split, episodes, their digest, shard i
-    of n); raises ``ValueError`` for a file that is not a shard of this exporter."""
+    of n); raises :class:`ExportError` for a file that is not a shard of this exporter."""
     import pyarrow.parquet as pq
 
     try:
         meta = pq.read_schema(path).metadata or {}
     except (OSError, ValueError) as exc:  # pyarrow raises ArrowInvalid, a ValueError
-        raise ValueError(f"{path}: not a readable Parquet file: {exc}") from None
+        raise ExportError(f"{path}: not a readable Parquet file: {exc}") from None
     raw = meta.get(SOURCE_KEY.encode())
     if raw is None:
-        raise ValueError(f"{path}: no {SOURCE_KEY!r} record in its Parquet metadata")
+        raise ExportError(f"{path}: no {SOURCE_KEY!r} record in its Parquet metadata")
     try:
         data = json.loads(raw)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: unreadable {SOURCE_KEY!r} record: {exc}") from None
+        raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record: {exc}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: unreadable {SOURCE_KEY!r} record")
+        raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record")
     return data
 
 

@@ -10,9 +10,15 @@ from typing import Any
 
 import numpy as np
 
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import entry_problem, load_manifest
 from schemas.splits import SPLIT_NAMES
 from schemas.stl import SUBSETS
+
+
+class CorpusInfoError(WarehouseSTLError, ValueError):
+    """A corpus whose statistics cannot be gathered: an episode is missing or is not the file
+    the manifest lists."""
 
 
 @dataclass
@@ -130,8 +136,8 @@ def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
 
     Raises:
         ManifestError: the corpus has no readable manifest.
-        ValueError: an episode is missing, a link, of another size than listed, or (a
-            :class:`schemas.episode.CorruptEpisodeError`) unreadable.
+        CorpusInfoError: an episode is missing, a link or of another size than listed.
+        schemas.episode.CorruptEpisodeError: an episode is unreadable.
     """
     from schemas.episode import read_episode
 
@@ -150,7 +156,7 @@ def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
     for entry in iterator:
         path, problem = entry_problem(root, entry)
         if problem or path is None:
-            raise ValueError(f"{root}: {problem} (datagen verify lists every problem)")
+            raise CorpusInfoError(f"{root}: {problem} (datagen verify lists every problem)")
         ep = read_episode(path, stream=False)
         s = splits[ep.split]
         s.episodes += 1
@@ -164,5 +170,5 @@ def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
         s.path_length.append(float(np.hypot(steps[:, 0], steps[:, 1]).sum()))
     ordered = {name: splits[name] for name in SPLIT_NAMES if name in splits}
     if any(math.isnan(r) for s in ordered.values() for r in s.robustness):
-        raise ValueError("an episode has a NaN robustness")
+        raise CorpusInfoError("an episode has a NaN robustness")
     return CorpusInfo(root, manifest.generator_version, manifest.config, ordered)

@@ -169,7 +169,7 @@ def train(
             str(profile.batch_size),
             "--device",
             device,
-            "--no-progress",
+            "--quiet",
             *extra,
             *profile.extra_train,
         ]
@@ -221,7 +221,7 @@ def evaluate(
         str(out),
         "--device",
         device,
-        "--no-progress",
+        "--quiet",
     ]
     if checkpoint is not None:
         cmd += ["--checkpoint", str(checkpoint)]

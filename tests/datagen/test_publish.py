@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import threading
 from collections.abc import Iterator
@@ -14,13 +13,13 @@ import numpy as np
 import pytest
 from fsspec.implementations.memory import MemoryFileSystem
 
+from datagen.cli import build_parser, main
 from datagen.publish import (
     CARD_NAME,
     PublishError,
     check_corpus_files,
     parse_hf_target,
     publish,
-    register_cli,
 )
 from schemas.manifest import (
     MANIFEST_NAME,
@@ -277,45 +276,34 @@ def test_a_target_inside_the_corpus_is_refused(corpus, where):
     with pytest.raises(PublishError, match="corpus folder"):
         publish(root, to, progress=False, deep=False)
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before
-    args = _cli().parse_args(["publish", str(root), "--to", str(root / "ood2"), "--quiet"])
-    assert args.run(args) == 2
-
-
-def _cli() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="datagen")
-    register_cli(parser.add_subparsers(dest="verb", required=True))
-    return parser
+    assert main(["publish", str(root), "--to", str(root / "ood2"), "--quiet"]) == 2
 
 
 def test_cli_publish_and_download(corpus, tmp_path, capsys):
     root, manifest = corpus
     target = tmp_path / "public"
-    args = _cli().parse_args(["publish", str(root), "--to", str(target), "--quiet", "--files-only"])
-    assert args.run(args) == 0
+    assert main(["publish", str(root), "--to", str(target), "--quiet", "--files-only"]) == 0
     assert capsys.readouterr().out.startswith(f"published {len(manifest.files) + 2} files")
 
     back = tmp_path / "back"
     argv = ["download", str(target), "--split", "ood1", "--to", str(back), "--workers", "2"]
-    args = _cli().parse_args([*argv, "--quiet"])
-    assert args.run(args) == 0
+    assert main([*argv, "--quiet"]) == 0
     out = capsys.readouterr().out
     assert out.count("\n") == 1 and "2 downloaded" in out
     assert sorted(p.name for p in (back / "ood1").iterdir()) == [
         e.path.split("/")[1] for e in manifest.files if e.split == "ood1"
     ]
 
-    args = _cli().parse_args(["download", str(target), "--split", "nope", "--to", str(back)])
-    assert args.run(args) == 2
+    assert main(["download", str(target), "--split", "nope", "--to", str(back)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "nope" in err and "ood1, train" in err
 
-    args = _cli().parse_args(["publish", str(tmp_path / "nothing"), "--to", str(target)])
-    assert args.run(args) == 2
+    assert main(["publish", str(tmp_path / "nothing"), "--to", str(target)]) == 2
     assert "no manifest.json" in capsys.readouterr().err
 
 
 def test_cli_download_defaults_to_the_published_corpus():
-    args = _cli().parse_args(["download"])
+    args = build_parser().parse_args(["download"])
     assert args.source == "hf://datasets/warehouse-stl/warehouse-stl-v1"
     assert args.splits is None and args.workers == 4
 

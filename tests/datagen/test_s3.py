@@ -8,7 +8,6 @@ the same port (its objects survive).
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import threading
 from collections.abc import Callable, Iterator
@@ -26,7 +25,8 @@ from moto.moto_server.werkzeug_app import (
 from s3fs import S3FileSystem
 from werkzeug.serving import make_server
 
-from datagen.publish import publish, register_cli
+from datagen.cli import main
+from datagen.publish import publish
 from schemas.manifest import MANIFEST_NAME, FileEntry, Manifest, load_manifest, save_manifest
 from schemas.transfer import DownloadError, download, part_path
 
@@ -139,11 +139,8 @@ def make_corpus(root: Path, files: int = 8) -> Manifest:
 
 
 def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    """``datagen ARGS`` through the CLI's own handlers: (exit code, stdout, stderr)."""
-    parser = argparse.ArgumentParser(prog="datagen")
-    register_cli(parser.add_subparsers(dest="verb", required=True))
-    parsed = parser.parse_args(list(args))
-    code = parsed.run(parsed)
+    """``datagen ARGS`` through the CLI's entry point: (exit code, stdout, stderr)."""
+    code = main(list(args))
     out = capsys.readouterr()
     return code, out.out, out.err
 

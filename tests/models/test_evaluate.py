@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from models.cli import build_parser
 from models.evaluate import (
     ALL,
     CRITERIA,
@@ -24,7 +24,6 @@ from models.evaluate import (
     load_results,
     markdown_table,
     plot_comparison,
-    register_cli,
     split_label,
 )
 from models.predictors import (
@@ -337,14 +336,13 @@ def test_bad_input_is_a_clear_error(corpus, tmp_path):
 
 
 def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
-    parser = argparse.ArgumentParser(prog="smsp")
-    register_cli(parser.add_subparsers(dest="verb"))
+    parser = build_parser()
     out = tmp_path / "cli"
     args = parser.parse_args(
         ["eval", "--data", str(corpus), "--predictor", "expert", "--splits", "test,ood1",
-         "--out", str(out), "--no-progress"]
+         "--out", str(out), "--quiet"]
     )  # fmt: skip
-    assert args.func(args) == 0
+    assert args.run(args) == 0
     printed = capsys.readouterr().out
     others = [s for s in EVAL_SPLITS if s != "test"]
     cells = ["100.00"] * 6 + ["100.00" if s == "ood1" else "—" for s in others]
@@ -355,7 +353,7 @@ def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
         ["eval", "--data", str(corpus), "--predictor", "expert", "--limit", "0"]
     )
     with pytest.raises(EvalError, match="--limit"):
-        bad.func(bad)
+        bad.run(bad)
 
 
 @pytest.mark.parametrize("kind", ["file", "file_parent", "results_folder"])
@@ -375,7 +373,7 @@ def test_cli_out_is_checked_before_the_evaluation(corpus, tmp_path, capsys, monk
     ran = []
     monkeypatch.setattr("models.evaluate.evaluate", lambda *a, **k: ran.append(1))
     argv = ["eval", "--data", str(corpus), "--predictor", "expert", "--out", str(out)]
-    assert cli.main([*argv, "--no-progress"]) == 2
+    assert cli.main([*argv, "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("smsp eval: error: --out") and "\n" not in err, err
     assert not ran, "nothing is evaluated before --out is known to be usable"
@@ -577,13 +575,11 @@ def test_evaluator_runs_the_retrieval_predictor_end_to_end(with_train, tmp_path,
     # test_000005 stays in B for G[0,80]: it retrieves train_000003, which stays too.
     (still,) = [s for s in result.scores if s.episode_id == "test_000005"]
     assert still.predicted.success
-    parser = argparse.ArgumentParser(prog="smsp")
-    register_cli(parser.add_subparsers(dest="verb"))
-    args = parser.parse_args(
+    args = build_parser().parse_args(
         ["eval", "--data", str(with_train), "--predictor", "retrieval", "--splits", "test",
-         "--out", str(tmp_path / "ret"), "--no-progress"]
+         "--out", str(tmp_path / "ret"), "--quiet"]
     )  # fmt: skip
-    assert args.func(args) == 0
+    assert args.run(args) == 0
     assert "| Retrieval | strict |" in capsys.readouterr().out
     assert load_results(tmp_path / "ret")["checkpoint"] == str(with_train / "train")
 

@@ -44,7 +44,7 @@ def test_a_format2_corpus_loads(frames: str) -> None:
 
 def test_a_format2_corpus_trains_and_evaluates(tmp_path: Path) -> None:
     run, out = tmp_path / "run", tmp_path / "eval"
-    common = ["--data", str(FORMAT2), "--no-progress"]
+    common = ["--data", str(FORMAT2), "--quiet"]
     assert main(["train", "--config", "tiny", "--out", str(run), "--max-steps", "2"]
                 + ["--batch-size", "2", "--num-workers", "0", *common]) == 0  # fmt: skip
     best = run / "checkpoints" / "best.pt"

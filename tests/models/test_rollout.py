@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import subprocess
 import sys
@@ -16,17 +15,16 @@ import torch
 
 from loaders.collate import collate_episodes
 from models.checkpoint import CHECKPOINT_FORMAT, load_model, save_checkpoint
+from models.cli import main
 from models.config import get_config
 from models.moe import RoutingInfo, compute_buckets
 from models.rollout import (
     RolloutError,
     StepRouting,
-    add_rollout_arguments,
     bucket_label,
     load_item,
     log_rollout,
     rollout,
-    run_rollout,
     step_routing,
 )
 from models.smsp import build_model
@@ -319,9 +317,7 @@ def test_log_rollout_returns_exact_certificates(episode_path):
 
 
 def _run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="smsp rollout")
-    add_rollout_arguments(parser)
-    return run_rollout(parser.parse_args(argv))
+    return main(["rollout", *argv])
 
 
 def test_cli_saves_and_reports(checkpoints, episode_path, tmp_path, capsys):

@@ -257,7 +257,7 @@ def test_a_truncated_training_episode_is_one_line_or_skipped(real_corpus, tmp_pa
     victim = root / "train" / "train_000002.mcap"
     victim.write_bytes(victim.read_bytes()[:20_000])
     argv = ["train", "--data", str(root), "--out", str(tmp_path / "run"), "--max-steps", "1"]
-    argv += ["--batch-size", "1", "--no-progress"]
+    argv += ["--batch-size", "1", "--quiet"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "train_000002.mcap" in err and "--skip-unreadable" in err
@@ -330,7 +330,7 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
             "2",
             "--batch-size",
             "1",
-            "--no-progress",
+            "--quiet",
         ],
         capture_output=True,
         text=True,

@@ -489,7 +489,7 @@ def test_consumer_entry_point_reuses_the_core_without_torch(serve, corpus, tmp_p
     consumer.ensure_corpus(to, ["ood2", "test"], server.url, progress=False)
     assert set(load_manifest(to).splits) == {"ood2", "test"}
 
-    assert consumer.main([server.url, "--split", "train", "--to", str(to), "--no-progress"]) == 0
+    assert consumer.main([server.url, "--split", "train", "--to", str(to), "--quiet"]) == 0
     assert "downloaded" in capsys.readouterr().out
     assert consumer.main([server.url, "--split", "ood7", "--to", str(to)]) == 2
     assert "ood7" in capsys.readouterr().err
