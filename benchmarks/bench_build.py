@@ -20,6 +20,7 @@ from pathlib import Path
 
 from datagen.build import BuildConfig, BuildReport, build
 from schemas import __version__
+from schemas.cli import HelpFormatter
 from schemas.manifest import load_manifest
 
 STAGES = ("layout", "render", "plan", "stream", "encode", "write")
@@ -36,7 +37,7 @@ def _run(out: Path, split: str, episodes: int, workers: int, seed: int) -> Build
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--episodes", type=int, default=32, help="episodes per run")
     ap.add_argument("--split", default="train", help="split to build")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")

@@ -32,6 +32,7 @@ from datagen.expert import ExpertConfig, ExpertPlanner, plan_expert, planner_for
 from datagen.layouts import FAMILIES, generate_layout
 from datagen.templates import TaskSpec, sample_task
 from schemas.certify import certify
+from schemas.cli import HelpFormatter
 from schemas.geometry import swept_check
 from schemas.stl import SUBSETS
 
@@ -153,7 +154,9 @@ def _fmt(x: float, share: bool) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=HelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="4 tasks per row instead of 12")
     parser.add_argument("--tasks", type=int, default=None, help="tasks per (group, subset) row")
     parser.add_argument("--layouts", type=int, default=2, help="layouts per family")

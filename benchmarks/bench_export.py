@@ -18,11 +18,12 @@ from pathlib import Path
 
 from datagen.build import BuildConfig, build
 from datagen.export import export_parquet
+from schemas.cli import HelpFormatter
 from schemas.manifest import load_manifest
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--corpus", type=Path, default=None, help="corpus to export (default: build)")
     ap.add_argument("--rounds", type=int, default=3, help="exports to time")
     args = ap.parse_args()

@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas.cli import HelpFormatter
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import fuzz_campaigns as fc  # noqa: E402
@@ -97,7 +99,9 @@ def table(reports: list[fc.Report], seconds: dict[str, float]) -> str:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], formatter_class=HelpFormatter
+    )
     parser.add_argument("--corpus", type=Path, default=None, help="a real corpus (default: built)")
     parser.add_argument("--split", default="train")
     parser.add_argument("--episodes", type=int, default=8, help="episodes of --split to damage")

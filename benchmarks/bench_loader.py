@@ -94,6 +94,7 @@ from loaders.dataset import (  # noqa: E402
     reduction_factor,
 )
 from loaders.shm import memory_order  # noqa: E402
+from schemas.cli import HelpFormatter  # noqa: E402
 from schemas.episode import read_episode, write_episode  # noqa: E402
 
 _REDUCED = {
@@ -333,7 +334,9 @@ def cold(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], formatter_class=HelpFormatter
+    )
     parser.add_argument("--corpus", type=Path, default=None, help="existing corpus root")
     parser.add_argument(
         "--synthetic",

@@ -26,6 +26,7 @@ from loaders.collate import collate_episodes
 from models.config import get_config
 from models.smsp import batch_to, build_model, parameter_count
 from models.train import make_optimizer, train_step
+from schemas.cli import HelpFormatter
 from schemas.geometry import Region, oriented_box
 from schemas.stl import PAPER_EXAMPLES, structural_tokens
 
@@ -96,7 +97,7 @@ def _load() -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=7, help="timed repeats (median reported)")

@@ -25,6 +25,8 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from schemas.cli import HelpFormatter
+
 EPISODES = 8
 
 
@@ -101,7 +103,9 @@ def _fmt(values: list[float], digits: int = 1) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=HelpFormatter
+    )
     parser.add_argument("--steps", type=int, default=400, help="optimiser steps per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds")
     parser.add_argument("--models", nargs="+", default=["smsp", "baseline"])

@@ -12,10 +12,11 @@ import numpy as np
 
 from datagen.layouts import generate_layout
 from datagen.render import SceneRenderer
+from schemas.cli import HelpFormatter
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--layouts", type=int, default=2, help="layouts to render")
     ap.add_argument("--frames", type=int, default=6, help="robot poses per layout")
     args = ap.parse_args()

@@ -20,6 +20,7 @@ import torch
 
 from models.stl_torch import predicate_signals_torch
 from models.stl_torch import robustness as smooth_robustness
+from schemas.cli import HelpFormatter
 from schemas.geometry import Region
 from schemas.stl import (
     PAPER_EXAMPLES,
@@ -81,7 +82,9 @@ def best_time(fn: Callable[[], object], repeats: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=HelpFormatter
+    )
     parser.add_argument("--traces", type=int, default=10_000, help="number of random traces")
     parser.add_argument("--horizon", type=int, default=80, help="T (traces have T+1 steps)")
     parser.add_argument("--batch", type=int, default=4096, help="smooth robustness batch size")

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from models.tsp import TspConfig, repair
+from schemas.cli import HelpFormatter
 
 
 def _load_cases_module():
@@ -30,7 +31,9 @@ def _load_cases_module():
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=HelpFormatter
+    )
     parser.add_argument("--cases", type=int, default=60, help="perturbed experts to repair")
     parser.add_argument("--seed", type=int, default=0, help="seed of the cases")
     args = parser.parse_args()

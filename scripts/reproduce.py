@@ -27,6 +27,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from schemas.cli import HelpFormatter
+
 
 @dataclass(frozen=True)
 class Profile:
@@ -256,9 +258,13 @@ def _pct(v: float | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--profile", choices=sorted(PROFILES), default="cpu")
-    parser.add_argument("--out", default=None, help="output folder (default results/<profile>)")
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0], formatter_class=HelpFormatter
+    )
+    parser.add_argument(
+        "--profile", choices=sorted(PROFILES), default="cpu", help="corpus and model sizes"
+    )
+    parser.add_argument("--out", default=None, help="output folder (default: results/<profile>)")
     parser.add_argument("--device", default="cpu", help="training/eval device: cpu or cuda")
     parser.add_argument(
         "--workers", type=int, default=os.cpu_count() or 1, help="corpus build workers"
