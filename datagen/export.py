@@ -38,7 +38,9 @@ from datagen.parquet_columns import (
     shard_entries,
     shard_name,
 )
+from schemas.cli import add_quiet_argument
 from schemas.episode import Episode, read_episode
+from schemas.errors import WarehouseSTLError
 from schemas.geometry import Shape
 from schemas.manifest import (
     FileEntry,
@@ -66,7 +68,7 @@ SOURCE_KEY = "warehouse_stl"
 _EXTENSIONS = {"jpeg": "jpg", "png": "png"}
 
 
-class ExportError(ValueError):
+class ExportError(WarehouseSTLError, ValueError):
     """The corpus cannot be exported as asked (unknown split, mixed cameras, bad options)."""
 
 
@@ -455,22 +457,22 @@ def _progress(total: int, enabled: bool) -> Any:
 
 def read_source(path: str | os.PathLike[str]) -> dict[str, Any]:
     """What a shard records under :data:`SOURCE_KEY` (split, episodes, their digest, shard i
-    of n); raises ``ValueError`` for a file that is not a shard of this exporter."""
+    of n); raises :class:`ExportError` for a file that is not a shard of this exporter."""
     import pyarrow.parquet as pq
 
     try:
         meta = pq.read_schema(path).metadata or {}
     except (OSError, ValueError) as exc:  # pyarrow raises ArrowInvalid, a ValueError
-        raise ValueError(f"{path}: not a readable Parquet file: {exc}") from None
+        raise ExportError(f"{path}: not a readable Parquet file: {exc}") from None
     raw = meta.get(SOURCE_KEY.encode())
     if raw is None:
-        raise ValueError(f"{path}: no {SOURCE_KEY!r} record in its Parquet metadata")
+        raise ExportError(f"{path}: no {SOURCE_KEY!r} record in its Parquet metadata")
     try:
         data = json.loads(raw)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: unreadable {SOURCE_KEY!r} record: {exc}") from None
+        raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record: {exc}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: unreadable {SOURCE_KEY!r} record")
+        raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record")
     return data
 
 
@@ -488,7 +490,8 @@ def _split_list(text: str) -> list[str]:
     return [s.strip() for s in text.split(",") if s.strip()]
 
 
-def _run_export(args: argparse.Namespace) -> int:
+def run_export(args: argparse.Namespace) -> int:
+    """Write the Parquet shards and ``croissant.json``, or only ``croissant.json``."""
     try:
         import pyarrow  # noqa: F401
     except ImportError:
@@ -511,8 +514,8 @@ def _run_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_cli(subparsers: Any) -> None:
-    """Add ``export`` to the ``datagen`` CLI."""
+def add_export_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``datagen export``."""
     p = subparsers.add_parser(
         "export", help="export a corpus as Parquet shards (datasets, the Hub viewer) + Croissant"
     )
@@ -522,7 +525,7 @@ def register_cli(subparsers: Any) -> None:
         default="parquet",
         choices=[*EXPORT_FORMATS, "croissant"],
         help="parquet: the shards and croissant.json; croissant: only croissant.json, for the "
-        "shards the manifest lists (default: parquet)",
+        "shards the manifest lists",
     )
     p.add_argument(
         "--out", type=Path, default=None, help=f"folder of the shards (default: DIR/{DATA_DIR})"
@@ -533,7 +536,8 @@ def register_cli(subparsers: Any) -> None:
         type=int,
         default=DEFAULT_SHARD_ROWS,
         metavar="ROWS",
-        help=f"episodes per shard (default: {DEFAULT_SHARD_ROWS})",
+        help="episodes per shard",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(run=_run_export)
+    add_quiet_argument(p)
+    p.set_defaults(run=run_export)
+    return p
