@@ -44,7 +44,7 @@ def _writable_file(path: str) -> Path:
 
 def add_layout_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``datagen layout``."""
-    from datagen.layouts import FAMILIES
+    from schemas.splits import FAMILIES  # not datagen.layouts: parsers load without [gen]
 
     p = sub.add_parser("layout", help="generate one layout and write a preview PNG")
     p.add_argument("--family", required=True, choices=FAMILIES, help="layout family")
