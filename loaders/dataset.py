@@ -61,7 +61,6 @@ from torch.utils.data import (
 from loaders.cache import ImageCache, cache_key
 from loaders.shm import WORKER_BLOCKS
 from schemas.episode import (
-    MAX_CHUNK_BYTES,
     PARSE_ERRORS,
     SUBSETS,
     TOPIC_MAP,
@@ -74,16 +73,13 @@ from schemas.episode import (
     read_metadata,
     read_summary,
 )
-from schemas.geometry import Region, Shape
+from schemas.episode_messages import region_from_message
+from schemas.episode_model import rotation_from_quaternion
 from schemas.manifest import ManifestError, load_manifest, resolve_inside
+from schemas.mcap_index import MESSAGE_HEAD_SIZE, chunk_records, message_at, message_index
 from schemas.proto import warehouse_stl_pb2 as pb
 from schemas.splits import split_spec
 from schemas.stl import StlToken
-
-try:  # ISA-L's CRC-32 (the zlib polynomial) is an order of magnitude faster than zlib's
-    from isal.isal_zlib import crc32
-except ImportError:  # pragma: no cover - exercised only without isal
-    from zlib import crc32
 
 try:
     from zstandard import ZstdError
@@ -197,32 +193,6 @@ def _yaw(qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
     return np.where(yaw <= -math.pi, yaw + 2.0 * math.pi, yaw)
 
 
-def _rotation(x: float, y: float, z: float, w: float) -> np.ndarray:
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not n > 0.0:
-        raise ValueError("camera rotation quaternion is zero")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _region(msg: pb.Region) -> Region:
-    c = msg.color
-    color = (c.r, c.g, c.b, c.a)
-    if msg.shape == Shape.CIRCLE:
-        return Region.circle(msg.name, (msg.center.x, msg.center.y), msg.radius, color)
-    if msg.shape == Shape.RECT:
-        return Region.rect(msg.name, (msg.center.x, msg.center.y), (msg.size.x, msg.size.y), color)
-    if msg.shape == Shape.POLYGON:
-        return Region.polygon(msg.name, [(p.x, p.y) for p in msg.polygon], color)
-    raise ValueError(f"region {msg.name!r} has unknown shape {msg.shape}")
-
-
 #: Largest side of a camera image an episode may declare (real ones are 480x720).
 MAX_IMAGE_SIDE = 16384
 #: Most padded obstacle vertices (``O * P``) an item may hold (real layouts: a few hundred).
@@ -271,7 +241,7 @@ def _item_fields(
         "stl_tokens": tuple(
             StlToken(n.op, n.a, n.b, n.region, n.depth, n.arity) for n in task.nodes
         ),
-        "regions": tuple(_region(r) for r in layout.regions),
+        "regions": tuple(region_from_message(r) for r in layout.regions),
     }
     return arrays, values
 
@@ -396,15 +366,6 @@ def _scratch(shape: tuple[int, int, int]) -> np.ndarray:
     return buf
 
 
-# MCAP records read directly (https://mcap.dev/spec): opcode u8, length u64, then fields.
-_OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX = 0x06, 0x05, 0x07
-_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
-_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, records length
-_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log/publish time
-
-
 _LOCAL = threading.local()
 _CACHE_LOCK = threading.Lock()
 #: Episode files whose chunk index and parsed t = 0 messages (task, layout, calibration,
@@ -449,89 +410,11 @@ def _remember(cache: dict[str, Any], key: str, value: Any) -> None:
             cache[key] = value
 
 
-def _zstd() -> Any:
-    """This thread's zstd decompressor (a context is costly to create once per chunk)."""
-    dctx = getattr(_LOCAL, "zstd", None)
-    if dctx is None:
-        import zstandard
-
-        dctx = _LOCAL.zstd = zstandard.ZstdDecompressor()
-    return dctx
-
-
 def _chunk_records(blob: bytes, ci: ChunkIndex, pool: _BufferPool) -> memoryview:
-    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob`` (its
-    ``ci.chunk_length`` bytes, then maybe its message indexes), which ``ci`` describes; zstd
-    chunks are decompressed into a buffer from ``pool``. Every length in the header is checked
-    against the index and the bytes there before it is used."""
-    if len(blob) < ci.chunk_length or ci.chunk_length < _CHUNK_HEAD.size + 4:
-        raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-    op, length, _, _, size, crc = _CHUNK_HEAD.unpack_from(blob, 0)
-    if op != _OP_CHUNK or length != ci.chunk_length - 9 or size != ci.uncompressed_size:
-        raise ValueError("chunk index does not point at a chunk")
-    if size > MAX_CHUNK_BYTES:
-        raise ValueError(f"chunk claims {size} uncompressed bytes (at most {MAX_CHUNK_BYTES})")
-    at = _CHUNK_HEAD.size
-    (n,) = _U32.unpack_from(blob, at)
-    if at + 4 + n + 8 > ci.chunk_length:
-        raise ValueError("chunk header runs past its chunk")
-    compression = bytes(blob[at + 4 : at + 4 + n]).decode()
-    at += 4 + n
-    (n,) = _U64.unpack_from(blob, at)
-    if n != ci.chunk_length - at - 8:
-        raise ValueError(f"chunk records of {n} bytes do not fill its {ci.chunk_length} bytes")
-    data = memoryview(blob)[at + 8 : at + 8 + n]
-    if compression == "zstd":
-        records = memoryview(pool.get((size,), slack=0.25))
-        with _zstd().stream_reader(data, closefd=False) as reader:
-            got = 0
-            while got < size:
-                k = reader.readinto(records[got:])
-                if not k:
-                    break
-                got += k
-            if got != size or reader.read(1):
-                raise ValueError(f"chunk does not decompress to {size} bytes")
-    elif compression == "lz4":
-        import lz4.frame
-
-        records = memoryview(lz4.frame.decompress(data))
-    elif compression == "":
-        records = data
-    else:
-        raise ValueError(f"unsupported chunk compression {compression!r}")
-    if len(records) != size:
-        raise ValueError(f"chunk decompressed to {len(records)} bytes, expected {size}")
-    if crc != 0 and crc32(records) != crc:
-        raise ValueError("chunk CRC mismatch")
-    return records
-
-
-def _message_index(blob: bytes, at: int, channel: int, records: int) -> list[list[int]]:
-    """``(log_time, offset)`` pairs of the MessageIndex record at ``blob[at:]``; every offset
-    lies inside the chunk's ``records`` bytes."""
-    if not 0 <= at <= len(blob) - _INDEX_HEAD.size:
-        raise ValueError(f"message index of channel {channel} lies outside its chunk's indexes")
-    op, length, cid, n = _INDEX_HEAD.unpack_from(blob, at)
-    if op != _OP_MESSAGE_INDEX or cid != channel or n % 16 or length != n + 6:
-        raise ValueError(f"bad message index record for channel {channel}")
-    if at + _INDEX_HEAD.size + n > len(blob):
-        raise ValueError(f"message index of channel {channel} runs past its chunk's indexes")
-    pairs = np.frombuffer(blob, dtype="<u8", count=n // 8, offset=at + _INDEX_HEAD.size)
-    if pairs.size and int(pairs[1::2].max()) > records - _MESSAGE_HEAD.size:
-        raise ValueError(f"message index of channel {channel} points outside its chunk")
-    return pairs.reshape(-1, 2).tolist()
-
-
-def _message_at(records: memoryview, at: int) -> tuple[int, int, memoryview]:
-    """``(channel id, log time, data)`` of the Message record at ``records[at:]`` (no copy)."""
-    if not 0 <= at <= len(records) - _MESSAGE_HEAD.size:
-        raise ValueError(f"no message record at chunk offset {at}")
-    op, length, cid, _, log_time, _ = _MESSAGE_HEAD.unpack_from(records, at)
-    end = at + 9 + length
-    if op != _OP_MESSAGE or end > len(records) or length < 22:
-        raise ValueError(f"no message record at chunk offset {at}")
-    return cid, log_time, records[at + _MESSAGE_HEAD.size : end]
+    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob``
+    (:func:`schemas.mcap_index.chunk_records`); zstd chunks are decompressed into a buffer
+    from ``pool``."""
+    return chunk_records(blob, ci, lambda size: pool.get((size,), slack=0.25))
 
 
 class _Image(NamedTuple):
@@ -1419,13 +1302,13 @@ class EpisodeDataset(Dataset):
             records = _chunk_records(blob, ci, self._records)
             for cid, offset in offsets.items():
                 at_index = offset - ci.chunk_start_offset
-                for log_time, at in _message_index(blob, at_index, cid, len(records)):
+                for log_time, at in message_index(blob, at_index, cid, len(records)):
                     if (log_time == 0) != static:
                         continue
-                    channel, stored_time, data = _message_at(records, at)
+                    channel, stored_time, data = message_at(records, at)
                     if channel != cid or stored_time != log_time:
                         raise ValueError(f"message index of {ids[cid]} points at another record")
-                    yield ids[cid], log_time, data, position, at + _MESSAGE_HEAD.size
+                    yield ids[cid], log_time, data, position, at + MESSAGE_HEAD_SIZE
 
     def _images_at(
         self, fh: Any, index: _FileIndex, images: Sequence[tuple[str, _ImageAt]]
@@ -1531,7 +1414,7 @@ class EpisodeDataset(Dataset):
             sizes.append((int(calib.height), int(calib.width)))
             tf = by_name[name]
             r = tf.rotation
-            pose[v, :3, :3] = _rotation(r.x, r.y, r.z, r.w)
+            pose[v, :3, :3] = rotation_from_quaternion((r.x, r.y, r.z, r.w))
             pose[v, :3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
             pose[v, 3, 3] = 1.0
 

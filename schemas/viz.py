@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from schemas import stl
-from schemas.episode import (
+from schemas import mesh, stl
+from schemas.episode_model import (
     TOPIC_FOOTPRINT,
     TOPIC_MAP_OBSTACLES,
     TOPIC_MAP_ZONES,
@@ -45,25 +45,15 @@ def rerun_module() -> Any:
 
 
 def _prism(polygon: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and triangles of a polygon extruded from the floor to ``height`` (fan caps)."""
-    n = len(polygon)
-    bottom = np.column_stack([polygon, np.zeros(n)])
-    top = np.column_stack([polygon, np.full(n, height)])
-    verts = np.vstack([bottom, top])
-    tris = []
-    for i in range(n):
-        j = (i + 1) % n
-        tris += [(i, j, n + j), (i, n + j, n + i)]
-    for i in range(1, n - 1):
-        tris += [(0, i + 1, i), (n, n + i, n + i + 1)]
+    """Vertices and triangles of a footprint extruded from the floor to ``height``, closed
+    at both ends (:func:`schemas.mesh.prism`)."""
+    verts, tris = mesh.prism(polygon, height, bottom=True)
     return verts, np.asarray(tris, dtype=np.uint32)
 
 
 def _flat(polygon: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
-    n = len(polygon)
-    verts = np.column_stack([polygon, np.full(n, z)])
-    tris = np.asarray([(0, i, i + 1) for i in range(1, n - 1)], dtype=np.uint32)
-    return verts, tris
+    verts, tris = mesh.flat(polygon, z)
+    return verts, np.asarray(tris, dtype=np.uint32)
 
 
 def _rgb(color: Sequence[float]) -> tuple[int, int, int]:
@@ -118,7 +108,7 @@ def log_scene(
             static=True,
             recording=rec,
         )
-        outline = np.vstack([v, v[:1]]) + [0, 0, 0.01]
+        outline = mesh.outline(poly, 0.03, closed=True)
         rr.log(
             f"world/zones/{region.name}/outline",
             rr.LineStrips3D(

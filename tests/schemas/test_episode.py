@@ -21,7 +21,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 
 from schemas import episode as episode_module
-from schemas import stl
+from schemas import episode_messages, episode_model, stl
 from schemas.certify import certify
 from schemas.episode import (
     METADATA_KEYS,
@@ -237,7 +237,7 @@ def test_camera_pose_is_normalised_to_its_quaternion() -> None:
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         pose = np.eye(4)
-        pose[:3, :3] = episode_module._rotation_from_quaternion(tuple(q))
+        pose[:3, :3] = episode_model._rotation_from_quaternion(tuple(q))
         pose[:3, 3] = rng.normal(size=3)
         cam = Camera(name="c", width=4, height=3, K=np.eye(3), world_from_camera=pose)
         assert np.allclose(cam.world_from_camera, pose, atol=1e-12)
@@ -344,7 +344,7 @@ def test_frames_and_transforms(written: Path, episode: Episode) -> None:
     for tf, cam in zip(tfs, episode.cameras, strict=True):
         assert tf.parent_frame_id == "world"
         q = (tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w)
-        r = episode_module._rotation_from_quaternion(q)
+        r = episode_model._rotation_from_quaternion(q)
         t = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
         # FrameTransform gives the child's pose in the parent: p_world = R p_camera + t
         expected = cam.world_from_camera @ np.append(point_in_camera, 1.0)
@@ -637,7 +637,7 @@ def test_wrong_format_version_is_refused(
 ) -> None:
     path = tmp_path / "future.mcap"
     future = episode_module.FORMAT_VERSION + 1
-    monkeypatch.setattr(episode_module, "FORMAT_VERSION", future)
+    monkeypatch.setattr(episode_messages, "FORMAT_VERSION", future)  # what the writer stamps
     write_episode(path, episode)
     monkeypatch.undo()
     for read in (read_episode, read_metadata):

@@ -1,0 +1,372 @@
+"""Reading episode files: :func:`read_episode`, :func:`read_metadata`, :func:`check_index`.
+
+Every byte of a file is covered by a CRC that a reader checks, and every index it follows
+is checked against the file first (:mod:`schemas.mcap_index`); a damaged, incomplete or
+foreign file gives a :class:`~schemas.episode_model.CorruptEpisodeError` naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import IO, Any
+
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.message import DecodeError
+from google.protobuf.message import Message as ProtoMessage
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import ChunkIndex
+from mcap.records import Message as McapMessage
+
+from schemas import mcap_index
+from schemas.certify import Certificate
+from schemas.episode_messages import _point_list, region_from_message
+from schemas.episode_model import (
+    _NS,
+    METADATA_KEYS,
+    METADATA_NAME,
+    READ_FORMAT_VERSIONS,
+    TOPIC_CERTIFICATE,
+    TOPIC_MAP,
+    TOPIC_SCENE,
+    TOPIC_STATE,
+    TOPIC_TASK,
+    TOPIC_TF,
+    TOPIC_TF_STATIC,
+    TOPIC_TRAJECTORY,
+    VIEWER_TOPICS,
+    WORLD_FRAME,
+    Camera,
+    CorruptEpisodeError,
+    EncodedImage,
+    Episode,
+    StreamFrame,
+    camera_calibration_topic,
+    camera_image_topic,
+    log_time_ns,
+    rotation_from_quaternion,
+)
+from schemas.geometry import Arena, Obstacle
+from schemas.proto import warehouse_stl_pb2 as pb
+
+try:  # zstandard is what mcap decompresses zstd chunks with
+    from zstandard import ZstdError
+except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without it
+    ZstdError = McapError  # type: ignore[assignment,misc]
+
+#: Exceptions that reading a damaged episode file can raise from the mcap/protobuf layers.
+PARSE_ERRORS = (
+    McapError,
+    DecodeError,
+    ZstdError,
+    ValueError,
+    KeyError,
+    IndexError,
+    EOFError,
+    struct.error,
+    OverflowError,
+)
+
+
+def _checked_metadata(records: list[dict[str, str]]) -> dict[str, str]:
+    """The one ``episode`` metadata record among ``records``, its keys and version checked."""
+    if len(records) != 1:
+        raise ValueError(f"expected one {METADATA_NAME!r} metadata record, found {len(records)}")
+    meta = records[0]
+    missing = [k for k in METADATA_KEYS if k not in meta]
+    if missing:
+        raise ValueError(f"metadata record lacks keys {missing}")
+    if meta["format_version"] not in {str(v) for v in READ_FORMAT_VERSIONS}:
+        raise ValueError(
+            f"unsupported format_version {meta['format_version']!r} "
+            f"(this reader reads {', '.join(map(str, READ_FORMAT_VERSIONS))})"
+        )
+    return meta
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
+    """The ``episode`` metadata record of an episode file (all values strings).
+
+    Reads only the summary and the record itself: the summary's CRC is checked, the record's
+    place, length, keys and format version too, but its values are covered only by the data
+    section's CRC, which :func:`read_episode` checks (and ``EpisodeDataset`` checks them
+    against the task and layout messages and the file's place).
+    """
+    try:
+        with open(path, "rb") as f:
+            return read_summary(f).metadata
+    except PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
+
+
+def file_identity(path: str | os.PathLike[str]) -> str:
+    """A cheap identity of an episode file's bytes: its size and the CRCs of its data section
+    and of its summary section, read from its DataEnd record and footer (two small reads).
+
+    Every byte of a file :func:`~schemas.episode_writer.write_episode` writes is covered by
+    one of the two CRCs, so another content gives another identity (up to CRC collisions);
+    nothing is hashed. Raises :class:`CorruptEpisodeError` for a file without both CRCs
+    (truncated, foreign, or written without CRCs).
+    """
+    try:
+        with open(path, "rb") as f:
+            size, data_crc, summary_crc = mcap_index.section_crcs(f)
+    except PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
+    return f"{size}-{data_crc:08x}-{summary_crc:08x}"
+
+
+@dataclass(frozen=True)
+class FileSummary:
+    """What an episode file's summary section says that a reader needs to find messages.
+
+    Every chunk index has been checked against the file (see :func:`read_summary`).
+    """
+
+    channels: dict[str, int]  # topic -> channel id, of the channels that have a schema
+    chunks: tuple[ChunkIndex, ...]  # chunk index records, in file order
+    metadata: dict[str, str]  # the ``episode`` metadata record (keys and version checked)
+    size: int = 0  # bytes of the file
+    data_end: int = 0  # where the data section's DataEnd record starts (chunks lie before it)
+
+
+def read_summary(f: IO[bytes]) -> FileSummary:
+    """The channels, chunk indexes and ``episode`` metadata of an open episode file.
+
+    The summary section is read in one piece after the footer, its CRC checked, and only the
+    records needed are parsed (schemas and statistics are skipped): many times faster than
+    ``mcap.reader.SeekingReader.get_summary``, for readers that open many files. Every offset,
+    length and count is checked against the file's length and the limits of
+    :mod:`schemas.mcap_index` (:func:`~schemas.mcap_index.check_chunk_index`) before it is
+    used. Raises ``ValueError`` (or ``struct.error``) for a damaged or foreign file.
+    """
+    index = mcap_index.read_summary_index(f, METADATA_NAME)
+    metadata = _checked_metadata(list(index.metadata))
+    return FileSummary(index.channels, index.chunks, metadata, index.size, index.data_end)
+
+
+def check_index(path: str | os.PathLike[str]) -> None:
+    """Check every index of an episode file against what it indexes (``datagen verify``).
+
+    The data section is walked record by record; each chunk is decompressed and its messages
+    listed. The summary's chunk index must list exactly these chunks (offsets, lengths,
+    times, sizes, compression, message index offsets and lengths), each chunk's message index
+    records must list exactly its messages, the statistics must count what is there and the
+    summary offsets must point at their groups. Raises :class:`CorruptEpisodeError` for the
+    first inconsistency.
+    """
+    try:
+        with open(path, "rb") as f:
+            summary = read_summary(f)
+            f.seek(0)
+            buf = f.read(summary.size)
+        if len(buf) != summary.size:
+            raise ValueError("the file changed while it was read")
+        mcap_index.check_indexes(buf, summary.chunks, summary.data_end)
+    except PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
+
+
+class _Messages:
+    """Decoded messages of one episode file, grouped by topic."""
+
+    def __init__(self) -> None:
+        self.by_topic: dict[str, list[tuple[int, ProtoMessage]]] = {}
+
+    def add(self, topic: str, log_time: int, message: ProtoMessage) -> None:
+        self.by_topic.setdefault(topic, []).append((log_time, message))
+
+    def once(self, topic: str) -> ProtoMessage:
+        items = self.all(topic)
+        if len(items) != 1:
+            raise ValueError(f"expected one message on {topic}, found {len(items)}")
+        return items[0][1]
+
+    def all(self, topic: str) -> list[tuple[int, ProtoMessage]]:
+        items = self.by_topic.get(topic)
+        if not items:
+            raise ValueError(f"missing topic {topic}")
+        return items
+
+
+_STATIC_TYPES: dict[str, type[ProtoMessage]] = {
+    TOPIC_TASK: pb.Task,
+    TOPIC_MAP: pb.Layout,
+    TOPIC_SCENE: SceneUpdate,
+    TOPIC_TF_STATIC: FrameTransforms,
+    TOPIC_TRAJECTORY: PosesInFrame,
+    TOPIC_STATE: pb.EgoState,
+    TOPIC_TF: FrameTransform,
+    TOPIC_CERTIFICATE: pb.Certificate,
+}
+_CAMERA_TOPIC = re.compile(r"^/cameras/([A-Za-z][A-Za-z0-9_]*)/(image|calibration)$")
+
+
+def _topic_type(topic: str) -> type[ProtoMessage]:
+    if topic in _STATIC_TYPES:
+        return _STATIC_TYPES[topic]
+    m = _CAMERA_TOPIC.match(topic)
+    if m is None:
+        raise ValueError(f"unexpected topic {topic}")
+    return CompressedImage if m.group(2) == "image" else CameraCalibration
+
+
+def _decode(items: Iterator[tuple[Any, Any, McapMessage]], into: _Messages) -> None:
+    for schema, channel, message in items:
+        cls = _topic_type(channel.topic)
+        if schema is None or schema.name != cls.DESCRIPTOR.full_name:
+            found = None if schema is None else schema.name
+            raise ValueError(
+                f"topic {channel.topic} has schema {found}, expected {cls.DESCRIPTOR.full_name}"
+            )
+        into.add(channel.topic, message.log_time, cls.FromString(message.data))
+
+
+def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
+    task: pb.Task = msgs.once(TOPIC_TASK)  # type: ignore[assignment]
+    layout: pb.Layout = msgs.once(TOPIC_MAP)  # type: ignore[assignment]
+    msgs.once(TOPIC_SCENE)
+    msgs.once(TOPIC_TRAJECTORY)
+    tf_static: FrameTransforms = msgs.once(TOPIC_TF_STATIC)  # type: ignore[assignment]
+    cert_msg: pb.Certificate = msgs.once(TOPIC_CERTIFICATE)  # type: ignore[assignment]
+    horizon, dt = int(meta["horizon"]), float(meta["dt"])
+    if (task.horizon, task.dt, task.formula) != (horizon, dt, meta["formula"]):
+        raise ValueError("/task disagrees with the metadata record")
+
+    cameras: list[Camera] = []
+    images: dict[str, EncodedImage] = {}
+    frames: list[StreamFrame] = []
+    for tf in tf_static.transforms:
+        name = tf.child_frame_id
+        if tf.parent_frame_id != WORLD_FRAME:
+            raise ValueError(f"/tf_static: camera {name} is not a child of {WORLD_FRAME}")
+        calib: CameraCalibration = msgs.once(camera_calibration_topic(name))  # type: ignore[assignment]
+        q = (tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w)
+        pose = np.eye(4)
+        pose[:3, :3] = rotation_from_quaternion(q)
+        pose[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
+        cameras.append(
+            Camera(
+                name=name,
+                width=calib.width,
+                height=calib.height,
+                K=np.array(calib.K, dtype=np.float64).reshape(3, 3),
+                world_from_camera=pose,
+                rotation_xyzw=q,
+            )
+        )
+        for log_time, img in msgs.all(camera_image_topic(name)):
+            if log_time == 0:
+                if name in images:
+                    raise ValueError(f"camera {name} has more than one image at t=0")
+                images[name] = EncodedImage(data=img.data, format=img.format)  # type: ignore[attr-defined]
+            elif stream:
+                t = round(log_time / (dt * _NS))
+                if log_time_ns(t, dt) != log_time:
+                    raise ValueError(
+                        f"image of {name} at log time {log_time} is not on a time step"
+                    )
+                frames.append(StreamFrame(t=t, camera=name, data=img.data, format=img.format))  # type: ignore[attr-defined]
+    known = {c.name for c in cameras}
+    for topic in msgs.by_topic:
+        m = _CAMERA_TOPIC.match(topic)
+        if m and m.group(1) not in known:
+            raise ValueError(f"topic {topic} belongs to no camera of /tf_static")
+    order = {c.name: i for i, c in enumerate(cameras)}
+    frames.sort(key=lambda f: (f.t, order[f.camera]))
+
+    states = msgs.all(TOPIC_STATE)
+    if len(states) != horizon + 1 or any(s.t != t for t, (_, s) in enumerate(states)):  # type: ignore[attr-defined]
+        raise ValueError(f"/expert/state must hold t = 0..{horizon} once each, in order")
+    rows = np.array([[s.x, s.y, s.yaw, s.v, s.w] for _, s in states], dtype=np.float64)  # type: ignore[attr-defined]
+    if len(msgs.all(TOPIC_TF)) != horizon + 1:
+        raise ValueError(f"/tf must hold {horizon + 1} transforms")
+
+    sp = task.start_pose
+    arena = layout.arena
+    return Episode(
+        episode_id=meta["episode_id"],
+        split=meta["split"],
+        subset=meta["subset"],
+        layout_family=meta["layout_family"],
+        layout_id=meta["layout_id"],
+        template_id=meta["template_id"],
+        formula=meta["formula"],
+        seed=int(meta["seed"]),
+        generator_version=meta["generator_version"],
+        config_hash=meta["config_hash"],
+        horizon=horizon,
+        dt=dt,
+        start_pose=(sp.x, sp.y, sp.yaw),
+        d_max=task.d_max,
+        dpsi_max=task.dpsi_max,
+        robot_radius=task.robot_radius,
+        arena=Arena(x_min=arena.x_min, x_max=arena.x_max, y_min=arena.y_min, y_max=arena.y_max),
+        obstacles=[Obstacle(o.kind, _point_list(o.polygon), o.height) for o in layout.obstacles],
+        regions=[region_from_message(r) for r in layout.regions],
+        cameras=cameras,
+        images=images,
+        stream=frames,
+        frame_stride=int(meta["frame_stride"]),
+        trajectory=rows[:, :3],
+        v=rows[:, 3],
+        w=rows[:, 4],
+        certificate=Certificate(
+            **{f.name: getattr(cert_msg, f.name) for f in dataclasses.fields(Certificate)}
+        ),
+    )
+
+
+def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episode:
+    """Read an episode file written by :func:`write_episode`.
+
+    Every byte of the file is CRC-checked before decoding (the data section's CRC also
+    covers the metadata record, which nothing else does), and every chunk index is checked
+    against the file and against its chunk's header. With ``stream=False`` the stream frames
+    are left out (``episode.stream == []``) and their chunks are not decompressed.
+    Raises :class:`CorruptEpisodeError` for a damaged, incomplete or foreign file.
+    """
+    try:
+        with open(path, "rb") as f:
+            summary = read_summary(f)
+            mcap_index.check_data_section(f, summary.data_end + mcap_index.DATA_END_SIZE)
+            for ci in summary.chunks:
+                mcap_index.read_chunk_header(f, ci)
+            f.seek(0)
+            reader = SeekingReader(mcap_index.BoundedFile(f, summary.size), validate_crcs=True)  # type: ignore[arg-type]
+            meta = summary.metadata
+            mcap_summary = reader.get_summary()
+            if mcap_summary is None:
+                raise ValueError("the file has no summary section")
+            topics = {c.topic for c in mcap_summary.channels.values()}
+            if meta["format_version"] != "2":
+                for topic in VIEWER_TOPICS:
+                    if topic not in topics:
+                        raise ValueError(f"missing topic {topic}")
+            topics -= set(VIEWER_TOPICS)  # drawn by viewers, derived from the rest
+            msgs = _Messages()
+            if stream:
+                # Every message in file order (no message index followed); viewer clouds skipped.
+                _decode(
+                    (m for m in reader.iter_messages() if m[1].topic not in VIEWER_TOPICS), msgs
+                )
+            else:
+                images = {t for t in topics if t.endswith("/image")}
+                _decode(reader.iter_messages(topics=sorted(topics - images)), msgs)
+                if images:
+                    static = reader.iter_messages(topics=sorted(images), ending_before=1)
+                    _decode(static, msgs)
+            return _build(msgs, meta, stream)
+    except PARSE_ERRORS as exc:
+        raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc
