@@ -335,7 +335,7 @@ def test_workers_pass_each_block_once_and_their_blocks_are_unmapped_when_they_ex
 def test_chunk_crc_is_the_zlib_crc32() -> None:
     import zlib
 
-    from loaders.dataset import crc32
+    from schemas.mcap_index import crc32
 
     rng = np.random.default_rng(0)
     for n in (0, 1, 1000, 209_000):
