@@ -11,9 +11,9 @@ import dataclasses
 import os
 import re
 import struct
-from collections.abc import Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -25,9 +25,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.message import DecodeError
 from google.protobuf.message import Message as ProtoMessage
 from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
 from mcap.records import ChunkIndex
-from mcap.records import Message as McapMessage
 
 from schemas import mcap_index
 from schemas.certify import Certificate
@@ -145,7 +143,7 @@ def read_summary(f: IO[bytes]) -> FileSummary:
     """The channels, chunk indexes and ``episode`` metadata of an open episode file.
 
     The summary section is read in one piece after the footer, its CRC checked, and only the
-    records needed are parsed (schemas and statistics are skipped): many times faster than
+    records needed are parsed (of schemas only their names): many times faster than
     ``mcap.reader.SeekingReader.get_summary``, for readers that open many files. Every offset,
     length and count is checked against the file's length and the limits of
     :mod:`schemas.mcap_index` (:func:`~schemas.mcap_index.check_chunk_index`) before it is
@@ -222,15 +220,19 @@ def _topic_type(topic: str) -> type[ProtoMessage]:
     return CompressedImage if m.group(2) == "image" else CameraCalibration
 
 
-def _decode(items: Iterator[tuple[Any, Any, McapMessage]], into: _Messages) -> None:
-    for schema, channel, message in items:
-        cls = _topic_type(channel.topic)
-        if schema is None or schema.name != cls.DESCRIPTOR.full_name:
-            found = None if schema is None else schema.name
+def _decode(
+    items: list[tuple[int, int, memoryview]],
+    channels: dict[int, tuple[str, str | None]],
+    into: _Messages,
+) -> None:
+    for cid, log_time, data in items:
+        topic, schema = channels[cid]
+        cls = _topic_type(topic)
+        if schema != cls.DESCRIPTOR.full_name:
             raise ValueError(
-                f"topic {channel.topic} has schema {found}, expected {cls.DESCRIPTOR.full_name}"
+                f"topic {topic} has schema {schema}, expected {cls.DESCRIPTOR.full_name}"
             )
-        into.add(channel.topic, message.log_time, cls.FromString(message.data))
+        into.add(topic, log_time, cls.FromString(data))
 
 
 def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
@@ -328,6 +330,49 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
     )
 
 
+def _selection(
+    index: mcap_index.SummaryIndex, stream: bool
+) -> tuple[list[ChunkIndex], Callable[[ChunkIndex, int, int], bool]]:
+    """The chunks to read and the messages to keep of them: every message but the viewers'
+    clouds; with ``stream=False`` of the images only those at log time 0, and only the chunks
+    whose index lists a wanted channel in that time range (stream chunks are not even read),
+    as ``mcap.reader`` selects them for the same topics and times."""
+
+    def topic(cid: int) -> str:
+        if cid not in index.channel_schemas:
+            raise ValueError(f"a message on undeclared channel {cid}")
+        return index.channel_schemas[cid][0]
+
+    viewers = set(VIEWER_TOPICS)  # drawn by viewers, derived from the rest
+    if stream:
+        return list(index.chunks), lambda ci, cid, t: topic(cid) not in viewers
+
+    def images(cid: int) -> bool:
+        return topic(cid).endswith("/image")
+
+    def lists(ci: ChunkIndex, wanted: Callable[[int], bool]) -> bool:
+        offsets = ci.message_index_offsets
+        return not offsets or any(wanted(c) for c in offsets)
+
+    def others(cid: int) -> bool:
+        return not images(cid) and topic(cid) not in viewers
+
+    first = {ci.chunk_start_offset for ci in index.chunks if lists(ci, others)}
+    static = {
+        ci.chunk_start_offset
+        for ci in index.chunks
+        if ci.message_start_time < 1 and lists(ci, images)
+    }
+
+    def keep(ci: ChunkIndex, cid: int, t: int) -> bool:
+        if images(cid):
+            return t < 1 and ci.chunk_start_offset in static
+        return ci.chunk_start_offset in first and topic(cid) not in viewers
+
+    chunks = [ci for ci in index.chunks if ci.chunk_start_offset in first | static]
+    return chunks, keep
+
+
 def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episode:
     """Read an episode file written by :func:`write_episode`.
 
@@ -339,34 +384,19 @@ def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episod
     """
     try:
         with open(path, "rb") as f:
-            summary = read_summary(f)
-            mcap_index.check_data_section(f, summary.data_end + mcap_index.DATA_END_SIZE)
-            for ci in summary.chunks:
+            index = mcap_index.read_summary_index(f, METADATA_NAME)
+            meta = _checked_metadata(list(index.metadata))
+            mcap_index.check_data_section(f, index.data_end + mcap_index.DATA_END_SIZE)
+            for ci in index.chunks:
                 mcap_index.read_chunk_header(f, ci)
-            f.seek(0)
-            reader = SeekingReader(mcap_index.BoundedFile(f, summary.size), validate_crcs=True)  # type: ignore[arg-type]
-            meta = summary.metadata
-            mcap_summary = reader.get_summary()
-            if mcap_summary is None:
-                raise ValueError("the file has no summary section")
-            topics = {c.topic for c in mcap_summary.channels.values()}
+            channels = index.channel_schemas
+            topics = {topic for topic, _ in channels.values()}
             if meta["format_version"] != "2":
                 for topic in VIEWER_TOPICS:
                     if topic not in topics:
                         raise ValueError(f"missing topic {topic}")
-            topics -= set(VIEWER_TOPICS)  # drawn by viewers, derived from the rest
             msgs = _Messages()
-            if stream:
-                # Every message in file order (no message index followed); viewer clouds skipped.
-                _decode(
-                    (m for m in reader.iter_messages() if m[1].topic not in VIEWER_TOPICS), msgs
-                )
-            else:
-                images = {t for t in topics if t.endswith("/image")}
-                _decode(reader.iter_messages(topics=sorted(topics - images)), msgs)
-                if images:
-                    static = reader.iter_messages(topics=sorted(images), ending_before=1)
-                    _decode(static, msgs)
+            _decode(mcap_index.read_messages(f, *_selection(index, stream)), channels, msgs)
             return _build(msgs, meta, stream)
     except PARSE_ERRORS as exc:
         raise CorruptEpisodeError(path, str(exc) or type(exc).__name__) from exc

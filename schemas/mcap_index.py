@@ -9,6 +9,7 @@ many times faster than ``mcap.reader`` for a reader that opens many files or rea
 chunks of each. Every offset, length and count is checked against the file and the limits
 here before it is used, so a damaged or forged file gives a ``ValueError`` (or
 ``struct.error``) naming the first problem, never an allocation of a forged size.
+:func:`read_messages` gives messages in the order of ``mcap.reader``'s ``iter_messages``;
 :func:`check_indexes` walks a whole file and checks every index against what it indexes.
 """
 
@@ -17,8 +18,8 @@ from __future__ import annotations
 import os
 import struct
 import threading
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
 from typing import IO, Any
 
 import numpy as np
@@ -41,6 +42,7 @@ _OP_DATA_END = int(Opcode.DATA_END)
 
 _FOOTER = struct.Struct("<BQQQI")  # opcode, record length, summary_start, offsets, crc
 _DATA_END = struct.Struct("<BQI")  # opcode, record length, data section crc
+_U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _U64 = struct.Struct("<Q")
 _CHANNEL_IDS = struct.Struct("<HH")  # channel id, schema id
@@ -89,6 +91,8 @@ class SummaryIndex:
     metadata: tuple[dict[str, str], ...]  # the metadata records of the name asked for
     size: int  # bytes of the file
     data_end: int  # where the data section's DataEnd record starts (chunks lie before it)
+    channel_schemas: dict[int, tuple[str, str | None]] = field(default_factory=dict)  # every
+    # channel: id -> (topic, name of its schema; None for a channel without one)
 
 
 # --------------------------------------------------------------------------- fields
@@ -228,16 +232,18 @@ def read_summary_index(f: IO[bytes], metadata_name: str) -> SummaryIndex:
     MCAP file.
 
     The summary section is read in one piece after the footer, its CRC checked, and only the
-    records needed are parsed (schemas and statistics are skipped). Every offset, length and
-    count is checked against the file's length and the limits of this module
-    (:func:`check_chunk_index`) before it is used; the metadata records are read from where
-    their indexes point. Raises ``ValueError`` (or ``struct.error``) for a damaged or foreign
+    records needed are parsed (of schemas only their names; statistics are skipped). Every
+    offset, length and count is checked against the file's length and the limits of this
+    module (:func:`check_chunk_index`) before it is used; the metadata records are read from
+    where their indexes point. Raises ``ValueError`` (or ``struct.error``) for a damaged or foreign
     file.
     """
     size = os.fstat(f.fileno()).st_size
     start, data = check_summary(f, size)
     data_end = start - _DATA_END.size
     channels: dict[str, int] = {}
+    channel_ids: dict[int, tuple[str, int]] = {}
+    schema_names: dict[int, str] = {}
     chunks: list[ChunkIndex] = []
     metadata_at: list[tuple[int, int]] = []
     at = 0
@@ -257,6 +263,12 @@ def read_summary_index(f: IO[bytes], metadata_name: str) -> SummaryIndex:
             topic, _ = _string(data, body + _CHANNEL_IDS.size, end)
             if schema_id != 0:
                 channels[topic] = cid
+            channel_ids[cid] = (topic, schema_id)
+        elif op == _OP_SCHEMA:
+            if body + 2 > end:
+                raise ValueError("a schema record is truncated")
+            (schema_id,) = _U16.unpack_from(data, body)
+            schema_names[schema_id], _ = _string(data, body + 2, end)
         elif op == _OP_CHUNK_INDEX:
             if body + _CHUNK_INDEX.size > end:
                 raise ValueError("a chunk index record is truncated")
@@ -311,7 +323,12 @@ def read_summary_index(f: IO[bytes], metadata_name: str) -> SummaryIndex:
         name, k = _string(record, 9, record_length)
         if name == metadata_name:
             records.append(_string_map(record, k, record_length))
-    return SummaryIndex(channels, tuple(chunks), tuple(records), size, data_end)
+    channel_schemas: dict[int, tuple[str, str | None]] = {}
+    for cid, (topic, schema_id) in channel_ids.items():
+        if schema_id != 0 and schema_id not in schema_names:
+            raise ValueError(f"channel {topic} names an undeclared schema {schema_id}")
+        channel_schemas[cid] = (topic, schema_names.get(schema_id) if schema_id else None)
+    return SummaryIndex(channels, tuple(chunks), tuple(records), size, data_end, channel_schemas)
 
 
 # --------------------------------------------------------------------------- chunks
@@ -535,42 +552,26 @@ def chunk_messages(records: memoryview, where: str) -> Iterator[tuple[int, int, 
         yield cid, log_time, at, records[at + _MESSAGE_HEAD.size : at + 9 + length]
 
 
-class BoundedFile:
-    """A read-only view of an open file that never seeks outside it nor reads past its end.
+def read_messages(
+    f: IO[bytes], chunks: Iterable[ChunkIndex], keep: Callable[[ChunkIndex, int, int], bool]
+) -> list[tuple[int, int, memoryview]]:
+    """``(channel id, log time, data)`` of the messages in ``chunks`` of an open file that
+    ``keep(chunk index, channel id, log time)`` accepts, in log-time order, ties in file order
+    (the order of ``mcap.reader.SeekingReader.iter_messages``).
 
-    The MCAP reader follows lengths and offsets it finds in the file; through this view a
-    forged one gives a short read (which it reports as a truncated record) or a ``ValueError``
-    instead of an allocation of that many bytes or an ``OSError`` from the kernel.
+    Each chunk is read, checked against its index, decompressed and CRC-checked once
+    (:func:`chunk_records`); its records are walked in file order.
     """
-
-    def __init__(self, f: IO[bytes], size: int) -> None:
-        self._f = f
-        self._size = size
-
-    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
-        """Move to ``offset`` from ``whence``; ``ValueError`` outside the file."""
-        base = {os.SEEK_SET: 0, os.SEEK_CUR: self._f.tell(), os.SEEK_END: self._size}[whence]
-        target = base + offset
-        if not 0 <= target <= self._size:
-            raise ValueError(f"offset {target} is outside the file ({self._size} bytes)")
-        return self._f.seek(target)
-
-    def tell(self) -> int:
-        """The current position."""
-        return self._f.tell()
-
-    def read(self, n: int | None = -1) -> bytes:
-        """Up to ``n`` bytes (all that are left when ``n`` is None or negative)."""
-        left = max(0, self._size - self._f.tell())
-        return self._f.read(left if n is None or n < 0 else min(n, left))
-
-    def readable(self) -> bool:
-        """Always True."""
-        return True
-
-    def seekable(self) -> bool:
-        """Always True."""
-        return True
+    found = []
+    for ci in chunks:
+        f.seek(ci.chunk_start_offset)
+        records = chunk_records(f.read(ci.chunk_length), ci)
+        where = f"chunk at {ci.chunk_start_offset}"
+        for cid, log_time, at, data in chunk_messages(records, where):
+            if keep(ci, cid, log_time):
+                found.append((log_time, ci.chunk_start_offset, at, cid, data))
+    found.sort(key=lambda m: m[:3])
+    return [(cid, log_time, data) for log_time, _, _, cid, data in found]
 
 
 # --------------------------------------------------------------------------- whole-file check

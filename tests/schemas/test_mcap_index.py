@@ -71,6 +71,9 @@ def test_summary_is_what_mcap_reads(files: list[Path]) -> None:
         assert theirs is not None
         assert list(summary.chunks) == theirs.chunk_indexes
         assert summary.channels == {c.topic: c.id for c in theirs.channels.values()}
+        assert summary.channel_schemas == {
+            c.id: (c.topic, theirs.schemas[c.schema_id].name) for c in theirs.channels.values()
+        }
         assert [m for m in summary.metadata] == [read_metadata(path)]
         assert summary.size == path.stat().st_size
 
@@ -106,6 +109,18 @@ def test_message_indexes_find_every_message_in_log_time_order(files: list[Path])
         found.sort()
         ours = [(topic, log_time, data) for log_time, _, _, topic, data in found]
         assert ours == _mcap_messages(path, log_time_order=True), path
+
+
+def test_read_messages_gives_mcap_iter_messages(files: list[Path]) -> None:
+    for path in files:
+        summary = _summary(path)
+        topics = {cid: topic for cid, (topic, _) in summary.channel_schemas.items()}
+        with open(path, "rb") as f:
+            every = mcap_index.read_messages(f, summary.chunks, lambda ci, cid, t: True)
+            static = mcap_index.read_messages(f, summary.chunks, lambda ci, cid, t: t < 1)
+        ours = [(topics[cid], t, bytes(data)) for cid, t, data in every]
+        assert ours == _mcap_messages(path, log_time_order=True), path
+        assert [(topics[c], t, bytes(d)) for c, t, d in static] == [m for m in ours if m[1] < 1]
 
 
 def test_a_whole_file_check_passes_intact_files(files: list[Path]) -> None:
