@@ -13,7 +13,6 @@ _EXPORTS = {
     "EpisodeDataset": "loaders.dataset",
     "EpisodeFile": "loaders.dataset",
     "make_loader": "loaders.dataset",
-    "LookaheadBatches": "loaders.dataset",
     "collate_episodes": "loaders.collate",
     "CollateError": "loaders.collate",
     "ImageCache": "loaders.cache",

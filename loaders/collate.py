@@ -34,15 +34,12 @@ Every other key becomes a list with one entry per item (``formula``, ``regions``
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import get_worker_info
 
-from loaders.shm import INLINE_MAX_BYTES, WORKER_BLOCKS, WorkerBatch, memory_order
 from schemas.stl import TOKEN_VOCAB, StlToken, token_id
 
 #: Keys stacked into one tensor (every item must give the same shape).
@@ -82,13 +79,23 @@ class CollateError(ValueError):
     """Items that cannot be batched together (different shapes, horizons or missing keys)."""
 
 
+def memory_order(t: torch.Tensor) -> list[int] | None:
+    """The dimensions of a dense, non-overlapping ``t`` from outermost to innermost in
+    memory (``[0, 2, 3, 1]`` for a channels-last ``[V, 3, H, W]``), None if it is not dense."""
+    if t.numel() == 0:
+        return None
+    order = sorted(range(t.ndim), key=lambda d: (-t.stride(d), -t.shape[d]))
+    expected = 1
+    for d in reversed(order):
+        if t.shape[d] != 1 and t.stride(d) != expected:
+            return None
+        expected *= t.shape[d]
+    return order
+
+
 def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
     """``torch.stack`` that copies with numpy (far faster for large uint8 batches on CPU) and
-    keeps the items' memory layout (channels-last images stay channels-last).
-
-    In a ``DataLoader`` worker a large batch is allocated in a reusable shared-memory block
-    (:mod:`loaders.shm`), so it reaches the main process without another copy.
-    """
+    keeps the items' memory layout (channels-last images stay channels-last)."""
     tensors = [v if isinstance(v, torch.Tensor) else torch.as_tensor(v) for v in values]
     first = tensors[0]
     shapes = {tuple(t.shape) for t in tensors}
@@ -98,20 +105,13 @@ def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
         raise CollateError(f"cannot stack {key!r}: items have shapes {sorted(shapes)}{hint}")
     if first.device.type != "cpu" or any(t.requires_grad for t in tensors):
         return torch.stack(tensors)
-    batch = _consecutive_views(tensors)
-    if batch is not None:
-        return batch
     if first.is_contiguous() and first.nbytes * len(tensors) <= SMALL_STACK_BYTES:
         return torch.stack(tensors)
     order = memory_order(first) if len({t.stride() for t in tensors}) == 1 else None
     if order is None:
         order = list(range(first.ndim))
     physical = (len(tensors), *(first.shape[d] for d in order))
-    nbytes = math.prod(physical) * first.element_size()
-    if get_worker_info() is not None and nbytes > INLINE_MAX_BYTES:
-        storage = WORKER_BLOCKS.tensor(physical, first.dtype)
-    else:
-        storage = torch.empty(physical, dtype=first.dtype)
+    storage = torch.empty(physical, dtype=first.dtype)
     # ``storage`` holds the items in their own memory order; ``out`` is the logical view.
     out = storage.permute(0, *(1 + order.index(d) for d in range(first.ndim)))
     if first.dtype is torch.bfloat16 or first.is_complex():
@@ -122,26 +122,6 @@ def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
     for i, t in enumerate(tensors):
         dest[i] = t.numpy()
     return out
-
-
-def _consecutive_views(tensors: Sequence[torch.Tensor]) -> torch.Tensor | None:
-    """The batch tensor when ``tensors`` are consecutive, equally laid out, dense slices of
-    one storage (e.g. from ``EpisodeDataset.__getitems__``), else None."""
-    first = tensors[0]
-    if memory_order(first) is None:
-        return None
-    storage = first.untyped_storage()
-    ptr, n, strides = storage.data_ptr(), first.numel(), first.stride()
-    start = first.storage_offset()
-    for i, t in enumerate(tensors):
-        if (
-            t.untyped_storage().data_ptr() != ptr
-            or t.storage_offset() != start + i * n
-            or t.stride() != strides
-        ):
-            return None
-    shape = (len(tensors), *first.shape)
-    return torch.empty(0, dtype=first.dtype).set_(storage, start, shape, (n, *strides))
 
 
 def _pad_obstacles(items: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
@@ -231,4 +211,4 @@ def collate_episodes(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     batch.update(_pad_obstacles(items))
     batch.update(_pad_tokens([it["stl_tokens"] for it in items], horizon))
     batch["horizon"] = horizon
-    return WorkerBatch(batch) if get_worker_info() is not None else batch
+    return batch

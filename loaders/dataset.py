@@ -1,43 +1,32 @@
 """``EpisodeDataset``: a map-style torch dataset over the MCAP episodes of one corpus split.
 
-Reading is built for speed: an item reads only the chunks that hold the topics it needs (the
-t = 0 chunk holds the task, layout, cameras, static images and expert trajectory; stream
-images live in chunks of their own and are not touched with ``frames="static"``), decodes
-only the messages it uses, and decodes the selected views' JPEGs with libjpeg-turbo
-(``simplejpeg``; at a reduced DCT scale when a smaller ``image_size`` allows) straight into the
-batch, whose images are channels-last in memory (a reused buffer and a channel split give
-contiguous ``[V, 3, H, W]`` with ``channels_last=False``). In the main process the views of a
-batch are decoded by one thread per CPU (``decode_threads``). The CRC of every chunk read is
-checked.
+An item reads only the chunks that hold the topics it needs (the t = 0 chunk holds the task,
+layout, cameras, static images and expert trajectory; stream images live in chunks of their
+own and are not touched with ``frames="static"``), decodes only the messages it uses, checks
+the CRC of every chunk it reads, and decodes the selected views' JPEGs with libjpeg-turbo
+(``simplejpeg``; at a reduced DCT scale when a smaller ``image_size`` allows). Images are
+channels-last in memory unless ``channels_last=False``.
 
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
 t = 0 messages other than images (of the first :data:`HEAD_CACHE_FILES` files it reads), so a
-later read of the file only decompresses and checks the chunk of the images it decodes (and reads
-nothing when the image cache has them). For the files of a batch read for the first time, the
-kernel is asked to read ahead their first chunk and summary while earlier episodes of the batch
-decode. Batches loaded in the main process reuse a few batch buffers, and decompressed chunks
-reuse a few buffers, once nothing uses them any more; a forked ``DataLoader`` worker starts with
-empty pools, and writes each batch into one of a few shared-memory blocks it reuses once the
-main process has released them (:mod:`loaders.shm`).
+later read of the file only decompresses and checks the chunk of the images it decodes (and
+reads nothing when the image cache has them).
 
 The dataset object holds only the file list and its options, so it pickles cheaply into
-``DataLoader`` workers (``num_workers > 0``, ``persistent_workers=True``); each worker opens
-files as it reads them.
+``DataLoader`` workers, which open files as they read them; their batches reach the main
+process through torch's own worker transport.
 """
 
 from __future__ import annotations
 
-import atexit
 import math
 import os
-import queue
 import struct
 import threading
 import warnings
-import weakref
-from collections import OrderedDict, deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -48,18 +37,9 @@ from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from mcap.exceptions import McapError
 from mcap.records import ChunkIndex
-from torch.utils.data import (
-    BatchSampler,
-    DataLoader,
-    Dataset,
-    RandomSampler,
-    Sampler,
-    SequentialSampler,
-    get_worker_info,
-)
+from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from loaders.cache import ImageCache, cache_key
-from loaders.shm import WORKER_BLOCKS
 from schemas.episode import (
     MAX_CHUNK_BYTES,
     PARSE_ERRORS,
@@ -343,9 +323,8 @@ def decode_rgb(
     scale (a DCT-domain reduction: ``h = ceil(height / factor)``).
 
     JPEGs are decoded by libjpeg-turbo through ``simplejpeg``, into ``out`` when given (a
-    C-contiguous array of exactly the decoded shape), else into a buffer this thread reuses
-    (valid until its next call): the same pixels as ``cv2.imdecode``, without a fresh output
-    array (and its page faults) per image. ``stored`` is the JPEG's ``(height, width)`` when
+    C-contiguous array of exactly the decoded shape), else into a new array: the same pixels as
+    ``cv2.imdecode``. ``stored`` is the JPEG's ``(height, width)`` when
     the caller already has it. Other formats (PNG) go through ``cv2.imdecode`` at full size.
     Raises ``ValueError`` for data that does not decode.
     """
@@ -353,9 +332,7 @@ def decode_rgb(
         stored = jpeg_size(data)
     if stored is not None:
         h, w = -(-stored[0] // factor), -(-stored[1] // factor)
-        if out is None:
-            out = _scratch((h, w, 3))
-        elif out.shape != (h, w, 3) or not out.flags.c_contiguous:
+        if out is not None and (out.shape != (h, w, 3) or not out.flags.c_contiguous):
             raise ValueError(f"output {out.shape} does not fit the decoded {(h, w, 3)}")
         return _simplejpeg().decode_jpeg(
             data, "RGB", min_height=h, min_width=w, min_factor=factor, buffer=out
@@ -377,25 +354,6 @@ def decode_rgb(
     return pixels
 
 
-#: Decoded-image shapes whose scratch buffer each thread keeps.
-SCRATCH_SHAPES = 4
-
-
-def _scratch(shape: tuple[int, int, int]) -> np.ndarray:
-    """This thread's reusable decode buffer of ``shape`` (a forked child gets a copy)."""
-    buffers: OrderedDict[tuple[int, int, int], np.ndarray] | None = getattr(_LOCAL, "scratch", None)
-    if buffers is None:
-        buffers = _LOCAL.scratch = OrderedDict()
-    buf = buffers.get(shape)
-    if buf is None:
-        buf = buffers[shape] = np.empty(shape, dtype=np.uint8)
-        if len(buffers) > SCRATCH_SHAPES:
-            buffers.popitem(last=False)
-    else:
-        buffers.move_to_end(shape)
-    return buf
-
-
 # MCAP records read directly (https://mcap.dev/spec): opcode u8, length u64, then fields.
 _OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX = 0x06, 0x05, 0x07
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, length, start, end, uncompressed size, crc
@@ -415,33 +373,6 @@ _CACHE_LOCK = threading.Lock()
 HEAD_CACHE_FILES = 8192
 
 
-#: Bytes at the start (the t = 0 chunk) and at the end (the summary) of an episode file that
-#: are read ahead, from disk, for files of a batch read for the first time.
-READ_AHEAD_HEAD_BYTES = 256 * 1024
-READ_AHEAD_TAIL_BYTES = 64 * 1024
-
-
-def _read_ahead(path: str) -> None:
-    """Ask the kernel to start reading what a first read of an episode file needs, so that
-    the disk works while earlier episodes of the batch decode (best effort)."""
-    advise = getattr(os, "posix_fadvise", None)
-    if advise is None:  # pragma: no cover - not on Linux
-        return
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0))
-    except OSError:
-        return  # reading it will say what is wrong
-    try:
-        size = os.fstat(fd).st_size
-        advise(fd, 0, min(size, READ_AHEAD_HEAD_BYTES), os.POSIX_FADV_WILLNEED)
-        tail = max(0, size - READ_AHEAD_TAIL_BYTES)
-        advise(fd, tail, size - tail, os.POSIX_FADV_WILLNEED)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _remember(cache: dict[str, Any], key: str, value: Any) -> None:
     """Cache ``value`` unless the cache is full (a key already there is replaced)."""
     with _CACHE_LOCK:
@@ -459,10 +390,10 @@ def _zstd() -> Any:
     return dctx
 
 
-def _chunk_records(blob: bytes, ci: ChunkIndex, pool: _BufferPool) -> memoryview:
+def _chunk_records(blob: bytes, ci: ChunkIndex) -> memoryview:
     """The decompressed, CRC-checked records of the Chunk record at the start of ``blob`` (its
     ``ci.chunk_length`` bytes, then maybe its message indexes), which ``ci`` describes; zstd
-    chunks are decompressed into a buffer from ``pool``. Every length in the header is checked
+    chunks are decompressed into a new buffer. Every length in the header is checked
     against the index and the bytes there before it is used."""
     if len(blob) < ci.chunk_length or ci.chunk_length < _CHUNK_HEAD.size + 4:
         raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
@@ -482,7 +413,7 @@ def _chunk_records(blob: bytes, ci: ChunkIndex, pool: _BufferPool) -> memoryview
         raise ValueError(f"chunk records of {n} bytes do not fill its {ci.chunk_length} bytes")
     data = memoryview(blob)[at + 8 : at + 8 + n]
     if compression == "zstd":
-        records = memoryview(pool.get((size,), slack=0.25))
+        records = memoryview(np.empty(size, dtype=np.uint8))
         with _zstd().stream_reader(data, closefd=False) as reader:
             got = 0
             while got < size:
@@ -593,36 +524,6 @@ def _compressed_image(buf: memoryview) -> tuple[str, int, int]:
 _Fetched = tuple[_Raw, np.ndarray | None, np.ndarray | None, str | None]
 
 
-@dataclass
-class _Decoding:
-    """An item of episode ``index`` whose views are decoding into ``out`` (jobs ``tickets``)."""
-
-    index: int
-    parts: _Fetched
-    out: torch.Tensor | None  # its batch slot, None when it has its own array
-    item: Item | None = None
-    tickets: list[int] = field(default_factory=list)
-    error: CorruptEpisodeError | None = None  # found while the item was built
-
-
-@dataclass
-class _Batch:
-    """A batch whose episodes are read and whose views are queued for decoding."""
-
-    indices: list[int]  # as asked for
-    jobs: _Jobs
-    started: list[_Decoding]
-    pid: int  # the process that queued its jobs (a forked child has no helpers running them)
-
-
-#: Batch buffers an ``EpisodeDataset`` reuses when loading in the main process (0 workers):
-#: the caller holds one batch while the next is finished and the one after it is decoded.
-BATCH_POOL_SIZE = 3
-#: Buffers for decompressed chunks a dataset reuses per process: a batch holds the t = 0
-#: chunk of each of its episodes until its images are decoded.
-RECORDS_POOL_SIZE = 32
-
-
 def _image_in(data: memoryview, chunk: int, offset: int) -> tuple[_Image, _ImageAt]:
     """The ``CompressedImage`` message ``data`` (at ``offset`` in the records of ``chunk``)
     and where its image bytes lie."""
@@ -632,66 +533,13 @@ def _image_in(data: memoryview, chunk: int, offset: int) -> tuple[_Image, _Image
     return _Image(fmt, pixels, hw), _ImageAt(chunk, offset + start, offset + stop, fmt, hw)
 
 
-class _BufferPool:
-    """Reusable uint8 buffers, each lent out as a fresh numpy view of which only a weak
-    reference is kept.
-
-    Whatever uses the memory (``torch.from_numpy``, a ``memoryview`` and its slices) holds
-    the view for as long as it lives, so a buffer is lent again only once nothing uses it:
-    memory a caller still holds is never overwritten. Reuse saves the page faults (and the
-    kernel's zeroing) of fresh buffers.
-    """
-
-    def __init__(self, size: int) -> None:
-        self.size = size  # most buffers kept
-        self.buffers: list[tuple[np.ndarray, weakref.ref[np.ndarray]]] = []
-        self.lock = threading.Lock()
-        _POOLS.add(self)
-
-    def _after_fork(self) -> None:
-        # A forked process (a DataLoader worker) starts with no buffers and a fresh lock: a
-        # lock another thread of the parent held at the fork would never be released.
-        self.buffers = []
-        self.lock = threading.Lock()
-
-    def __reduce__(self) -> tuple[type[_BufferPool], tuple[int]]:
-        return (_BufferPool, (self.size,))  # buffers stay in the process that made them
-
-    def get(self, shape: tuple[int, ...], slack: float = 0.0) -> np.ndarray:
-        """An uninitialised uint8 array of ``shape``. With ``slack`` > 0 it may be the start
-        of a larger buffer, and a new buffer gets that much spare room so that slightly larger
-        requests fit it later; with 0 its buffer is exactly its size (a tensor's storage is
-        what ``torch.save`` writes)."""
-        n = math.prod(shape)
-        with self.lock:
-            free = [i for i, (_, lent) in enumerate(self.buffers) if lent() is None]
-            fits = [
-                i
-                for i in free
-                if (self.buffers[i][0].size >= n if slack > 0 else self.buffers[i][0].size == n)
-            ]
-            if fits:
-                i = min(fits, key=lambda i: self.buffers[i][0].size)
-                buf = self.buffers.pop(i)[0]
-            else:
-                if free:  # the smallest free buffer is too small: replace it
-                    del self.buffers[min(free, key=lambda i: self.buffers[i][0].size)]
-                # numpy asks the kernel for transparent huge pages on large arrays: far fewer
-                # page faults while the batch is written than with torch.empty.
-                buf = np.empty(n + int(n * slack), dtype=np.uint8)
-                if len(self.buffers) >= self.size:
-                    return buf[:n].reshape(shape)
-            view = buf[:n].reshape(shape)
-            self.buffers.append((buf, weakref.ref(view)))
-            return view
-
-
-_POOLS: weakref.WeakSet[_BufferPool] = weakref.WeakSet()
-
-#: Most threads that decode a batch in the main process when ``decode_threads`` is None.
+#: Most threads that read the items of a batch in the main process when ``decode_threads`` is
+#: None.
 DECODE_THREADS_MAX = 8
-_DECODERS: dict[int, _Decoders] = {}
-_DECODERS_LOCK = threading.Lock()
+# (process id, threads) -> the pool reading batches in that process: a forked child (a
+# DataLoader worker asked for threads) makes its own, the parent's threads do not exist there.
+_EXECUTORS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+_EXECUTORS_LOCK = threading.Lock()
 
 
 def available_cpus() -> int:
@@ -702,126 +550,14 @@ def available_cpus() -> int:
         return os.cpu_count() or 1
 
 
-class _Decoders:
-    """``helpers`` daemon threads running the jobs of one queue (see :class:`_Jobs`).
-
-    They are stopped at interpreter exit, after the jobs already queued (a batch read ahead
-    and never used): a daemon thread ended by finalization while torch runs a job for it
-    aborts the process from inside C++ code.
-    """
-
-    def __init__(self, helpers: int) -> None:
-        self.queue: queue.SimpleQueue[_Job | None] = queue.SimpleQueue()
-        self.threads = [
-            threading.Thread(target=self._serve, name=f"loaders-decode-{k}", daemon=True)
-            for k in range(helpers)
-        ]
-        for thread in self.threads:
-            thread.start()
-        atexit.register(self.stop)
-
-    def _serve(self) -> None:
-        while (job := self.queue.get()) is not None:
-            _run(job)
-
-    def stop(self) -> None:
-        """End the threads once the queued jobs are done (waits up to 5 s each)."""
-        for _ in self.threads:
-            self.queue.put(None)
-        for thread in self.threads:
-            thread.join(timeout=5)
-
-
-def _decoders(helpers: int) -> _Decoders:
-    """This process's ``helpers`` decoding threads (made on first use)."""
-    with _DECODERS_LOCK:
-        decoders = _DECODERS.get(helpers)
-        if decoders is None:
-            decoders = _DECODERS[helpers] = _Decoders(helpers)
-        return decoders
-
-
-class _Jobs:
-    """The decoding jobs of one batch. With ``decoders``, its threads start on each job as
-    soon as it is queued, and the caller joins them in :meth:`finish` once it has queued
-    them all: ``n`` helpers and the caller make ``n + 1`` decoders. Jobs tell :meth:`finish`
-    they are done through a queue, without a future or lock of their own."""
-
-    def __init__(self, decoders: _Decoders | None) -> None:
-        self.decoders = decoders
-        self.own: deque[_Job] = deque()  # the jobs when there are no helpers
-        self.done: queue.SimpleQueue[tuple[int, BaseException | None]] = queue.SimpleQueue()
-        self.queued = 0
-        self.finished = 0
-
-    def submit(self, fn: Callable[..., None], *args: Any) -> int:
-        """Queue ``fn(*args)``; its ticket names it in :meth:`wait`'s errors."""
-        ticket = self.queued
-        self.queued += 1
-        job = [self, ticket, fn, args]
-        if self.decoders is None:
-            self.own.append(job)
-        else:
-            self.decoders.queue.put(job)
-        return ticket
-
-    def _take(self) -> _Job | None:
-        """A queued job not yet started (of this batch, or of a later one sharing the
-        decoders), or None."""
-        try:
-            return self.own.popleft() if self.decoders is None else self.decoders.queue.get_nowait()
-        except (IndexError, queue.Empty):
-            return None
-
-    def finish(self) -> dict[int, BaseException]:
-        """Run queued jobs in this thread until every job of this batch has run; the errors
-        they raised, by ticket. While the last ones run on helpers, this thread starts on the
-        jobs of a batch queued after this one, so no decoder waits at the batch boundary."""
-        errors = {}
-        while self.finished < self.queued:
-            try:
-                ticket, exc = self.done.get_nowait()
-            except queue.Empty:
-                job = self._take()
-                if job is not None:
-                    _run(job)
-                    continue
-                ticket, exc = self.done.get()
-            self.finished += 1
-            if exc is not None:
-                errors[ticket] = exc
-        return errors
-
-
-# [the batch's jobs, ticket, function, arguments]: a list, emptied when the job runs
-_Job = list[Any]
-
-
-def _run(job: _Job) -> None:
-    jobs, ticket, fn, args = job
-    job.clear()
-    error: BaseException | None = None
-    try:
-        fn(*args)
-    except BaseException as exc:  # handed to the thread that waits for the batch
-        error = exc
-    # The batch memory in the arguments is let go before the batch is said to be done, so
-    # the next batch finds its buffer free.
-    del fn, args
-    jobs.done.put((ticket, error))
-
-
-def _reset_pools_after_fork() -> None:
-    global _DECODERS_LOCK
-    for pool in list(_POOLS):
-        pool._after_fork()
-    # The parent's decoding threads do not exist in a forked child.
-    _DECODERS.clear()
-    _DECODERS_LOCK = threading.Lock()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_reset_pools_after_fork)
+def _executor(threads: int) -> ThreadPoolExecutor:
+    """This process's pool of ``threads`` threads (made on first use)."""
+    key = (os.getpid(), threads)
+    with _EXECUTORS_LOCK:
+        pool = _EXECUTORS.get(key)
+        if pool is None:
+            pool = _EXECUTORS[key] = ThreadPoolExecutor(threads, thread_name_prefix="loaders")
+        return pool
 
 
 class EpisodeDataset(Dataset):
@@ -846,10 +582,10 @@ class EpisodeDataset(Dataset):
     ``images.permute(0, 2, 3, 1)`` is a free HWC view. JPEGs then decode straight into the
     batch, and convolutions take that layout as it is; ``channels_last=False`` gives
     contiguous ``[..., 3, H, W]`` tensors (the channels split at decode time).
-    ``decode_threads`` threads decode the episodes of a batch (``__getitems__``) side by
-    side while the next ones are read; None (the default) means one per CPU (at most
-    :data:`DECODE_THREADS_MAX`) in the main process and 1 in a ``DataLoader`` worker, where
-    the workers already run in parallel. Items and their order do not depend on it.
+    ``decode_threads`` threads read and decode the episodes of a batch (``__getitems__``)
+    side by side; None (the default) means one per CPU (at most :data:`DECODE_THREADS_MAX`)
+    in the main process and 1 in a ``DataLoader`` worker, where the workers already run in
+    parallel. Items and their order do not depend on it.
 
     An item is a dict: ``images`` uint8 ``[V, 3, H, W]`` (RGB, t = 0), ``K`` ``[V, 3, 3]``,
     ``world_from_camera`` ``[V, 4, 4]``, ``start_pose`` ``[3]``, ``trajectory`` ``[T, 3]``
@@ -932,17 +668,12 @@ class EpisodeDataset(Dataset):
         self._bad: set[int] = set()
         self._indexes: dict[str, _FileIndex] = {}
         self._heads: dict[str, _Head] = {}
-        self._pool = _BufferPool(BATCH_POOL_SIZE)
-        self._records = _BufferPool(RECORDS_POOL_SIZE)
-        self._upcoming: list[int] | None = None  # see expect_next
-        self._ahead: _Batch | None = None  # that batch, read and queued
 
     def __getstate__(self) -> dict[str, Any]:
         # Workers rebuild file indexes lazily; only the file list and options travel.
         state = self.__dict__.copy()
         state["_indexes"] = {}
         state["_heads"] = {}
-        state["_upcoming"] = state["_ahead"] = None
         return state
 
     # ------------------------------------------------------------------ listing
@@ -1080,94 +811,17 @@ class EpisodeDataset(Dataset):
                 yield i
 
     def __getitems__(self, indices: Sequence[int]) -> list[Item]:
-        """A batch of items whose ``images`` are decoded straight into one batch tensor.
-
-        This thread reads the episodes one after the other and queues a decoding job per view;
-        the other :meth:`threads` ``- 1`` threads take jobs as they come, and this one joins
-        them once all episodes are read. ``collate_episodes`` recognises the consecutive
-        views and returns the batch tensor without copying; in a ``DataLoader`` worker it
-        lives in shared memory, so the pixels are written once on their way to the main
-        process. When :meth:`expect_next` named the batch that follows, it is read and queued
-        here too, after this one: its views decode while this batch is handed over.
-        """
-        if not indices:
-            return []
-        upcoming, self._upcoming = self._upcoming, None
-        ahead, self._ahead = self._ahead, None
-        if ahead is not None and ahead.pid == os.getpid() and ahead.indices == list(indices):
-            batch = ahead
-        else:
-            batch = self._begin(indices)
-        if upcoming and self.threads() > 1:
-            self._ahead = self._begin_ahead(upcoming)
-        # Every job has run before the batch is used.
-        errors = batch.jobs.finish()
-        items = []
-        for job in batch.started:
-            try:
-                item = self._complete(job, errors)
-            except CorruptEpisodeError as exc:
-                if self.on_error == "raise":
-                    raise
-                self._skip(job.index, exc)
-                item = self._load_readable(job.index)
-                out = job.out
-                if out is not None and self._in_memory_order(item["images"]).shape == out.shape:
-                    out.copy_(self._in_memory_order(item["images"]))
-                    item["images"] = self._image_tensor(out)
-            items.append(self.transform(item) if self.transform is not None else item)
-        return items
-
-    def expect_next(self, indices: Sequence[int] | None) -> None:
-        """Name the batch the caller will ask for after the next :meth:`__getitems__` call
-        (None: no batch). That call then also reads it and queues its views behind its own,
-        so the decoding threads go on while the caller uses the batch; a later call for other
-        indices reads afresh. :class:`LookaheadBatches` says this for a ``DataLoader``."""
-        self._upcoming = None if indices is None else list(indices)
-
-    def _begin(self, indices: Sequence[int], *, ahead: bool = False) -> _Batch:
-        """Read the episodes of a batch and queue the decoding of their views. ``ahead``: no
-        episode is skipped or warned about (an unreadable one raises)."""
+        """The items of a batch (what ``DataLoader`` asks for), in order, each as
+        ``self[i]`` gives it, read by :meth:`threads` threads side by side."""
         threads = self.threads()
-        jobs = _Jobs(_decoders(threads - 1) if threads > 1 else None)
-        batch = _Batch(list(indices), jobs, [], os.getpid())
-        out: torch.Tensor | None = None
-        n = len(self.files)
-        for index in indices[1:]:
-            if isinstance(index, (int, np.integer)) and -n <= index < n:
-                path = self.files[index].path
-                if path not in self._heads:  # not read before: maybe not in the page cache
-                    _read_ahead(path)
-        try:
-            for k, index in enumerate(indices):
-                # The batch takes the first item's image shape (a later misfit gets its own).
-                i, parts = (index, self._fetch(index)) if ahead else self._fetch_readable(index)
-                shape = self._image_shape(parts)
-                if k == 0 and shape is not None:
-                    out = self._new_batch((len(indices), *shape))
-                fits = out is not None and tuple(out.shape[1:]) == shape
-                batch.started.append(self._start(i, parts, out[k] if fits else None, jobs))
-        except BaseException:
-            jobs.finish()  # nothing decodes into the batch once it is given up
-            raise
-        return batch
-
-    def _begin_ahead(self, indices: Sequence[int]) -> _Batch | None:
-        """:meth:`_begin` for a batch asked for later; None when one of its episodes is out
-        of range, skipped before or unreadable (the request itself then deals with it)."""
-        n = len(self.files)
-        if not all(
-            isinstance(i, (int, np.integer)) and not isinstance(i, bool) and 0 <= i < n
-            for i in indices
-        ) or any(i in self._bad for i in indices):
-            return None
-        try:
-            return self._begin(indices, ahead=True)
-        except Exception:
-            return None
+        if threads == 1 or len(indices) < 2:
+            return [self[i] for i in indices]
+        # libjpeg-turbo, zstd and OpenCV release the GIL: with 0 workers, threads reading the
+        # items of a batch side by side give about 1.8x the samples/s of one thread on 2 CPUs.
+        return list(_executor(threads).map(self.__getitem__, indices))
 
     def threads(self) -> int:
-        """Threads that decode a batch here: ``decode_threads``, or its default for this
+        """Threads that read a batch here: ``decode_threads``, or its default for this
         process (see the class docstring)."""
         if self.decode_threads is not None:
             return self.decode_threads
@@ -1175,56 +829,14 @@ class EpisodeDataset(Dataset):
             return 1
         return min(DECODE_THREADS_MAX, available_cpus())
 
-    def _new_batch(self, shape: tuple[int, ...]) -> torch.Tensor:
-        """An uninitialised uint8 batch tensor: in a reusable shared-memory block inside a
-        ``DataLoader`` worker, else a pooled buffer no live tensor uses."""
-        if get_worker_info() is not None:
-            return WORKER_BLOCKS.tensor(shape)
-        return torch.from_numpy(self._pool.get(shape))
-
     def _skip(self, index: int, exc: CorruptEpisodeError) -> None:
         self._bad.add(index)
         why = f"skipping episode {index} ({exc}); using the next readable one"
         warnings.warn(why, stacklevel=4)
 
-    def _fetch_readable(self, index: int) -> tuple[int, _Fetched]:
-        for i in self._candidates(index):
-            try:
-                return i, self._fetch(i)
-            except CorruptEpisodeError as exc:
-                if self.on_error == "raise":
-                    raise
-                self._skip(i, exc)
-        raise CorruptEpisodeError(
-            self.root / self.split, f"no readable episode among {len(self.files)}"
-        )
-
-    def _load_readable(self, index: int) -> Item:
-        for i in self._candidates(index):
-            try:
-                return self.load(i)
-            except CorruptEpisodeError as exc:
-                self._skip(i, exc)
-        raise CorruptEpisodeError(
-            self.root / self.split, f"no readable episode among {len(self.files)}"
-        )
-
-    def _image_shape(self, parts: _Fetched) -> tuple[int, ...] | None:
-        """The item's images array as laid out in memory (None: views of different sizes)."""
-        raw, cached, _, _ = parts
-        if cached is not None:
-            return tuple(cached.shape[1:] if self.frames == "stream" else cached.shape)
-        try:
-            H, W = self._out_size(raw.sizes)
-            return (
-                (len(raw.cameras), H, W, 3) if self.channels_last else (len(raw.cameras), 3, H, W)
-            )
-        except ValueError:
-            return None
-
     def load(self, index: int) -> Item:
         """Item ``index`` without skipping or transform; ``CorruptEpisodeError`` if unreadable."""
-        return self._finish(index, self._fetch(index), None)
+        return self._build(index, self._fetch(index))
 
     def _fetch(self, index: int) -> _Fetched:
         """The file's messages (and cached pixels, when the cache has them)."""
@@ -1270,43 +882,13 @@ class EpisodeDataset(Dataset):
             and cached_t.shape == (cached.shape[0] - 1,)
         )
 
-    def _finish(self, index: int, parts: _Fetched, out: torch.Tensor | None) -> Item:
-        """Decode the fetched episode into an item (its images into ``out`` when given)."""
-        return self._complete(self._start(index, parts, out, None))
-
-    def _start(
-        self, index: int, parts: _Fetched, out: torch.Tensor | None, jobs: _Jobs | None
-    ) -> _Decoding:
-        """Build the item of a fetched episode; its views are decoded by ``jobs`` (None: here
-        and now), which must all have run before :meth:`_complete`."""
-        job = _Decoding(index, parts, out)
-        raw, cached, cached_t, _ = parts
-        slot = None if out is None else out.numpy()
+    def _build(self, index: int, parts: _Fetched) -> Item:
+        """Decode the fetched episode into an item (and cache its images)."""
+        raw, cached, cached_t, key = parts
         try:
-            job.item = self._item(raw, cached, cached_t, slot, jobs, job.tickets)
+            item = self._item(raw, cached, cached_t)
         except (ValueError, KeyError) as exc:
-            job.error = CorruptEpisodeError(self.files[index].path, str(exc))
-        return job
-
-    def _complete(self, job: _Decoding, errors: dict[int, BaseException] | None = None) -> Item:
-        """The item, its views decoded (and cached); ``CorruptEpisodeError`` if one did not
-        decode (``errors``: what its jobs raised, by ticket)."""
-        errors = errors or {}
-        for ticket in job.tickets:
-            exc = errors.get(ticket)
-            if exc is None:
-                continue
-            if not isinstance(exc, ValueError):
-                raise exc
-            if job.error is None:
-                job.error = CorruptEpisodeError(self.files[job.index].path, str(exc))
-        if job.error is not None:
-            raise job.error
-        item = job.item
-        assert item is not None
-        _, cached, _, key = job.parts
-        if job.out is not None:
-            item["images"] = self._image_tensor(job.out)
+            raise CorruptEpisodeError(self.files[index].path, str(exc)) from exc
         if key is not None and cached is None:
             assert self.cache is not None
             images = self._in_memory_order(item["images"]).numpy()
@@ -1416,7 +998,7 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length + ci.message_index_length)
             if len(blob) != ci.chunk_length + ci.message_index_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = _chunk_records(blob, ci, self._records)
+            records = _chunk_records(blob, ci)
             for cid, offset in offsets.items():
                 at_index = offset - ci.chunk_start_offset
                 for log_time, at in _message_index(blob, at_index, cid, len(records)):
@@ -1439,7 +1021,7 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length)
             if len(blob) != ci.chunk_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = _chunk_records(blob, ci, self._records)
+            records = _chunk_records(blob, ci)
             for topic, at in images:
                 if at.chunk == position:
                     if at.stop > len(records):
@@ -1606,19 +1188,12 @@ class EpisodeDataset(Dataset):
         self,
         images: Sequence[_Image],
         sizes: Sequence[tuple[int, int]],
-        out: np.ndarray | None = None,
-        jobs: _Jobs | None = None,
-        tickets: list[int] | None = None,
     ) -> np.ndarray:
-        """Decode (and resize) views into one RGB uint8 array (``out``), ``[V, H, W, 3]``
-        when channels-last, else ``[V, 3, H, W]``. With ``jobs``, each view is one of them
-        (its ticket added to ``tickets``): the array is filled once they have run."""
+        """Decode (and resize) views into one RGB uint8 array, ``[V, H, W, 3]`` when
+        channels-last, else ``[V, 3, H, W]``."""
         H, W = self._out_size(sizes)
         shape = (len(images), H, W, 3) if self.channels_last else (len(images), 3, H, W)
-        if out is None:
-            out = np.empty(shape, dtype=np.uint8)
-        elif out.shape != shape:
-            raise ValueError(f"batch slot {out.shape} does not fit {shape}")
+        out = np.empty(shape, dtype=np.uint8)
         for v, img in enumerate(images):
             h, w = sizes[v]
             stored = img.jpeg_hw if img.jpeg_hw is not None else jpeg_size(img.data)
@@ -1629,13 +1204,7 @@ class EpisodeDataset(Dataset):
             factor = 1
             if stored is not None and self.reduced_decode and (h, w) != (H, W):
                 factor = reduction_factor(stored, (H, W))
-            if jobs is None:
-                self._decode_view(img, v, stored, factor, (h, w), out[v])
-            else:
-                assert tickets is not None
-                tickets.append(
-                    jobs.submit(self._decode_view, img, v, stored, factor, (h, w), out[v])
-                )
+            self._decode_view(img, v, stored, factor, (h, w), out[v])
         return out
 
     def _decode_view(
@@ -1678,9 +1247,6 @@ class EpisodeDataset(Dataset):
         raw: _Raw,
         cached: np.ndarray | None,
         cached_t: np.ndarray | None,
-        out: np.ndarray | None = None,
-        jobs: _Jobs | None = None,
-        tickets: list[int] | None = None,
     ) -> Item:
         meta = raw.meta
         stream_images: np.ndarray | None = None
@@ -1690,12 +1256,9 @@ class EpisodeDataset(Dataset):
                 images, stream_images, stream_t = cached[0], cached[1:], cached_t
             else:
                 images = cached
-            if out is not None:
-                out[...] = images
-                images = out
         else:
             static = [raw.static[n] for n in raw.cameras]
-            images = self._decode_views(static, raw.sizes, out, jobs, tickets)
+            images = self._decode_views(static, raw.sizes)
             if self.frames == "stream":
                 times = sorted(raw.stream)
                 stream_t = np.array(times, dtype=np.int64)
@@ -1742,39 +1305,6 @@ class EpisodeDataset(Dataset):
         )
 
 
-class LookaheadBatches(Sampler[list[int]]):
-    """The batches of ``batches`` (a batch sampler), each handed out after telling
-    ``dataset`` (:meth:`EpisodeDataset.expect_next`) which batch follows it.
-
-    Give it as ``batch_sampler`` to a ``DataLoader`` with 0 workers: while the loop uses one
-    batch, the dataset's decoding threads already decode the next, so they do not wait for
-    the loop between batches. Batches and their order are those of ``batches``. With
-    workers it changes nothing (each worker reads its own batches).
-    """
-
-    def __init__(self, batches: Sampler[list[int]] | Iterable[list[int]], dataset: Dataset) -> None:
-        self.batches = batches
-        self.dataset = dataset
-
-    def __len__(self) -> int:
-        return len(self.batches)  # type: ignore[arg-type]
-
-    def __iter__(self) -> Iterator[list[int]]:
-        expect = getattr(self.dataset, "expect_next", None)
-        batches = iter(self.batches)
-        current = next(batches, None)
-        try:
-            while current is not None:
-                upcoming = next(batches, None)
-                if expect is not None:
-                    expect(upcoming)
-                yield current
-                current = upcoming
-        finally:
-            if expect is not None:
-                expect(None)
-
-
 def make_loader(
     dataset: Dataset,
     batch_size: int = 8,
@@ -1789,10 +1319,9 @@ def make_loader(
     """A ``DataLoader`` batching with :func:`loaders.collate.collate_episodes`.
 
     Shuffling draws from a ``torch.Generator`` seeded with ``seed``, so the batch order is
-    reproducible. Workers persist across epochs by default when ``num_workers > 0``. With 0
-    workers (and no sampler of the caller's) the batches come from :class:`LookaheadBatches`,
-    so the dataset decodes the next batch while the loop uses one. ``kwargs`` go to the
-    ``DataLoader`` (a ``collate_fn`` of the caller's replaces ``collate_episodes``).
+    reproducible. Workers persist across epochs by default when ``num_workers > 0``.
+    ``kwargs`` go to the ``DataLoader`` (a ``collate_fn`` of the caller's replaces
+    ``collate_episodes``).
     """
     from loaders.collate import collate_episodes
 
@@ -1800,32 +1329,20 @@ def make_loader(
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if num_workers < 0:
         raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    if shuffle and kwargs.get("sampler") is not None:
+        raise ValueError("give either a sampler or shuffle=True, not both")
     generator = torch.Generator()
     generator.manual_seed(int(seed))
     if persistent_workers is None:
         persistent_workers = num_workers > 0
     collate_fn = kwargs.pop("collate_fn", None) or collate_episodes
-    batching: dict[str, Any] = dict(batch_size=batch_size, shuffle=shuffle, drop_last=drop_last)
-    if num_workers == 0 and "batch_sampler" not in kwargs:
-        sampler = kwargs.pop("sampler", None)
-        if sampler is not None and shuffle:
-            raise ValueError("give either a sampler or shuffle=True, not both")
-        # Without a sampler, the batches DataLoader would make itself, from the same generator.
-        order: Sampler[int] = (
-            sampler
-            if sampler is not None
-            else RandomSampler(dataset, generator=generator)  # type: ignore[arg-type]
-            if shuffle
-            else SequentialSampler(dataset)  # type: ignore[arg-type]
-        )
-        batches = LookaheadBatches(BatchSampler(order, batch_size, drop_last), dataset)
-        batching = {"batch_sampler": batches}
+    if "batch_sampler" not in kwargs:
+        kwargs.update(batch_size=batch_size, shuffle=shuffle, drop_last=drop_last)
     return DataLoader(
         dataset,
         num_workers=num_workers,
         collate_fn=collate_fn,
         generator=generator,
         persistent_workers=persistent_workers,
-        **batching,
         **kwargs,
     )

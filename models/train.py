@@ -32,10 +32,10 @@ from typing import Any
 import torch
 import torch.distributed
 from torch import Tensor, nn
-from torch.utils.data import BatchSampler, DataLoader, Dataset, DistributedSampler, Sampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from loaders.collate import collate_episodes
-from loaders.dataset import EpisodeDataset, LookaheadBatches
+from loaders.dataset import EpisodeDataset
 from models.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
 from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
@@ -397,12 +397,11 @@ class Trainer:
         sampler.set_epoch(epoch)  # type: ignore[attr-defined]
         if skip:
             sampler = _SkipSampler(sampler, skip * t.batch_size)
-        batches: Sampler[list[int]] = BatchSampler(sampler, t.batch_size, drop_last=shuffle)
-        if t.num_workers == 0:  # the dataset decodes the next batch during the step
-            batches = LookaheadBatches(batches, data)
         return DataLoader(
             data,
-            batch_sampler=batches,
+            batch_size=t.batch_size,
+            sampler=sampler,
+            drop_last=shuffle,
             collate_fn=collate_episodes,
             num_workers=t.num_workers,
             pin_memory=self.device.type == "cuda",
