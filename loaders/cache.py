@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -49,13 +50,19 @@ class ImageCache:
         self._digests: dict[tuple[str, int, int, int], str] = {}
         self.hits = 0  # lookups answered from the cache (in this process)
         self.misses = 0  # lookups that had to decode (in this process)
+        self._lock = threading.Lock()  # the threads reading one batch count here together
 
     def __getstate__(self) -> dict[str, Any]:
         # Workers start empty: nothing decoded travels with the pickled dataset.
         state = self.__dict__.copy()
         state["_store"] = {}
         state["hits"] = state["misses"] = 0
+        del state["_lock"]
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
 
     def file_identity(self, path: str | os.PathLike[str]) -> str:
         """What the images of an episode file are cached under: its size and section CRCs
@@ -88,11 +95,13 @@ class ImageCache:
                 arr = np.load(path, allow_pickle=False)
             except (OSError, ValueError, EOFError):
                 arr = None
-        if arr is None or arr.dtype not in CACHE_DTYPES:
-            self.misses += 1
-            return None
-        self.hits += 1
-        return arr
+        hit = arr is not None and arr.dtype in CACHE_DTYPES
+        with self._lock:
+            if hit:
+                self.hits += 1
+            else:
+                self.misses += 1
+        return arr if hit else None
 
     def put(self, key: str, images: np.ndarray) -> None:
         """Store ``images`` (uint8, or int64 frame times) under ``key``, atomically."""

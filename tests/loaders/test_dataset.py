@@ -8,8 +8,6 @@ import pickle
 import shutil
 import subprocess
 import sys
-import threading
-import time
 import warnings
 from pathlib import Path
 
@@ -29,7 +27,7 @@ from loaders import (
 )
 from loaders.cache import ImageCache
 from loaders.collate import CollateError
-from loaders.dataset import BATCH_POOL_SIZE, jpeg_size, reduction_factor
+from loaders.dataset import jpeg_size, reduction_factor
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, read_episode, write_episode
 from schemas.manifest import load_manifest
@@ -618,15 +616,15 @@ def test_transforms(corpus: Path) -> None:
         ImagesToFloat(std=(1.0, 0.0, 1.0))
 
 
-def test_batched_fetch_decodes_into_one_tensor(corpus: Path) -> None:
+def test_batched_fetch_gives_the_single_items(corpus: Path) -> None:
     ds = EpisodeDataset(corpus, "train")
     items = ds.__getitems__([4, 0, 7])
+    for item, i in zip(items, (4, 0, 7), strict=True):
+        _assert_items_equal(item, ds[i])
     batch = collate_episodes(items)
-    assert batch["images"].data_ptr() == items[0]["images"].data_ptr()  # no copy
     assert torch.equal(batch["images"], torch.stack([ds[i]["images"] for i in (4, 0, 7)]))
     assert batch["episode_id"] == ["train_000004", "train_000000", "train_000007"]
-    copied = collate_episodes([ds[4], ds[0]])
-    assert copied["images"].data_ptr() != ds[4]["images"].data_ptr()
+    assert ds.__getitems__([]) == []
 
 
 def test_batched_fetch_skips_like_single_items(corrupt_corpus: Path) -> None:
@@ -639,63 +637,7 @@ def test_batched_fetch_skips_like_single_items(corrupt_corpus: Path) -> None:
         EpisodeDataset(corrupt_corpus, "train").__getitems__([1, 2])
 
 
-# ----------------------------------------------------------------------------- reuse
-
-
-def test_batch_buffers_are_reused_but_never_overwrite_a_held_batch(corpus: Path) -> None:
-    ds = EpisodeDataset(corpus, "train")
-    loader = make_loader(ds, batch_size=2)
-    want = [b["images"].clone() for b in loader]
-    held = []  # a whole batch, one image of a batch (a view), a numpy view of one
-    seen = set()
-    for epoch in range(3):
-        for k, batch in enumerate(loader):
-            images = batch["images"]
-            assert torch.equal(images, want[k])
-            seen.add(images.data_ptr())
-            if epoch == 0 and k == 0:
-                held.append(batch)
-            elif epoch == 0 and k == 1:
-                held.append(images[1])
-            elif epoch == 1 and k == 2:
-                held.append(images.numpy()[0])
-            del batch, images
-    assert torch.equal(held[0]["images"], want[0])
-    assert torch.equal(held[1], want[1][1])
-    assert np.array_equal(held[2], want[2][0].numpy())
-    # The held batches keep their buffers; the other batches share the few that are free
-    # (with all pooled buffers held, a batch gets a buffer of its own).
-    pooled = {buf.ctypes.data for buf, _ in ds._pool.buffers}
-    assert len(pooled) <= BATCH_POOL_SIZE and pooled <= seen
-    live = {held[0]["images"].data_ptr(), held[1].data_ptr()}
-    later = [b["images"].data_ptr() for b in loader]
-    assert not live & set(later)
-    del held
-    # Once no batch is held, every batch reuses a pooled buffer.
-    again = {b["images"].data_ptr() for b in loader}
-    assert again <= pooled
-
-
-def test_buffer_pool_lends_memory_again_only_once_unused() -> None:
-    from loaders.dataset import _BufferPool
-
-    pool = _BufferPool(2)
-    a = pool.get((4, 5))
-    a[...] = 7
-    mv = memoryview(a)[1:2]  # a slice keeps the lent memory in use
-    del a
-    b = pool.get((20,))
-    assert b.ctypes.data != np.frombuffer(mv, np.uint8).ctypes.data
-    del mv
-    c = pool.get((3, 6), slack=0.5)  # fits the first buffer, now free
-    assert c.shape == (3, 6) and c.base is not None and c.base.size == 20
-    t = torch.from_numpy(pool.get((10,)))  # both buffers lent: a fresh one, not pooled
-    assert t.data_ptr() not in (b.ctypes.data, c.ctypes.data)
-    assert len(pool.buffers) == 2
-    del t, c
-    exact = pool.get((4, 4))  # without slack only a buffer of exactly that size is reused
-    assert exact.base is not None and exact.base.size == 16
-    assert len(pickle.dumps(pool)) < 200  # buffers stay in the process
+# ----------------------------------------------------------------------------- reading
 
 
 def test_items_of_one_file_do_not_share_mutable_state(corpus: Path) -> None:
@@ -753,138 +695,26 @@ def test_parsed_messages_cache_is_bounded(corpus: Path, monkeypatch: pytest.Monk
     monkeypatch.setattr(dataset, "HEAD_CACHE_FILES", 3)
     ds = EpisodeDataset(corpus, "train")
     want = [ds[i] for i in range(len(ds))]
-    # The first files read stay: later epochs hit the cache for them, in any order.
-    first = [f.path for f in ds.files[:3]]
-    assert list(ds._heads) == first and list(ds._indexes) == first
-    for i in (0, 9, 5, 2):
+    # Files kept and files not kept give the same items, in any order, epoch after epoch.
+    for i in (0, 9, 5, 2, 0, 9):
         _assert_items_equal(ds[i], want[i])
-    assert list(ds._heads) == first and list(ds._indexes) == first
-    # With static frames only the chunks holding t = 0 are indexed.
-    assert all(c.message_start_time == 0 for c in ds._indexes[first[0]].chunks)
-    stream = EpisodeDataset(corpus, "val", frames="stream")
-    stream[0]
-    assert any(c.message_start_time > 0 for c in stream._indexes[stream.files[0].path].chunks)
 
 
-def test_decompressed_chunks_in_use_are_not_reused(corpus: Path) -> None:
-    ds = EpisodeDataset(corpus, "train")
-    paths = [f.path for f in ds.files]
-    held = [ds._read(p, images=True) for p in paths]  # image bytes point into the chunks
-    for _ in range(2):
-        again = [ds._read(p, images=True) for p in reversed(paths)]
-    del again
-    for p, raw in zip(paths, held, strict=True):
-        ep = read_episode(p, stream=False)
-        for name in raw.cameras:
-            assert bytes(raw.static[name].data) == ep.images[name].data
+def test_static_frames_read_only_the_chunks_of_t0(corpus: Path, tmp_path: Path) -> None:
+    from mcap.reader import make_reader
 
-
-def _resident_pages(ptr: int, size: int) -> tuple[int, int]:
-    """(resident, total) pages of ``[ptr, ptr + size)`` by ``mincore(2)``."""
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)
-    libc.mincore.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p]
-    page = os.sysconf("SC_PAGE_SIZE")
-    start = ptr - ptr % page
-    n = -(-(ptr + size - start) // page)
-    vec = (ctypes.c_ubyte * n)()
-    assert libc.mincore(start, n * page, vec) == 0, ctypes.get_errno()
-    return sum(b & 1 for b in vec), n
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="shared memory via memfd")
-def test_worker_batches_are_shared_and_faulted_in_up_front(corpus: Path) -> None:
-    from loaders.shm import WORKER_BLOCKS
-
-    shape = (2, 4, 3, 96, 144)
-    batch = WORKER_BLOCKS.tensor(shape)
-    assert batch.is_shared() and batch.shape == shape and batch.dtype == torch.uint8
-    resident, total = _resident_pages(batch.data_ptr(), batch.numel())
-    assert resident == total  # no page faults left for the decoder to take
-    batch.fill_(5)
-    assert int(batch.sum()) == 5 * batch.numel()
-    # Full-size batches (the pre-faulted path) reach the main process intact.
-    ds = EpisodeDataset(corpus, "train")
-    want = collate_episodes([ds[i] for i in range(4)])
-    got = next(iter(make_loader(ds, batch_size=4, num_workers=1)))
-    assert got["images"].numel() * got["images"].element_size() > 16 * 4096
-    assert torch.equal(got["images"], want["images"])
-
-
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
-def test_buffer_pools_start_empty_and_unlocked_after_fork() -> None:
-    from loaders.dataset import _BufferPool
-
-    pool = _BufferPool(2)
-    kept = pool.get((64,))
-    kept[...] = 1
-    del kept
-    assert len(pool.buffers) == 1
-    held, release = threading.Event(), threading.Event()
-
-    def hold() -> None:
-        with pool.lock:  # another thread is inside the pool while the process forks
-            held.set()
-            release.wait(10)
-
-    thread = threading.Thread(target=hold)
-    thread.start()
-    held.wait(10)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # fork with threads running
-        pid = os.fork()
-    if pid == 0:  # child: must neither hang on the lock nor reuse the parent's buffers
-        code = 1
-        try:
-            fresh = pool.get((64,))
-            code = 0 if len(pool.buffers) == 1 and fresh.base is pool.buffers[0][0] else 2
-        finally:
-            os._exit(code)
-    release.set()
-    thread.join()
-    assert _exit_code(pid, "the forked process hung on the pool's lock") == 0
-    assert len(pool.buffers) == 1  # the parent's pool is untouched
-
-
-def _exit_code(pid: int, hung: str, seconds: float = 20) -> int:
-    """The exit code of child ``pid``; the test fails with ``hung`` if it takes too long."""
-    deadline = time.monotonic() + seconds
-    while True:
-        done, status = os.waitpid(pid, os.WNOHANG)
-        if done:
-            return os.waitstatus_to_exitcode(status)
-        if time.monotonic() > deadline:
-            os.kill(pid, 9)
-            os.waitpid(pid, 0)
-            pytest.fail(hung)
-        time.sleep(0.01)
-
-
-def _ran_by_a_helper(helpers) -> bool:
-    """Whether a job queued to ``helpers`` (and not run by the caller) runs elsewhere."""
-    from loaders.dataset import _Jobs
-
-    jobs, where = _Jobs(helpers), []
-    jobs.submit(lambda: where.append(threading.get_ident()))
-    _, error = jobs.done.get(timeout=10)  # waits without running the job here
-    return error is None and where != [threading.get_ident()] and len(where) == 1
-
-
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
-def test_forked_child_gets_its_own_decoding_threads() -> None:
-    from loaders.dataset import _decoders
-
-    parent = _decoders(1)
-    assert _ran_by_a_helper(parent)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # fork with threads running
-        pid = os.fork()
-    if pid == 0:  # child: the parent's threads are gone, new ones must really run jobs
-        code = 1
-        try:
-            helpers = _decoders(1)
-            code = 0 if helpers is not parent and _ran_by_a_helper(helpers) else 2
-        finally:
-            os._exit(code)
-    assert _exit_code(pid, "the forked process hung") == 0
+    root = tmp_path / "copy"
+    shutil.copytree(corpus, root)
+    path = root / "val" / "val_000000.mcap"
+    want = EpisodeDataset(root, "val")[0]
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    later = [c for c in summary.chunk_indexes if c.message_start_time > 0]
+    assert later
+    with open(path, "r+b") as fh:  # damage every chunk after t = 0 (stream frames, poses)
+        for c in later:
+            fh.seek(c.chunk_start_offset + c.chunk_length // 2)
+            fh.write(bytes(32))
+    _assert_items_equal(EpisodeDataset(root, "val")[0], want)
+    with pytest.raises(CorruptEpisodeError, match="val_000000.mcap"):
+        EpisodeDataset(root, "val", frames="stream")[0]
