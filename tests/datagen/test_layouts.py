@@ -27,9 +27,22 @@ from schemas.geometry import Obstacle, Region, Shape
 CFG = LayoutConfig()
 
 
+#: Layouts per family the tests draw (a layout takes about 0.1 s to generate).
+PER_FAMILY = 25
+
+
 @pytest.fixture(scope="module")
 def corpus() -> dict[str, list[Layout]]:
-    return {fam: [generate_layout(fam, s) for s in range(100)] for fam in FAMILIES}
+    return {fam: [generate_layout(fam, s) for s in range(PER_FAMILY)] for fam in FAMILIES}
+
+
+@pytest.mark.slow
+def test_family_predicates_hold_over_many_layouts() -> None:
+    for fam in FAMILIES:
+        for s in range(PER_FAMILY, 100):
+            lay = generate_layout(fam, s)
+            stripped = Layout(lay.layout_id, "?", lay.arena, lay.obstacles, lay.regions)
+            assert layout_family_of(stripped) == fam, lay.layout_id
 
 
 def test_family_predicates_are_mutually_exclusive(corpus: dict[str, list[Layout]]) -> None:
@@ -41,7 +54,7 @@ def test_family_predicates_are_mutually_exclusive(corpus: dict[str, list[Layout]
 
 def test_every_accepted_layout_is_valid(corpus: dict[str, list[Layout]]) -> None:
     for layouts in corpus.values():
-        for lay in layouts[:25]:
+        for lay in layouts:
             assert layout_problems(lay, CFG) == []
             names = {r.name: r for r in lay.regions}
             assert names["A"].shape is Shape.CIRCLE and names["C"].shape is Shape.CIRCLE
