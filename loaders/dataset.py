@@ -25,7 +25,7 @@ import struct
 import threading
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -580,7 +580,7 @@ class EpisodeDataset(Dataset):
     ``channels_last`` (the default) lays image tensors out channels-last in memory, as
     ``torch.channels_last`` does: the shape stays ``[..., 3, H, W]`` and
     ``images.permute(0, 2, 3, 1)`` is a free HWC view. JPEGs then decode straight into the
-    batch, and convolutions take that layout as it is; ``channels_last=False`` gives
+    item's tensor, and convolutions take that layout as it is; ``channels_last=False`` gives
     contiguous ``[..., 3, H, W]`` tensors (the channels split at decode time).
     ``decode_threads`` threads read and decode the episodes of a batch (``__getitems__``)
     side by side; None (the default) means one per CPU (at most :data:`DECODE_THREADS_MAX`)
@@ -785,15 +785,18 @@ class EpisodeDataset(Dataset):
         return dropped
 
     def __getitem__(self, index: int) -> Item:
+        item = self._load_readable(index)
+        return self.transform(item) if self.transform is not None else item
+
+    def _load_readable(self, index: int) -> Item:
+        """:meth:`load` of the first readable episode from ``index`` on (see ``on_error``)."""
         for i in self._candidates(index):
             try:
-                item = self.load(i)
+                return self.load(i)
             except CorruptEpisodeError as exc:
                 if self.on_error == "raise":
                     raise
                 self._skip(i, exc)
-                continue
-            return self.transform(item) if self.transform is not None else item
         raise CorruptEpisodeError(
             self.root / self.split, f"no readable episode among {len(self.files)}"
         )
@@ -812,13 +815,49 @@ class EpisodeDataset(Dataset):
 
     def __getitems__(self, indices: Sequence[int]) -> list[Item]:
         """The items of a batch (what ``DataLoader`` asks for), in order, each as
-        ``self[i]`` gives it, read by :meth:`threads` threads side by side."""
+        ``self[i]`` gives it.
+
+        With :meth:`threads` > 1, this thread reads the episodes and builds their items while
+        a pool of that many threads decodes their views.
+        """
         threads = self.threads()
         if threads == 1 or len(indices) < 2:
             return [self[i] for i in indices]
-        # libjpeg-turbo, zstd and OpenCV release the GIL: with 0 workers, threads reading the
-        # items of a batch side by side give about 1.8x the samples/s of one thread on 2 CPUs.
-        return list(_executor(threads).map(self.__getitem__, indices))
+        # libjpeg-turbo and OpenCV release the GIL, so views decode in parallel while this
+        # thread reads on: with 0 workers on 2 CPUs about 1.8x the samples/s of one thread.
+        # Views rather than whole items go to the pool: the Python work of reading stays in one
+        # thread, which took less CPU per sample than threads contending for the GIL.
+        pool = _executor(threads)
+        started = [self._start_readable(index, pool) for index in indices]
+        items = []
+        for i, parts, item, decoding in started:
+            try:
+                item = self._complete(i, parts, item, decoding)
+            except CorruptEpisodeError as exc:
+                if self.on_error == "raise":
+                    raise
+                self._skip(i, exc)
+                item = self._load_readable(i)
+            items.append(self.transform(item) if self.transform is not None else item)
+        return items
+
+    def _start_readable(
+        self, index: int, pool: ThreadPoolExecutor
+    ) -> tuple[int, _Fetched, Item, list[Future[None]]]:
+        """Read the first readable episode from ``index`` on and start decoding its views."""
+        for i in self._candidates(index):
+            try:
+                parts = self._fetch(i)
+                item, decoding = self._start(i, parts, pool)
+            except CorruptEpisodeError as exc:
+                if self.on_error == "raise":
+                    raise
+                self._skip(i, exc)
+                continue
+            return i, parts, item, decoding
+        raise CorruptEpisodeError(
+            self.root / self.split, f"no readable episode among {len(self.files)}"
+        )
 
     def threads(self) -> int:
         """Threads that read a batch here: ``decode_threads``, or its default for this
@@ -836,7 +875,9 @@ class EpisodeDataset(Dataset):
 
     def load(self, index: int) -> Item:
         """Item ``index`` without skipping or transform; ``CorruptEpisodeError`` if unreadable."""
-        return self._build(index, self._fetch(index))
+        parts = self._fetch(index)
+        item, decoding = self._start(index, parts, None)
+        return self._complete(index, parts, item, decoding)
 
     def _fetch(self, index: int) -> _Fetched:
         """The file's messages (and cached pixels, when the cache has them)."""
@@ -882,13 +923,29 @@ class EpisodeDataset(Dataset):
             and cached_t.shape == (cached.shape[0] - 1,)
         )
 
-    def _build(self, index: int, parts: _Fetched) -> Item:
-        """Decode the fetched episode into an item (and cache its images)."""
-        raw, cached, cached_t, key = parts
+    def _start(
+        self, index: int, parts: _Fetched, pool: ThreadPoolExecutor | None
+    ) -> tuple[Item, list[Future[None]]]:
+        """The item of a fetched episode, its t = 0 views decoding in ``pool`` (None: here,
+        now); :meth:`_complete` finishes it."""
+        raw, cached, cached_t, _ = parts
+        decoding: list[Future[None]] = []
         try:
-            item = self._item(raw, cached, cached_t)
+            item = self._item(raw, cached, cached_t, pool, decoding)
         except (ValueError, KeyError) as exc:
             raise CorruptEpisodeError(self.files[index].path, str(exc)) from exc
+        return item, decoding
+
+    def _complete(
+        self, index: int, parts: _Fetched, item: Item, decoding: list[Future[None]]
+    ) -> Item:
+        """The item once its views are decoded (and cached)."""
+        _, cached, _, key = parts
+        for job in decoding:
+            try:
+                job.result()
+            except ValueError as exc:
+                raise CorruptEpisodeError(self.files[index].path, str(exc)) from exc
         if key is not None and cached is None:
             assert self.cache is not None
             images = self._in_memory_order(item["images"]).numpy()
@@ -1188,9 +1245,12 @@ class EpisodeDataset(Dataset):
         self,
         images: Sequence[_Image],
         sizes: Sequence[tuple[int, int]],
+        pool: ThreadPoolExecutor | None = None,
+        decoding: list[Future[None]] | None = None,
     ) -> np.ndarray:
         """Decode (and resize) views into one RGB uint8 array, ``[V, H, W, 3]`` when
-        channels-last, else ``[V, 3, H, W]``."""
+        channels-last, else ``[V, 3, H, W]``. With ``pool``, each view decodes there (its
+        future added to ``decoding``): the array is filled once they are done."""
         H, W = self._out_size(sizes)
         shape = (len(images), H, W, 3) if self.channels_last else (len(images), 3, H, W)
         out = np.empty(shape, dtype=np.uint8)
@@ -1204,7 +1264,12 @@ class EpisodeDataset(Dataset):
             factor = 1
             if stored is not None and self.reduced_decode and (h, w) != (H, W):
                 factor = reduction_factor(stored, (H, W))
-            self._decode_view(img, v, stored, factor, (h, w), out[v])
+            if pool is None:
+                self._decode_view(img, v, stored, factor, (h, w), out[v])
+            else:
+                assert decoding is not None
+                job = pool.submit(self._decode_view, img, v, stored, factor, (h, w), out[v])
+                decoding.append(job)
         return out
 
     def _decode_view(
@@ -1247,6 +1312,8 @@ class EpisodeDataset(Dataset):
         raw: _Raw,
         cached: np.ndarray | None,
         cached_t: np.ndarray | None,
+        pool: ThreadPoolExecutor | None = None,
+        decoding: list[Future[None]] | None = None,
     ) -> Item:
         meta = raw.meta
         stream_images: np.ndarray | None = None
@@ -1258,7 +1325,7 @@ class EpisodeDataset(Dataset):
                 images = cached
         else:
             static = [raw.static[n] for n in raw.cameras]
-            images = self._decode_views(static, raw.sizes)
+            images = self._decode_views(static, raw.sizes, pool, decoding)
             if self.frames == "stream":
                 times = sorted(raw.stream)
                 stream_t = np.array(times, dtype=np.int64)

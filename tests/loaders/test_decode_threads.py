@@ -138,3 +138,14 @@ def test_a_missing_file_in_a_batch_is_skipped(corpus: Path, tmp_path: Path, thre
         "train_000004",
         "train_000009",
     ]
+
+
+def test_threads_fill_and_read_the_image_cache(corpus: Path) -> None:
+    one = EpisodeDataset(corpus, "train", image_size=(48, 64), decode_threads=1)
+    ds = EpisodeDataset(corpus, "train", image_size=(48, 64), cache="memory", decode_threads=2)
+    indices = list(range(len(ds)))
+    for epoch in range(2):
+        items = ds.__getitems__(indices)
+        for it, i in zip(items, indices, strict=True):
+            assert torch.equal(it["images"], one[i]["images"]), (epoch, i)
+    assert (ds.cache.hits, ds.cache.misses) == (len(ds), len(ds))
