@@ -123,6 +123,9 @@ def test_worker_batches_equal_batches_loaded_here(corpus: Path, size) -> None:
                     assert torch.equal(g[key], value) and g[key].stride() == value.stride(), key
                 else:
                     assert g[key] == value, key
+            # Small tensors travel inside the pickled batch, large ones in shared memory.
+            assert g["images"].is_shared() and not g["trajectory"].is_shared()
+            assert type(g) is dict
 
 
 def test_chunk_crc_is_the_zlib_crc32() -> None:
