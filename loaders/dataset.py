@@ -824,9 +824,10 @@ class EpisodeDataset(Dataset):
         if threads == 1 or len(indices) < 2:
             return [self[i] for i in indices]
         # libjpeg-turbo and OpenCV release the GIL, so views decode in parallel while this
-        # thread reads on: with 0 workers on 2 CPUs about 1.8x the samples/s of one thread.
-        # Views rather than whole items go to the pool: the Python work of reading stays in one
-        # thread, which took less CPU per sample than threads contending for the GIL.
+        # thread reads on: with 0 workers on 2 shared CPUs (benchmarks/bench_loader.py at
+        # 96x144) 1.05-1.45x the samples/s of one thread. Views rather than whole items go to
+        # the pool: reading stays in one thread, which took 13 % less CPU per sample than
+        # threads reading whole items side by side and contending for the GIL.
         pool = _executor(threads)
         started = [self._start_readable(index, pool) for index in indices]
         items = []
