@@ -818,16 +818,16 @@ class EpisodeDataset(Dataset):
         ``self[i]`` gives it.
 
         With :meth:`threads` > 1, this thread reads the episodes and builds their items while
-        a pool of that many threads decodes their views.
+        a pool of that many threads decodes their t = 0 views.
         """
         threads = self.threads()
         if threads == 1 or len(indices) < 2:
             return [self[i] for i in indices]
         # libjpeg-turbo and OpenCV release the GIL, so views decode in parallel while this
         # thread reads on: with 0 workers on 2 shared CPUs (benchmarks/bench_loader.py at
-        # 96x144) 1.05-1.45x the samples/s of one thread. Views rather than whole items go to
-        # the pool: reading stays in one thread, which took 13 % less CPU per sample than
-        # threads reading whole items side by side and contending for the GIL.
+        # 96x144) 1.05-1.45x the samples/s of one thread. Only decoding goes to the pool:
+        # reading stays in one thread, which took 13 % less CPU per sample than threads
+        # reading whole items side by side and contending for the GIL.
         pool = _executor(threads)
         started = [self._start_readable(index, pool) for index in indices]
         items = []
@@ -1255,6 +1255,7 @@ class EpisodeDataset(Dataset):
         H, W = self._out_size(sizes)
         shape = (len(images), H, W, 3) if self.channels_last else (len(images), 3, H, W)
         out = np.empty(shape, dtype=np.uint8)
+        views = []
         for v, img in enumerate(images):
             h, w = sizes[v]
             stored = img.jpeg_hw if img.jpeg_hw is not None else jpeg_size(img.data)
@@ -1265,13 +1266,17 @@ class EpisodeDataset(Dataset):
             factor = 1
             if stored is not None and self.reduced_decode and (h, w) != (H, W):
                 factor = reduction_factor(stored, (H, W))
-            if pool is None:
-                self._decode_view(img, v, stored, factor, (h, w), out[v])
-            else:
-                assert decoding is not None
-                job = pool.submit(self._decode_view, img, v, stored, factor, (h, w), out[v])
-                decoding.append(job)
+            views.append((img, v, stored, factor, (h, w), out[v]))
+        if pool is None:
+            self._decode_all(views)
+        else:  # one job per item: fewer hand-overs between threads than one per view
+            assert decoding is not None
+            decoding.append(pool.submit(self._decode_all, views))
         return out
+
+    def _decode_all(self, views: list[tuple[Any, ...]]) -> None:
+        for args in views:
+            self._decode_view(*args)
 
     def _decode_view(
         self,
