@@ -34,7 +34,6 @@ Every other key becomes a list with one entry per item (``formula``, ``regions``
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -42,7 +41,6 @@ import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
-from loaders.shm import INLINE_MAX_BYTES, WORKER_BLOCKS, WorkerBatch, memory_order
 from schemas.errors import WarehouseSTLError
 from schemas.stl import TOKEN_VOCAB, StlToken, token_id
 
@@ -72,6 +70,13 @@ PADDED_KEYS: tuple[str, ...] = (
 PAD_ID = 0
 #: Batches up to this size are stacked by ``torch.stack`` (its fixed cost is the lowest).
 SMALL_STACK_BYTES = 64 * 1024
+#: Contiguous tensors of a worker's batch up to this size reach the main process as bytes
+#: inside the pickled batch; larger ones through torch's shared memory.
+INLINE_MAX_BYTES = 64 * 1024
+_INLINE_DTYPES = frozenset(
+    {torch.bool, torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64}
+    | {torch.float16, torch.float32, torch.float64}
+)
 
 if TOKEN_VOCAB.get("<pad>") != PAD_ID or PAD_ID in [
     v for k, v in TOKEN_VOCAB.items() if k != "<pad>"
@@ -83,13 +88,23 @@ class CollateError(WarehouseSTLError, ValueError):
     """Items that cannot be batched together (different shapes, horizons or missing keys)."""
 
 
+def memory_order(t: torch.Tensor) -> list[int] | None:
+    """The dimensions of a dense, non-overlapping ``t`` from outermost to innermost in
+    memory (``[0, 2, 3, 1]`` for a channels-last ``[V, 3, H, W]``), None if it is not dense."""
+    if t.numel() == 0:
+        return None
+    order = sorted(range(t.ndim), key=lambda d: (-t.stride(d), -t.shape[d]))
+    expected = 1
+    for d in reversed(order):
+        if t.shape[d] != 1 and t.stride(d) != expected:
+            return None
+        expected *= t.shape[d]
+    return order
+
+
 def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
     """``torch.stack`` that copies with numpy (far faster for large uint8 batches on CPU) and
-    keeps the items' memory layout (channels-last images stay channels-last).
-
-    In a ``DataLoader`` worker a large batch is allocated in a reusable shared-memory block
-    (:mod:`loaders.shm`), so it reaches the main process without another copy.
-    """
+    keeps the items' memory layout (channels-last images stay channels-last)."""
     tensors = [v if isinstance(v, torch.Tensor) else torch.as_tensor(v) for v in values]
     first = tensors[0]
     shapes = {tuple(t.shape) for t in tensors}
@@ -99,20 +114,13 @@ def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
         raise CollateError(f"cannot stack {key!r}: items have shapes {sorted(shapes)}{hint}")
     if first.device.type != "cpu" or any(t.requires_grad for t in tensors):
         return torch.stack(tensors)
-    batch = _consecutive_views(tensors)
-    if batch is not None:
-        return batch
     if first.is_contiguous() and first.nbytes * len(tensors) <= SMALL_STACK_BYTES:
         return torch.stack(tensors)
     order = memory_order(first) if len({t.stride() for t in tensors}) == 1 else None
     if order is None:
         order = list(range(first.ndim))
     physical = (len(tensors), *(first.shape[d] for d in order))
-    nbytes = math.prod(physical) * first.element_size()
-    if get_worker_info() is not None and nbytes > INLINE_MAX_BYTES:
-        storage = WORKER_BLOCKS.tensor(physical, first.dtype)
-    else:
-        storage = torch.empty(physical, dtype=first.dtype)
+    storage = torch.empty(physical, dtype=first.dtype)
     # ``storage`` holds the items in their own memory order; ``out`` is the logical view.
     out = storage.permute(0, *(1 + order.index(d) for d in range(first.ndim)))
     if first.dtype is torch.bfloat16 or first.is_complex():
@@ -125,24 +133,35 @@ def _stack(key: str, values: Sequence[Any]) -> torch.Tensor:
     return out
 
 
-def _consecutive_views(tensors: Sequence[torch.Tensor]) -> torch.Tensor | None:
-    """The batch tensor when ``tensors`` are consecutive, equally laid out, dense slices of
-    one storage (e.g. from ``EpisodeDataset.__getitems__``), else None."""
-    first = tensors[0]
-    if memory_order(first) is None:
-        return None
-    storage = first.untyped_storage()
-    ptr, n, strides = storage.data_ptr(), first.numel(), first.stride()
-    start = first.storage_offset()
-    for i, t in enumerate(tensors):
-        if (
-            t.untyped_storage().data_ptr() != ptr
-            or t.storage_offset() != start + i * n
-            or t.stride() != strides
-        ):
-            return None
-    shape = (len(tensors), *first.shape)
-    return torch.empty(0, dtype=first.dtype).set_(storage, start, shape, (n, *strides))
+class _WorkerBatch(dict):
+    """A batch collated in a ``DataLoader`` worker, which the main process receives as a
+    plain dict.
+
+    torch sends each tensor of a worker's batch through shared memory of its own, whose file
+    descriptor is passed over a new socket connection: for the dozen small tensors of a batch
+    that costs far more than their bytes, so they travel inside the pickle instead. Measured
+    with 2 workers, batches of 8 at 96x144 on 2 CPUs: 13 % more samples/s, 18 % less CPU.
+    """
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        inline = {
+            k: v.numpy()
+            for k, v in self.items()
+            if isinstance(v, torch.Tensor)
+            and v.device.type == "cpu"
+            and not v.requires_grad
+            and v.dtype in _INLINE_DTYPES
+            and v.is_contiguous()
+            and v.nbytes <= INLINE_MAX_BYTES
+        }
+        rest = {k: v for k, v in self.items() if k not in inline}
+        return (_rebuild_batch, (list(self), inline, rest))
+
+
+def _rebuild_batch(
+    keys: list[str], inline: dict[str, np.ndarray], rest: dict[str, Any]
+) -> dict[str, Any]:
+    return {k: torch.from_numpy(inline[k]) if k in inline else rest[k] for k in keys}
 
 
 def _pad_obstacles(items: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
@@ -232,4 +251,4 @@ def collate_episodes(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     batch.update(_pad_obstacles(items))
     batch.update(_pad_tokens([it["stl_tokens"] for it in items], horizon))
     batch["horizon"] = horizon
-    return WorkerBatch(batch) if get_worker_info() is not None else batch
+    return _WorkerBatch(batch) if get_worker_info() is not None else batch
