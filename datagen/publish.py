@@ -39,7 +39,7 @@ from schemas.manifest import (
     resolve_inside,
     sha256_file,
 )
-from schemas.transfer import add_download_arguments, default_target, download
+from schemas.transfer import add_download_arguments, run_download
 
 CARD_NAME = "DATASET_CARD.md"
 _CHUNK = 1 << 20
@@ -405,20 +405,6 @@ def run_publish(args: argparse.Namespace) -> int:
         tag=args.tag,
     )
     print("\n".join(report.lines()))
-    return 0
-
-
-def run_download(args: argparse.Namespace) -> int:
-    """Download (or complete) a published corpus and print a summary line."""
-    report = download(
-        args.source,
-        args.to or default_target(args.source),
-        splits=args.splits,
-        workers=args.workers,
-        retries=args.retries,
-        progress=not args.quiet,
-    )
-    print(report.summary())
     return 0
 
 

@@ -24,6 +24,7 @@ from schemas.transfer import (
     default_target,
     download,
     resolve_source,
+    run_download,
 )
 
 __all__ = [
@@ -86,20 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         formatter_class=HelpFormatter,
     )
     add_download_arguments(parser)
-    return run_command("download", _run, parser.parse_args(argv))
-
-
-def _run(args: argparse.Namespace) -> int:
-    report = download(
-        args.source,
-        args.to or default_target(args.source),
-        splits=args.splits,
-        workers=args.workers,
-        retries=args.retries,
-        progress=not args.quiet,
-    )
-    print(report.summary())
-    return 0
+    return run_command("download", run_download, parser.parse_args(argv))
 
 
 if __name__ == "__main__":

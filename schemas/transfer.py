@@ -882,6 +882,21 @@ def add_download_arguments(parser: argparse.ArgumentParser) -> None:
     add_quiet_argument(parser)
 
 
+def run_download(args: argparse.Namespace) -> int:
+    """Download (or complete) a published corpus from parsed :func:`add_download_arguments`
+    and print a summary line; the exit status."""
+    report = download(
+        args.source,
+        args.to or default_target(args.source),
+        splits=args.splits,
+        workers=args.workers,
+        retries=args.retries,
+        progress=not args.quiet,
+    )
+    print(report.summary())
+    return 0
+
+
 __all__ = [
     "DEFAULT_SOURCE",
     "HF_DEFAULT_ENDPOINT",
@@ -896,4 +911,5 @@ __all__ = [
     "download",
     "part_path",
     "resolve_source",
+    "run_download",
 ]
