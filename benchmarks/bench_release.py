@@ -148,6 +148,8 @@ def main() -> None:
     ap.add_argument("--from-stage", choices=STAGES, default="build", help="first stage to run")
     ap.add_argument("--keep", action="store_true", help="keep the folder copy")
     args = ap.parse_args()
+    if args.from_stage == "download":
+        ap.error("the S3 copy lives only while the run does: start at publish-s3 or earlier")
     work = args.out.expanduser().resolve()
     work.mkdir(parents=True, exist_ok=True)
     corpus = args.corpus.expanduser().resolve() if args.corpus else work / "corpus"
@@ -182,28 +184,26 @@ def main() -> None:
                     cmd = [*datagen, "publish", str(corpus), "--to", url, "--files-only"]
                     cmd += ["--quiet"]
                 else:
-                    if args.from_stage == "download":
-                        sys.exit(
-                            "error: the S3 copy lives only while the run does: start at publish-s3"
-                        )
                     shutil.rmtree(down, ignore_errors=True)
                     cmd = [*datagen, "download", url, "--split", args.split, "--to", str(down)]
                     cmd += ["--quiet"]
             result = run_measured(cmd, env)
             manifest = load_manifest(corpus)
-            if stage in ("build", "verify", "publish-folder", "publish-s3"):
-                files = [f for f in manifest.files if f.path.endswith(".mcap")]
-                if stage.startswith("publish"):
-                    files = manifest.files
-                result["items"] = len(files)
-                result["bytes"] = sum(f.bytes for f in files)
-            elif stage == "export":
-                shards = [f for f in manifest.files if f.path.endswith(".parquet")]
-                result["items"] = sum(1 for f in manifest.files if f.path.endswith(".mcap"))
-                result["bytes"] = sum(f.bytes for f in shards)
+            if stage.startswith("publish"):
+                counted = manifest.files
+            elif stage == "download":
+                counted = [f for f in manifest.files if f.split == args.split]
             else:
-                result["items"] = sum(1 for f in manifest.files if f.split == args.split)
+                counted = [f for f in manifest.files if f.path.endswith(".mcap")]
+            result["items"] = len(counted)
+            if stage == "export":
+                result["bytes"] = sum(
+                    f.bytes for f in manifest.files if f.path.endswith(".parquet")
+                )
+            elif stage == "download":
                 result["bytes"] = _tree_bytes(down)
+            else:
+                result["bytes"] = sum(f.bytes for f in counted)
             figures["stages"][stage] = result
             print(f"   {result}", flush=True)
             if stage == "publish-folder" and not args.keep:

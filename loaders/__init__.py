@@ -12,6 +12,7 @@ from typing import Any
 _EXPORTS = {
     "EpisodeDataset": "loaders.dataset",
     "EpisodeFile": "loaders.dataset",
+    "CorpusError": "loaders.dataset",
     "make_loader": "loaders.dataset",
     "collate_episodes": "loaders.collate",
     "CollateError": "loaders.collate",

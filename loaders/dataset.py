@@ -55,6 +55,7 @@ from schemas.episode import (
 )
 from schemas.episode_messages import region_from_message
 from schemas.episode_model import rotation_from_quaternion
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import ManifestError, load_manifest, resolve_inside
 from schemas.mcap_index import MESSAGE_HEAD_SIZE, chunk_records, message_at, message_index
 from schemas.proto import warehouse_stl_pb2 as pb
@@ -99,6 +100,11 @@ def _cv2() -> Any:
 
 def _simplejpeg() -> Any:
     return _imported("simplejpeg", "simplejpeg", "decoding episode JPEGs")
+
+
+class CorpusError(WarehouseSTLError, ValueError):
+    """The corpus holds no episodes for what the dataset was asked for (an empty split or
+    subsets, or a split its manifest does not list)."""
 
 
 @dataclass(frozen=True)
@@ -341,13 +347,6 @@ def _remember(cache: dict[str, Any], key: str, value: Any) -> None:
             cache[key] = value
 
 
-def _chunk_records(blob: bytes, ci: ChunkIndex) -> memoryview:
-    """The decompressed, CRC-checked records of the Chunk record at the start of ``blob``
-    (:func:`schemas.mcap_index.chunk_records`); zstd chunks are decompressed into a new
-    buffer."""
-    return chunk_records(blob, ci)
-
-
 class _Image(NamedTuple):
     """The fields of a ``foxglove.CompressedImage`` that decoding needs, sharing the chunk's
     buffer instead of copying the image bytes."""
@@ -547,7 +546,7 @@ class EpisodeDataset(Dataset):
         self.files: list[EpisodeFile] = self._list_files()
         if not self.files:
             which = f" of subsets {list(self.subsets)}" if self.subsets else ""
-            raise ValueError(f"no episodes{which} in split {split!r} of {self.root}")
+            raise CorpusError(f"no episodes{which} in split {split!r} of {self.root}")
         self._bad: set[int] = set()
         self._indexes: dict[str, _FileIndex] = {}
         self._heads: dict[str, _Head] = {}
@@ -575,7 +574,7 @@ class EpisodeDataset(Dataset):
             )
             return self._glob_files()
         if self.split not in manifest.splits:
-            raise ValueError(
+            raise CorpusError(
                 f"split {self.split!r} is not in {self.root / 'manifest.json'} "
                 f"(has {', '.join(sorted(manifest.splits)) or 'none'})"
             )
@@ -939,7 +938,7 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length + ci.message_index_length)
             if len(blob) != ci.chunk_length + ci.message_index_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = _chunk_records(blob, ci)
+            records = chunk_records(blob, ci)
             for cid, offset in offsets.items():
                 at_index = offset - ci.chunk_start_offset
                 for log_time, at in message_index(blob, at_index, cid, len(records)):
@@ -962,7 +961,7 @@ class EpisodeDataset(Dataset):
             blob = fh.read(ci.chunk_length)
             if len(blob) != ci.chunk_length:
                 raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = _chunk_records(blob, ci)
+            records = chunk_records(blob, ci)
             for topic, at in images:
                 if at.chunk == position:
                     if at.stop > len(records):

@@ -156,18 +156,12 @@ def open_split(
     """``loaders.EpisodeDataset`` of ``split`` at the model's image size, None when absent.
 
     Raises:
-        TrainingError: the split holds no episodes, or the manifest does not list it.
+        loaders.dataset.CorpusError: the split holds no episodes, or the manifest does
+            not list it.
     """
     if not (Path(root) / split).is_dir():
         return None
-    try:
-        return EpisodeDataset(root, split, image_size=cfg.model.image_size, on_error=on_error)
-    except WarehouseSTLError:
-        raise
-    except ValueError as exc:
-        # The arguments come from a validated config: what the dataset refuses is the corpus
-        # (a split without episodes, or not in the manifest).
-        raise TrainingError(str(exc)) from exc
+    return EpisodeDataset(root, split, image_size=cfg.model.image_size, on_error=on_error)
 
 
 def check_readable(data: EpisodeDataset, split: str, skip: bool) -> int:
