@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from models.config import DECODINGS, ENCODERS, PRESETS, get_config
+from models.config import DECODINGS, ENCODERS, PRESETS, get_config, parse_settings
 from models.smsp import MODEL_NAMES
 from schemas.cli import ArgumentParser, add_quiet_argument, run_command
 
@@ -50,6 +50,14 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="autoregressive (the paper's: each step fed the previous pose) or parallel "
         "(all steps at once from the start pose)",
     )
+    p.add_argument(
+        "--set",
+        dest="settings",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override any config field, e.g. --set model.candidates=1 (repeatable)",
+    )
     add_quiet_argument(p)
     p.add_argument(
         "--skip-unreadable",
@@ -81,15 +89,16 @@ def run_train(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "num_workers": args.num_workers,
     }
-    cfg = cfg.replace(train={k: v for k, v in overrides.items() if v is not None})
+    model = {"image_size": args.image_size, "encoder": args.encoder, "decoding": args.decoding}
     loss = {"gamma": args.gamma, "stl_k": args.stl_k}
-    cfg = cfg.replace(loss={k: v for k, v in loss.items() if v is not None})
-    if args.image_size is not None:
-        cfg = cfg.replace(model={"image_size": args.image_size})
-    if args.encoder is not None:
-        cfg = cfg.replace(model={"encoder": args.encoder})
-    if args.decoding is not None:
-        cfg = cfg.replace(model={"decoding": args.decoding})
+    sections = {
+        "train": {k: v for k, v in overrides.items() if v is not None},
+        "loss": {k: v for k, v in loss.items() if v is not None},
+        "model": {k: v for k, v in model.items() if v is not None},
+    }
+    for section, values in parse_settings(cfg, args.settings).items():
+        sections[section].update(values)
+    cfg = cfg.replace(**sections)
     result = train(
         args.data,
         model_name=args.model,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -88,6 +89,17 @@ class ModelConfig:
     # "autoregressive": step t is fed pose t−1 (the paper's); "parallel": every step is fed p0
     # and its time, attends to all steps, and the poses are the running sum of the deltas
     decoding: str = "autoregressive"
+    # each structural token also carries its preorder index (Eq. 7 alone makes the formula a
+    # set: swapping the zones of two windows leaves its encoding unchanged)
+    tree_positions: bool = False
+    # window bounds also encoded by the sinusoid of the decoder's step index
+    window_steps: bool = False
+    # each atom and temporal-operator token carries the geometry of its zones: the given map
+    # (encoder "geometry") or the zones a head predicts from the views (encoder "images")
+    bind_zones: bool = False
+    # K candidate paths trained winner-takes-all; inference keeps the one the exact monitors
+    # rank best against the map (given or predicted); parallel decoding only when K > 1
+    candidates: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -111,6 +123,7 @@ class ModelConfig:
             "top_k",
             "router_dim",
             "router_temperature",
+            "candidates",
         )
         _non_negative(self, "text_layers", "struct_layers", "moe_layers", "dropout")
         if len(self.image_size) != 2 or min(self.image_size) < 32:
@@ -137,6 +150,8 @@ class ModelConfig:
         _choice(self, "decoding", DECODINGS)
         if self.head == "waypoints" and self.decoding != "parallel":
             raise ConfigError("head 'waypoints' needs decoding 'parallel'")
+        if self.candidates > 1 and self.decoding != "parallel":
+            raise ConfigError(f"candidates {self.candidates} > 1 needs decoding 'parallel'")
 
     @property
     def num_buckets(self) -> int:
@@ -154,6 +169,7 @@ class LossConfig:
     w_feas: float = 1.0  # step-length / heading-change hinges
     w_stl: float = 1.0  # STL hinge [γ − ρ̃]_+
     w_moe: float = 0.01  # MoE regularisers
+    w_zone: float = 1.0  # zone head of the image models (corner MSE + circle cross-entropy)
     lambda_psi: float = 1.0  # weight of the heading hinge inside the feasibility term
     lambda_bal: float = 1.0  # load-balancing weight inside R_MoE
     lambda_ent: float = 0.1  # gate-entropy weight inside R_MoE
@@ -164,6 +180,9 @@ class LossConfig:
     obs_reduce: str = "mean"  # barrier over time: "mean", "sum" or "max"
     position_loss: str = "mse"  # rec/end position error: "mse" (m²) or "huber" (on the distance)
     huber_delta: float = 1.0  # metres where the Huber error turns from quadratic to linear
+    # points per segment where the barrier measures the swept footprint's clearance (1: the
+    # poses only; 8 spaces them ≤ 0.19 m apart at the default 1.5 m step)
+    obs_samples: int = 8
 
     def __post_init__(self) -> None:
         _non_negative(
@@ -174,13 +193,14 @@ class LossConfig:
             "w_feas",
             "w_stl",
             "w_moe",
+            "w_zone",
             "lambda_psi",
             "lambda_bal",
             "lambda_ent",
             "gamma",
             "obs_margin",
         )
-        _positive(self, "stl_k", "obs_sharpness", "huber_delta")
+        _positive(self, "stl_k", "obs_sharpness", "huber_delta", "obs_samples")
         _choice(self, "obs_reduce", OBS_REDUCTIONS)
         _choice(self, "position_loss", POSITION_LOSSES)
 
@@ -292,9 +312,58 @@ class RunConfig:
         return dataclasses.replace(self, **out)
 
 
+def _parse_value(text: str, current: Any, where: str) -> Any:
+    """``text`` as a value of the type of ``current`` (bools: true/false, tuples: a,b)."""
+    try:
+        if isinstance(current, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return text.lower() in ("true", "1")
+        if isinstance(current, tuple):
+            return tuple(type(current[0])(v) for v in text.split(","))
+        return type(current)(text)
+    except (ValueError, IndexError):
+        kind = type(current).__name__
+        raise ConfigError(f"{where}={text!r}: expected a {kind} like {current!r}") from None
+
+
+def parse_settings(cfg: RunConfig, settings: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``SECTION.FIELD=VALUE`` settings (``model.candidates=6``) as typed values per section,
+    ready for :meth:`RunConfig.replace`.
+
+    Raises:
+        ConfigError: a setting that is malformed, names no field, or has a bad value.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for setting in settings:
+        key, sep, text = setting.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or section not in ("model", "loss", "train"):
+            raise ConfigError(
+                f"expected SECTION.FIELD=VALUE with SECTION model, loss or train, got {setting!r}"
+            )
+        part = getattr(cfg, section)
+        if name not in {f.name for f in dataclasses.fields(part)}:
+            raise ConfigError(f"{section} config has no field {name!r}")
+        out.setdefault(section, {})[name] = _parse_value(text.strip(), getattr(part, name), key)
+    return out
+
+
 def tiny() -> RunConfig:
-    """A model that trains on a laptop CPU in minutes: d = 64, 96×144 views."""
-    return RunConfig(name="tiny")
+    """A model that trains on a laptop CPU in minutes: d = 64, 96×144 views, the formula
+    bound to the zones and ordered, K = 6 candidate paths decoded in parallel."""
+    return RunConfig(
+        name="tiny",
+        model=ModelConfig(
+            tree_positions=True,
+            window_steps=True,
+            bind_zones=True,
+            step_conditioning=True,
+            decoding="parallel",
+            head="waypoints",
+            candidates=6,
+        ),
+    )
 
 
 def paper() -> RunConfig:
@@ -323,7 +392,7 @@ def paper() -> RunConfig:
             decoding="autoregressive",
             head="bounded",
         ),
-        loss=LossConfig(gamma=0.2, stl_k=300.0),
+        loss=LossConfig(gamma=0.2, stl_k=300.0, obs_samples=1),  # barrier on the poses
         train=TrainConfig(
             batch_size=12,
             lr=1e-5,

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.config import ModelConfig
+from models.zones import ZONE_FEATURES, ZONE_NAMES, zone_index
 from schemas.errors import WarehouseSTLError
 from schemas.stl import TOKEN_VOCAB
 
@@ -291,10 +292,6 @@ class PoseRegionEncoder(nn.Module):
         return torch.stack([c1, c2], dim=1)
 
 
-#: Zone names with an embedding of their own; any other name shares the last row.
-ZONE_NAMES: tuple[str, ...] = ("A", "B", "C", "D")
-
-
 class GeometryEncoder(nn.Module):
     """Obstacle polygons and zones → memory tokens ``[B, O + Z, d]`` with their mask.
 
@@ -334,7 +331,7 @@ class GeometryEncoder(nn.Module):
         # One row per zone slot: its bounds (x0, y0, x1, y1), a circle flag, a name index, and
         # whether the slot is real; padding rows stay zero with the shared "other" name.
         rows = [
-            [[*r.bounds, float(r.radius > 0), _zone_index(r.name), 1.0] for r in item]
+            [[*r.bounds, float(r.radius > 0), zone_index(r.name), 1.0] for r in item]
             + [[0.0] * 5 + [len(ZONE_NAMES), 0.0]] * (z - len(item))
             for item in regions
         ]
@@ -347,10 +344,6 @@ class GeometryEncoder(nn.Module):
         return torch.cat([obstacles, zones], dim=1), torch.cat([obstacle_mask, zone_mask], dim=1)
 
 
-def _zone_index(name: str) -> int:
-    return ZONE_NAMES.index(name) if name in ZONE_NAMES else len(ZONE_NAMES)
-
-
 def normalize_xy(xy: Tensor, arena: Tensor) -> Tensor:
     """Positions ``[B, ..., 2]`` mapped to [-1, 1]² of each sample's arena ``[B, 4]``."""
     center = (arena[:, :2] + arena[:, 2:]) / 2
@@ -360,7 +353,15 @@ def normalize_xy(xy: Tensor, arena: Tensor) -> Tensor:
 
 
 class StructuralEncoder(nn.Module):
-    """Preorder STL tokens → (CLS ``[B, d]``, per-token ``[B, L, d]``) — Eq. (7), trained."""
+    """Preorder STL tokens → (CLS ``[B, d]``, per-token ``[B, L, d]``) — Eq. (7), trained.
+
+    Eq. (7) read literally sums token, interval, depth and arity embeddings: the tokens form a
+    set, so swapping the zones of ``F[10,20](A) ∧ F[50,60](B)`` gives the same encoding. With
+    ``tree_positions`` each token also carries its preorder index (with the depths, that fixes
+    the tree); with ``window_steps`` a window's bounds are also encoded on the decoder's time
+    basis (the sinusoid of the step index the decoder reads); with zone features
+    (``bind_zones``) each atom and temporal operator carries the geometry of its zones.
+    """
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -371,12 +372,36 @@ class StructuralEncoder(nn.Module):
         self.arity = nn.Embedding(cfg.max_arity, d)
         self.cls = nn.Parameter(torch.zeros(1, 1, d))
         self.max_depth, self.max_arity = cfg.max_depth, cfg.max_arity
+        self.horizon = cfg.horizon
+        self.tree_positions = cfg.tree_positions
+        self.window = nn.Linear(2 * d, d) if cfg.window_steps else None
+        self.bind = (
+            nn.Sequential(nn.Linear(ZONE_FEATURES + 1, d), nn.GELU(), nn.Linear(d, d))
+            if cfg.bind_zones
+            else None
+        )
         self.encoder = pre_norm_encoder(d, cfg.num_heads, cfg.dropout, cfg.struct_layers)
         self.norm = nn.LayerNorm(d)
 
     def forward(
-        self, ids: Tensor, intervals: Tensor, depth: Tensor, arity: Tensor, mask: Tensor
+        self,
+        ids: Tensor,
+        intervals: Tensor,
+        depth: Tensor,
+        arity: Tensor,
+        mask: Tensor,
+        zones: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
+        """Encode a batch of preorder token sequences.
+
+        Args:
+            ids, intervals, depth, arity, mask: the ``stl_*`` fields of a collated batch.
+            zones: ``[B, L, 6]`` zone features bound to each token and, last, 1 where a
+                token refers to a zone (needs ``bind_zones``).
+
+        Returns:
+            The CLS output ``[B, d]`` and the per-token outputs ``[B, L, d]``.
+        """
         if depth.numel() and (
             int(depth.max()) >= self.max_depth or int(arity.max()) >= self.max_arity
         ):
@@ -384,7 +409,24 @@ class StructuralEncoder(nn.Module):
                 f"STL depth/arity exceed the embedding tables (max_depth={self.max_depth}, "
                 f"max_arity={self.max_arity})"
             )
+        d = self.tok.embedding_dim
         s = self.tok(ids) + self.interval(intervals) + self.depth(depth) + self.arity(arity)
+        if self.tree_positions:
+            index = torch.arange(ids.shape[1], device=ids.device)
+            s = s + sinusoidal_1d(index, d).to(s.dtype)[None]
+        if self.window is not None:
+            # Step t of the decoder reads the sinusoid of index t − 1; a window [a, b] reads
+            # the same sinusoids of a − 1 and b − 1 (non-temporal tokens have no window).
+            steps = torch.round(intervals * self.horizon) - 1
+            temporal = (intervals[..., 1:2] > 0).to(s.dtype)
+            bounds = torch.cat(
+                [sinusoidal_1d(steps[..., 0], d), sinusoidal_1d(steps[..., 1], d)], dim=-1
+            )
+            s = s + self.window(bounds.to(s.dtype)) * temporal
+        if self.bind is not None:
+            if zones is None:
+                raise ValueError("bind_zones needs the zone features of each token")
+            s = s + self.bind(zones.to(s.dtype)) * zones[..., -1:].to(s.dtype)
         s = s * mask[..., None].to(s.dtype)
         x = torch.cat([self.cls.expand(ids.shape[0], -1, -1), s], dim=1)
         pad = torch.cat([torch.zeros_like(mask[:, :1]), ~mask], dim=1)

@@ -5,16 +5,19 @@
 - ``rec``: mean over ``t`` of ``‖ŷ_t − y_t‖²`` with the yaw error wrapped (the paper's sum
   divided by T, so weights do not depend on the horizon);
 - ``end``: ``‖ŷ_T^xy − y_T^xy‖²``;
-- ``obs``: mean over ``t`` of ``softplus(β·(m − sd_t))/β`` where ``sd_t`` is the signed
-  distance of the predicted position to the nearest obstacle polygon or arena wall minus the
-  robot radius (negative in collision), ``m`` a small margin;
+- ``obs``: mean over ``t`` of ``softplus(β·(m − sd_t))/β`` where ``sd_t`` is the least signed
+  distance, over ``obs_samples`` points of the segment ``p_{t−1} → p_t``, to the nearest
+  obstacle polygon or arena wall minus the robot radius (negative in collision): the swept
+  footprint the strict check tests, sampled; ``m`` a small margin;
 - ``feas``: mean over steps of ``[‖Δp‖ − d_max]_+ + λ_ψ·[|wrap Δψ| − δ_max]_+``, the first
   step measured from ``p0``;
 - ``stl``: ``[γ − ρ̃_k(φ, p̂)]_+`` with the smooth robustness of :mod:`models.stl_torch` over
   the predicate signals of ``[p0; p̂_{1..T}]``, formulas grouped so each is compiled once;
 - ``moe``: ``λ_bal·L_bal + λ_ent·L_ent`` (:func:`models.moe.moe_regularizers`).
 
-All terms are averaged over the batch. :func:`schedule` gives the teacher-forcing rate and
+With K candidate paths, ``rec`` and ``end`` train each item's closest candidate (winner takes
+all) and the other terms every candidate; ``zone`` (image models that predict the zones) is
+the zone head's error. All terms are averaged over the batch. :func:`schedule` gives the teacher-forcing rate and
 the warm-up factor of the secondary weights (§V-C).
 """
 
@@ -29,16 +32,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from models.angles import wrap_angle_torch
 from models.config import LossConfig, TrainConfig
 from models.moe import RoutingInfo, moe_regularizers
-from models.smsp import wrap_angle_torch
 from models.stl_torch import predicate_signals_torch, robustness
+from models.zones import zone_loss
 from schemas.stl import Formula, parse
 
 #: Clearance reported where a sample has no obstacle (metres); finite to keep gradients finite.
 FAR = 1.0e3
 
-LOSS_TERMS = ("rec", "end", "obs", "feas", "stl", "moe")
+LOSS_TERMS = ("rec", "end", "obs", "feas", "stl", "moe", "zone")
 
 
 def _safe_norm(v: Tensor, dim: int = -1) -> Tensor:
@@ -95,10 +99,23 @@ def clearance_torch(points: Tensor, batch: Mapping[str, Any]) -> Tensor:
     return torch.minimum(nearest, walls) - batch["limits"][:, None, 2]
 
 
+def swept_points(pred: Tensor, start: Tensor, samples: int) -> Tensor:
+    """Points ``[B, T, S, 2]`` spread along each segment ``p_{t−1} → p_t`` (its end included):
+    the centres whose footprint discs the barrier measures, so a segment that cuts a rack
+    corner between two poses is penalised as the strict swept check would fail it."""
+    full = torch.cat([start[:, None, :2], pred[..., :2]], dim=1)
+    a, b = full[:, :-1], full[:, 1:]
+    s = torch.arange(1, samples + 1, device=pred.device, dtype=pred.dtype) / samples
+    return a[:, :, None] + s[None, None, :, None] * (b - a)[:, :, None]
+
+
 def obstacle_loss(pred: Tensor, batch: Mapping[str, Any], cfg: LossConfig) -> Tensor:
-    """Barrier ``softplus(β·(m − clearance))/β`` per step, reduced over time by
+    """Barrier ``softplus(β·(m − clearance))/β`` per step, where the clearance is the least
+    over ``cfg.obs_samples`` points of the step's segment; reduced over time by
     ``cfg.obs_reduce`` (mean, sum or max) and averaged over the batch."""
-    sd = clearance_torch(pred[..., :2], batch)
+    pts = swept_points(pred, batch["start_pose"], cfg.obs_samples)
+    b, t, n = pts.shape[:3]
+    sd = clearance_torch(pts.reshape(b, t * n, 2), batch).view(b, t, n).amin(-1)
     beta = cfg.obs_sharpness
     barrier = F.softplus(beta * (cfg.obs_margin - sd)) / beta  # [B, T]
     if cfg.obs_reduce == "sum":
@@ -155,7 +172,28 @@ class LossOutput:
 
     total: Tensor  # scalar to backpropagate
     terms: dict[str, Tensor]  # unweighted rec, end, obs, feas, stl, moe, balance, entropy
-    rho: Tensor  # [B] smooth robustness of the predictions
+    rho: Tensor  # [B] smooth robustness of the predictions (the winning candidate's)
+
+
+def repeat_items(batch: Mapping[str, Any], k: int) -> dict[str, Any]:
+    """The batch with every item repeated ``k`` times in place (item i → rows i·k..i·k+k−1),
+    the layout of candidates flattened from ``[B, K, ...]``."""
+    out: dict[str, Any] = {}
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.ndim > 0:
+            out[key] = value.repeat_interleave(k, dim=0)
+        elif isinstance(value, list):
+            out[key] = [v for v in value for _ in range(k)]
+        else:
+            out[key] = value
+    return out
+
+
+def _reconstruction(pred: Tensor, gt: Tensor, cfg: LossConfig) -> tuple[Tensor, Tensor]:
+    """Per-item ``rec`` (mean over t) and ``end`` errors of ``pred [N, T, 3]``."""
+    dxy = pred[..., :2] - gt[..., :2]
+    dpsi = wrap_angle_torch(pred[..., 2] - gt[..., 2])
+    return (position_error(dxy, cfg) + dpsi * dpsi).mean(-1), position_error(dxy[:, -1], cfg)
 
 
 def composite_loss(
@@ -165,19 +203,37 @@ def composite_loss(
     cfg: LossConfig,
     num_buckets: int,
     warm: float = 1.0,
+    candidates: Tensor | None = None,
+    zones: Tensor | None = None,
 ) -> LossOutput:
-    """Eq. (11) for predictions ``pred [B, T, 3]``; ``warm`` scales obs/feas/stl/moe weights."""
+    """Eq. (11) for predictions ``pred [B, T, 3]``; ``warm`` scales obs/feas/stl/moe weights.
+
+    With ``candidates [B, K, T, 3]`` reconstruction and end-point terms train only each item's
+    closest candidate (winner takes all), while the obstacle, feasibility and STL terms act on
+    every candidate, so each of them is a plan of its own. ``zones`` (the zone table an image
+    model predicted) adds the ``zone`` term, weighted by ``w_zone``.
+    """
     gt = batch["trajectory"]
     if pred.shape != gt.shape:
         raise ValueError(f"predictions {tuple(pred.shape)} and ground truth {tuple(gt.shape)}")
-    dxy = pred[..., :2] - gt[..., :2]
-    dpsi = wrap_angle_torch(pred[..., 2] - gt[..., 2])
-    rec = (position_error(dxy, cfg) + dpsi * dpsi).mean()
-    end = position_error(dxy[:, -1], cfg).mean()
-    obs = obstacle_loss(pred, batch, cfg)
-    feas = feasibility_loss(pred, batch["start_pose"], batch["limits"], cfg.lambda_psi)
-    rho = smooth_robustness(pred, batch, cfg.stl_k)
-    stl = F.relu(cfg.gamma - rho).mean()
+    if candidates is None:
+        rec_i, end_i = _reconstruction(pred, gt, cfg)
+        rec, end = rec_i.mean(), end_i.mean()
+        paths, view, winner = pred, batch, None
+    else:
+        b, k = candidates.shape[:2]
+        paths = candidates.reshape(b * k, *candidates.shape[2:])
+        view = repeat_items(batch, k)
+        rec_i, end_i = _reconstruction(paths, view["trajectory"], cfg)
+        fit = (rec_i + end_i).view(b, k)
+        winner = fit.detach().argmin(-1)
+        pick = torch.arange(b, device=fit.device)
+        rec, end = rec_i.view(b, k)[pick, winner].mean(), end_i.view(b, k)[pick, winner].mean()
+    obs = obstacle_loss(paths, view, cfg)
+    feas = feasibility_loss(paths, view["start_pose"], view["limits"], cfg.lambda_psi)
+    rho_all = smooth_robustness(paths, view, cfg.stl_k)
+    stl = F.relu(cfg.gamma - rho_all).mean()
+    rho = rho_all if winner is None else rho_all.view(-1, candidates.shape[1])[pick, winner]
     terms = {"rec": rec, "end": end, "obs": obs, "feas": feas, "stl": stl}
     if routing:
         reg = moe_regularizers(routing, num_buckets)
@@ -190,6 +246,9 @@ def composite_loss(
         + cfg.w_end * end
         + warm * (cfg.w_obs * obs + cfg.w_feas * feas + cfg.w_stl * stl + cfg.w_moe * terms["moe"])
     )
+    if zones is not None:
+        terms["zone"] = zone_loss(zones, list(batch["regions"]), batch["arena"])
+        total = total + cfg.w_zone * terms["zone"]
     return LossOutput(total, terms, rho)
 
 

@@ -32,6 +32,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from models.angles import wrap_angle_torch
+from models.candidates import choose_candidates
 from models.config import SAMPLING_MODES, ModelConfig
 from models.decoder import TrajectoryDecoder
 from models.encoders import (
@@ -43,13 +45,9 @@ from models.encoders import (
     normalize_xy,
 )
 from models.moe import RoutingInfo, batch_buckets
+from models.zones import ZoneHead, as_features, bound_zone_features, zone_table
 
 MODEL_NAMES = ("smsp", "baseline")
-
-
-def wrap_angle_torch(angle: Tensor) -> Tensor:
-    """Angles wrapped to (−π, π] (differentiable)."""
-    return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
 @dataclass
@@ -61,6 +59,7 @@ class Memory:
     buckets: Tensor  # [B, T] routing bucket of each step
     formula_embedding: Tensor  # [B, d] CLS output of the structural encoder
     step_context: Tensor | None = None  # [B, T, d] added to each step's query (or None)
+    zones: Tensor | None = None  # [B, Z, 5] zone table predicted from the views (or None)
 
 
 @dataclass
@@ -69,6 +68,8 @@ class ModelOutput:
 
     trajectory: Tensor  # [B, T, 3] poses t = 1..T in the world frame, yaw wrapped
     routing: list[RoutingInfo]  # one record per MoE block, tokens flattened over (B, T)
+    candidates: Tensor | None = None  # [B, K, T, 3] every candidate path (K > 1 only)
+    zones: Tensor | None = None  # [B, Z, 5] zone table predicted from the views (or None)
 
 
 class SMSP(nn.Module):
@@ -82,6 +83,8 @@ class SMSP(nn.Module):
             self.geometry_encoder = GeometryEncoder(cfg.d_model)
         else:
             self.image_encoder = ImageEncoder(cfg)
+            if cfg.bind_zones:
+                self.zone_head = ZoneHead(cfg.d_model, cfg.num_heads)
         self.text_encoder = TextEncoder(cfg)
         self.context_encoder = PoseRegionEncoder(cfg.d_model)
         self.structural_encoder = StructuralEncoder(cfg)
@@ -91,7 +94,7 @@ class SMSP(nn.Module):
             nn.init.zeros_(self.step_context.weight)
             nn.init.zeros_(self.step_context.bias)
         self.decoder = TrajectoryDecoder(cfg, self.use_moe)
-        self.head = nn.Linear(cfg.d_model, 3)
+        self.head = nn.Linear(cfg.d_model, 3 * cfg.candidates)
         nn.init.zeros_(self.head.bias)
         nn.init.normal_(self.head.weight, std=0.02)
 
@@ -116,12 +119,22 @@ class SMSP(nn.Module):
             v_mask = torch.ones(v.shape[:2], dtype=torch.bool, device=device)
         text = self.text_encoder(list(batch["formula"]))
         ctx = self.context_encoder(batch["start_pose"], batch["arena"], batch["limits"])
+        zone_pred, bound = None, None
+        if self.cfg.bind_zones:
+            if self.cfg.encoder == "geometry":
+                table = zone_table(list(batch["regions"]), batch["arena"])[0]
+            else:
+                zone_pred = self.zone_head(v)
+                table = as_features(zone_pred)
+            length = batch["stl_ids"].shape[1]
+            bound = bound_zone_features(list(batch["stl_tokens"]), length, table)
         cls, s = self.structural_encoder(
             batch["stl_ids"],
             batch["stl_intervals"],
             batch["stl_depth"],
             batch["stl_arity"],
             batch["stl_mask"],
+            bound,
         )
         parts = [v, text, ctx, cls[:, None]]
         if self.cfg.struct_in_memory:
@@ -140,7 +153,7 @@ class SMSP(nn.Module):
         context = None
         if self.cfg.step_conditioning:
             context = self._step_context(s, batch["stl_intervals"], batch["stl_mask"], horizon)
-        return Memory(tokens, mask, buckets, cls, context)
+        return Memory(tokens, mask, buckets, cls, context, zone_pred)
 
     def _step_context(self, s: Tensor, intervals: Tensor, mask: Tensor, horizon: int) -> Tensor:
         """Mean of the structural tokens ``s [B, L, d]`` whose interval ``[a, b]`` (fractions
@@ -202,17 +215,25 @@ class SMSP(nn.Module):
 
     def _parallel(self, batch: Mapping[str, Any], mem: Memory) -> ModelOutput:
         """All ``T`` steps in one pass, each fed ``p0`` and its time; poses are ``p0`` plus
-        the running sums of the deltas, so training sees exactly what inference produces."""
+        the running sums of the deltas, so training sees exactly what inference produces.
+        With ``K`` candidates the head gives ``K`` paths; ``trajectory`` is the first and
+        ``candidates`` holds all of them."""
         start = batch["start_pose"][:, None]
         frames = self._frames(start, batch["arena"]).expand(-1, self.cfg.horizon, -1)
         h, infos = self.decoder(self._queries(frames, 0, mem), mem.tokens, mem.mask, mem.buckets)
+        b, t, k = h.shape[0], self.cfg.horizon, self.cfg.candidates
+        raw = self.head(h).view(b, t, k, 3).transpose(1, 2).reshape(b * k, t, 3)
+        start_k = start.repeat_interleave(k, dim=0)
+        arena = batch["arena"].repeat_interleave(k, dim=0)
+        limits = batch["limits"].repeat_interleave(k, dim=0)
         if self.cfg.head == "waypoints":
-            dxy, dpsi = self._clipped_steps(start, self.head(h), batch["arena"], batch["limits"])
+            dxy, dpsi = self._clipped_steps(start_k, raw, arena, limits)
         else:
-            dxy, dpsi = self._deltas(self.head(h), batch["limits"])
-        xy = start[..., :2] + dxy.cumsum(dim=1)
-        yaw = wrap_angle_torch(start[..., 2:3] + dpsi.cumsum(dim=1))
-        return ModelOutput(torch.cat([xy, yaw], dim=-1), infos)
+            dxy, dpsi = self._deltas(raw, limits)
+        xy = start_k[..., :2] + dxy.cumsum(dim=1)
+        yaw = wrap_angle_torch(start_k[..., 2:3] + dpsi.cumsum(dim=1))
+        paths = torch.cat([xy, yaw], dim=-1).view(b, k, t, 3)
+        return ModelOutput(paths[:, 0], infos, paths if k > 1 else None, mem.zones)
 
     def forward(
         self,
@@ -227,9 +248,10 @@ class SMSP(nn.Module):
 
         With ``detach_feedback`` the poses fed back are detached, so a step's loss reaches
         only its own delta; by default gradients flow through the whole rollout.
-        ``sampling="two_pass"`` replaces the step-by-step decoding of ``0 < ρ < 1`` by two
-        parallel passes: a teacher-forced pass without gradient, then a pass fed the
-        ground truth where the coin says so and the first pass's prediction elsewhere
+        ``sampling="two_pass"`` replaces the step-by-step decoding of ``0 < ρ < 1`` by a
+        free-running rollout without gradient (what inference produces, errors compounding),
+        then a parallel pass fed the ground truth where the coin says so and the rollout's
+        pose elsewhere
         (ρ = 0 still decodes step by step). With ``decoding="parallel"`` there is nothing to
         feed back: ρ and the sampling mode are ignored and the output is the inference output.
         """
@@ -249,7 +271,7 @@ class SMSP(nn.Module):
         use_gt = coins < teacher_forcing
         if sampling == "two_pass" and teacher_forcing > 0.0:
             with torch.no_grad():
-                first = self._teacher_forced(batch, mem).trajectory
+                first = self._autoregressive(batch, _detached(mem), None, None).trajectory
             fed = torch.where(use_gt[..., None], gt, first)
             return self._teacher_forced(batch, mem, fed)
         return self._autoregressive(batch, mem, gt, use_gt, detach_feedback)
@@ -264,7 +286,8 @@ class SMSP(nn.Module):
         prev = torch.cat([batch["start_pose"][:, None], gt[:, :-1]], dim=1)
         x = self._queries(self._frames(prev, batch["arena"]), 0, mem)
         h, infos = self.decoder(x, mem.tokens, mem.mask, mem.buckets)
-        return ModelOutput(self._step_pose(prev, self.head(h), batch["limits"]), infos)
+        pose = self._step_pose(prev, self.head(h), batch["limits"])
+        return ModelOutput(pose, infos, zones=mem.zones)
 
     def _autoregressive(
         self,
@@ -286,7 +309,7 @@ class SMSP(nn.Module):
             prev = pose.detach() if detach_feedback else pose
             if gt is not None and use_gt is not None:
                 prev = torch.where(use_gt[:, i, None, None], gt[:, i : i + 1], prev)
-        return ModelOutput(torch.cat(out, dim=1), self.decoder.routing(cache))
+        return ModelOutput(torch.cat(out, dim=1), self.decoder.routing(cache), zones=mem.zones)
 
     def generate(self, batch: Mapping[str, Any], use_cache: bool = True) -> ModelOutput:
         """Free-running rollout from ``p0`` (no gradient).
@@ -297,7 +320,11 @@ class SMSP(nn.Module):
         with torch.no_grad():
             mem = self.encode(batch)
             if self.cfg.decoding == "parallel":
-                return self._parallel(batch, mem)
+                out = self._parallel(batch, mem)
+                if out.candidates is not None:
+                    pick = choose_candidates(out.candidates, batch, out.zones)
+                    out.trajectory = out.candidates[torch.arange(len(pick)), pick]
+                return out
             if use_cache:
                 return self._autoregressive(batch, mem, None, None)
             poses = batch["start_pose"][:, None]
@@ -309,6 +336,18 @@ class SMSP(nn.Module):
                 nxt = self._step_pose(poses[:, i : i + 1], self.head(h[:, i : i + 1]), limits)
                 poses = torch.cat([poses, nxt], dim=1)
             return ModelOutput(poses[:, 1:], infos)
+
+
+def _detached(mem: Memory) -> Memory:
+    """The memory cut from the graph (for a rollout run without gradient)."""
+    return Memory(
+        mem.tokens.detach(),
+        mem.mask,
+        mem.buckets,
+        mem.formula_embedding.detach(),
+        None if mem.step_context is None else mem.step_context.detach(),
+        None if mem.zones is None else mem.zones.detach(),
+    )
 
 
 def build_model(name: str, config: ModelConfig, seed: int | None = 0) -> SMSP:

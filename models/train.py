@@ -41,6 +41,7 @@ from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
 from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
+from models.zones import zone_error_m
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import write_atomic
 
@@ -55,6 +56,8 @@ METRIC_FIELDS = (
     "feas",
     "stl",
     "moe",
+    "zone",
+    "zone_err_m",
     "balance",
     "entropy",
     "rho",
@@ -223,7 +226,14 @@ def train_step(
     )
     core: SMSP = model.module if hasattr(model, "module") else model  # type: ignore[assignment]
     loss = composite_loss(
-        out.trajectory, batch, out.routing, cfg.loss, core.cfg.num_buckets, warm=warm
+        out.trajectory,
+        batch,
+        out.routing,
+        cfg.loss,
+        core.cfg.num_buckets,
+        warm=warm,
+        candidates=out.candidates,
+        zones=out.zones,
     )
     if not torch.isfinite(loss.total):
         raise TrainingError(f"non-finite loss {loss.total.item()} (terms {_floats(loss.terms)})")
@@ -524,7 +534,7 @@ class Trainer:
             "epoch": round(self.step / steps_per_epoch, 4),
             "split": split,
             "loss": float(loss.total.detach()),
-            **{k: terms.get(k, 0.0) for k in ("rec", "end", "obs", "feas", "stl", "moe")},
+            **{k: terms.get(k, 0.0) for k in ("rec", "end", "obs", "feas", "stl", "moe", "zone")},
             "balance": terms.get("balance", 0.0),
             "entropy": terms.get("entropy", 0.0),
             "rho": float(loss.rho.detach().mean()),
@@ -556,12 +566,21 @@ class Trainer:
                 batch = batch_to(raw, self.device)
                 out = core.generate(batch)
                 loss = composite_loss(
-                    out.trajectory, batch, out.routing, self.cfg.loss, core.cfg.num_buckets
+                    out.trajectory,
+                    batch,
+                    out.routing,
+                    self.cfg.loss,
+                    core.cfg.num_buckets,
+                    zones=out.zones,
                 )
                 b = batch["trajectory"].shape[0]
+                extra = {}
+                if out.zones is not None:
+                    extra["zone_err_m"] = zone_error_m(out.zones, batch["regions"], batch["arena"])
                 for key, value in {
                     "loss": loss.total,
                     **loss.terms,
+                    **extra,
                     "rho": loss.rho.mean(),
                 }.items():
                     totals[key] = totals.get(key, 0.0) + float(value) * b

@@ -425,10 +425,12 @@ def test_geometry_encoder_reads_the_map_and_not_the_images():
     assert torch.allclose(model.generate(pad).trajectory, base, atol=1e-5)
 
 
-def test_two_pass_scheduled_sampling_feeds_first_pass_predictions():
+def test_two_pass_scheduled_sampling_feeds_the_free_running_rollout():
     model = build_model("smsp", small_config(), seed=0)
     batch = make_batch(2, seed=2)
     forced = model(batch, teacher_forcing=1.0).trajectory
+    rollout = model.generate(batch).trajectory
+    assert not torch.allclose(rollout, forced)  # errors compound in the rollout
     gen = torch.Generator().manual_seed(0)
     almost = model(batch, teacher_forcing=1 - 1e-9, generator=gen, sampling="two_pass")
     assert torch.allclose(almost.trajectory, forced)  # every coin picks the ground truth
@@ -437,7 +439,7 @@ def test_two_pass_scheduled_sampling_feeds_first_pass_predictions():
     gen = torch.Generator().manual_seed(0)
     use_gt = torch.rand(batch["trajectory"].shape[:2], generator=gen) < 0.5
     with torch.no_grad():
-        fed = torch.where(use_gt[..., None], batch["trajectory"], forced)
+        fed = torch.where(use_gt[..., None], batch["trajectory"], rollout)
         expected = model._teacher_forced(batch, model.encode(batch), fed).trajectory
     assert torch.allclose(mixed, expected, atol=1e-6) and not torch.allclose(mixed, forced)
     mixed.sum().backward()
