@@ -9,12 +9,21 @@ drive between them (≈ 1 m per step, 20 m arena).
 
 Two pools feed the splits of :mod:`schemas.splits`: :data:`TRAIN_POOL` (``train``, ``val``,
 which split its formulas by :func:`schemas.splits.in_val_share`) and :data:`HELDOUT_POOL`
-(``test``, ``ood0``–``ood3``). They never share a formula: the compound
-subsets use different skeletons in each pool, and where a subset has only one skeleton
-(``single-F``, ``single-G``) the pools use disjoint window-length ranges (held-out ``G``
-windows last 1–4 steps, training ones 5–8; held-out ``single-F`` windows 3–9, training ones
-10 or more). The held-out pool holds the formulas of the paper's Fig. 3. The builder may also
-pass canonical formulas to exclude, or a test they must pass, to :func:`sample_task`.
+(``test``, ``ood0``–``ood3``). They never share a formula, and their window lengths are
+interleaved over one range rather than disjoint ranges, so that a held-out formula is novel
+without asking a model for window lengths outside those it was trained on:
+
+- every training window has a length of one parity: ``F`` windows odd, ``G`` windows even;
+- a held-out template whose skeleton a training template shares (``single-F``, ``single-G``,
+  ``F and G``, ``F or F``) draws the other parity (``F`` even, ``G`` odd), so no formula is
+  drawn by both pools; the other held-out templates have skeletons no training template has
+  and draw lengths of either parity;
+- every length a held-out window may draw lies between the shortest and the longest length
+  the training windows of the same subset and operator may draw (:func:`window_lengths`,
+  checked at import and by ``datagen verify``).
+
+The held-out pool holds the formulas of the paper's Fig. 3. The builder may also pass
+canonical formulas to exclude, or a test they must pass, to :func:`sample_task`.
 """
 
 from __future__ import annotations
@@ -42,6 +51,9 @@ DEFAULT_ROBOT_RADIUS = 0.3
 DEFAULT_HORIZON = stl.DEFAULT_HORIZON
 
 _WINDOW_SLOT = re.compile(r"\{([ab])(\d+)\}")
+_WINDOW_OPERATOR = re.compile(r"([FG])\[\{a(\d+)\}")
+#: Window-length parities (:attr:`Window.parity`).
+EVEN, ODD = 0, 1
 _ZONE_SLOT = re.compile(r"\{(R\d+)\}")
 
 Pose = tuple[float, float, float]
@@ -60,6 +72,7 @@ class Window:
     length: tuple[int, int]  # inclusive range of b − a
     anchor: int | None = None  # index of an earlier window that ``start`` counts from
     anchor_end: bool = True  # count from the anchor's end b (True) or its start a (False)
+    parity: int | None = None  # EVEN or ODD: only lengths of that parity; None: every length
 
     def __post_init__(self) -> None:
         if self.start[0] > self.start[1] or self.length[0] > self.length[1]:
@@ -68,6 +81,28 @@ class Window:
             raise TemplateError(f"window bounds must be non-negative, got {self}")
         if self.anchor is not None and self.anchor < 0:
             raise TemplateError(f"window anchor must be a window index, got {self.anchor}")
+        if self.parity not in (None, EVEN, ODD):
+            raise TemplateError(f"window parity must be EVEN, ODD or None, got {self.parity!r}")
+        if not self.lengths:
+            raise TemplateError(f"window length range holds no length of its parity: {self}")
+
+    @property
+    def lengths(self) -> tuple[int, ...]:
+        """The lengths ``b − a`` this window may draw, in increasing order."""
+        lo, hi = self.length
+        return tuple(n for n in range(lo, hi + 1) if self.parity is None or n % 2 == self.parity)
+
+    def admits_length(self, n: int) -> bool:
+        """Whether ``n`` is one of :attr:`lengths`."""
+        lo, hi = self.length
+        return lo <= n <= hi and (self.parity is None or n % 2 == self.parity)
+
+    def draw_length(self, rng: np.random.Generator) -> int:
+        """One of :attr:`lengths`, uniformly."""
+        if self.parity is None:
+            return int(rng.integers(self.length[0], self.length[1] + 1))
+        lengths = self.lengths
+        return lengths[int(rng.integers(len(lengths)))]
 
 
 @dataclass(frozen=True)
@@ -94,6 +129,8 @@ class Template:
                 f"{self.template_id}: skeleton windows {sorted(indices)} do not match "
                 f"{len(self.windows)} window rules"
             )
+        if {int(i) for _, i in _WINDOW_OPERATOR.findall(self.skeleton)} != indices:
+            raise TemplateError(f"{self.template_id}: every window must follow an F or a G")
         for i, w in enumerate(self.windows):
             if w.anchor is not None and w.anchor >= i:
                 raise TemplateError(f"{self.template_id}: window {i} anchors to a later window")
@@ -105,6 +142,12 @@ class Template:
     @property
     def pool(self) -> str:
         return self.template_id.split("/")[0]
+
+    @property
+    def operators(self) -> tuple[str, ...]:
+        """The temporal operator (``"F"`` or ``"G"``) of each window, in window order."""
+        ops = {int(i): op for op, i in _WINDOW_OPERATOR.findall(self.skeleton)}
+        return tuple(ops[i] for i in range(len(self.windows)))
 
     def render(self, bounds: Sequence[tuple[int, int]], zones: Mapping[str, str]) -> str:
         """The skeleton's text with windows ``bounds[i] = (a, b)`` and zone names filled in."""
@@ -126,7 +169,7 @@ class Template:
                 return False
             if not w.start[0] <= a - base <= w.start[1]:
                 return False
-            if not w.length[0] <= b - a <= w.length[1]:
+            if not w.admits_length(b - a):
                 return False
         return True
 
@@ -142,7 +185,7 @@ class Template:
                 base = 0
                 if w.anchor is not None:
                     base = bounds[w.anchor][1] if w.anchor_end else bounds[w.anchor][0]
-                length = int(rng.integers(w.length[0], w.length[1] + 1))
+                length = w.draw_length(rng)
                 a = base + int(rng.integers(w.start[0], w.start[1] + 1))
                 a = max(a, 0)
                 b = min(a + length, horizon)
@@ -216,6 +259,16 @@ def _bind(binding: Binding, pairs: Mapping[Any, Any]) -> Iterator[Binding]:
 W = Window
 
 
+def _odd(start: tuple[int, int], length: tuple[int, int], **kw: Any) -> Window:
+    """A window drawing odd lengths only."""
+    return Window(start, length, parity=ODD, **kw)
+
+
+def _even(start: tuple[int, int], length: tuple[int, int], **kw: Any) -> Window:
+    """A window drawing even lengths only."""
+    return Window(start, length, parity=EVEN, **kw)
+
+
 def _pool(name: str, specs: Sequence[tuple[str, str, tuple[Window, ...]]]) -> tuple[Template, ...]:
     counters: dict[str, int] = {}
     out = []
@@ -235,74 +288,91 @@ def _g(i: int, zone: str) -> str:
 
 
 # Travel budget used by the rules: up to ~25 steps between two zones, ~25 from the start.
-G_TRAIN = (5, 8)  # training G windows: 5–8 steps
-G_HELD = (1, 4)  # held-out G windows: 1–4 steps (the paper's Fig. 3 uses 1–4)
+# Training windows: F lengths odd, G lengths even (G[a,a] is a visit at exactly step a).
+G_TRAIN = (0, 8)  # training G windows: 0, 2, 4, 6 or 8 steps
+# Held-out windows of a skeleton training shares draw the other parity over the same range.
+G_HELD_SHARED = (1, 7)  # held-out G windows of shared skeletons: 1, 3, 5 or 7 steps
+G_HELD = (1, 4)  # held-out G windows of novel skeletons: 1–4 steps (the paper's Fig. 3)
 
 #: Templates of the training pool (``train`` and ``val`` splits).
 TRAIN_POOL: tuple[Template, ...] = _pool(
     "train",
     [
-        ("single-F", _f(0, "R1"), (W((0, 40), (25, 45)),)),
-        ("single-F", _f(0, "R1"), (W((25, 60), (10, 20)),)),
-        ("single-G", _g(0, "R1"), (W((30, 72), G_TRAIN),)),
+        ("single-F", _f(0, "R1"), (_odd((0, 40), (25, 45)),)),
+        ("single-F", _f(0, "R1"), (_odd((25, 60), (3, 23)),)),
+        ("single-G", _g(0, "R1"), (_even((30, 72), G_TRAIN),)),
         (
             "only-AND",
             f"{_f(0, 'R1')} and {_f(1, 'R2')}",
-            (W((0, 20), (20, 35)), W((-10, 10), (25, 40), anchor=0)),
+            (_odd((0, 20), (21, 35)), _odd((-10, 10), (25, 39), anchor=0)),
         ),
         (
             "only-AND",
             f"{_f(0, 'R1')} and {_g(1, 'R2')}",
-            (W((0, 20), (25, 45)), W((35, 70), G_TRAIN)),
+            (_odd((0, 20), (25, 45)), _even((35, 70), G_TRAIN)),
         ),
         (
             "only-AND",
             f"{_g(0, 'R1')} and {_g(1, 'R2')}",
-            (W((28, 34), G_TRAIN), W((28, 32), G_TRAIN, anchor=0)),
+            (_even((28, 34), G_TRAIN), _even((28, 32), G_TRAIN, anchor=0)),
         ),
         (
             "only-AND",
             f"{_f(0, 'R1')} and {_f(1, 'R2')} and {_f(2, 'R3')}",
             (
-                W((0, 10), (30, 40)),
-                W((-10, 0), (25, 35), anchor=0),
-                W((-10, 0), (20, 35), anchor=1),
+                _odd((0, 10), (31, 39)),
+                _odd((-10, 0), (25, 35), anchor=0),
+                _odd((-10, 0), (21, 35), anchor=1),
             ),
+        ),
+        (
+            "only-AND",
+            f"{_f(0, 'R1')} and {_g(1, 'R2')}",
+            (_odd((10, 30), (3, 13)), _even((28, 55), G_TRAIN, anchor=0)),
         ),
         (
             "only-OR",
             f"{_f(0, 'R1')} or {_f(1, 'R2')}",
-            (W((0, 30), (15, 40)), W((0, 30), (15, 40))),
+            (_odd((0, 30), (15, 39)), _odd((0, 30), (15, 39))),
         ),
         (
             "only-OR",
             f"{_f(0, 'R1')} or {_g(1, 'R2')}",
-            (W((0, 40), (15, 30)), W((25, 70), G_TRAIN)),
+            (_odd((0, 40), (15, 29)), _even((25, 70), G_TRAIN)),
         ),
         (
             "only-OR",
             f"{_g(0, 'R1')} or {_g(1, 'R2')}",
-            (W((25, 70), G_TRAIN), W((25, 70), G_TRAIN)),
+            (_even((25, 70), G_TRAIN), _even((25, 70), G_TRAIN)),
+        ),
+        (
+            "only-OR",
+            f"{_f(0, 'R1')} or {_f(1, 'R2')}",
+            (_odd((10, 45), (3, 15)), _odd((10, 45), (3, 15))),
         ),
         (
             "and-or",
             f"{_f(0, 'R1')} and {_f(1, 'R2')} or {_f(2, 'R3')}",
-            (W((0, 20), (20, 40)), W((0, 20), (20, 40)), W((0, 30), (15, 30))),
+            (_odd((0, 20), (21, 39)), _odd((0, 20), (21, 39)), _odd((0, 30), (15, 29))),
         ),
         (
             "and-or",
             f"{_g(0, 'R1')} and {_f(1, 'R2')} or {_f(2, 'R3')}",
-            (W((25, 50), G_TRAIN), W((-20, 10), (20, 35), anchor=0), W((10, 40), (10, 25))),
+            (
+                _even((25, 50), G_TRAIN),
+                _odd((-20, 10), (21, 35), anchor=0),
+                _odd((10, 40), (5, 25)),
+            ),
         ),
         (
             "and-or",
             f"{_f(0, 'R1')} and ({_f(1, 'R2')} or {_f(2, 'R3')})",
-            (W((0, 20), (20, 40)), W((20, 45), (15, 30)), W((20, 45), (15, 30))),
+            (_odd((0, 20), (21, 49)), _odd((20, 45), (15, 29)), _odd((20, 45), (15, 29))),
         ),
         (
             "and-or",
             f"{_g(0, 'R1')} and ({_f(1, 'R2')} or {_f(2, 'R3')})",
-            (W((35, 65), G_TRAIN), W((0, 20), (20, 40)), W((0, 20), (20, 40))),
+            (_even((35, 65), G_TRAIN), _odd((0, 20), (21, 39)), _odd((0, 20), (21, 39))),
         ),
     ],
 )
@@ -311,12 +381,15 @@ TRAIN_POOL: tuple[Template, ...] = _pool(
 HELDOUT_POOL: tuple[Template, ...] = _pool(
     "heldout",
     [
-        ("single-F", _f(0, "R1"), (W((10, 50), (3, 9)),)),
-        ("single-G", _g(0, "R1"), (W((18, 70), G_HELD),)),
+        # F[11,15](C); a skeleton training shares: even lengths
+        ("single-F", _f(0, "R1"), (_even((10, 50), (4, 20)),)),
+        # G[19,22](B); shared: odd lengths
+        ("single-G", _g(0, "R1"), (_odd((18, 70), G_HELD_SHARED),)),
+        # F[13,19](B) and G[71,72](D); shared
         (
             "only-AND",
             f"{_f(0, 'R1')} and {_g(1, 'R2')}",
-            (W((10, 30), (5, 12)), W((28, 55), G_HELD, anchor=0)),
+            (_even((10, 30), (4, 12)), _odd((28, 55), G_HELD_SHARED, anchor=0)),
         ),
         (
             "only-AND",
@@ -333,7 +406,12 @@ HELDOUT_POOL: tuple[Template, ...] = _pool(
             f"{_g(0, 'R1')} or {_g(1, 'R1')}",
             (W((20, 70), G_HELD), W((-5, 5), G_HELD, anchor=0, anchor_end=False)),
         ),
-        ("only-OR", f"{_f(0, 'R1')} or {_f(1, 'R2')}", (W((10, 45), (3, 9)), W((10, 45), (3, 9)))),
+        # shared
+        (
+            "only-OR",
+            f"{_f(0, 'R1')} or {_f(1, 'R2')}",
+            (_even((10, 45), (4, 14)), _even((10, 45), (4, 14))),
+        ),
         # (F[18,28](C) or G[19,22](B)) and F[14,28](B)
         (
             "and-or",
@@ -401,6 +479,84 @@ def find_template(template_id: str) -> Template:
     raise TemplateError(f"unknown template id {template_id!r}")
 
 
+WindowKey = tuple[str, str]  # (subset, temporal operator "F" or "G")
+
+
+def window_lengths(pool: str | Sequence[Template]) -> dict[WindowKey, frozenset[int]]:
+    """The window lengths ``b − a`` the templates of ``pool`` may draw, by subset and operator.
+
+    Args:
+        pool: A pool name ("train" or "heldout") or a sequence of templates.
+
+    Returns:
+        ``(subset, "F" | "G")`` → every length a window of that operator in a template of
+        that subset may draw (its declared range and parity).
+    """
+    templates = get_pool(pool) if isinstance(pool, str) else tuple(pool)
+    out: dict[WindowKey, set[int]] = {}
+    for t in templates:
+        for op, w in zip(t.operators, t.windows, strict=True):
+            out.setdefault((t.subset, op), set()).update(w.lengths)
+    return {k: frozenset(v) for k, v in sorted(out.items())}
+
+
+def training_length_range(subset: str, operator: str) -> tuple[int, int] | None:
+    """Shortest and longest length the training pool's ``operator`` windows of ``subset``
+    may draw; None when the training pool has no such window."""
+    lengths = window_lengths(TRAIN_POOL).get((subset, operator))
+    return (min(lengths), max(lengths)) if lengths else None
+
+
+def _temporal_nodes(formula: Formula) -> list[stl.Temporal]:
+    return [n for n in formula.walk() if isinstance(n, stl.Temporal)]
+
+
+def _operator(node: stl.Temporal) -> str:
+    return "G" if isinstance(node, stl.Always) else "F"
+
+
+def drawn_problems(template_id: str, formula: Formula, horizon: int = DEFAULT_HORIZON) -> list[str]:
+    """Why ``formula`` is not a draw of template ``template_id`` that the pools allow (empty
+    when it is): it must be admitted by its template, by no template of the other pool, and
+    a held-out formula's windows must each lie inside the training range of its subset and
+    operator (:func:`training_length_range`).
+
+    Args:
+        template_id: The template the formula is recorded as drawn from.
+        formula: The formula (any and/or order).
+        horizon: The task horizon the formula was drawn for.
+
+    Returns:
+        One line per problem found.
+    """
+    try:
+        template = find_template(template_id)
+    except TemplateError as exc:
+        return [str(exc)]
+    problems = []
+    if not template.admits(formula, horizon):
+        problems.append(f"formula is not one that template {template_id} draws")
+    for name, pool in POOLS.items():
+        if name == template.pool:
+            continue
+        other = [t for t in pool if t.subset == template.subset and t.admits(formula, horizon)]
+        if other:
+            problems.append(
+                f"formula is also drawn by template {other[0].template_id} of the {name} pool"
+            )
+    if template.pool != "train":
+        for node in _temporal_nodes(formula):
+            op, n = _operator(node), node.b - node.a
+            span = training_length_range(template.subset, op)
+            if span is None or not span[0] <= n <= span[1]:
+                where = "no training window" if span is None else f"{span[0]}..{span[1]}"
+                problems.append(
+                    f"window {op}[{node.a},{node.b}] of length {n} lies outside the training "
+                    f"lengths of {template.subset} {op} windows ({where})"
+                )
+    return problems
+
+
 def _check_pools() -> None:
     ids = [t.template_id for pool in POOLS.values() for t in pool]
     if len(ids) != len(set(ids)):
@@ -411,6 +567,14 @@ def _check_pools() -> None:
         missing = set(SUBSETS) - {t.subset for t in pool}
         if missing:
             raise TemplateError(f"pool {name} has no template for {sorted(missing)}")
+    train = window_lengths(TRAIN_POOL)
+    for key, lengths in window_lengths(HELDOUT_POOL).items():
+        if key not in train or not min(train[key]) <= min(lengths) <= max(lengths) <= max(
+            train[key]
+        ):
+            raise TemplateError(
+                f"held-out {key[0]} {key[1]} windows draw lengths outside the training range"
+            )
 
 
 _check_pools()

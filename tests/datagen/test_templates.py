@@ -8,17 +8,22 @@ import numpy as np
 import pytest
 
 from datagen.templates import (
+    EVEN,
     HELDOUT_POOL,
+    ODD,
     POOLS,
     TRAIN_POOL,
     TaskSpec,
     Template,
     TemplateError,
     Window,
+    drawn_problems,
     find_template,
     make_task,
     sample_start_pose,
     sample_task,
+    training_length_range,
+    window_lengths,
 )
 from schemas import stl
 from schemas.geometry import Arena, Obstacle, ObstacleField, Region
@@ -89,12 +94,74 @@ def test_sampled_tasks_are_well_formed_and_admitted_by_their_template() -> None:
             assert template.admits(f)
 
 
-def test_g_windows_are_short_and_pools_use_disjoint_lengths() -> None:
-    for pool, (lo, hi) in (("train", (5, 8)), ("heldout", (1, 4))):
-        for task in _sample_many(pool, 30, seed=2):
-            for node in task.formula.walk():
-                if isinstance(node, stl.Always):
-                    assert lo <= node.b - node.a <= hi, (pool, task.canonical)
+def _windows(task: TaskSpec) -> list[tuple[str, int]]:
+    return [
+        ("G" if isinstance(n, stl.Always) else "F", n.b - n.a)
+        for n in task.formula.walk()
+        if isinstance(n, stl.Temporal)
+    ]
+
+
+def test_training_windows_have_one_parity_per_operator() -> None:
+    for task in _sample_many("train", 40, seed=2):
+        for op, n in _windows(task):
+            assert n % 2 == (0 if op == "G" else 1), task.canonical
+
+
+def test_shared_skeletons_draw_the_other_parity_in_the_held_out_pool() -> None:
+    shared = {
+        "heldout/single-F/00",
+        "heldout/single-G/00",
+        "heldout/only-AND/00",
+        "heldout/only-OR/02",
+    }
+    skeletons = {t.skeleton for t in TRAIN_POOL}
+    assert {t.template_id for t in HELDOUT_POOL if t.skeleton in skeletons} == shared
+    for task in _sample_many("heldout", 40, seed=2):
+        if task.template_id in shared:
+            for op, n in _windows(task):
+                assert n % 2 == (1 if op == "G" else 0), task.canonical
+
+
+def test_held_out_window_lengths_lie_inside_the_training_range() -> None:
+    train, held = window_lengths("train"), window_lengths("heldout")
+    assert set(held) <= set(train)
+    for key, lengths in held.items():
+        assert min(train[key]) <= min(lengths) and max(lengths) <= max(train[key]), key
+    # What the old pools did: held-out single-F 3-9 under training's 10+, G 1-4 under 5-8.
+    assert min(held[("single-F", "F")]) > min(train[("single-F", "F")])
+    assert training_length_range("single-G", "G") == (0, 8)
+    for task in _sample_many("heldout", 40, seed=5):
+        for op, n in _windows(task):
+            lo, hi = training_length_range(task.subset, op)  # type: ignore[misc]
+            assert lo < n < hi or n in window_lengths("train")[(task.subset, op)], task.canonical
+            assert lo <= n <= hi
+
+
+def test_drawn_problems_accepts_draws_and_names_what_is_wrong() -> None:
+    for pool in POOLS:
+        for task in _sample_many(pool, 20, seed=6):
+            assert drawn_problems(task.template_id, task.formula) == [], task.canonical
+    odd = stl.parse("F[30,35](agent in A)")  # a training single-F length
+    assert drawn_problems("train/single-F/01", odd) == []
+    problems = drawn_problems("heldout/single-F/00", odd)
+    assert problems and "not one that template heldout/single-F/00 draws" in problems[0]
+    assert any("train/single-F/01 of the train pool" in p for p in problems)
+    long = stl.parse("F[10,60](agent in A)")  # length 50: beyond every training F window
+    assert any(
+        "outside the training lengths of single-F F windows (3..45)" in p
+        for p in (drawn_problems("heldout/single-F/00", long))
+    )
+    assert drawn_problems("nope/single-F/00", odd) == ["unknown template id 'nope/single-F/00'"]
+
+
+def test_window_parity_rules_are_checked() -> None:
+    assert Window((0, 0), (3, 9), parity=ODD).lengths == (3, 5, 7, 9)
+    assert Window((0, 0), (3, 9), parity=EVEN).lengths == (4, 6, 8)
+    with pytest.raises(TemplateError, match="parity"):
+        Window((0, 0), (3, 3), parity=EVEN)
+    with pytest.raises(TemplateError, match="parity"):
+        Window((0, 0), (3, 9), parity=2)
 
 
 def test_paper_fig3_formulas_are_held_out_only() -> None:
