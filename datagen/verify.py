@@ -12,6 +12,9 @@ subsets). The split rules (see :mod:`schemas.splits`):
 - no canonical formula of ``val``, ``test`` or ``ood0``–``ood3`` appears in ``train``, and the
   ``train``/``val`` formulas lie in their shares of the training pool;
 - every template comes from the split's pool and every layout is of the split's family;
+- every formula is one its template draws and no template of the other pool draws, and every
+  window of a held-out formula lies inside the training pool's range of lengths for its
+  subset and operator (:func:`datagen.templates.drawn_problems`);
 - episodes that name the same layout id have the same layout geometry.
 
 A corpus without ``train`` (a partial download) cannot be compared with it: the report says so
@@ -92,6 +95,7 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     """Decode one episode and recompute everything that can be checked locally."""
     from datagen.layout_checks import layout_family_of
     from datagen.layout_types import Layout
+    from datagen.templates import drawn_problems
     from schemas import stl
     from schemas.episode import CorruptEpisodeError, check_index, read_episode
 
@@ -133,6 +137,8 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
         problems.append(
             f"{rel_path}: template {ep.template_id!r} is not from the {spec.template_pool!r} pool"
         )
+    drawn = drawn_problems(ep.template_id, formula, ep.horizon)
+    problems.extend(f"{rel_path}: {p}" for p in drawn)
     if not spec.admits_formula(summary.formula):
         share = "outside" if spec.formulas == "val" else "inside"
         problems.append(

@@ -241,6 +241,21 @@ def test_a_test_formula_seen_in_train_is_found(kit, corpus_copy: Path) -> None:
     assert any(f"{moved}: template" in p and "'heldout' pool" in p for p in report.problems)
 
 
+def test_a_held_out_window_beyond_the_training_lengths_is_found(kit, corpus_copy: Path) -> None:
+    rel = "test/test_000000.mcap"  # index 0: single-F, a held-out single-F template
+    episode = read_episode(corpus_copy / rel)
+    assert episode.template_id == "heldout/single-F/00", episode.template_id
+    zone = episode.formula.rsplit("agent in ", 1)[1].rstrip(")")
+    write_episode(corpus_copy / rel, replace(episode, formula=f"F[0,80](agent in {zone})"))
+    kit.refresh_entry(corpus_copy, rel)
+    found = _problems_naming(verify_corpus(corpus_copy), rel)
+    assert f"{rel}: formula is not one that template heldout/single-F/00 draws" in found
+    assert (
+        f"{rel}: window F[0,80] of length 80 lies outside the training lengths of single-F F "
+        "windows (3..45)"
+    ) in found
+
+
 def test_a_val_formula_seen_in_train_is_found(kit, corpus_copy: Path) -> None:
     moved = _relabel(kit, corpus_copy, "train/train_000001.mcap", "val", 6)
     formula = read_episode(corpus_copy / moved, stream=False).formula
