@@ -7,6 +7,11 @@ episodes per layout) once per worker count, each in a fresh temporary folder, ch
 every run wrote identical bytes, and prints markdown tables. For format-3 episodes it also
 prints what the viewers' point clouds cost per file: their bytes and the time to build them.
 Run the same script with ``PYTHONPATH`` on an older checkout to measure that version.
+
+``--geometry-only`` instead builds the same episodes twice with one worker, rendered and
+geometry-only (``datagen build --no-render``), with a preset's content settings
+(``--preset cpu``), checks that the geometry-only episodes are the rendered ones without their
+images, and prints both side by side.
 """
 
 from __future__ import annotations
@@ -29,11 +34,66 @@ REAL_TIME_EPISODE_S = 80.0
 TARGET_EPISODES_PER_S = 2.0
 
 
-def _run(out: Path, split: str, episodes: int, workers: int, seed: int) -> BuildReport:
+def _run(
+    out: Path,
+    split: str,
+    episodes: int,
+    workers: int,
+    seed: int,
+    *,
+    preset: str = "v1",
+    render: bool = True,
+) -> BuildReport:
     config = BuildConfig(
-        out=out, splits=(split,), episodes=episodes, seed=seed, workers=workers, progress=False
+        out=out,
+        splits=(split,),
+        preset=preset,
+        episodes=episodes,
+        seed=seed,
+        workers=workers,
+        render=render,
+        progress=False,
     )
     return build(config)
+
+
+def compare_geometry_only(split: str, episodes: int, seed: int, preset: str) -> None:
+    """Rendered vs geometry-only build of the same episodes (one worker each), side by side."""
+    from dataclasses import replace
+
+    from schemas.episode import read_episode
+
+    reports: dict[str, BuildReport] = {}
+    sizes: dict[str, list[int]] = {}
+    with tempfile.TemporaryDirectory(prefix="bench_build_") as tmp:
+        for name, render in (("rendered", True), ("geometry-only", False)):
+            out = Path(tmp) / name
+            reports[name] = _run(out, split, episodes, 1, seed, preset=preset, render=render)
+            files = [out / e.path for e in load_manifest(out).files if e.split]
+            sizes[name] = [p.stat().st_size for p in files]
+            if reports[name].failed or reports[name].built != episodes:
+                raise SystemExit(f"{name}: built {reports[name].built}, {reports[name].failed}")
+        same = True
+        for path in sorted((Path(tmp) / "geometry-only" / split).glob("*.mcap")):
+            geometry = read_episode(path)
+            rendered = read_episode(Path(tmp) / "rendered" / split / path.name)
+            same &= geometry == replace(
+                rendered, images={}, stream=[], config_hash=geometry.config_hash
+            )
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(
+        f"{episodes} `{split}` episodes of `--preset {preset}` (seed {seed}), one worker; "
+        f"{os.cpu_count()} CPU cores, load average {load} after the runs; geometry-only "
+        f"episodes equal the rendered ones without images: {'yes' if same else 'NO'}\n"
+    )
+    print("| build | wall s | episodes/s | MiB per episode | " + " | ".join(STAGES) + " |")
+    print("| --- | ---: | ---: | ---: | " + " | ".join("---:" for _ in STAGES) + " |")
+    for name, r in reports.items():
+        cells = " | ".join(f"{1000 * r.stage_seconds[s] / r.built:.0f}" for s in STAGES)
+        mib = statistics.mean(sizes[name]) / (1 << 20)
+        print(f"| {name} | {r.seconds:.1f} | {r.episodes_per_second:.2f} | {mib:.3f} | {cells} |")
+    ratio = reports["geometry-only"].episodes_per_second / reports["rendered"].episodes_per_second
+    print(f"\nStages in ms per episode. Geometry-only / rendered: {ratio:.1f}× episodes/s.")
 
 
 def main() -> None:
@@ -42,7 +102,18 @@ def main() -> None:
     ap.add_argument("--split", default="train", help="split to build")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
     ap.add_argument("--seed", type=int, default=0, help="build seed")
+    ap.add_argument(
+        "--geometry-only",
+        action="store_true",
+        help="compare a rendered and a geometry-only build of the same episodes instead",
+    )
+    ap.add_argument(
+        "--preset", default="cpu", help="content settings of --geometry-only (train layouts)"
+    )
     args = ap.parse_args()
+    if args.geometry_only:
+        compare_geometry_only(args.split, args.episodes, args.seed, args.preset)
+        return
     counts = [int(w) for w in args.workers.split(",")]
 
     reports: dict[int, BuildReport] = {}

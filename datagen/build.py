@@ -103,6 +103,7 @@ class BuildConfig:
     image_format: str = "jpeg"  # "jpeg" or "png" for the compressed images
     jpeg_quality: int = 90  # JPEG quality 1..100
     max_attempts: int = 25  # task draws per episode before the build gives up on it
+    render: bool = True  # False: geometry-only episodes, cameras calibrated but no images
     workers: int = 1  # worker processes (local) or concurrent tasks (Ray)
     executor: Executor = Executor.LOCAL  # local processes or Ray
     address: str | None = None  # Ray cluster address; None starts a local instance
@@ -198,6 +199,7 @@ class BuildConfig:
             "image_format": self.image_format,
             "jpeg_quality": self.jpeg_quality,
             "max_attempts": self.max_attempts,
+            "render": self.render,
         }
 
     @property

@@ -145,6 +145,13 @@ def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     p.add_argument(
         "--image-format", default="jpeg", choices=["jpeg", "png"], help="compressed images"
     )
+    p.add_argument(
+        "--no-render",
+        dest="render",
+        action="store_false",
+        help="geometry-only: the same layouts, tasks, experts and camera calibrations as a "
+        "rendered build of the seed, but no images (the state track; no pybullet needed)",
+    )
     add_quiet_argument(p)
     p.set_defaults(run=run_build)
     return p
@@ -168,6 +175,7 @@ def run_build(args: argparse.Namespace) -> int:
         episodes_per_layout=args.episodes_per_layout,
         train_layouts=args.train_layouts,
         image_format=args.image_format,
+        render=args.render,
         workers=args.workers,
         executor=Executor(args.executor),
         address=args.address,

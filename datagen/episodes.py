@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -117,10 +118,14 @@ def _stream_times(horizon: int, stride: int) -> Sequence[int]:
 
 
 def run_group(job: GroupJob) -> GroupResult:
-    """Build and write the episodes ``job.indices`` of one layout of one split."""
+    """Build and write the episodes ``job.indices`` of one layout of one split.
+
+    With ``render`` false in the content config, the episodes are geometry-only: the same
+    layout, camera calibrations, tasks and experts (no random choice depends on rendering),
+    no static views and no stream.
+    """
     from datagen.expert import planner_for
     from datagen.layouts import generate_layout
-    from datagen.render import SceneRenderer
     from datagen.templates import DEFAULT_ROBOT_RADIUS, sample_task
 
     content = job.content
@@ -137,16 +142,24 @@ def run_group(job: GroupJob) -> GroupResult:
     layout = generate_layout(spec.family, layout_seed, _layout_config(content))
     stages["layout"] += time.perf_counter() - t0
 
-    with SceneRenderer(layout) as renderer:
-        t0 = time.perf_counter()
-        static = renderer.render_static()
-        stages["render"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        images = {
-            v.camera.name: EncodedImage(encode_image(v.rgb, fmt, quality), fmt) for v in static
-        }
+    render = content.get("render", True)
+    with contextlib.ExitStack() as stack:
+        renderer: Any = None
+        static: Any = None
+        images: dict[str, EncodedImage] = {}
+        if render:  # a geometry-only build never starts pybullet
+            from datagen.render import SceneRenderer
+
+            renderer = stack.enter_context(SceneRenderer(layout))
+            t0 = time.perf_counter()
+            static = renderer.render_static()
+            stages["render"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            images = {
+                v.camera.name: EncodedImage(encode_image(v.rgb, fmt, quality), fmt) for v in static
+            }
+            stages["encode"] += time.perf_counter() - t0
         cameras = _cameras(layout)
-        stages["encode"] += time.perf_counter() - t0
         planner = planner_for(layout, DEFAULT_ROBOT_RADIUS)  # one roadmap for the layout
 
         for index in job.indices:
@@ -173,7 +186,7 @@ def run_group(job: GroupJob) -> GroupResult:
 
             t0 = time.perf_counter()
             stream: list[StreamFrame] = []
-            for t in _stream_times(task.horizon, content["frame_stride"]):
+            for t in _stream_times(task.horizon, content["frame_stride"]) if render else ():
                 for view in renderer.render_robot_frame(static, trajectory[t]):
                     stream.append(
                         StreamFrame(t, view.camera.name, encode_image(view.rgb, fmt, quality), fmt)

@@ -475,7 +475,9 @@ class EpisodeDataset(Dataset):
     dpsi_max, robot_radius), ``obstacles`` ``[O, P, 2]`` with ``obstacle_mask [O]`` and
     ``vertex_mask [O, P]`` (float32 / bool tensors), and ``formula``, ``stl_tokens``,
     ``regions``, ``cameras``, ``subset``, ``episode_id``, ``split``, ``layout_id``,
-    ``template_id``, ``horizon``, ``dt``.
+    ``template_id``, ``horizon``, ``dt``. The item of a geometry-only episode (``datagen build
+    --no-render``) has no ``images`` (nor ``stream_images``, ``stream_t``): the rest is there,
+    the cameras' ``K`` and ``world_from_camera`` included.
     """
 
     def __init__(
@@ -829,7 +831,7 @@ class EpisodeDataset(Dataset):
                 job.result()
             except ValueError as exc:
                 raise CorruptEpisodeError(self.files[index].path, str(exc)) from exc
-        if key is not None and cached is None:
+        if key is not None and cached is None and "images" in item:
             assert self.cache is not None
             images = self._in_memory_order(item["images"]).numpy()
             if self.frames == "stream":
@@ -1095,7 +1097,7 @@ class EpisodeDataset(Dataset):
         cameras = head.cameras
         static_sel: dict[str, _Image] = {}
         stream: dict[int, dict[str, _Image]] = {}
-        if images:
+        if images and head.images:  # a geometry-only episode has no image to read
             if not static:  # the head came from the cache: read (and check) the image chunk
                 topics = [camera_image_topic(n) for n in cameras]
                 located = [(t, head.images[t]) for t in topics if t in head.images]
@@ -1206,7 +1208,10 @@ class EpisodeDataset(Dataset):
         meta = raw.meta
         stream_images: np.ndarray | None = None
         stream_t: np.ndarray | None = None
-        if cached is not None:
+        images: np.ndarray | None = None
+        if not raw.head.images:
+            pass  # a geometry-only episode: the item has no image keys
+        elif cached is not None:
             if self.frames == "stream":
                 images, stream_images, stream_t = cached[0], cached[1:], cached_t
             else:
@@ -1228,7 +1233,7 @@ class EpisodeDataset(Dataset):
                 H, W = self._out_size(raw.sizes)
                 empty = (0, len(raw.cameras), *((H, W, 3) if self.channels_last else (3, H, W)))
                 stream_images = np.stack(frames) if frames else np.zeros(empty, dtype=np.uint8)
-        item: Item = {"images": self._image_tensor(images)}
+        item: Item = {} if images is None else {"images": self._image_tensor(images)}
         for key, arr in raw.head.arrays.items():
             item[key] = torch.from_numpy(arr.copy())
         values = raw.head.values
@@ -1247,7 +1252,7 @@ class EpisodeDataset(Dataset):
             horizon=int(meta["horizon"]),
             dt=float(meta["dt"]),
         )
-        if self.frames == "stream":
+        if self.frames == "stream" and images is not None:
             assert stream_images is not None and stream_t is not None
             item["stream_images"] = self._image_tensor(stream_images)
             item["stream_t"] = torch.from_numpy(stream_t)

@@ -4,7 +4,7 @@ Light by design: it needs only numpy, protobuf and the mcap libraries, so a cons
 downloads and reads the corpus never installs a simulator or a planner.
 """
 
-__version__ = "0.3.0"
+__version__ = "0.4.0"
 
 from schemas.errors import ConfigError, WarehouseSTLError
 

@@ -28,11 +28,13 @@ from schemas.splits import SPLIT_NAMES
 
 FloatArray = NDArray[np.float64]
 
-#: Version of the episode file format written here (3: point clouds that Rerun and Foxglove
-#: draw natively; 2: the ``ood0`` split, and ``test``/``val`` on the training layouts).
-FORMAT_VERSION = 3
-#: Format versions read here: version 2 files read exactly as before (they have no clouds).
-READ_FORMAT_VERSIONS: tuple[int, ...] = (2, 3)
+#: Version of the episode file format written here (4: geometry-only episodes, which have no
+#: images, and held-out windows inside the training range; 3: point clouds that Rerun and
+#: Foxglove draw natively; 2: the ``ood0`` split, and ``test``/``val`` on the training layouts).
+FORMAT_VERSION = 4
+#: Format versions read here: version 2 and 3 files read exactly as before (a version-2 file
+#: has no clouds; every version-2 and version-3 file has images).
+READ_FORMAT_VERSIONS: tuple[int, ...] = (2, 3, 4)
 #: Name of the MCAP metadata record that describes the episode.
 METADATA_NAME = "episode"
 #: Keys of the ``episode`` metadata record, then the ones this version adds.
@@ -364,7 +366,8 @@ class Episode:
     regions: list[Region]  # task regions, unique names
     # cameras and images
     cameras: list[Camera]  # ceiling cameras, unique names
-    images: dict[str, EncodedImage]  # static scene at t = 0 per camera name (the model input)
+    images: dict[str, EncodedImage]  # static scene at t = 0 per camera name (the model input);
+    # empty in a geometry-only episode
     stream: list[StreamFrame] = field(default_factory=list)  # images with the robot, sorted by
     # (t, camera order)
     frame_stride: int = 1  # stream frames are taken every frame_stride steps
@@ -381,6 +384,11 @@ class Episode:
         return _equal(self, other)
 
     __hash__ = None  # type: ignore[assignment]
+
+    @property
+    def geometry_only(self) -> bool:
+        """Whether the episode has no images (a ``datagen build --no-render`` episode)."""
+        return not self.images
 
     def certify(
         self, trajectory: ArrayLike | None = None, formula: stl.Formula | None = None
@@ -441,14 +449,17 @@ class Episode:
         if len(set(cams)) != len(cams):
             raise ValueError(f"camera names must be unique, got {cams}")
         self.images = dict(self.images)
-        if sorted(self.images) != sorted(cams):
+        if self.images and sorted(self.images) != sorted(cams):
             raise ValueError(
-                f"images must hold one image per camera {cams}, got {list(self.images)}"
+                f"images must hold one image per camera {cams} (or none: geometry-only), got "
+                f"{list(self.images)}"
             )
         if not all(isinstance(i, EncodedImage) for i in self.images.values()):
             raise ValueError("images must be EncodedImage instances")
-        self.images = {name: self.images[name] for name in cams}
+        self.images = {name: self.images[name] for name in cams if self.images}
         self.stream = list(self.stream)
+        if self.stream and not self.images:
+            raise ValueError("a geometry-only episode (no images at t = 0) has no stream")
         order = {name: i for i, name in enumerate(cams)}
         keys = []
         for frame in self.stream:

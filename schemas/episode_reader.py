@@ -268,7 +268,7 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
                 rotation_xyzw=q,
             )
         )
-        for log_time, img in msgs.all(camera_image_topic(name)):
+        for log_time, img in msgs.by_topic.get(camera_image_topic(name), []):
             if log_time == 0:
                 if name in images:
                     raise ValueError(f"camera {name} has more than one image at t=0")
@@ -287,6 +287,10 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
             raise ValueError(f"topic {topic} belongs to no camera of /tf_static")
     order = {c.name: i for i, c in enumerate(cameras)}
     frames.sort(key=lambda f: (f.t, order[f.camera]))
+    image_topics = [camera_image_topic(c.name) for c in cameras]
+    if any(t in msgs.by_topic for t in image_topics) or meta["format_version"] in ("2", "3"):
+        for topic in image_topics:  # every camera has images, or none (geometry-only, format 4)
+            msgs.all(topic)
 
     states = msgs.all(TOPIC_STATE)
     if len(states) != horizon + 1 or any(s.t != t for t, (_, s) in enumerate(states)):  # type: ignore[attr-defined]

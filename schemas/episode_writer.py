@@ -116,7 +116,7 @@ def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
     )
     for cam in ep.cameras:
         out.write(camera_calibration_topic(cam.name), _calibration_message(cam), 0)
-    for cam in ep.cameras:
+    for cam in ep.cameras if ep.images else ():  # a geometry-only episode has none
         image = ep.images[cam.name]
         msg = CompressedImage(
             timestamp=_timestamp(0), frame_id=cam.name, data=image.data, format=image.format

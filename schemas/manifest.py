@@ -27,9 +27,10 @@ EPISODE_SUFFIX = ".mcap"
 #: ``manifest.json`` would be fetched over the verified one a download writes last).
 RESERVED_NAMES: frozenset[str] = frozenset({MANIFEST_NAME})
 #: Version of the manifest and of the corpus format it describes (equal to the episode format).
-MANIFEST_FORMAT_VERSION = 3
-#: Manifest versions read here (2: a corpus of format-2 episodes, read as before).
-READ_MANIFEST_VERSIONS: tuple[int, ...] = (2, 3)
+MANIFEST_FORMAT_VERSION = 4
+#: Manifest versions read here (2 and 3: corpora of format-2 and format-3 episodes, read as
+#: before).
+READ_MANIFEST_VERSIONS: tuple[int, ...] = (2, 3, 4)
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _SEGMENT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _HASH_BLOCK = 1 << 20

@@ -238,7 +238,9 @@ def log_cameras(rr: Any, rec: Any, episode: Episode) -> None:
             static=True,
             recording=rec,
         )
-        image = episode.images[cam.name]
+        image = episode.images.get(cam.name)
+        if image is None:  # a geometry-only episode
+            continue
         rr.set_time(TIMELINE, sequence=0, recording=rec)
         rr.log(
             f"{base}/image",

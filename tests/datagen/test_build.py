@@ -94,6 +94,32 @@ def test_another_seed_gives_other_bytes(kit, corpus: Path, tmp_path: Path) -> No
     )
 
 
+def test_a_geometry_only_build_is_the_rendered_build_without_images(
+    kit, corpus: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "geometry"
+    splits = ("train", "test")
+    result = kit.cli(
+        "build", "--out", str(out), "--split", "train", "--episodes", str(kit.episodes),
+        "--seed", str(kit.seed), "--workers", "1", "--no-render", "--quiet", *kit.tiny_args,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    build(kit.config(out, splits=("test",), render=False))
+    manifest = load_manifest(out)
+    assert manifest.config["render"] is False and load_manifest(corpus).config["render"] is True
+    for split in splits:
+        for path in sorted((out / split).glob("*.mcap")):
+            geometry = read_episode(path)
+            rendered = read_episode(corpus / split / path.name)
+            assert geometry.geometry_only and geometry.stream == []
+            assert geometry == replace(
+                rendered, images={}, stream=[], config_hash=manifest.config["config_hash"]
+            )
+            assert path.stat().st_size < (corpus / split / path.name).stat().st_size
+    report = verify_corpus(out)
+    assert report.ok and report.episodes_decoded == kit.episodes * len(splits), report.format()
+
+
 # --------------------------------------------------------------------------- resume after kill -9
 
 

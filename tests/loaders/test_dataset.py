@@ -187,6 +187,30 @@ def test_stream_frames(corpus: Path) -> None:
         assert torch.equal(item["images"], static[i]["images"][[1, 3]])
 
 
+def test_geometry_only_episodes_give_items_without_images(corpus: Path, tmp_path: Path) -> None:
+    root = tmp_path / "geometry"
+    shutil.copytree(corpus, root)
+    for path in (root / "val").glob("*.mcap"):
+        ep = read_episode(path)
+        write_episode(path, dataclasses.replace(ep, images={}, stream=[]))
+    (root / "manifest.json").unlink()  # its digests are the rendered files'
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # no manifest: the split folder is globbed
+        rendered = EpisodeDataset(corpus, "val")
+        for kw in ({}, {"frames": "stream"}, {"cache": "memory"}, {"views": 2}):
+            ds = EpisodeDataset(root, "val", **kw)  # type: ignore[arg-type]
+            for i in range(len(ds)):
+                item, full = ds[i], rendered[i]
+                assert not {"images", "stream_images", "stream_t"} & item.keys(), kw
+                assert set(full) - set(item) == {"images"}
+                for key in ("trajectory", "obstacles", "start_pose", "arena", "limits"):
+                    assert torch.equal(item[key], full[key]), key
+                n = 2 if kw.get("views") else 4
+                assert item["K"].shape == (n, 3, 3) and item["cameras"] == full["cameras"][:n]
+        batch = collate_episodes([ds[0], ds[1]])
+        assert "images" not in batch and batch["trajectory"].shape[0] == 2
+
+
 # ----------------------------------------------------------------------------- listing
 
 

@@ -220,11 +220,32 @@ def test_read_without_stream_leaves_the_stream_out(written: Path, episode: Episo
     assert back == dataclasses.replace(episode, stream=[])
 
 
+def test_a_geometry_only_episode_round_trips_without_images(
+    tmp_path: Path, episode: Episode
+) -> None:
+    geometry = dataclasses.replace(episode, images={}, stream=[])
+    assert geometry.geometry_only and not episode.geometry_only
+    path = tmp_path / "val_000042.mcap"
+    write_episode(path, geometry)
+    back = read_episode(path)
+    assert back == geometry and back.images == {} and back.cameras == episode.cameras
+    with open(path, "rb") as f:
+        assert not any(t.endswith("/image") for t in read_summary(f).channels)
+    check_index(path)
+
+
+def test_a_geometry_only_episode_has_all_images_or_none(episode: Episode) -> None:
+    with pytest.raises(ValueError, match="one image per camera"):
+        dataclasses.replace(episode, images={"cam0": episode.images["cam0"]}, stream=[])
+    with pytest.raises(ValueError, match="geometry-only episode .* has no stream"):
+        dataclasses.replace(episode, images={})
+
+
 def test_read_metadata(written: Path, episode: Episode) -> None:
     meta = read_metadata(written)
     assert list(meta) == list(METADATA_KEYS)
     assert all(isinstance(v, str) for v in meta.values())
-    assert meta["format_version"] == "3"
+    assert meta["format_version"] == "4"
     assert meta["episode_id"] == "val_000042"
     assert meta["formula"] == episode.formula
     assert int(meta["seed"]) == episode.seed and int(meta["horizon"]) == HORIZON
@@ -808,7 +829,7 @@ def test_non_canonical_formula_is_refused_at_write(tmp_path: Path, episode: Epis
         ({"trajectory": np.zeros((5, 3))}, "trajectory"),
         ({"v": np.zeros(HORIZON)}, "v must"),
         ({"start_pose": (9.0, 9.0, 0.0)}, "start pose"),
-        ({"images": {}}, "one image per camera"),
+        ({"images": {}}, "geometry-only episode .* has no stream"),
         ({"episode_id": "a/b"}, "episode_id"),
     ],
 )

@@ -84,11 +84,11 @@ def test_format2_manifest_loads() -> None:
     assert manifest.splits["train"]["all"] == 2
 
 
-def test_a_format2_episode_rewritten_is_format3_with_the_same_content(tmp_path: Path) -> None:
+def test_a_format2_episode_rewritten_is_current_format_same_content(tmp_path: Path) -> None:
     old = read_episode(FORMAT2 / "train/train_000000.mcap")
     path = tmp_path / "train_000000.mcap"
     write_episode(path, old)
-    assert read_metadata(path)["format_version"] == str(FORMAT_VERSION) == "3"
+    assert read_metadata(path)["format_version"] == str(FORMAT_VERSION) == "4"
     with open(path, "rb") as f:
         assert set(VIEWER_TOPICS) <= set(read_summary(f).channels)
     assert read_episode(path) == old
