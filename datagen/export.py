@@ -284,7 +284,8 @@ def _table(rows: list[dict[str, Any]], schema: Any, source: dict[str, Any]) -> A
 
 
 def _cameras_of(ep: Episode) -> list[str]:
-    return [c.name for c in ep.cameras]
+    """The cameras with an image column: none for a geometry-only episode."""
+    return [c.name for c in ep.cameras if c.name in ep.images]
 
 
 def _split_episodes(manifest: Manifest, splits: Sequence[str] | None) -> dict[str, list[FileEntry]]:

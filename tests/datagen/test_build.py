@@ -118,6 +118,14 @@ def test_a_geometry_only_build_is_the_rendered_build_without_images(
             assert path.stat().st_size < (corpus / split / path.name).stat().st_size
     report = verify_corpus(out)
     assert report.ok and report.episodes_decoded == kit.episodes * len(splits), report.format()
+    pq = pytest.importorskip("pyarrow.parquet")
+    from datagen.export import export_parquet
+
+    export_parquet(out, splits=["train"])
+    shard = next((out / "data").glob("train-*.parquet"))
+    columns = pq.read_schema(shard).names
+    assert "cameras" in columns and not any(c.startswith("image_") for c in columns)
+    assert verify_corpus(out).ok
 
 
 # --------------------------------------------------------------------------- resume after kill -9
