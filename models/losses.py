@@ -17,8 +17,8 @@
 
 With K candidate paths, ``rec`` and ``end`` train each item's closest candidate (winner takes
 all) and the other terms every candidate; ``zone`` (image models that predict the zones) is
-the zone head's error. All terms are averaged over the batch. :func:`schedule` gives the teacher-forcing rate and
-the warm-up factor of the secondary weights (§V-C).
+the zone head's error. All terms are averaged over the batch. :func:`schedule` gives the
+teacher-forcing rate and the warm-up factor of the secondary weights (§V-C).
 """
 
 from __future__ import annotations
