@@ -100,6 +100,9 @@ class ModelConfig:
     # K candidate paths trained winner-takes-all; inference keeps the one the exact monitors
     # rank best against the map (given or predicted); parallel decoding only when K > 1
     candidates: int = 1
+    # read the retrieved expert path (models.residual) and output a zero-initialised
+    # correction of it: the planner starts at the retrieval floor (parallel waypoints only)
+    retrieval_residual: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -150,6 +153,8 @@ class ModelConfig:
         _choice(self, "decoding", DECODINGS)
         if self.head == "waypoints" and self.decoding != "parallel":
             raise ConfigError("head 'waypoints' needs decoding 'parallel'")
+        if self.retrieval_residual and self.head != "waypoints":
+            raise ConfigError("retrieval_residual needs head 'waypoints' (decoding 'parallel')")
         if self.candidates > 1 and self.decoding != "parallel":
             raise ConfigError(f"candidates {self.candidates} > 1 needs decoding 'parallel'")
 

@@ -111,6 +111,13 @@ class ModelPredictor:
         self.image_size = tuple(self.model.cfg.image_size)  # (H, W) the model was trained at
         self.name = name or ("S-MSP" if self.model.use_moe else "Baseline")
         self._datasets: dict[tuple[str, str], tuple[Any, dict[str, int]]] = {}
+        self._indexes: dict[str, RetrievalPredictor] = {}
+
+    def _retrieval(self, root: Path) -> RetrievalPredictor:
+        """The retrieval index over ``root``'s train split (retrieval-residual models)."""
+        if str(root) not in self._indexes:
+            self._indexes[str(root)] = RetrievalPredictor(root, "train")
+        return self._indexes[str(root)]
 
     def _dataset_index(self, path: Path) -> tuple[Any, int]:
         from loaders.dataset import EpisodeDataset
@@ -140,6 +147,12 @@ class ModelPredictor:
             ds, i = self._dataset_index(Path(p))
             items.append(ds.load(i))
         batch = batch_to(collate_episodes(items), self.device)
+        if self.model.cfg.retrieval_residual:
+            from models.residual import attach_retrieved
+
+            root = Path(paths[0]).resolve().parent.parent
+            split = Path(paths[0]).resolve().parent.name
+            batch = attach_retrieved(batch, self._retrieval(root), leave_out=split == "train")
         with torch.no_grad():
             out = self.model.generate(batch)
         poses = out.trajectory.detach().to("cpu", torch.float64).numpy()
@@ -217,6 +230,18 @@ _MISSING_ZONE_PENALTY = 400.0
 
 
 @dataclass(frozen=True)
+class RetrievalQuery:
+    """What retrieval reads of an episode (an :class:`schemas.episode.Episode` or a batch
+    item): its id, formula text, start pose, zones and horizon."""
+
+    episode_id: str
+    formula: str
+    start_pose: Sequence[float]
+    regions: Sequence[Any]
+    horizon: int
+
+
+@dataclass(frozen=True)
 class Retrieved:
     """The training episode retrieved for one evaluated episode."""
 
@@ -274,6 +299,7 @@ class RetrievalPredictor:
             by_regions.append(formula_skeleton(phi, regions=True))
             by_structure.append(formula_skeleton(phi, regions=False))
         self.episode_ids: tuple[str, ...] = tuple(ids)
+        self._ids = np.array(ids)
         self._starts = np.array(starts, dtype=np.float64)
         self._trajectories = trajectories
         self._horizons = np.array([len(t) - 1 for t in trajectories])
@@ -292,8 +318,12 @@ class RetrievalPredictor:
         """The training episode whose expert :meth:`predict` replays for ``episode``."""
         return self._retrieve(episode)[0]
 
-    def _retrieve(self, ep: Episode) -> tuple[Retrieved, int]:
+    def _retrieve(
+        self, ep: Episode | RetrievalQuery, leave_out: bool = False
+    ) -> tuple[Retrieved, int]:
         same_horizon = self._horizons == ep.horizon
+        if leave_out:
+            same_horizon &= self._ids != ep.episode_id
         if not same_horizon.any():
             raise PredictorError(
                 f"no training episode has the horizon {ep.horizon} of {ep.episode_id}"
@@ -315,7 +345,9 @@ class RetrievalPredictor:
         match = ("regions", "structure", "none")[int(differ[k])]
         return Retrieved(self.episode_ids[i], match, float(np.sqrt(d2[k]))), i
 
-    def _distance2(self, ep: Episode, used: Sequence[str], idx: np.ndarray) -> np.ndarray:
+    def _distance2(
+        self, ep: Episode | RetrievalQuery, used: Sequence[str], idx: np.ndarray
+    ) -> np.ndarray:
         w = self.weights
         start = np.asarray(ep.start_pose, dtype=np.float64)
         starts = self._starts[idx]
@@ -334,6 +366,17 @@ class RetrievalPredictor:
                 gap = np.full(len(idx), _MISSING_ZONE_PENALTY)
             d2 = d2 + weight * gap
         return d2
+
+    def retrieved_path(self, query: RetrievalQuery, leave_out: bool = False) -> FloatArray:
+        """The retrieved expert moved to the query's start pose, ``[T+1, 3]``.
+
+        Args:
+            query: the episode to plan for.
+            leave_out: never retrieve the query's own episode (a training episode asking
+                for its neighbour, as the retrieval-residual planner trains).
+        """
+        _, i = self._retrieve(query, leave_out)
+        return relocate(self._trajectories[i], query.start_pose)
 
     def predict(self, episodes: Sequence[Episode], paths: Sequence[Path]) -> FloatArray:
         """The retrieved experts, moved to each episode's start pose, ``[B, T+1, 3]``."""

@@ -33,6 +33,8 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 
 from models.moe import FREE_BUCKET, RoutingInfo, batch_buckets
+from models.predictors import PredictorError, RetrievalPredictor
+from models.residual import attach_retrieved
 from schemas import stl
 from schemas.certify import Certificate
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
@@ -412,6 +414,13 @@ def rollout(
     except (CorruptEpisodeError, ValueError) as exc:
         raise RolloutError(_one_line(exc)) from None
     batch = batch_to(collate_episodes([item]), dev)
+    if model.cfg.retrieval_residual:
+        root, split = Path(ep_path).resolve().parent.parent, Path(ep_path).resolve().parent.name
+        try:
+            index = RetrievalPredictor(root, "train")
+        except PredictorError as exc:
+            raise RolloutError(_one_line(exc)) from None
+        batch = attach_retrieved(batch, index, leave_out=split == "train")
     out = model.generate(batch)
     buckets = batch_buckets(batch["stl_tokens"], model.cfg.horizon, model.cfg.num_bands)
     layers = [i for i, block in enumerate(model.decoder.blocks) if block.is_moe]

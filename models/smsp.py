@@ -45,6 +45,7 @@ from models.encoders import (
     normalize_xy,
 )
 from models.moe import RoutingInfo, batch_buckets
+from models.residual import RETRIEVED_KEY
 from models.zones import ZoneHead, as_features, bound_zone_features, zone_table
 
 MODEL_NAMES = ("smsp", "baseline")
@@ -96,7 +97,10 @@ class SMSP(nn.Module):
         self.decoder = TrajectoryDecoder(cfg, self.use_moe)
         self.head = nn.Linear(cfg.d_model, 3 * cfg.candidates)
         nn.init.zeros_(self.head.bias)
-        nn.init.normal_(self.head.weight, std=0.02)
+        if cfg.retrieval_residual:  # the first plan is the retrieved path itself
+            nn.init.zeros_(self.head.weight)
+        else:
+            nn.init.normal_(self.head.weight, std=0.02)
 
     # -- encoding ------------------------------------------------------------------------------
 
@@ -219,10 +223,21 @@ class SMSP(nn.Module):
         With ``K`` candidates the head gives ``K`` paths; ``trajectory`` is the first and
         ``candidates`` holds all of them."""
         start = batch["start_pose"][:, None]
-        frames = self._frames(start, batch["arena"]).expand(-1, self.cfg.horizon, -1)
+        if self.cfg.retrieval_residual:
+            ref = batch[RETRIEVED_KEY]
+            frames = self._frames(ref, batch["arena"])
+        else:
+            frames = self._frames(start, batch["arena"]).expand(-1, self.cfg.horizon, -1)
         h, infos = self.decoder(self._queries(frames, 0, mem), mem.tokens, mem.mask, mem.buckets)
         b, t, k = h.shape[0], self.cfg.horizon, self.cfg.candidates
-        raw = self.head(h).view(b, t, k, 3).transpose(1, 2).reshape(b * k, t, 3)
+        raw = self.head(h).view(b, t, k, 3)
+        if self.cfg.retrieval_residual:  # waypoints are the retrieved path plus the output
+            half = (batch["arena"][:, None, 2:] - batch["arena"][:, None, :2]) / 2
+            base = torch.cat(
+                [(ref[..., :2] - start[..., :2]) / half, ref[..., 2:] - start[..., 2:]], -1
+            )
+            raw = raw + base[:, :, None]
+        raw = raw.transpose(1, 2).reshape(b * k, t, 3)
         start_k = start.repeat_interleave(k, dim=0)
         arena = batch["arena"].repeat_interleave(k, dim=0)
         limits = batch["limits"].repeat_interleave(k, dim=0)

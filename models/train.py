@@ -39,6 +39,8 @@ from loaders.dataset import EpisodeDataset
 from models.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
 from models.config import RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
+from models.predictors import PredictorError, RetrievalPredictor
+from models.residual import attach_retrieved
 from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
 from models.zones import zone_error_m
@@ -320,6 +322,7 @@ class Trainer:
         self.step = 0
         self.best: list[float] = [math.inf, math.inf]  # lexicographic key, lower is better
         self.best_step = 0
+        self.retrieval: RetrievalPredictor | None = None
         self.rng_state: dict[str, Any] | None = None
         self._state = state
 
@@ -391,6 +394,7 @@ class Trainer:
 
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.model = DistributedDataParallel(self.model, device_ids=ids)
+        self.retrieval = _retrieval_index(train_data, self.cfg)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
             config = {"model_name": self.model_name, **self.cfg.to_dict()}
@@ -404,6 +408,12 @@ class Trainer:
                     torch.cuda.set_rng_state(self.rng_state["cuda"], self.device)
             end = total if stop_at is None else min(total, int(stop_at))
             return self._loop(train_data, val_data, scheduler, steps_per_epoch, total, end)
+
+    def _with_retrieved(self, batch: dict[str, Any], leave_out: bool) -> dict[str, Any]:
+        """The batch with its retrieved paths, for a retrieval-residual model."""
+        if self.retrieval is None:
+            return batch
+        return attach_retrieved(batch, self.retrieval, leave_out)
 
     def _loader(self, data: Dataset, epoch: int, skip: int, shuffle: bool) -> DataLoader:
         t = self.cfg.train
@@ -451,7 +461,7 @@ class Trainer:
                 for raw in self._loader(train_data, epoch, skip, shuffle=True):
                     if self.step >= end:
                         break
-                    batch = batch_to(raw, self.device)
+                    batch = self._with_retrieved(batch_to(raw, self.device), leave_out=True)
                     tf_prob, warm = schedule(self.step / total, t)
                     tf_prob *= feeds_back
                     loss = train_step(
@@ -563,7 +573,7 @@ class Trainer:
             for i, raw in enumerate(self._loader(data, 0, 0, shuffle=False)):
                 if self.cfg.train.val_batches and i >= self.cfg.train.val_batches:
                     break
-                batch = batch_to(raw, self.device)
+                batch = self._with_retrieved(batch_to(raw, self.device), split != "val")
                 out = core.generate(batch)
                 loss = composite_loss(
                     out.trajectory,
@@ -617,6 +627,19 @@ class Trainer:
             for key in ("loss", "stl", "obs", "rho", *SCORE_FIELDS):
                 writer.add_scalar(f"{split}/{key}", mean.get(key, 0.0), self.step)
         return mean, row
+
+
+def _retrieval_index(train_data: Dataset, cfg: RunConfig) -> RetrievalPredictor | None:
+    """The retrieval index over the training split, for a retrieval-residual model."""
+    if not cfg.model.retrieval_residual:
+        return None
+    root, split = getattr(train_data, "root", None), getattr(train_data, "split", None)
+    if root is None or split is None:
+        raise TrainingError("a retrieval-residual model trains on an EpisodeDataset split")
+    try:
+        return RetrievalPredictor(root, split)
+    except PredictorError as exc:
+        raise TrainingError(str(exc)) from None
 
 
 def _has_episodes(data: Dataset | None) -> bool:

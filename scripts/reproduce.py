@@ -100,6 +100,30 @@ PROFILES: dict[str, Profile] = {
 }
 
 
+#: Table IId: the tiny preset's design choices, each switched off alone (the first row is the
+#: default run the other groups share).
+DESIGN_ROWS: list[tuple[str, list[str]]] = [
+    ("default: zones bound, tree positions, K = 6, parallel", []),
+    ("zones not bound (Eq. 7's tokens alone)", ["--set", "model.bind_zones=false"]),
+    (
+        "no tree positions, windows as fractions only",
+        ["--set", "model.tree_positions=false", "--set", "model.window_steps=false"],
+    ),
+    ("K = 1 candidate", ["--set", "model.candidates=1"]),
+    (
+        "autoregressive, scheduled sampling (K = 1)",
+        [
+            "--decoding",
+            "autoregressive",
+            "--set",
+            "model.head=bounded",
+            "--set",
+            "model.candidates=1",
+        ],
+    ),
+]
+
+
 def say(line: str) -> None:
     """Print one whole line (steps running side by side do not interleave their lines)."""
     sys.stdout.write(line + "\n")
@@ -323,11 +347,13 @@ def main(argv: list[str] | None = None) -> int:
     ladder = (
         ("baseline", "baseline", []),
         ("smsp", "smsp", []),
+        ("smsp", "smsp-residual", ["--set", "model.retrieval_residual=true"]),
         ("smsp", "smsp-geometry", ["--encoder", "geometry"]),
     )
     names = {
         "smsp": "S-MSP",
         "baseline": "Baseline (no-MoE)",
+        "smsp-residual": "S-MSP, retrieval residual",
         "smsp-geometry": "S-MSP, geometry tokens (privileged)",
     }
     threads = None if args.jobs == 1 else max(1, (os.cpu_count() or 1) // args.jobs)
@@ -382,7 +408,10 @@ def main(argv: list[str] | None = None) -> int:
     table1 = markdown_table(evals)
     (out / "table1.md").write_text(table1)
     plot_comparison(
-        [str(out / "eval" / m) for m in ("retrieval", "baseline", "smsp", "smsp-geometry")],
+        [
+            str(out / "eval" / m)
+            for m in ("retrieval", "baseline", "smsp", "smsp-residual", "smsp-geometry")
+        ],
         out / "comparison.png",
     )
     print(table1)
@@ -392,6 +421,7 @@ def main(argv: list[str] | None = None) -> int:
         {
             "S-MSP": out / "runs" / "smsp",
             "baseline": out / "runs" / "baseline",
+            "S-MSP, retrieval residual": out / "runs" / "smsp-residual",
             "S-MSP, geometry": out / "runs" / "smsp-geometry",
         },
         out / "learning_curves.png",
@@ -412,17 +442,20 @@ def main(argv: list[str] | None = None) -> int:
             ("a) margin γ", [(f"γ = {g}", ["--gamma", str(g)]) for g in profile.gammas]),
             ("b) sharpness k", [(f"k = {k:g}", ["--stl-k", str(k)]) for k in profile.ks]),
             ("c) image resolution", [(f"{s}", ["--image-size", s]) for s in profile.image_sizes]),
+            ("d) reading the formula, decoding, candidates", DESIGN_ROWS),
         ]
 
         def ablation_tag(extra: list[str]) -> str:
             # The default setting of each factor is the same run: train it once.
             if extra in (
+                [],
                 ["--gamma", "0.2"],
                 ["--stl-k", "300.0"],
                 ["--image-size", profile.image_sizes[0]],
             ):
                 return "ablation-default"
-            return "ablation-" + "-".join(extra).replace("--", "").replace(".", "p")
+            words = "-".join(extra).replace("--", "").replace("set-", "")
+            return "ablation-" + words.replace("model.", "").replace("=", "-").replace(".", "p")
 
         def ablation(tag: str, extra: list[str]) -> dict:
             return train_and_evaluate(
