@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import enum
-import fcntl
 import hashlib
 import json
 import os
@@ -71,7 +70,6 @@ PRESETS: dict[str, dict[str, int]] = {
 #: val/test blocks visit every one; ``cpu`` puts 100 on each of 20, so that the small models
 #: see every layout many times; ``mini`` spreads its 7 train blocks over 3 layouts.
 PRESET_TRAIN_LAYOUTS: dict[str, int] = {"v1": 100, "mini": 3, "cpu": 20}
-LOCK_NAME = ".build.lock"
 
 
 class BuildError(WarehouseSTLError, RuntimeError):
@@ -227,24 +225,15 @@ class BuildReport:
 
 @contextlib.contextmanager
 def build_lock(root: Path) -> Iterator[None]:
-    """Hold an exclusive lock on the corpus folder; refuse if another builder holds it."""
-    root.mkdir(parents=True, exist_ok=True)
-    path = root / LOCK_NAME
-    fh = open(path, "a+")  # noqa: SIM115 - the lock lives as long as the build
+    """Hold the corpus folder's lock (:func:`schemas.locks.folder_lock`) for a build;
+    refuse, with the holder's PID, while another command writes into it."""
+    from schemas.locks import FolderInUseError, folder_lock
+
     try:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise BuildError(f"another build is running on {root} (lock {path})") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
-        yield
-    finally:
-        with contextlib.suppress(OSError):
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
-        fh.close()
+        with folder_lock(root, "datagen build"):
+            yield
+    except FolderInUseError as exc:
+        raise BuildError(str(exc)) from None
 
 
 def _remove_stale_temp_files(root: Path, splits: Sequence[str]) -> int:

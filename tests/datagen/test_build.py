@@ -20,6 +20,7 @@ from datagen.verify import verify_corpus
 from datagen.viewers import VIEWER_FILES
 from schemas import stl
 from schemas.episode import read_episode, read_metadata
+from schemas.locks import LOCK_NAMES
 from schemas.manifest import MANIFEST_NAME, load_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, in_val_share, split_spec
 
@@ -228,17 +229,33 @@ def test_a_second_builder_is_refused_while_one_holds_the_lock(kit, tmp_path: Pat
     root = tmp_path / "locked"
     config = kit.config(root, splits=("train",), episodes=1)
     with build_lock(root):
-        with pytest.raises(BuildError, match="another build is running"):
-            build(config)
         args = ("build", "--split", "train", "--episodes", "1", "--out", str(root))
         result = kit.cli(*args, "--seed", str(kit.seed), "--quiet", *kit.tiny_args)
     assert result.returncode != 0
     lines = kit.error_lines(result.stderr)
-    assert len(lines) == 1 and "another build is running" in lines[0], result.stderr
+    assert len(lines) == 1 and f"in use by PID {os.getpid()} (datagen build)" in lines[0], (
+        result.stderr
+    )
     assert "Traceback" not in result.stderr
     assert not (root / "train").exists()
     # Released: the next build goes ahead.
     assert build(config).built == 1
+
+
+def test_a_symlinked_lock_file_is_refused_and_its_target_untouched(kit, tmp_path: Path) -> None:
+    victim = tmp_path / "victim.txt"
+    victim.write_text("outside the corpus\n")
+    root = tmp_path / "c"
+    root.mkdir()
+    for name in LOCK_NAMES:
+        (root / name).symlink_to("../victim.txt")
+    args = ("build", "--split", "train", "--episodes", "1", "--out", str(root))
+    result = kit.cli(*args, "--seed", str(kit.seed), "--quiet", *kit.tiny_args)
+    assert result.returncode != 0
+    lines = kit.error_lines(result.stderr)
+    assert len(lines) == 1 and "symbolic link" in lines[0], result.stderr
+    assert victim.read_text() == "outside the corpus\n"
+    assert not (root / "train").exists()
 
 
 def test_a_folder_of_another_config_is_refused(kit, corpus: Path, tmp_path: Path) -> None:

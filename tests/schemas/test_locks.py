@@ -1,0 +1,98 @@
+"""The folder lock: one writer at a time, never through a link, readers beside readers."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from schemas.locks import LOCK_NAME, FolderInUseError, LockError, folder_lock
+
+_HOLD = textwrap.dedent(
+    """
+    import sys, time
+    from schemas.locks import folder_lock
+    with folder_lock(sys.argv[1], "datagen export", shared=sys.argv[2] == "shared"):
+        print("held", flush=True)
+        sys.stdin.read()
+    """
+)
+
+
+def _holder(root: Path, shared: bool = False) -> subprocess.Popen[str]:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    mode = "shared" if shared else "exclusive"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HOLD, str(root), mode],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def _take(root: Path, what: str, *, shared: bool = False) -> None:
+    with folder_lock(root, what, shared=shared):
+        pass
+
+
+def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path: Path) -> None:
+    proc = _holder(tmp_path)
+    try:
+        with pytest.raises(FolderInUseError, match=rf"in use by PID {proc.pid} \(datagen export\)"):
+            _take(tmp_path, "datagen build")
+        with pytest.raises(FolderInUseError, match="cannot read it"):
+            _take(tmp_path, "datagen verify", shared=True)
+    finally:
+        proc.communicate("")
+    with folder_lock(tmp_path, "datagen build"):  # released when the holder ends
+        assert (tmp_path / LOCK_NAME).read_text().startswith(f"{os.getpid()} datagen build")
+
+
+def test_readers_share_a_folder_and_keep_writers_out(tmp_path: Path) -> None:
+    (tmp_path / LOCK_NAME).touch()
+    proc = _holder(tmp_path, shared=True)
+    try:
+        with folder_lock(tmp_path, "datagen verify", shared=True):
+            pass
+        with pytest.raises(FolderInUseError):
+            _take(tmp_path, "datagen build")
+    finally:
+        proc.communicate("")
+
+
+def test_a_symlinked_lock_file_is_refused_and_its_target_left_alone(tmp_path: Path) -> None:
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me\n")
+    corpus = tmp_path / "c"
+    corpus.mkdir()
+    (corpus / LOCK_NAME).symlink_to("../victim.txt")
+    with pytest.raises(LockError, match="symbolic link"):
+        _take(corpus, "datagen build")
+    assert victim.read_text() == "keep me\n"
+
+
+def test_a_lock_file_that_is_a_fifo_is_refused(tmp_path: Path) -> None:
+    os.mkfifo(tmp_path / LOCK_NAME)
+    with pytest.raises(LockError, match="not a regular file"):
+        _take(tmp_path, "datagen build")
+
+
+def test_the_same_process_takes_a_held_folder_again(tmp_path: Path) -> None:
+    with folder_lock(tmp_path, "bench release"):
+        with folder_lock(tmp_path, "datagen export"):
+            pass
+        with folder_lock(tmp_path, "datagen verify", shared=True):
+            pass
+
+
+def test_a_reader_of_a_folder_never_written_takes_no_lock(tmp_path: Path) -> None:
+    with folder_lock(tmp_path, "datagen verify", shared=True):
+        pass
+    assert not (tmp_path / LOCK_NAME).exists()
