@@ -22,6 +22,7 @@ files of their split (so a download of a split brings them) and ``croissant.json
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -42,6 +43,7 @@ from schemas.cli import add_quiet_argument
 from schemas.episode import Episode, read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.geometry import Shape
+from schemas.locks import folder_lock
 from schemas.manifest import (
     FileEntry,
     Manifest,
@@ -345,11 +347,30 @@ def export_parquet(
     root = Path(root)
     if isinstance(shard_rows, bool) or not isinstance(shard_rows, int) or shard_rows < 1:
         raise ExportError(f"shard size must be a positive number of rows, got {shard_rows!r}")
-    manifest = load_manifest(root)
+    _split_episodes(load_manifest(root), splits)  # reported before any folder is made
     out_dir = Path(out) if out is not None else root / DATA_DIR
     rel = _relative_inside(root, out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ExportError(f"--out {out_dir} is a file, not a folder")
+    with contextlib.ExitStack() as locks:
+        # The manifest is read, changed and written back under the corpus lock: a second
+        # export (or a build) cannot lose this one's shards, nor this one theirs.
+        locks.enter_context(folder_lock(root, "datagen export"))
+        if rel is None:
+            locks.enter_context(folder_lock(out_dir, "datagen export"))
+        return _export_locked(root, out_dir, rel, splits, shard_rows, progress, croissant)
+
+
+def _export_locked(
+    root: Path,
+    out_dir: Path,
+    rel: str | None,
+    splits: Sequence[str] | None,
+    shard_rows: int,
+    progress: bool,
+    croissant: bool,
+) -> ExportReport:
+    manifest = load_manifest(root)
     chosen = _split_episodes(manifest, splits)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = ExportReport(root=root, out=out_dir)

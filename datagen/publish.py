@@ -30,6 +30,7 @@ from typing import Any
 from datagen.hub import HF_CARD_NAME, HubPublishError, parse_hf_target, publish_to_hub
 from schemas.cli import add_quiet_argument
 from schemas.errors import WarehouseSTLError
+from schemas.locks import LOCK_NAMES, folder_lock
 from schemas.manifest import (
     MANIFEST_NAME,
     Manifest,
@@ -69,13 +70,16 @@ class PublishReport:
     bytes_uploaded: int  # bytes sent in this run
     seconds: float  # wall time of the call
     notes: list[str] = field(default_factory=list)  # what else a person should know
+    removed: list[str] = field(default_factory=list)  # stale files deleted at the target
 
     def summary(self) -> str:
         """One line for people (the notes follow, one per line, in :meth:`lines`)."""
         mib = self.bytes_uploaded / (1 << 20)
         return (
             f"published {self.files} files to {self.target}: {self.uploaded} sent "
-            f"({mib:.1f} MiB), {self.skipped} already there, in {self.seconds:.1f} s"
+            f"({mib:.1f} MiB), {self.skipped} already there, "
+            + (f"{len(self.removed)} no longer listed removed, " if self.removed else "")
+            + f"in {self.seconds:.1f} s"
         )
 
     def lines(self) -> list[str]:
@@ -164,11 +168,54 @@ def _check_folder_target(root: Path, target: Path) -> None:
         raise PublishError(f"target {target} lies inside the corpus folder {root}")
 
 
+_TEMP_NAME = re.compile(
+    r"^\..+\.[A-Za-z0-9_]+\.tmp$"
+)  # tempfile.mkstemp(prefix=".NAME.", suffix=".tmp")
+
+
+def _remove_unlisted(target: Path, listed: set[str], *, temp_only: bool) -> list[str]:
+    """Delete the files under ``target`` that ``listed`` does not name (relative POSIX
+    paths), links as links, and the folders they leave empty; the folder's lock stays. With
+    ``temp_only``, only the temporary files an interrupted publish left go."""
+    removed: list[str] = []
+    for dirpath, dirnames, filenames in os.walk(target, topdown=False):
+        folder = Path(dirpath)
+        links = [d for d in dirnames if (folder / d).is_symlink()]
+        for name in sorted([*filenames, *links]):
+            rel = (folder / name).relative_to(target).as_posix()
+            if rel in listed or rel in LOCK_NAMES:
+                continue
+            if temp_only and not _TEMP_NAME.match(name):
+                continue
+            (folder / name).unlink()
+            removed.append(rel)
+        if folder != target and not temp_only and not any(folder.iterdir()):
+            folder.rmdir()
+    return sorted(removed)
+
+
 def _publish_to_folder(
-    root: Path, items: list[tuple[str, Path, str | None]], target: Path, progress: bool
-) -> tuple[int, int, int]:
+    root: Path,
+    items: list[tuple[str, Path, str | None]],
+    target: Path,
+    progress: bool,
+    keep_stale: bool = False,
+) -> tuple[int, int, int, list[str]]:
     _check_folder_target(root, target)
-    target.mkdir(parents=True, exist_ok=True)
+    with folder_lock(target, "datagen publish"):
+        # Files the new manifest no longer lists go only from a folder that holds a published
+        # corpus: a first publish into a folder of other files leaves them (the temporary
+        # files of an interrupted publish aside).
+        republish = (target / MANIFEST_NAME).is_file()
+        counts = _copy_to_folder(items, target, progress)
+        listed = {rel for rel, _, _ in items}
+        removed = _remove_unlisted(target, listed, temp_only=keep_stale or not republish)
+    return (*counts, removed)
+
+
+def _copy_to_folder(
+    items: list[tuple[str, Path, str | None]], target: Path, progress: bool
+) -> tuple[int, int, int]:
     uploaded = skipped = sent = 0
     with _ProgressBar(sum(p.stat().st_size for _, p, _ in items), progress) as advance:
         for rel, src, expected in items:
@@ -322,6 +369,7 @@ def publish(
     progress: bool = True,
     card: str | os.PathLike[str] | None = None,
     tag: str | None = None,
+    keep_stale: bool = False,
 ) -> PublishReport:
     """Publish the corpus at ``root`` to a folder, ``file://``, an fsspec URL or ``hf://``.
 
@@ -332,6 +380,11 @@ def publish(
     the one of ``hf auth login``), ``card`` the dataset card that becomes ``README.md``
     (default: the project's ``DATASET_CARD.md``), ``tag`` the release tag (default:
     ``v<generator_version>``). Re-running finishes an interrupted publish.
+
+    A folder that holds an earlier publish ends up holding exactly the new manifest's files
+    (and the card): what it no longer lists is deleted, unless ``keep_stale``; the temporary
+    files of an interrupted publish always go. The target folder is locked for the run, and
+    the corpus is read under a reader's lock (no build or export may change it meanwhile).
     """
     started = time.monotonic()
     base = Path(root).expanduser()
@@ -346,8 +399,29 @@ def publish(
             _check_folder_target(base, Path(to.removeprefix("file://")).expanduser())
     except HubPublishError as exc:
         raise PublishError(str(exc)) from None
+    with folder_lock(base, "datagen publish", shared=True):
+        return _publish_locked(
+            base, to, verify, deep, token, progress, card, tag, keep_stale, started
+        )
+
+
+def _publish_locked(
+    base: Path,
+    to: str,
+    verify: bool,
+    deep: bool,
+    token: str | None,
+    progress: bool,
+    card: str | os.PathLike[str] | None,
+    tag: str | None,
+    keep_stale: bool,
+    started: float,
+) -> PublishReport:
+    hub_target = to.startswith("hf://")
+    folder_target = to.startswith("file://") or "://" not in to
     manifest = _checked_manifest(base, verify, deep)
     notes: list[str] = []
+    removed: list[str] = []
     if hub_target:
         try:
             hub = publish_to_hub(
@@ -362,7 +436,9 @@ def publish(
         files = len(items)
         if folder_target:
             folder = Path(to.removeprefix("file://")).expanduser()
-            uploaded, skipped, sent = _publish_to_folder(base, items, folder, progress)
+            uploaded, skipped, sent, removed = _publish_to_folder(
+                base, items, folder, progress, keep_stale
+            )
         else:
             uploaded, skipped, sent = _publish_to_fsspec(items, to, progress)
     return PublishReport(
@@ -373,6 +449,7 @@ def publish(
         bytes_uploaded=sent,
         seconds=time.monotonic() - started,
         notes=notes,
+        removed=removed,
     )
 
 
@@ -403,6 +480,7 @@ def run_publish(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         card=args.card,
         tag=args.tag,
+        keep_stale=args.keep_stale,
     )
     print("\n".join(report.lines()))
     return 0
@@ -430,6 +508,12 @@ def add_publish_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     pub.add_argument(
         "--tag", default=None, help="hf:// only: release tag (default: v<generator version>)"
+    )
+    pub.add_argument(
+        "--keep-stale",
+        action="store_true",
+        help="folder targets: keep the files of an earlier publish that the new manifest no "
+        "longer lists (default: delete them, so the target holds exactly this corpus)",
     )
     add_quiet_argument(pub)
     pub.set_defaults(run=run_publish)

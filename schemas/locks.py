@@ -94,8 +94,8 @@ def folder_lock(root: str | os.PathLike[str], what: str, *, shared: bool = False
         root: the folder; created (with its parents) for an exclusive lock.
         what: the command that holds it, shown to a second writer (``datagen build``).
         shared: take a reader's lock: refused while a writer holds the folder, held beside
-            other readers; a folder without a lock file (read-only, never written) is read
-            without one.
+            other readers; a folder without a lock file (read-only, never written), or no
+            folder at all, is read without one.
 
     Raises:
         FolderInUseError: another process holds the folder (for a writer: any holder; for a
@@ -105,6 +105,9 @@ def folder_lock(root: str | os.PathLike[str], what: str, *, shared: bool = False
     base = Path(root)
     if not shared:
         base.mkdir(parents=True, exist_ok=True)
+    elif not base.is_dir():
+        yield  # nothing to read: the reader reports the missing folder itself
+        return
     info = base.stat()
     key = (info.st_dev, info.st_ino)
     held = _HELD.get(key)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from lock_holder import held
 
 from datagen.build import build
 from datagen.cli import main
@@ -20,6 +21,7 @@ from datagen.export import SOURCE_KEY, ExportError, export_parquet
 from datagen.parquet_columns import parse_shard_name, shard_name
 from datagen.verify import verify_corpus
 from schemas.episode import read_episode
+from schemas.locks import FolderInUseError
 from schemas.manifest import load_manifest, save_manifest, sha256_file
 from schemas.transfer import download
 
@@ -220,3 +222,20 @@ def test_images_decode_to_the_camera_size_with_pillow_alone(exported):
     image = table.column("image_cam1")[0].as_py()
     with PIL.open(io.BytesIO(image["bytes"])) as im:
         assert im.format == "JPEG" and im.size == (144, 96)
+
+
+def test_a_second_export_is_refused_and_the_first_ones_shards_stay_listed(small, tmp_path, capsys):
+    root = tmp_path / "corpus"
+    shutil.copytree(small, root)
+    export_parquet(root, shard_rows=2, splits=["test"])
+    before = (root / "manifest.json").read_bytes()
+    with held(root, "datagen export") as pid:
+        assert main(["export", str(root), "--quiet", "--splits", "train"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"in use by PID {pid} (datagen export)" in err[0], err
+        outside = tmp_path / "shards"
+        with held(outside, "datagen export"), pytest.raises(FolderInUseError):
+            export_parquet(root, outside)
+    assert (root / "manifest.json").read_bytes() == before
+    assert not _shards(root / "data", "train")
+    assert verify_corpus(root).ok

@@ -12,6 +12,7 @@ import fsspec
 import numpy as np
 import pytest
 from fsspec.implementations.memory import MemoryFileSystem
+from lock_holder import held
 
 from datagen.cli import build_parser, main
 from datagen.publish import (
@@ -21,6 +22,7 @@ from datagen.publish import (
     parse_hf_target,
     publish,
 )
+from schemas.locks import LOCK_NAME, LOCK_NAMES, FolderInUseError
 from schemas.manifest import (
     MANIFEST_NAME,
     FileEntry,
@@ -351,3 +353,74 @@ def test_deep_verification_refuses_a_train_episode_copied_into_test(built, kit, 
     with pytest.raises(PublishError, match="problem"):
         publish(root, str(tmp_path / "site"), progress=False)
     assert not (tmp_path / "site" / "manifest.json").exists()
+
+
+def _files(folder: Path) -> set[str]:
+    return {
+        p.relative_to(folder).as_posix()
+        for p in folder.rglob("*")
+        if p.is_file() and p.name not in LOCK_NAMES
+    }
+
+
+def test_a_republish_leaves_exactly_the_new_manifests_files(corpus, tmp_path):
+    root, _ = corpus
+    target = tmp_path / "public"
+    publish(root, str(target), progress=False, deep=False)
+    # A smaller corpus, published over the first: its dropped files must go.
+    manifest = load_manifest(root)
+    kept = [e for e in manifest.files if e.split == "train"]
+    (root / "ood1").rename(tmp_path / "ood1-gone")
+    save_manifest(root, Manifest(manifest.generator_version, manifest.config, kept))
+    (target / "train" / ".train_000001.mcap.abc123.tmp").write_bytes(b"half a file")
+    report = publish(root, str(target), progress=False, deep=False)
+    want = {e.path for e in kept} | {CARD_NAME, MANIFEST_NAME}
+    assert _files(target) == want
+    assert not (target / "ood1").exists()
+    assert sorted(report.removed) == [
+        "ood1/ood1_000000.mcap",
+        "ood1/ood1_000001.mcap",
+        "train/.train_000001.mcap.abc123.tmp",
+    ]
+    assert "3 no longer listed removed" in report.summary()
+    back = tmp_path / "back"
+    download(str(target), back, progress=False)
+    assert {e.path for e in load_manifest(back).files} == {e.path for e in kept}
+
+
+def test_keep_stale_keeps_an_earlier_publishs_files(corpus, tmp_path, capsys):
+    root, manifest = corpus
+    target = tmp_path / "public"
+    publish(root, str(target), progress=False, deep=False)
+    (target / "ood1" / "ood1_000009.mcap").write_bytes(b"from an older corpus")
+    argv = ["publish", str(root), "--to", str(target), "--files-only", "--quiet"]
+    assert main([*argv, "--keep-stale"]) == 0
+    assert (target / "ood1" / "ood1_000009.mcap").exists()
+    assert main(argv) == 0
+    assert "1 no longer listed removed" in capsys.readouterr().out
+    assert not (target / "ood1" / "ood1_000009.mcap").exists()
+
+
+def test_a_first_publish_leaves_a_folders_other_files(corpus, tmp_path):
+    root, _ = corpus
+    target = tmp_path / "public"
+    target.mkdir()
+    (target / "notes.txt").write_text("mine")
+    (target / ".manifest.json.x1y2z3.tmp").write_text("left by a kill -9")
+    report = publish(root, str(target), progress=False, deep=False)
+    assert (target / "notes.txt").read_text() == "mine"
+    assert report.removed == [".manifest.json.x1y2z3.tmp"]
+
+
+def test_a_publish_into_a_folder_in_use_is_refused(corpus, tmp_path, capsys):
+    root, _ = corpus
+    target = tmp_path / "public"
+    with held(target, "datagen publish") as pid:
+        argv = ["publish", str(root), "--to", str(target), "--files-only", "--quiet"]
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"in use by PID {pid} (datagen publish)" in err[0], err
+    assert not (target / MANIFEST_NAME).exists()
+    (root / LOCK_NAME).touch()  # a built corpus has one
+    with held(root, "datagen build"), pytest.raises(FolderInUseError, match="cannot read it"):
+        publish(root, str(target), progress=False, deep=False)

@@ -3,38 +3,12 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import pytest
+from lock_holder import held
 
 from schemas.locks import LOCK_NAME, FolderInUseError, LockError, folder_lock
-
-_HOLD = textwrap.dedent(
-    """
-    import sys, time
-    from schemas.locks import folder_lock
-    with folder_lock(sys.argv[1], "datagen export", shared=sys.argv[2] == "shared"):
-        print("held", flush=True)
-        sys.stdin.read()
-    """
-)
-
-
-def _holder(root: Path, shared: bool = False) -> subprocess.Popen[str]:
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-    mode = "shared" if shared else "exclusive"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _HOLD, str(root), mode],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
-    assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
-    return proc
 
 
 def _take(root: Path, what: str, *, shared: bool = False) -> None:
@@ -43,28 +17,22 @@ def _take(root: Path, what: str, *, shared: bool = False) -> None:
 
 
 def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path: Path) -> None:
-    proc = _holder(tmp_path)
-    try:
-        with pytest.raises(FolderInUseError, match=rf"in use by PID {proc.pid} \(datagen export\)"):
+    with held(tmp_path) as pid:
+        with pytest.raises(FolderInUseError, match=rf"in use by PID {pid} \(datagen export\)"):
             _take(tmp_path, "datagen build")
         with pytest.raises(FolderInUseError, match="cannot read it"):
             _take(tmp_path, "datagen verify", shared=True)
-    finally:
-        proc.communicate("")
     with folder_lock(tmp_path, "datagen build"):  # released when the holder ends
         assert (tmp_path / LOCK_NAME).read_text().startswith(f"{os.getpid()} datagen build")
 
 
 def test_readers_share_a_folder_and_keep_writers_out(tmp_path: Path) -> None:
     (tmp_path / LOCK_NAME).touch()
-    proc = _holder(tmp_path, shared=True)
-    try:
+    with held(tmp_path, "datagen verify", shared=True):
         with folder_lock(tmp_path, "datagen verify", shared=True):
             pass
         with pytest.raises(FolderInUseError):
             _take(tmp_path, "datagen build")
-    finally:
-        proc.communicate("")
 
 
 def test_a_symlinked_lock_file_is_refused_and_its_target_left_alone(tmp_path: Path) -> None:
