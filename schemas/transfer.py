@@ -45,6 +45,7 @@ from typing import Any, BinaryIO, Protocol
 
 from schemas.cli import add_quiet_argument
 from schemas.errors import ConfigError, WarehouseSTLError
+from schemas.locks import folder_lock
 from schemas.manifest import (
     MANIFEST_NAME,
     FileEntry,
@@ -67,6 +68,9 @@ STALL_TIMEOUT_S = 60.0
 #: Slowest transfer kept going, in bytes/s averaged over :data:`RATE_WINDOW_S` seconds.
 MIN_RATE = 1024.0
 RATE_WINDOW_S = 30.0
+#: Seconds a whole download goes on while file after file is too slow or stalls (no file
+#: completing meanwhile) before it gives up, every partial file kept for a resume.
+STALL_BUDGET_S = 300.0
 _CHUNK = 1 << 20
 _HF_SOURCE = re.compile(
     r"^hf://datasets/(?P<repo>[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*)"
@@ -141,12 +145,43 @@ class _Source(Protocol):
     def open(self, path: str, offset: int) -> AbstractContextManager[_Fetch]: ...
 
 
+class _SlowWatch:
+    """How long a download has gone without a file completing while tries end too slow.
+
+    Shared by the workers of one download: a stalled or trickling try starts the clock (from
+    the start of that try), a completed file stops it; once it has run ``budget_s`` the
+    download gives up on every file not yet complete.
+    """
+
+    def __init__(self, budget_s: float) -> None:
+        self.budget_s = budget_s
+        self._since: float | None = None
+        self._lock = threading.Lock()
+
+    def slow(self, try_started: float) -> None:
+        with self._lock:
+            if self._since is None:
+                self._since = try_started
+
+    def completed(self) -> None:
+        with self._lock:
+            self._since = None
+
+    def exhausted(self) -> bool:
+        with self._lock:
+            return self._since is not None and time.monotonic() - self._since >= self.budget_s
+
+
 class _PermanentError(Exception):
     """A failure another try cannot fix (404, oversize, refused path)."""
 
 
 class _TransientError(Exception):
     """A failure worth another try (cut connection, 5xx, checksum mismatch)."""
+
+
+class _SlowTransfer(_TransientError):
+    """A try that stalled or trickled: the source too slow (counted by :class:`_SlowWatch`)."""
 
 
 # --------------------------------------------------------------------------- sources
@@ -204,7 +239,7 @@ class _RateCheck:
         if elapsed < self.pace.rate_window_s:
             return
         if self.bytes < self.pace.min_rate * elapsed:
-            raise _TransientError(
+            raise _SlowTransfer(
                 f"{self.what}: too slow ({self.bytes} bytes in {elapsed:.1f} s, the minimum is "
                 f"{self.pace.min_rate:g} bytes/s); {kept} bytes kept to resume from"
             )
@@ -632,7 +667,7 @@ def _transfer_once(
         part.unlink(missing_ok=True)
         raise
     except TimeoutError:
-        raise _TransientError(
+        raise _SlowTransfer(
             f"{entry.path}: stalled (no data for {pace.stall_timeout_s:g} s); {size} bytes kept "
             "to resume from"
         ) from None
@@ -658,9 +693,11 @@ def _fetch_file(
     backoff_s: float,
     progress: _Progress,
     pace: _Pace,
+    watch: _SlowWatch,
 ) -> tuple[str, bool, int, _Identity]:
     """Fetch one file with retries: ("skipped" | "downloaded", resumed, bytes received,
-    identity of the verified file)."""
+    identity of the verified file). No try starts once ``watch`` says the source has been
+    too slow for the whole download's budget."""
     ident = _verified(target, entry)
     if ident is not None:
         progress.advance(entry.bytes, transferred=False)
@@ -669,21 +706,35 @@ def _fetch_file(
     place = getattr(src, "place", None)  # sources with a local copy of the file (the Hub's cache)
     last = ""
     for attempt in range(retries + 1):
+        if watch.exhausted():
+            kept = part_path(target)
+            size = kept.stat().st_size if kept.is_file() else 0
+            raise DownloadError(
+                (last or f"{entry.path}: not tried") + f" (given up: the source stayed too slow; "
+                f"{size} bytes kept)"
+            )
         if attempt:
             time.sleep(backoff_s * 2 ** (attempt - 1))
+        started = time.monotonic()
         try:
             placed = place(entry, target) if place is not None else None
             if placed is not None:
                 ident, received = placed
                 progress.advance(entry.bytes, transferred=False)
                 progress.add_transferred(received)
+                watch.completed()
                 return "downloaded", False, received, ident
             resumed, received, ident = _transfer_once(src, entry, target, progress, pace)
+        except _SlowTransfer as exc:
+            watch.slow(started)
+            last = str(exc)
+            continue
         except _TransientError as exc:
             last = str(exc)
             continue
         except _PermanentError as exc:
             raise DownloadError(str(exc)) from None
+        watch.completed()
         return "downloaded", resumed, received, ident
     raise DownloadError(f"{last} (after {retries + 1} tries)")
 
@@ -714,6 +765,7 @@ def download(
     stall_timeout_s: float = STALL_TIMEOUT_S,
     min_rate: float = MIN_RATE,
     rate_window_s: float = RATE_WINDOW_S,
+    stall_budget_s: float = STALL_BUDGET_S,
 ) -> DownloadReport:
     """Download (or complete, or check) a corpus from ``source`` into the folder ``to``.
 
@@ -721,8 +773,11 @@ def download(
     splits an earlier download put in ``to`` are kept listed and checked. Files already
     present and intact are skipped. A transfer that waits ``stall_timeout_s`` for a byte, or
     averages less than ``min_rate`` bytes/s over ``rate_window_s``, is ended and tried again
-    from where it stopped (``retries`` times). The local manifest is written only once every
-    file is verified and still the file that was verified.
+    from where it stopped (``retries`` times). When file after file is that slow, the whole
+    download gives up after ``stall_budget_s`` seconds without a file completing, every
+    partial file kept for the next run to resume. The local manifest is written only once
+    every file is verified and still the file that was verified. The folder ``to`` is locked
+    for the run (:func:`schemas.locks.folder_lock`): a second download into it is refused.
 
     Raises:
         ManifestError: an unsafe manifest or an unknown split (before anything is written).
@@ -733,13 +788,48 @@ def download(
         raise ConfigError(f"workers must be >= 1, got {workers}")
     if retries < 0:
         raise ConfigError(f"retries must be >= 0, got {retries}")
-    if not (stall_timeout_s > 0 and min_rate >= 0 and rate_window_s > 0):
-        raise ConfigError("stall_timeout_s and rate_window_s must be > 0 and min_rate >= 0")
+    if not (stall_timeout_s > 0 and min_rate >= 0 and rate_window_s > 0 and stall_budget_s > 0):
+        raise ConfigError(
+            "stall_timeout_s, rate_window_s and stall_budget_s must be > 0 and min_rate >= 0"
+        )
     pace = _Pace(float(stall_timeout_s), float(min_rate), float(rate_window_s))
     started = time.monotonic()
     target = Path(to).expanduser()
     src = _open_source(source, pace)
     manifest = _read_remote_manifest(src, retries, backoff_s)
+    if splits is not None:  # the unknown splits a user asked for, before anything is made
+        manifest.select([splits] if isinstance(splits, str) else list(splits))
+    with folder_lock(target, "datagen download"):
+        return _download_locked(
+            source,
+            src,
+            manifest,
+            target,
+            splits,
+            workers,
+            retries,
+            progress,
+            backoff_s,
+            pace,
+            _SlowWatch(float(stall_budget_s)),
+            started,
+        )
+
+
+def _download_locked(
+    source: str,
+    src: _Source,
+    manifest: Manifest,
+    target: Path,
+    splits: Sequence[str] | None,
+    workers: int,
+    retries: int,
+    progress: bool,
+    backoff_s: float,
+    pace: _Pace,
+    watch: _SlowWatch,
+    started: float,
+) -> DownloadReport:
     if splits is None:
         entries = list(manifest.files)
     else:
@@ -765,7 +855,15 @@ def download(
         with ThreadPoolExecutor(max_workers=workers) as pool:
             futures = {
                 pool.submit(
-                    _fetch_file, src, e, destinations[e.path], retries, backoff_s, bar, pace
+                    _fetch_file,
+                    src,
+                    e,
+                    destinations[e.path],
+                    retries,
+                    backoff_s,
+                    bar,
+                    pace,
+                    watch,
                 ): e
                 for e in entries
             }
@@ -800,10 +898,17 @@ def download(
     report.seconds = time.monotonic() - started
     if report.failed:
         names = sorted(report.failed)
-        shown = "; ".join(f"{p}: {report.failed[p]}" for p in names[:5])
+        shown = "; ".join(_named(p, report.failed[p]) for p in names[:5])
         more = f" (and {len(names) - 5} more)" if len(names) > 5 else ""
+        slow = (
+            f"{src.description} stayed too slow for {watch.budget_s:g} s, so the download "
+            "gave up; the partial files are kept: run the same command again to resume. "
+            if watch.exhausted()
+            else ""
+        )
         raise DownloadError(
-            f"{len(names)} of {len(entries)} file(s) failed from {src.description}: {shown}{more}",
+            f"{slow}{len(names)} of {len(entries)} file(s) failed from {src.description}: "
+            f"{shown}{more}",
             report.failed,
             report,
         )
@@ -817,6 +922,11 @@ def download(
     report.manifest_written = True
     report.seconds = time.monotonic() - started
     return report
+
+
+def _named(path: str, reason: str) -> str:
+    """``path: reason``, naming the file once when the reason starts with its name."""
+    return reason if reason.startswith(f"{path}:") else f"{path}: {reason}"
 
 
 def _read_remote_manifest(src: _Source, retries: int, backoff_s: float) -> Manifest:
@@ -903,6 +1013,7 @@ __all__ = [
     "MIN_RATE",
     "PART_SUFFIX",
     "RATE_WINDOW_S",
+    "STALL_BUDGET_S",
     "STALL_TIMEOUT_S",
     "DownloadError",
     "DownloadReport",

@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lock_holder import held
 
 import loaders.download as consumer
 import schemas.transfer as core
+from schemas.locks import LOCK_NAME, FolderInUseError
 from schemas.manifest import (
     MANIFEST_NAME,
     FileEntry,
@@ -544,7 +546,7 @@ def test_entries_named_like_temporary_files_do_not_collide(serve, tmp_path, work
     for f in files:
         assert (to / str(f["path"])).read_bytes() == (root / str(f["path"])).read_bytes()
     assert load_manifest(to).files  # and the local manifest lists them all
-    assert not [p for p in to.rglob("*") if p.name.startswith(".")]
+    assert not [p for p in to.rglob("*") if p.name.startswith(".") and p.name != LOCK_NAME]
 
 
 @pytest.mark.parametrize("name", ["manifest.json", "MANIFEST.json", "Manifest.JSON"])
@@ -689,7 +691,7 @@ def test_redirects_elsewhere_than_http_are_refused(serve, corpus, tmp_path, wher
         _quick(server.url, to, splits=["ood2"], retries=1, **_fast())
     assert set(info.value.failures) == {e.path for e in manifest.files if e.split == "ood2"}
     assert not (to / MANIFEST_NAME).exists()
-    assert not [p for p in to.rglob("*") if p.is_file()]
+    assert not [p for p in to.rglob("*") if p.is_file() and p.name != LOCK_NAME]
 
 
 def test_free_space_counts_the_bytes_already_received(serve, corpus, tmp_path, monkeypatch):
@@ -724,3 +726,43 @@ def test_a_manifest_cut_short_is_fetched_again(serve, corpus, tmp_path):
     server.cuts_left[MANIFEST_NAME] = 1
     report = _quick(server.url, tmp_path / "copy", splits=["ood2"])
     assert server.fetched(MANIFEST_NAME) == [None, None] and report.manifest_written
+
+
+def test_a_server_that_trickles_every_file_is_given_up_within_the_budget(serve, corpus, tmp_path):
+    """Each file got its own tries of a full rate window: 6 files, 2 workers, 4 tries held a
+    download for 16 minutes, and the message named each file twice."""
+    root, manifest = corpus
+    server = serve(root)
+    for e in manifest.files:
+        server.trickle[e.path] = 0.05
+    to = tmp_path / "copy"
+    started = time.monotonic()
+    with pytest.raises(DownloadError) as info:
+        _quick(server.url, to, workers=2, retries=3, stall_budget_s=1.5, **_fast())
+    took = time.monotonic() - started
+    # Without the budget: 4 tries of ~0.4 s for each file, two at a time (> 4.8 s).
+    assert took < 4.0, took
+    message = str(info.value)
+    assert message.startswith(f"{server.url} stayed too slow for 1.5 s"), message
+    assert "run the same command again to resume" in message
+    for path in info.value.failures:
+        assert f"{path}: {path}:" not in message
+        assert message.count(f"{path}:") <= 1
+    kept = [p for p in to.rglob("*.part") if p.stat().st_size > 0]
+    assert kept, "the bytes received are kept for the next run"
+    for e in manifest.files:
+        del server.trickle[e.path]
+    report = _quick(server.url, to, **_fast())
+    assert report.manifest_written and report.resumed >= len(kept)
+    _assert_identical(root, to, manifest.files)
+
+
+def test_a_second_download_into_one_folder_is_refused(serve, corpus, tmp_path, capsys):
+    root, manifest = corpus
+    server = serve(root)
+    to = tmp_path / "copy"
+    in_use = r"in use by PID \d+ \(datagen download\)"
+    with held(to, "datagen download"), pytest.raises(FolderInUseError, match=in_use):
+        _quick(server.url, to)
+    assert not (to / MANIFEST_NAME).exists()
+    assert _quick(server.url, to).manifest_written
