@@ -34,6 +34,11 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last.pt"
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start over in a run folder that holds a run (its checkpoints and metrics go)",
+    )
     p.add_argument("--gamma", type=float, default=None, help="margin γ of the STL hinge")
     p.add_argument("--stl-k", type=float, default=None, help="smooth robustness sharpness k")
     p.add_argument("--image-size", type=_image_size, default=None, help="views resized to HxW")
@@ -97,6 +102,7 @@ def run_train(args: argparse.Namespace) -> int:
         run_dir=args.out,
         device=args.device,
         resume=args.resume,
+        overwrite=args.overwrite,
         progress=not args.quiet,
         skip_unreadable=args.skip_unreadable,
     )

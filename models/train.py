@@ -42,6 +42,7 @@ from models.losses import LossOutput, composite_loss, schedule
 from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
 from schemas.errors import WarehouseSTLError
+from schemas.locks import folder_lock
 from schemas.manifest import write_atomic
 
 METRIC_FIELDS = (
@@ -263,6 +264,7 @@ class Trainer:
         device: str | torch.device = "cpu",
         resume: bool = False,
         progress: bool = True,
+        overwrite: bool = False,
     ) -> None:
         if model_name not in MODEL_NAMES:
             raise TrainingError(f"unknown model {model_name!r}; choose one of {MODEL_NAMES}")
@@ -312,6 +314,7 @@ class Trainer:
         self.best_step = 0
         self.rng_state: dict[str, Any] | None = None
         self._state = state
+        self.resume, self.overwrite = resume, overwrite
 
     # -- checkpoint state ---------------------------------------------------------------------
 
@@ -354,6 +357,30 @@ class Trainer:
             stop_at: stop after this many steps with ``last.pt`` saved, as an interrupted run
                 would (``resume`` continues it); the schedules still span the whole run.
         """
+        if self.rank != 0:
+            return self._fit(train_data, val_data, stop_at)
+        with folder_lock(self.run_dir, "smsp train"):
+            self._check_run_folder()
+            return self._fit(train_data, val_data, stop_at)
+
+    def _check_run_folder(self) -> None:
+        """Refuse a folder that holds another run unless ``resume`` or ``overwrite``; with
+        ``overwrite``, remove that run's checkpoints and metrics first."""
+        files = [self.ckpt_dir / "last.pt", self.ckpt_dir / "best.pt", self.run_dir / "metrics.csv"]
+        found = [p for p in files if p.is_file() and p.stat().st_size > 0]
+        if not found or self.resume:
+            return
+        if not self.overwrite:
+            raise TrainingError(
+                f"{self.run_dir} holds a run ({', '.join(p.name for p in found)}); pass "
+                "--resume to continue it or --overwrite to start it over, or choose another --out"
+            )
+        for path in files:
+            path.unlink(missing_ok=True)
+
+    def _fit(
+        self, train_data: Dataset, val_data: Dataset | None, stop_at: int | None
+    ) -> TrainResult:
         t = self.cfg.train
         n = len(train_data)  # type: ignore[arg-type]
         per_step = t.batch_size * self.world
@@ -642,13 +669,16 @@ def train(
     resume: bool = False,
     progress: bool = True,
     skip_unreadable: bool = False,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train ``model_name`` on the corpus at ``data_dir`` (its ``train`` and ``val`` splits).
 
     Every episode's summary is checked first: an unreadable one (truncated, empty, foreign)
     is a :class:`TrainingError` before any step, or with ``skip_unreadable`` left out and
     counted in ``TrainResult.skipped``; so is damage found later, while training, in this
-    process (``DataLoader`` workers warn about what they skip).
+    process (``DataLoader`` workers warn about what they skip). The run folder is locked for
+    the run; one that holds a run needs ``resume`` (continue it) or ``overwrite`` (start
+    over).
     """
     cfg = get_config(config) if isinstance(config, str) else config
     root = Path(data_dir)
@@ -665,7 +695,9 @@ def train(
     if val_data is not None:
         skipped += check_readable(val_data, "val", skip_unreadable)
     out = Path(run_dir) if run_dir is not None else Path("runs") / f"{model_name}-{cfg.name}"
-    trainer = Trainer(model_name, cfg, out, device=device, resume=resume, progress=progress)
+    trainer = Trainer(
+        model_name, cfg, out, device=device, resume=resume, progress=progress, overwrite=overwrite
+    )
     result = trainer.fit(train_data, val_data)
     found = len(train_data.skipped) + (len(val_data.skipped) if val_data is not None else 0)
     result.skipped = skipped + found

@@ -14,11 +14,12 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from schemas.errors import WarehouseSTLError
+from schemas.errors import DiskFullError, WarehouseSTLError, is_disk_full
 
 __all__ = [
     "EXIT_ERROR",
     "EXIT_INTERRUPTED",
+    "MAX_MESSAGE_CHARS",
     "USER_ERRORS",
     "ArgumentParser",
     "HelpFormatter",
@@ -78,18 +79,43 @@ def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)
 
 
+#: The longest message :func:`one_line` prints before it cuts it short.
+MAX_MESSAGE_CHARS = 600
+
+
 def one_line(exc: BaseException) -> str:
     """The message of ``exc`` on one line.
 
-    An error re-raised from a worker process holds the worker's traceback; its last line
-    is the error itself, printed without the exception's class name.
+    An error re-raised from a worker process holds the worker's traceback: the error is the
+    last line that names an exception, printed without the exception's class name. Any
+    other message of several lines (a library's error quoted after the file it concerns) is
+    joined into one, so that its first line, which says what failed, is kept.
     """
-    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    text = str(exc).strip()
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if not lines:
         return type(exc).__name__
     if len(lines) == 1:
-        return lines[0]
-    return _EXCEPTION_PREFIX.sub("", lines[-1])
+        line = lines[0]
+    elif "Traceback (most recent call last):" in text:
+        named = [ln for ln in lines if _EXCEPTION_PREFIX.match(ln)]
+        line = _EXCEPTION_PREFIX.sub("", named[-1] if named else lines[-1])
+    else:
+        line = " ".join(lines)
+    if len(line) > MAX_MESSAGE_CHARS:
+        line = line[: MAX_MESSAGE_CHARS - 1].rstrip() + "…"
+    return line
+
+
+def _disk_full_message(exc: BaseException) -> str:
+    if isinstance(exc, DiskFullError):
+        return one_line(exc)
+    name = getattr(exc, "filename", None)
+    where = f"{name}: " if name else ""
+    return (
+        f"{where}no space left on the device (or in the quota) written to; free some space "
+        f"there or write elsewhere ({one_line(exc)})"
+    )
 
 
 def run_command(
@@ -103,7 +129,8 @@ def run_command(
 
     Returns ``run``'s exit code, :data:`EXIT_ERROR` after a project error
     (:class:`~schemas.errors.WarehouseSTLError`) or an OS error on a user's path, and
-    :data:`EXIT_INTERRUPTED` after Ctrl-C. Any other exception is a bug and propagates with
+    :data:`EXIT_INTERRUPTED` after Ctrl-C; a full disk or quota (``ENOSPC``, ``EDQUOT``,
+    whatever library met it) is a user error too. Any other exception is a bug and propagates with
     its traceback, unless ``user_errors`` (a further test) accepts it.
     """
     try:
@@ -112,6 +139,9 @@ def run_command(
         print(f"{prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:
+        if is_disk_full(exc):
+            print(f"{prog}: error: {_disk_full_message(exc)}", file=sys.stderr)
+            return EXIT_ERROR
         if not isinstance(exc, USER_ERRORS) and not (user_errors and user_errors(exc)):
             raise
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from schemas.errors import WarehouseSTLError
+from schemas.errors import DiskFullError, WarehouseSTLError, is_disk_full
 from schemas.splits import SPLIT_NAMES
 
 MANIFEST_NAME = "manifest.json"
@@ -297,8 +297,13 @@ def write_atomic_with(path: str | os.PathLike[str], write: Callable[[str], objec
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; follow the umask like open()
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, Exception) and is_disk_full(exc):
+            raise DiskFullError(
+                f"{target}: no space left on its device (or in the quota); free some space "
+                "there or write elsewhere — the previous file, if any, is kept"
+            ) from exc
         raise
     sync_folder(target.parent)
 

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 
 import pytest
+import small_disk
 import torch
+from lock_holder import held
 from test_model import make_batch, make_items, small_config
 
 from models.checkpoint import (
@@ -24,6 +27,7 @@ from models.curves import plot_learning_curves, validation_curve
 from models.losses import composite_loss
 from models.smsp import build_model
 from models.train import Trainer, TrainingError, make_optimizer, train_step
+from schemas.locks import FolderInUseError
 
 torch.set_num_threads(1)
 
@@ -346,3 +350,90 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
     assert [int(r["step"]) for r in rows if r["split"] == "train"][-1] == 2
     assert any(r["split"] == "val" for r in rows)
     assert load_checkpoint(run_dir / "checkpoints" / "last.pt")["step"] == 2
+
+
+def test_a_folder_holding_a_run_needs_resume_or_overwrite(real_corpus, tmp_path, capsys):
+    """Training without --resume into a finished run overwrote its checkpoints and appended
+    to its metrics.csv (steps 40 → 1)."""
+    run = tmp_path / "run"
+
+    def argv(steps: int, *more: str) -> list[str]:
+        base = ["train", "--data", str(real_corpus), "--out", str(run), "--max-steps"]
+        return [*base, str(steps), "--batch-size", "1", "--quiet", *more]
+
+    assert main(argv(2)) == 0
+    capsys.readouterr()
+    metrics = (run / "metrics.csv").read_bytes()
+    best = (run / "checkpoints" / "best.pt").read_bytes()
+    assert main(argv(1)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "holds a run" in err and "--overwrite" in err, err
+    assert (run / "metrics.csv").read_bytes() == metrics
+    assert (run / "checkpoints" / "best.pt").read_bytes() == best
+    assert main(argv(1, "--overwrite")) == 0
+    steps = [int(r["step"]) for r in _rows(run / "metrics.csv") if r["split"] == "train"]
+    assert steps == [1]
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 1
+
+
+def test_a_second_trainer_into_one_folder_is_refused(tmp_path):
+    items = make_items(4, seed=5)
+    with held(tmp_path / "run", "smsp train") as pid:
+        trainer = Trainer("smsp", _config(max_steps=1), tmp_path / "run", progress=False)
+        with pytest.raises(FolderInUseError, match=rf"in use by PID {pid} \(smsp train\)"):
+            trainer.fit(items)
+    assert not (tmp_path / "run" / "metrics.csv").exists()
+
+
+def test_a_bit_flipped_checkpoint_is_refused(tmp_path):
+    """A flipped bit in best.pt loaded and evaluated silently."""
+    path = tmp_path / "best.pt"
+    save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "w": torch.arange(64.0)})
+    assert torch.equal(load_checkpoint(path)["w"], torch.arange(64.0))
+    raw = bytearray(path.read_bytes())
+    at = raw.find(torch.arange(64.0).numpy().tobytes()[8:16])  # inside the tensor's bytes
+    assert at > 0
+    raw[at] ^= 0x10
+    path.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="damaged"):
+        load_checkpoint(path)
+
+
+_FULL_DISK_RUN = """
+import json, sys, torch
+sys.path.insert(0, {tests!r}); sys.path.insert(0, {models!r})
+from pathlib import Path
+from test_model import make_items
+from test_train import _config
+from models.checkpoint import load_checkpoint
+from models.train import Trainer
+from schemas.cli import run_command
+run = Path({mount!r}) / "run"
+items = make_items(4, seed=5)
+Trainer("smsp", _config(max_steps=4), run, progress=False).fit(items, stop_at=1)
+with open(Path({mount!r}) / "filler", "wb") as fh:
+    try:
+        while True:
+            fh.write(b"\\0" * (1 << 16)); fh.flush()
+    except OSError:
+        pass
+resumed = Trainer("smsp", _config(max_steps=4), run, resume=True, progress=False)
+code = run_command("smsp train", lambda _: resumed.fit(items), None)
+print(json.dumps({{"code": code, "step": load_checkpoint(run / "checkpoints" / "last.pt")["step"],
+                  "tmp": sorted(p.name for p in run.rglob("*.tmp"))}}))
+"""
+
+
+def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
+    """On a full disk, torch's 'unexpected pos' traceback ended the run with no last.pt."""
+    small_disk.require()
+    here = Path(__file__).resolve().parent
+    script = _FULL_DISK_RUN.format(
+        tests=str(here.parent), models=str(here), mount=str(tmp_path / "disk")
+    )
+    result = small_disk.run(tmp_path / "disk", "24m", script)
+    assert result.returncode == 0, result.stderr[-2000:]
+    outcome = json.loads(result.stdout.strip().splitlines()[-1])
+    assert outcome == {"code": 2, "step": 1, "tmp": []}, result.stderr[-2000:]
+    err = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(err) == 1 and "no space left" in err[0] and "Traceback" not in result.stderr
