@@ -91,7 +91,7 @@ def one_line(exc: BaseException) -> str:
     other message of several lines (a library's error quoted after the file it concerns) is
     joined into one, so that its first line, which says what failed, is kept.
     """
-    text = str(exc).strip()
+    text = "".join(c if c.isprintable() or c in "\n\t" else "?" for c in str(exc)).strip()
     lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     if not lines:
         return type(exc).__name__

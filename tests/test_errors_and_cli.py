@@ -16,7 +16,7 @@ import models
 import schemas
 from datagen import cli as datagen_cli
 from models import cli as smsp_cli
-from schemas.cli import EXIT_ERROR, EXIT_INTERRUPTED, one_line
+from schemas.cli import EXIT_ERROR, EXIT_INTERRUPTED, MAX_MESSAGE_CHARS, one_line
 from schemas.errors import ConfigError, WarehouseSTLError
 
 
@@ -214,3 +214,33 @@ def test_the_download_module_reports_a_missing_source_in_one_line(tmp_path, caps
 
     assert main([str(tmp_path / "absent"), "--to", str(Path(tmp_path) / "to")]) == EXIT_ERROR
     _one_error_line(capsys.readouterr().err, "download: error: ")
+
+
+def test_a_multi_line_message_keeps_what_failed():
+    """A garbage .parquet printed only 'smsp eval: error: )': the last line of pyarrow's
+    message, quoted inside the project's."""
+    exc = ValueError(
+        "p.parquet: not a readable Parquet file (Could not open Parquet input source "
+        "'p.parquet': Couldn't deserialize thrift: don't know what type: \x0e\n)"
+    )
+    line = one_line(exc)
+    assert line.startswith("p.parquet: not a readable Parquet file (Could not open")
+    assert line.endswith(")") and "\n" not in line and "\x0e" not in line
+    assert len(one_line(ValueError("x" * 5000))) <= MAX_MESSAGE_CHARS
+
+
+def test_a_full_disk_is_a_one_line_user_error(tmp_path, capsys):
+    """ENOSPC from any library is the user's to fix, not a traceback."""
+    import errno
+
+    from schemas.cli import run_command
+
+    def full(_args: object) -> int:
+        try:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        except OSError as exc:
+            raise RuntimeError("unexpected pos 4096 vs 0") from exc
+
+    assert run_command("datagen build", full, None) == EXIT_ERROR  # type: ignore[arg-type]
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "no space left" in err and "free some space" in err

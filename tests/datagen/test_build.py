@@ -14,6 +14,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import small_disk
 
 from datagen.build import BuildConfig, BuildError, BuildReport, Executor, build, build_lock
 from datagen.verify import verify_corpus
@@ -388,3 +389,20 @@ def test_every_episode_records_the_build(kit, corpus: Path) -> None:
     assert {c.width for c in episode.cameras} == {kit.tiny["width"]}
     assert sorted({f.t for f in episode.stream}) == [40, 80]
     assert episode.certificate.robustness >= 0.1 and episode.certificate.collision_free
+
+
+def test_a_full_disk_ends_the_build_in_one_line(kit, tmp_path: Path) -> None:
+    """On a 200 kB disk the episode writer's OSError 28 came out as a traceback."""
+    small_disk.require()
+    disk = tmp_path / "disk"
+    argv = ["build", "--split", "train", "--episodes", "2", "--out", str(disk / "c")]
+    argv += ["--seed", str(kit.seed), "--quiet", "--workers", "1", *kit.tiny_args]
+    script = (
+        "import subprocess, sys\n"
+        f"r = subprocess.run([sys.executable, '-m', 'datagen.cli', *{argv!r}])\n"
+        "sys.exit(r.returncode)\n"
+    )
+    result = small_disk.run(disk, "200k", script)
+    assert result.returncode == 2, result.stderr[-2000:]
+    lines = kit.error_lines(result.stderr)
+    assert len(lines) == 1 and "no space left" in lines[0], result.stderr[-2000:]
