@@ -379,6 +379,7 @@ def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> P
     """
     from datagen.viewers import VIEWER_FILES
     from schemas.episode import read_metadata
+    from schemas.episode_names import EpisodeNameError, parse_episode_name
 
     entries: list[FileEntry] = []
     for split in SPLIT_NAMES:
@@ -386,7 +387,10 @@ def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> P
         if not folder.is_dir():
             continue
         for path in sorted(folder.glob(f"{split}_*.mcap")):
-            index = int(path.stem.rsplit("_", 1)[1])
+            try:
+                _, index = parse_episode_name(path.name, split)
+            except EpisodeNameError:
+                continue  # a copy or an odd name: no episode; verify reports it as unlisted
             meta = read_metadata(path)
             if meta.get("config_hash") != config.config_hash:
                 raise BuildError(f"{path} was built with another config; use a fresh --out")

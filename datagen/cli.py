@@ -191,6 +191,12 @@ def add_verify_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
     p = sub.add_parser("verify", help="check a corpus: files, episodes, certificates, splits")
     p.add_argument("dir", help="corpus folder")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument(
+        "--fix",
+        action="store_true",
+        help="first delete the files the manifest does not list (temporary files of an "
+        "interrupted write, stale shards, copies, odd names), then verify",
+    )
     add_quiet_argument(p)
     p.set_defaults(run=run_verify)
     return p
@@ -200,7 +206,7 @@ def run_verify(args: argparse.Namespace) -> int:
     """Print the verification report; exit 1 when the corpus has a problem."""
     from datagen.verify import verify_corpus
 
-    report = verify_corpus(args.dir, workers=args.workers, progress=not args.quiet)
+    report = verify_corpus(args.dir, workers=args.workers, progress=not args.quiet, fix=args.fix)
     print(report.format())
     return 0 if report.ok else 1
 

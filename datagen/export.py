@@ -490,8 +490,10 @@ def read_source(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise ExportError(f"{path}: no {SOURCE_KEY!r} record in its Parquet metadata")
     try:
         data = json.loads(raw)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record: {exc}") from None
+    except RecursionError:
+        raise ExportError(f"{path}: its {SOURCE_KEY!r} record nests too deeply") from None
     if not isinstance(data, dict):
         raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record")
     return data

@@ -23,6 +23,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import re
 from collections import Counter, defaultdict
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -30,10 +32,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from datagen.croissant import CROISSANT_NAME
-from datagen.export import DATA_DIR, episodes_digest, is_episode, iter_shards, read_source
+from datagen.export import episodes_digest, is_episode, read_source
 from datagen.parquet_columns import parse_shard_name, shard_entries
-from datagen.viewers import VIEWER_FILES
+from schemas.episode_names import EpisodeNameError, parse_episode_path
+from schemas.locks import LOCK_NAMES, folder_lock
 from schemas.manifest import (
+    MANIFEST_NAME,
     FileEntry,
     Manifest,
     ManifestError,
@@ -72,6 +76,7 @@ class VerifyReport:
     notes: list[str] = field(default_factory=list)  # what could not be checked, and why
     files_checked: int = 0
     episodes_decoded: int = 0
+    removed: list[str] = field(default_factory=list)  # unlisted files deleted by ``fix``
     counts: dict[str, Counter[str]] = field(default_factory=dict)  # split -> subset -> n
 
     @property
@@ -84,7 +89,8 @@ class VerifyReport:
             f"{self.root}: {self.files_checked} files, {self.episodes_decoded} episodes decoded, "
             f"{len(self.problems)} problem(s)"
         )
-        lines = [head, *(f"  note: {n}" for n in self.notes)]
+        lines = [head, *(f"  removed (not in the manifest): {r}" for r in self.removed)]
+        lines += [f"  note: {n}" for n in self.notes]
         return "\n".join([*lines, *(f"  - {p}" for p in self.problems)])
 
 
@@ -178,6 +184,42 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     return summary
 
 
+#: Files a corpus folder holds beside those its manifest lists: the manifest, the lock of
+#: :mod:`schemas.locks`, and the dataset card ``datagen publish`` sends along.
+UNLISTED_ALLOWED = frozenset({MANIFEST_NAME, "DATASET_CARD.md", *LOCK_NAMES})
+_TEMP = re.compile(r"^(?:.*/)?\.[^/]+\.tmp$")
+
+
+def _is_shard_path(path: str) -> bool:
+    return parse_shard_name(path.rsplit("/", 1)[-1]) is not None
+
+
+def unlisted_files(root: Path, listed: set[str]) -> Iterator[str]:
+    """Every file (or link) under ``root`` that ``listed`` does not name, as a relative
+    POSIX path, in sorted order within each folder: temporary files, stale shards, copies
+    and odd names alike. Links to folders are reported, never followed."""
+    for dirpath, dirnames, filenames in os.walk(root):
+        folder = Path(dirpath)
+        dirnames.sort()
+        linked = [d for d in dirnames if (folder / d).is_symlink()]
+        for name in sorted([*filenames, *linked]):
+            rel = (folder / name).relative_to(root).as_posix()
+            if rel not in listed and rel not in UNLISTED_ALLOWED:
+                yield rel
+
+
+def remove_unlisted(root: str | Path) -> list[str]:
+    """Delete what :func:`unlisted_files` finds in the corpus at ``root`` (under its lock),
+    links as links; returns the relative paths removed."""
+    base = Path(root)
+    with folder_lock(base, "datagen verify --fix"):
+        listed = {e.path for e in load_manifest(base).files}
+        removed = list(unlisted_files(base, listed))
+        for rel in removed:
+            (base / rel).unlink()
+    return removed
+
+
 def _files_problems(root: Path, workers: int, notes: list[str]) -> tuple[list[str], list[str], int]:
     """Manifest-level problems, the episode paths to decode, and the files checked; what
     could not be checked goes to ``notes``."""
@@ -190,6 +232,15 @@ def _files_problems(root: Path, workers: int, notes: list[str]) -> tuple[list[st
     present: list[str] = []
     for entry in manifest.files:
         listed.add(entry.path)
+        if entry.path.endswith(".mcap") or (entry.split and not _is_shard_path(entry.path)):
+            try:
+                split, _ = parse_episode_path(entry.path)
+            except EpisodeNameError as exc:
+                problems.append(f"{entry.path}: listed as an episode, but {exc}")
+                continue
+            if entry.split != split:
+                problems.append(f"{entry.path}: listed as a file of split {entry.split!r}")
+                continue
         _, problem = entry_problem(root, entry)
         if problem:
             problems.append(problem)
@@ -201,12 +252,13 @@ def _files_problems(root: Path, workers: int, notes: list[str]) -> tuple[list[st
         digest = by_path.get(entry.path)
         if digest is not None and digest != entry.sha256:
             problems.append(f"{entry.path}: sha256 differs from the manifest (file changed)")
-    on_disk = [name for name in (*VIEWER_FILES, CROISSANT_NAME) if (root / name).is_file()]
-    for split in SPLIT_NAMES:
-        if (root / split).is_dir():
-            on_disk += [f"{split}/{path.name}" for path in sorted((root / split).glob("*.mcap"))]
-    on_disk += [f"{DATA_DIR}/{path.name}" for path in iter_shards(root / DATA_DIR)]
-    problems += [f"{rel}: on disk but not in the manifest" for rel in on_disk if rel not in listed]
+    unlisted = 0
+    for rel in unlisted_files(root, listed):
+        why = " (a temporary file of an interrupted write)" if _TEMP.match(rel) else ""
+        problems.append(f"{rel}: on disk but not in the manifest{why}")
+        unlisted += 1
+    if unlisted:
+        notes.append(f"datagen verify --fix deletes the {unlisted} file(s) the manifest omits")
     problems += _export_problems(root, manifest, set(present), notes)
     episodes = [p for p in present if p.endswith(".mcap")]
     return problems, episodes, len(manifest.files)
@@ -278,6 +330,8 @@ def _croissant_problems(root: Path, manifest: Manifest, shards: list[FileEntry])
         }
     except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, KeyError, TypeError):
         return [f"{CROISSANT_NAME}: not a Croissant description written by datagen export"]
+    except RecursionError:
+        return [f"{CROISSANT_NAME}: its JSON nests too deeply to be a Croissant description"]
     here = {e.split for e in manifest.files if e.split}
     # A download of some splits lists only their shards: the others are described, not here.
     unlisted = {
@@ -313,16 +367,19 @@ def _cross_checks(summaries: Iterable[EpisodeSummary], report: VerifyReport) -> 
         by_layout[s.layout_id].append(s)
         layouts[s.split].add(s.layout_id)
         formulas[s.split].add(s.formula)
-        indices[s.split].append(int(Path(s.path).stem.rsplit("_", 1)[1]))
+        indices[s.split].append(parse_episode_path(s.path)[1])
         report.counts.setdefault(s.split, Counter())[s.subset] += 1
     _same_geometry(by_layout, report)
     _split_rules(layouts, formulas, report)
     for split, idx in indices.items():
-        missing = sorted(set(range(max(idx) + 1)) - set(idx))
-        if missing:
+        # Counted from the sorted indices: a name's index sizes no allocation.
+        have = sorted(set(idx))
+        n_missing = have[-1] + 1 - len(have)
+        if n_missing:
+            first = next((i for i, v in enumerate(have) if v != i), len(have))
             report.problems.append(
-                f"split {split} is incomplete: {len(missing)} missing index(es), first "
-                f"{split}_{missing[0]:06d}"
+                f"split {split} is incomplete: {n_missing} missing index(es), first "
+                f"{split}_{first:06d}"
             )
         counts = report.counts[split]
         if len(idx) >= 5 and (max(counts.values()) - min(counts.values()) > 1 or len(counts) < 5):
@@ -378,14 +435,30 @@ def _split_rules(
             )
 
 
-def verify_corpus(root: str | Path, *, workers: int = 1, progress: bool = False) -> VerifyReport:
+def verify_corpus(
+    root: str | Path, *, workers: int = 1, progress: bool = False, fix: bool = False
+) -> VerifyReport:
     """Verify a corpus folder; the report lists every problem found.
+
+    The folder is read under a reader's lock (:func:`schemas.locks.folder_lock`): while a
+    build, export or publish writes into it, verify refuses instead of checking a folder in
+    the middle of a change. With ``fix``, the files the manifest does not list (temporary
+    files, stale shards, copies, odd names) are deleted first (:func:`remove_unlisted`) and
+    listed in :attr:`VerifyReport.removed`.
 
     Raises ``FileNotFoundError`` when ``root`` is not a folder (there is no corpus to report on).
     """
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(f"no corpus folder at {root}")
+    removed = remove_unlisted(root) if fix and (root / MANIFEST_NAME).is_file() else []
+    with folder_lock(root, "datagen verify", shared=True):
+        report = _verify_locked(root, workers, progress)
+    report.removed = removed
+    return report
+
+
+def _verify_locked(root: Path, workers: int, progress: bool) -> VerifyReport:
     report = VerifyReport(root=root)
     file_problems, episodes, report.files_checked = _files_problems(root, workers, report.notes)
     report.problems.extend(file_problems)

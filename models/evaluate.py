@@ -432,8 +432,10 @@ def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:
         data = json.loads(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise EvalError(f"no results file at {p}") from None
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise EvalError(f"{p} is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise EvalError(f"{p}: its JSON nests too deeply to be a results.json") from None
     if not isinstance(data, dict) or "format" not in data:
         raise EvalError(f"{p} is not a results.json of smsp eval")
     if data["format"] != RESULTS_FORMAT:

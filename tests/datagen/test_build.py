@@ -406,3 +406,17 @@ def test_a_full_disk_ends_the_build_in_one_line(kit, tmp_path: Path) -> None:
     assert result.returncode == 2, result.stderr[-2000:]
     lines = kit.error_lines(result.stderr)
     assert len(lines) == 1 and "no space left" in lines[0], result.stderr[-2000:]
+
+
+def test_a_copy_in_a_split_folder_is_left_out_of_the_manifest(kit, corpus_copy: Path) -> None:
+    """'train/train_000000 (copy).mcap' made the build trace back after building, with no
+    manifest written."""
+    copy = corpus_copy / "train" / "train_000000 (copy).mcap"
+    shutil.copy(corpus_copy / "train" / "train_000000.mcap", copy)
+    (corpus_copy / MANIFEST_NAME).unlink()
+    report = build(kit.config(corpus_copy))
+    assert report.manifest is not None and report.built == 0
+    listed = {e.path for e in load_manifest(corpus_copy).files}
+    assert "train/train_000000.mcap" in listed and not any("copy" in p for p in listed)
+    problems = verify_corpus(corpus_copy).problems
+    assert problems == ["train/train_000000 (copy).mcap: on disk but not in the manifest"]

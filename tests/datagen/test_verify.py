@@ -13,12 +13,20 @@ from pathlib import Path
 import fuzz_kit
 import numpy as np
 import pytest
+from lock_holder import held
 
+from datagen.croissant import CROISSANT_NAME
 from datagen.publish import PublishError, publish
 from datagen.verify import verify_corpus
 from datagen.viewers import VIEWER_FILES
 from schemas.episode import read_episode, write_episode
-from schemas.manifest import MANIFEST_NAME
+from schemas.manifest import (
+    MANIFEST_NAME,
+    FileEntry,
+    load_manifest,
+    save_manifest,
+    sha256_file,
+)
 from schemas.splits import SPLIT_NAMES
 
 TARGET = "train/train_000003.mcap"
@@ -295,3 +303,74 @@ def test_a_damaged_manifest_is_reported(corpus_copy: Path) -> None:
 def test_a_missing_folder_is_an_error(kit, tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="no corpus folder"):
         verify_corpus(tmp_path / "absent")
+
+
+@pytest.mark.parametrize(
+    "rel",
+    [
+        "extra.mcap",
+        "train/foo.mcap",
+        "train/train_abc.mcap",
+        "train/train_99999999999.mcap",
+        "train/test_000001.mcap",
+    ],
+)
+def test_a_listed_file_with_an_odd_name_is_one_problem(kit, corpus_copy: Path, rel: str) -> None:
+    """Each of these names once crashed verify (ValueError, IndexError), or built
+    set(range(max + 1)) from an 11-digit index."""
+    shutil.copy(corpus_copy / TARGET, corpus_copy / rel)
+    manifest = load_manifest(corpus_copy)
+    path = corpus_copy / rel
+    entry = FileEntry(rel, path.stat().st_size, sha256_file(path), "train", "single-F")
+    save_manifest(corpus_copy, replace(manifest, files=[*manifest.files, entry]))
+    report = verify_corpus(corpus_copy)
+    named = _problems_naming(report, rel)
+    assert len(named) == 1 and "listed as an episode, but" in named[0], report.format()
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES)
+    result = kit.cli("verify", str(corpus_copy), "--workers", "1", "--quiet")
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+
+
+def test_unlisted_files_are_reported_and_fix_removes_them(kit, corpus_copy: Path) -> None:
+    """kill -9 of a publish or a build left hidden .NAME.XXXX.tmp files that verify ignored,
+    and unlisted copies under any name but <split>_*.mcap went unseen."""
+    planted = [
+        "train/.train_000001.mcap.k2j3h4.tmp",
+        f".{MANIFEST_NAME}.a1b2c3.tmp",
+        "train/train_000000 (copy).mcap",
+        "val/notes.txt",
+        "data/train-00000-of-00009.parquet",
+    ]
+    for rel in planted:
+        (corpus_copy / rel).parent.mkdir(parents=True, exist_ok=True)
+        (corpus_copy / rel).write_bytes(b"stale")
+    (corpus_copy / "ood1" / "elsewhere").symlink_to(corpus_copy / "train")
+    report = verify_corpus(corpus_copy)
+    unlisted = sorted(p.split(":")[0] for p in report.problems if "not in the manifest" in p)
+    assert unlisted == sorted([*planted, "ood1/elsewhere"]), report.format()
+    assert any("interrupted write" in p for p in _problems_naming(report, planted[0]))
+    result = kit.cli("verify", str(corpus_copy), "--fix", "--workers", "1", "--quiet")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.stdout.count("removed (not in the manifest)") == len(planted) + 1
+    assert not any((corpus_copy / rel).exists() for rel in planted)
+    assert (corpus_copy / "train" / "train_000000.mcap").is_file()  # the link, not its target
+    assert verify_corpus(corpus_copy).ok
+
+
+def test_verify_refuses_a_corpus_a_writer_holds(kit, corpus_copy: Path) -> None:
+    with held(corpus_copy, "datagen build") as pid:
+        result = kit.cli("verify", str(corpus_copy), "--workers", "1", "--quiet")
+    lines = kit.error_lines(result.stderr)
+    assert result.returncode == 2 and len(lines) == 1, result.stderr
+    assert f"in use by PID {pid} (datagen build)" in lines[0]
+
+
+def test_a_croissant_nested_200000_deep_is_a_problem(kit, corpus_copy: Path) -> None:
+    """RecursionError in verify."""
+    path = corpus_copy / CROISSANT_NAME
+    path.write_text("[" * 200_000 + "]" * 200_000)
+    manifest = load_manifest(corpus_copy)
+    entry = FileEntry(CROISSANT_NAME, path.stat().st_size, sha256_file(path))
+    save_manifest(corpus_copy, replace(manifest, files=[*manifest.files, entry]))
+    report = verify_corpus(corpus_copy)
+    assert any("nests too deeply" in p for p in report.problems), report.format()
