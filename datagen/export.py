@@ -41,6 +41,7 @@ from datagen.parquet_columns import (
 )
 from schemas.cli import add_quiet_argument
 from schemas.episode import Episode, read_episode
+from schemas.episode_names import is_episode_path
 from schemas.errors import WarehouseSTLError
 from schemas.geometry import Shape
 from schemas.locks import folder_lock
@@ -212,8 +213,12 @@ def episodes_digest(entries: Iterable[FileEntry]) -> str:
 
 
 def is_episode(entry: FileEntry) -> bool:
-    """Whether a manifest entry is an episode file."""
-    return bool(entry.split) and entry.path.endswith(".mcap")
+    """Whether a manifest entry is an episode file: an episode name of its split."""
+    return (
+        bool(entry.split)
+        and is_episode_path(entry.path)
+        and entry.path.startswith(f"{entry.split}/")
+    )
 
 
 @dataclass(frozen=True)

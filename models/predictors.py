@@ -23,8 +23,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.episode_names import is_episode_path
 from schemas.errors import ConfigError, WarehouseSTLError
 from schemas.geometry import wrap_angle
+from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest, resolve_inside
 
 FloatArray = NDArray[np.float64]
 
@@ -34,10 +36,26 @@ class PredictorError(WarehouseSTLError, ValueError):
 
 
 def split_episode_files(root: str | os.PathLike[str], split: str) -> list[Path]:
-    """The episode files of ``root/split`` sorted by name (empty when there are none): the
-    order every evaluation scores them in."""
-    folder = Path(root) / split
-    return sorted(folder.glob("*.mcap")) if folder.is_dir() else []
+    """The episode files of ``split`` sorted by name (empty when there are none): the order
+    every evaluation scores them in.
+
+    A corpus with a ``manifest.json`` has the episodes it lists, each an episode name of the
+    split (:mod:`schemas.episode_names`) inside the corpus, and nothing else: unlisted copies
+    and files reached through a linked folder are not scored. A folder without a manifest
+    (episodes gathered by hand) has the files of ``root/split`` with episode names.
+    """
+    base = Path(root)
+    if (base / MANIFEST_NAME).is_file():
+        try:
+            manifest = load_manifest(base)
+            listed = [e.path for e in manifest.files if e.split == split]
+            return [resolve_inside(base, rel) for rel in sorted(listed) if is_episode_path(rel)]
+        except ManifestError as exc:
+            raise PredictorError(f"{base}: {exc}") from None
+    folder = base / split
+    if not folder.is_dir() or folder.is_symlink():
+        return []
+    return sorted(p for p in folder.glob("*.mcap") if is_episode_path(f"{split}/{p.name}"))
 
 
 @runtime_checkable
@@ -255,7 +273,7 @@ class RetrievalPredictor:
         weights: RetrievalWeights | None = None,
     ) -> None:
         folder = Path(data_root) / split
-        files = sorted(folder.glob("*.mcap")) if folder.is_dir() else []
+        files = split_episode_files(data_root, split)
         if not files:
             raise PredictorError(f"the retrieval predictor needs episode files in {folder}")
         self.checkpoint = str(folder)  # what it retrieves from

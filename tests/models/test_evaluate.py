@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 from pathlib import Path
 
 import cv2
@@ -38,6 +39,7 @@ from models.predictors import (
     formula_skeleton,
     make_predictor,
     relocate,
+    split_episode_files,
 )
 from models.stl_torch import smooth_max
 from models.tsp import TspConfig
@@ -45,6 +47,7 @@ from schemas import stl
 from schemas.certify import certify
 from schemas.episode import Camera, EncodedImage, Episode, read_episode, write_episode
 from schemas.geometry import Arena, Obstacle, ObstacleField, Region, wrap_angle
+from schemas.manifest import MANIFEST_NAME, FileEntry, Manifest, save_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS
 
 ARENA = Arena()
@@ -589,3 +592,25 @@ def test_retrieval_needs_a_train_split(corpus):
         make_predictor("retrieval", data_root=corpus)
     with pytest.raises(PredictorError, match="--data"):
         make_predictor("retrieval")
+
+
+def test_eval_scores_the_manifests_episodes_not_a_glob(corpus, tmp_path_factory):
+    """smsp eval scored every *.mcap of a split folder, unlisted copies and a linked folder
+    included (n = 13 for 10 listed)."""
+    listed = sorted((corpus / "test").glob("*.mcap"))[:4]
+    entries = [
+        FileEntry(f"test/{p.name}", p.stat().st_size, sha256_file(p), "test", "single-F")
+        for p in listed
+    ]
+    save_manifest(corpus, Manifest(generator_version="x", config={}, files=entries))
+    shutil.copy(listed[0], corpus / "test" / "test_000099.mcap")
+    shutil.copy(listed[0], corpus / "test" / "test_000000 (copy).mcap")
+    result = evaluate(ExpertPredictor(), corpus, splits=["test"], progress=False)
+    assert sorted(s.episode_id for s in result.scores) == sorted(p.stem for p in listed)
+    # Without a manifest: only episode names, and never through a linked split folder.
+    (corpus / MANIFEST_NAME).unlink()
+    elsewhere = tmp_path_factory.mktemp("elsewhere")
+    shutil.move(corpus / "ood1", elsewhere / "ood1")
+    (corpus / "ood1").symlink_to(elsewhere / "ood1")
+    assert len(split_episode_files(corpus, "test")) == 7  # six, and test_000099
+    assert split_episode_files(corpus, "ood1") == []
