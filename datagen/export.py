@@ -278,6 +278,7 @@ def _write_parquet(target: Path, table: Any) -> None:
             write_statistics=True,
             store_schema=True,
             write_page_index=False,
+            write_page_checksum=True,  # CRC-32 of every page: a flipped bit is an error on read
         ),
     )
 

@@ -31,6 +31,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from datagen.croissant import CROISSANT_NAME
 from datagen.export import episodes_digest, is_episode, read_source
 from datagen.parquet_columns import parse_shard_name, shard_entries
@@ -64,6 +66,7 @@ class EpisodeSummary:
     template_id: str = ""
     robustness: float = math.nan
     path_length: float = math.nan
+    row: dict[str, str] = field(default_factory=dict)  # field -> digest, as a shard row's
     problems: list[str] = field(default_factory=list)
 
 
@@ -92,6 +95,72 @@ class VerifyReport:
         lines = [head, *(f"  removed (not in the manifest): {r}" for r in self.removed)]
         lines += [f"  note: {n}" for n in self.notes]
         return "\n".join([*lines, *(f"  - {p}" for p in self.problems)])
+
+
+#: The columns of a shard row that verify compares with the row's episode file.
+ROW_FIELDS = ("episode_id", "split", "formula", "start_pose", "trajectory")
+#: Rows of a shard read at a time: the pass over the shards streams, whatever their size.
+_ROW_BATCH = 32
+
+
+def row_digests(
+    episode_id: str, split: str, formula: str, start_pose: object, trajectory: object
+) -> dict[str, str]:
+    """A digest per :data:`ROW_FIELDS` value, the numbers as float64: the same for an
+    episode file and for its row of a shard."""
+
+    def numbers(value: object) -> bytes:
+        return np.ascontiguousarray(np.asarray(value, dtype=np.float64)).tobytes()
+
+    values = {
+        "episode_id": str(episode_id).encode(),
+        "split": str(split).encode(),
+        "formula": str(formula).encode(),
+        "start_pose": numbers(start_pose),
+        "trajectory": numbers(trajectory),
+    }
+    return {k: hashlib.sha256(v).hexdigest() for k, v in values.items()}
+
+
+def _shard_row_problems(
+    root: Path, shards: list[FileEntry], rows: dict[str, dict[str, str]]
+) -> list[str]:
+    """Every row of every listed shard against the episode file it names (``rows``: digests
+    by episode path), read a few rows at a time with Parquet page checksums verified."""
+    import pyarrow.parquet as pq
+
+    problems: list[str] = []
+    for entry in shards:
+        path = root / entry.path
+        try:
+            reader = pq.ParquetFile(path, page_checksum_verification=True)
+            index = 0
+            for batch in reader.iter_batches(batch_size=_ROW_BATCH, columns=list(ROW_FIELDS)):
+                for row in batch.to_pylist():
+                    problem = _row_problem(entry, index, row, rows)
+                    if problem:
+                        problems.append(problem)
+                    index += 1
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            problems.append(f"{entry.path}: its rows cannot be read ({exc})")
+    return problems
+
+
+def _row_problem(
+    entry: FileEntry, index: int, row: dict[str, object], rows: dict[str, dict[str, str]]
+) -> str:
+    rel = f"{row.get('split')}/{row.get('episode_id')}.mcap"
+    want = rows.get(rel)
+    if want is None or row.get("split") != entry.split:
+        return f"{entry.path}: row {index} ({rel}) is no decoded episode of split {entry.split}"
+    got = row_digests(*(row.get(k) for k in ROW_FIELDS))  # type: ignore[arg-type]
+    differ = [k for k in ROW_FIELDS if got[k] != want[k]]
+    if differ:
+        return (
+            f"{entry.path}: row {index} ({rel}) differs from its episode file in "
+            f"{', '.join(differ)}; re-run datagen export"
+        )
+    return ""
 
 
 def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
@@ -160,6 +229,7 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
             f"{ep.layout_family!r}, geometry says {family!r}"
         )
     traj = ep.trajectory
+    summary.row = row_digests(ep.episode_id, ep.split, ep.formula, ep.start_pose, traj)
     cert = ep.certify(traj, formula)
     stored = ep.certificate
     summary.robustness = cert.robustness
@@ -477,7 +547,26 @@ def _verify_locked(root: Path, workers: int, progress: bool) -> VerifyReport:
         if summary.split:
             report.episodes_decoded += 1
     _cross_checks(summaries, report)
+    report.problems.extend(_rows_against_episodes(root, summaries, report.notes))
     return report
+
+
+def _rows_against_episodes(
+    root: Path, summaries: list[EpisodeSummary], notes: list[str]
+) -> list[str]:
+    try:
+        shards = shard_entries(load_manifest(root))
+    except ManifestError:
+        return []  # reported by the file checks
+    present = [e for e in shards if (root / e.path).is_file()]
+    if not present:
+        return []
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        return []  # noted by the export checks
+    rows = {s.path: s.row for s in summaries if s.row}
+    return _shard_row_problems(root, present, rows)
 
 
 def _check_one(args: tuple[str, str]) -> EpisodeSummary:

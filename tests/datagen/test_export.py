@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from lock_holder import held
@@ -239,3 +240,63 @@ def test_a_second_export_is_refused_and_the_first_ones_shards_stay_listed(small,
     assert (root / "manifest.json").read_bytes() == before
     assert not _shards(root / "data", "train")
     assert verify_corpus(root).ok
+
+
+def _relist(root: Path, rel: str) -> None:
+    """Make the manifest (and croissant.json) agree with the file ``rel`` as it is now."""
+    manifest = load_manifest(root)
+    path = root / rel
+    files = [
+        replace(e, bytes=path.stat().st_size, sha256=sha256_file(path)) if e.path == rel else e
+        for e in manifest.files
+    ]
+    save_manifest(root, replace(manifest, files=files))
+    main(["export", str(root), "--format", "croissant"])
+    croissant = root / CROISSANT_NAME
+    manifest = load_manifest(root)
+    files = [
+        replace(e, bytes=croissant.stat().st_size, sha256=sha256_file(croissant))
+        if e.path == CROISSANT_NAME
+        else e
+        for e in manifest.files
+    ]
+    save_manifest(root, replace(manifest, files=files))
+
+
+def test_verify_checks_every_shard_row_against_its_episode(exported, capsys):
+    """A shard whose row 0 trajectory moved 5 m, its metadata kept and the manifest
+    re-hashed, passed verify with 0 problems."""
+    rel = "data/" + shard_name("train", 0, 2)
+    table = pq.read_table(exported / rel)
+    moved = [[[x + 5.0, y, t] for x, y, t in table.column("trajectory")[0].as_py()]]
+    moved += table.column("trajectory").to_pylist()[1:]
+    index = table.schema.get_field_index("trajectory")
+    field = table.schema.field(index)
+    forged = table.set_column(index, field, pa.array(moved, type=field.type))
+    pq.write_table(forged.replace_schema_metadata(table.schema.metadata), exported / rel)
+    _relist(exported, rel)
+    capsys.readouterr()
+    problems = verify_corpus(exported).problems
+    assert problems == [
+        f"{rel}: row 0 (train/train_000000.mcap) differs from its episode file in trajectory; "
+        "re-run datagen export"
+    ], problems
+
+
+def test_shards_carry_page_checksums_and_a_flipped_bit_is_found(exported):
+    """One bit flip changed a trajectory by 7.26 m under datasets and pyarrow, no error."""
+    rel = "data/" + shard_name("test", 0, 2)
+    path = exported / rel
+    meta = pq.ParquetFile(path).metadata
+    column = meta.schema.to_arrow_schema().get_field_index("trajectory")
+    chunk = meta.row_group(0).column(column)
+    raw = bytearray(path.read_bytes())
+    start = chunk.dictionary_page_offset or chunk.data_page_offset
+    at = start + chunk.total_compressed_size - 16  # inside the last page's values
+    raw[at] ^= 0x04
+    path.write_bytes(bytes(raw))
+    with pytest.raises(OSError, match="(?i)checksum|CRC"):
+        pq.ParquetFile(path, page_checksum_verification=True).read()
+    _relist(exported, rel)
+    problems = verify_corpus(exported).problems
+    assert len(problems) == 1 and problems[0].startswith(f"{rel}: its rows cannot be read")
