@@ -23,9 +23,11 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
 import os
 import sys
 import zipfile
+import zlib
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -51,6 +53,12 @@ FloatArray = NDArray[np.float64]
 FORMATS: tuple[str, ...] = (".npz", ".parquet")
 #: Pose components per step.
 POSE_SIZE = 3
+#: Most poses (T + 1) of one predicted trajectory.
+MAX_POSES = 100_000
+#: Most bytes one ``.npy`` member may declare: :data:`MAX_POSES` float64 poses and a header.
+MAX_MEMBER_BYTES = MAX_POSES * POSE_SIZE * 8 + 4096
+#: Most members (episodes) of one ``.npz`` predictions file.
+MAX_MEMBERS = 1_000_000
 #: Names listed per kind of problem in an error.
 NAMED = 4
 _DTYPES = (np.float32, np.float64)
@@ -88,63 +96,172 @@ def _check_array(value: Any, what: str) -> str:
     return ""
 
 
-def _read_npz(path: Path) -> tuple[list[str], dict[str, Any], list[str]]:
-    """Names in file order, arrays by name, and the unreadable entries."""
+def _npz_members(path: Path) -> list[zipfile.ZipInfo]:
+    """The members of an ``.npz``, each checked from the archive's directory before any is
+    read: at most :data:`MAX_MEMBERS`, neither encrypted nor compressed other than stored or
+    deflated, and named in readable text."""
     try:
         with zipfile.ZipFile(path) as archive:
-            members = archive.namelist()
-    except (zipfile.BadZipFile, OSError) as exc:
+            infos = archive.infolist()
+    except (zipfile.BadZipFile, OSError, UnicodeDecodeError, ValueError) as exc:
         raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
-    names = [m.removesuffix(".npy") for m in members]
+    if len(infos) > MAX_MEMBERS:
+        raise PredictionsError(
+            f"{path}: {len(infos)} members, more than the {MAX_MEMBERS} a predictions file may hold"
+        )
+    for info in infos:
+        if info.flag_bits & 0x1:
+            raise PredictionsError(f"{path}: member {info.filename!r} is encrypted")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise PredictionsError(
+                f"{path}: member {info.filename!r} uses compression method "
+                f"{info.compress_type} (numpy.savez writes stored or deflated members)"
+            )
+    return infos
+
+
+def _read_member(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> np.ndarray:
+    """One ``.npy`` member, its declared size and header shape checked before its data are
+    read (a few KB of zeros may declare gigabytes)."""
+    if info.file_size > MAX_MEMBER_BYTES:
+        raise ValueError(
+            f"declares {info.file_size} bytes, more than the {MAX_MEMBER_BYTES} of "
+            f"{MAX_POSES} poses"
+        )
+    with archive.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        read_header = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, _, dtype = read_header(fh)
+    if (
+        len(shape) != 2
+        or shape[0] > MAX_POSES
+        or math.prod(shape) * dtype.itemsize > (MAX_MEMBER_BYTES)
+    ):
+        raise ValueError(f"shape {shape}, more than {MAX_POSES} poses of {POSE_SIZE}")
+    with archive.open(info) as fh:
+        return np.lib.format.read_array(fh, allow_pickle=False)
+
+
+def _read_npz(
+    path: Path, wanted: set[str] | None = None
+) -> tuple[list[str], dict[str, Any], list[str]]:
+    """Names in file order, arrays by name (those of ``wanted`` only, when given), and the
+    unreadable entries."""
+    infos = _npz_members(path)
+    names = [i.filename.removesuffix(".npy") for i in infos]
     arrays: dict[str, Any] = {}
     bad: list[str] = []
     try:
-        with np.load(path, allow_pickle=False) as data:
-            for name in dict.fromkeys(names):
+        with zipfile.ZipFile(path) as archive:
+            for info, name in zip(infos, names, strict=True):
+                if name in arrays or (wanted is not None and name not in wanted):
+                    continue
                 try:
-                    arrays[name] = data[name]
-                except (ValueError, OSError, KeyError, zipfile.BadZipFile) as exc:
-                    bad.append(f"{name} ({str(exc).splitlines()[0][:60]})")
-    except (ValueError, OSError, zipfile.BadZipFile) as exc:
+                    arrays[name] = _read_member(archive, info)
+                except (
+                    ValueError,
+                    OSError,
+                    EOFError,
+                    KeyError,
+                    RuntimeError,
+                    NotImplementedError,
+                    zipfile.BadZipFile,
+                    zlib.error,
+                ) as exc:
+                    text = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+                    bad.append(f"{name} ({text})")
+    except (zipfile.BadZipFile, OSError, UnicodeDecodeError) as exc:
         raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
     return names, arrays, bad
 
 
-def _read_parquet(path: Path) -> tuple[list[str], dict[str, Any], list[str]]:
+def _read_parquet(
+    path: Path, wanted: set[str] | None = None
+) -> tuple[list[str], dict[str, Any], list[str]]:
     try:
+        import pyarrow.compute as pc
         import pyarrow.parquet as pq
     except ImportError:
         raise PredictionsError(
             "reading .parquet predictions needs pyarrow: pip install 'warehouse-stl[export]'"
         ) from None
     try:
-        table = pq.read_table(path)
+        reader = pq.ParquetFile(path)
+        columns = set(reader.schema_arrow.names)
     except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
         raise PredictionsError(f"{path}: not a readable Parquet file ({exc})") from None
-    missing = {"episode_id", "poses"} - set(table.column_names)
+    missing = {"episode_id", "poses"} - columns
     if missing:
         raise PredictionsError(
             f"{path}: needs the columns episode_id and poses (missing {', '.join(sorted(missing))})"
         )
-    ids = table.column("episode_id").to_pylist()
-    if not all(isinstance(i, str) for i in ids):
-        raise PredictionsError(f"{path}: episode_id must be a string column without nulls")
+    meta = reader.metadata
+    for g in range(meta.num_row_groups):
+        group = meta.row_group(g)
+        size = sum(
+            group.column(c).total_uncompressed_size
+            for c in range(group.num_columns)
+            if group.column(c).path_in_schema.split(".")[0] == "poses"
+        )
+        if size > max(group.num_rows, 1) * MAX_MEMBER_BYTES:
+            raise PredictionsError(
+                f"{path}: row group {g} declares {size} bytes of poses for {group.num_rows} "
+                f"row(s), more than {MAX_POSES} poses a row"
+            )
+    ids: list[str] = []
     arrays: dict[str, Any] = {}
     bad: list[str] = []
-    for episode_id, poses in zip(ids, table.column("poses").to_pylist(), strict=True):
-        if episode_id in arrays:
-            continue
-        try:
-            value = np.array(poses, dtype=np.float64)
-        except (TypeError, ValueError):
-            bad.append(f"{episode_id} (poses are not a (T+1, 3) list of numbers)")
-            continue
-        arrays[episode_id] = value
+    try:
+        for g in range(meta.num_row_groups):
+            names = reader.read_row_group(g, columns=["episode_id"]).column("episode_id")
+            group_ids = names.to_pylist()
+            if not all(isinstance(i, str) for i in group_ids):
+                raise PredictionsError(f"{path}: episode_id must be a string column without nulls")
+            ids += group_ids
+            keep = [
+                i
+                for i, name in enumerate(group_ids)
+                if name not in arrays and (wanted is None or name in wanted)
+            ]
+            if not keep:
+                continue
+            poses = reader.read_row_group(g, columns=["poses"]).column("poses").take(keep)
+            lengths = pc.list_value_length(poses).to_pylist()
+            for i, n, value in zip(keep, lengths, poses, strict=True):
+                episode_id = group_ids[i]
+                if episode_id in arrays:
+                    continue
+                if n is not None and n > MAX_POSES:
+                    bad.append(f"{episode_id} ({n} poses, more than {MAX_POSES})")
+                    continue
+                try:
+                    arrays[episode_id] = np.array(value.as_py(), dtype=np.float64)
+                except (TypeError, ValueError):
+                    bad.append(f"{episode_id} (poses are not a (T+1, 3) list of numbers)")
+    except UnicodeDecodeError:
+        raise PredictionsError(f"{path}: episode_id holds text that is not UTF-8") from None
+    except (OSError, ValueError, TypeError) as exc:
+        raise PredictionsError(f"{path}: not a readable Parquet file ({exc})") from None
     return ids, arrays, bad
 
 
-def load_predictions(path: str | os.PathLike[str]) -> dict[str, FloatArray]:
+def load_predictions(
+    path: str | os.PathLike[str], episodes: Iterable[str] | None = None
+) -> dict[str, FloatArray]:
     """Read and check a predictions file: ``episode_id`` → poses ``[T+1, 3]`` (float64).
+
+    Args:
+        path: the ``.npz`` or ``.parquet`` file.
+        episodes: read only these episodes' trajectories (the others are listed by name, for
+            :meth:`PredictionsPredictor.check_coverage`, never decoded); all when None.
+
+    Every entry is checked from what the file declares before it is decoded: at most
+    :data:`MAX_MEMBERS` members, :data:`MAX_POSES` poses per trajectory (see
+    ``docs/format.md``).
 
     Raises:
         PredictionsError: the file is unreadable, or names an episode twice, or holds an
@@ -155,7 +272,8 @@ def load_predictions(path: str | os.PathLike[str]) -> dict[str, FloatArray]:
     kind = _format_of(file)
     if not file.is_file():
         raise PredictionsError(f"no predictions file at {file}")
-    names, arrays, bad = (_read_npz if kind == ".npz" else _read_parquet)(file)
+    wanted = None if episodes is None else set(episodes)
+    names, arrays, bad = (_read_npz if kind == ".npz" else _read_parquet)(file, wanted)
     duplicated = [n for n, k in Counter(names).items() if k > 1]
     bad += [p for n, a in arrays.items() if (p := _check_array(a, n))]
     problems = []
@@ -166,6 +284,18 @@ def load_predictions(path: str | os.PathLike[str]) -> dict[str, FloatArray]:
     if problems:
         raise PredictionsError(f"{file}: {'; '.join(problems)}")
     return {n: np.asarray(a, dtype=np.float64) for n, a in arrays.items()}
+
+
+def predictions_names(path: str | os.PathLike[str]) -> list[str]:
+    """The episode ids a predictions file names, in file order, none of its arrays read."""
+    file = Path(path)
+    kind = _format_of(file)
+    if not file.is_file():
+        raise PredictionsError(f"no predictions file at {file}")
+    if kind == ".npz":
+        return [i.filename.removesuffix(".npy") for i in _npz_members(file)]
+    names, _, _ = _read_parquet(file, set())
+    return names
 
 
 def _atomic(target: Path, write: Any) -> None:
@@ -224,7 +354,8 @@ class PredictionsPredictor:
     def __init__(self, path: str | os.PathLike[str], name: str | None = None) -> None:
         self.checkpoint = str(path)  # where the trajectories came from
         self.name = name or Path(path).stem
-        self.predictions = load_predictions(path)
+        self.names = set(predictions_names(path))  # what the file holds, nothing decoded
+        self.predictions: dict[str, FloatArray] = {}  # read by check_coverage: scored only
 
     def check_coverage(
         self, evaluated: Mapping[str, Sequence[Path]], in_splits: Iterable[str]
@@ -238,8 +369,11 @@ class PredictionsPredictor:
                 episodes past it may be in the file; they are not scored).
         """
         wanted = {p.stem: p for paths in evaluated.values() for p in paths}
-        missing = [i for i in wanted if i not in self.predictions]
-        extra = [i for i in self.predictions if i not in set(in_splits)]
+        missing = [i for i in wanted if i not in self.names]
+        extra = [i for i in self.names if i not in set(in_splits)]
+        # Only the scored episodes are decoded (and checked): an entry outside them,
+        # whatever it declares, costs nothing.
+        self.predictions = load_predictions(self.checkpoint, set(wanted) & self.names)
         wrong = []
         for episode_id, path in wanted.items():
             poses = self.predictions.get(episode_id)
@@ -265,6 +399,9 @@ class PredictionsPredictor:
 
     def predict(self, episodes: Sequence[Episode], paths: Sequence[Path]) -> FloatArray:
         """The file's poses of ``episodes``, ``[B, T+1, 3]``."""
+        needed = {ep.episode_id for ep in episodes} - set(self.predictions)
+        if needed:
+            self.predictions.update(load_predictions(self.checkpoint, needed & self.names))
         try:
             return np.stack([self.predictions[ep.episode_id] for ep in episodes])
         except KeyError as exc:

@@ -207,3 +207,83 @@ def test_a_predictions_file_scores_like_any_predictor(corpus, tmp_path):
     )
     with pytest.raises(EvalError):
         evaluate(PredictionsPredictor(path), corpus, ["nope"], progress=False)
+
+
+def _npy_header(shape: tuple[int, ...]) -> bytes:
+    out = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        out, {"descr": "<f8", "fortran_order": False, "shape": shape}
+    )
+    return out.getvalue()
+
+
+def _bomb(path: Path, name: str, shape: tuple[int, int], zeros: int) -> Path:
+    """An .npz whose member ``name`` declares ``shape`` and holds ``zeros`` zero bytes,
+    deflated (a few KB on disk)."""
+    archive = zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED)
+    with archive, archive.open(f"{name}.npy", "w", force_zip64=True) as fh:
+        fh.write(_npy_header(shape))
+        block = bytes(1 << 20)
+        for _ in range(zeros >> 20):
+            fh.write(block)
+    return path
+
+
+def test_a_member_declaring_gigabytes_is_refused_before_it_is_read(tmp_path):
+    """A 0.9 MB .npz took smsp eval to 1.3 GB, a header of (1e11, 3) to MemoryError."""
+    big = _bomb(tmp_path / "big.npz", "test_000000", (4_000_000, 3), 96 << 20)
+    assert big.stat().st_size < 1 << 20
+    with pytest.raises(PredictionsError, match="declares .* bytes, more than"):
+        load_predictions(big)
+    huge = _bomb(tmp_path / "huge.npz", "test_000000", (100_000_000_000, 3), 0)
+    with pytest.raises(PredictionsError, match=r"more than 100000 poses"):
+        load_predictions(huge)
+    # Only the episodes scored are read: the bomb under another id costs nothing.
+    with zipfile.ZipFile(big, "a", zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("test_000001.npy", _npy_header((81, 3)) + bytes(81 * 3 * 8))
+    assert set(load_predictions(big, ["test_000001"])) == {"test_000001"}
+
+
+@pytest.mark.parametrize("damage", ["encrypted", "method 98", "not utf-8"])
+def test_foreign_npz_members_are_one_line_errors(tmp_path, damage):
+    path = write_predictions(tmp_path / "p.npz", {"test_000000": np.zeros((81, 3))})
+    raw = bytearray(path.read_bytes())
+    central = raw.rfind(b"PK\x01\x02")
+    local = raw.find(b"PK\x03\x04")
+    if damage == "encrypted":
+        raw[central + 8] |= 0x01
+        raw[local + 6] |= 0x01
+    elif damage == "method 98":
+        raw[central + 10 : central + 12] = (98).to_bytes(2, "little")
+        raw[local + 8 : local + 10] = (98).to_bytes(2, "little")
+    else:
+        raw[central + 8 : central + 10] = (
+            int.from_bytes(raw[central + 8 : central + 10], "little") | 0x800
+        ).to_bytes(2, "little")
+        name_at = central + 46
+        raw[name_at] = 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(PredictionsError) as info:
+        load_predictions(path)
+    assert "\n" not in str(info.value)
+
+
+def test_parquet_rows_past_the_pose_limit_and_ids_not_utf8_are_refused(tmp_path):
+    """A 5.7 KB Parquet row of 5 M poses took smsp eval to 1.8 GB; ids that are not UTF-8
+    traced back."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    long = pa.array([[[0.0, 0.0, 0.0]] * 200_000], type=pa.list_(pa.list_(pa.float64())))
+    table = pa.table({"episode_id": ["test_000000"], "poses": long})
+    pq.write_table(table, tmp_path / "long.parquet", compression="zstd")
+    with pytest.raises(PredictionsError, match="more than 100000"):
+        load_predictions(tmp_path / "long.parquet")
+    data = b"\xff\xfe"
+    ids = pa.Array.from_buffers(
+        pa.string(), 1, [None, pa.py_buffer(np.array([0, 2], np.int32)), pa.py_buffer(data)]
+    )
+    poses = pa.array([[[0.0, 0.0, 0.0]] * 81], type=pa.list_(pa.list_(pa.float64())))
+    pq.write_table(pa.table({"episode_id": ids, "poses": poses}), tmp_path / "ids.parquet")
+    with pytest.raises(PredictionsError, match="not UTF-8"):
+        load_predictions(tmp_path / "ids.parquet")
