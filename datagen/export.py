@@ -22,6 +22,7 @@ files of their split (so a download of a split brings them) and ``croissant.json
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -40,8 +41,10 @@ from datagen.parquet_columns import (
 )
 from schemas.cli import add_quiet_argument
 from schemas.episode import Episode, read_episode
+from schemas.episode_names import is_episode_path
 from schemas.errors import WarehouseSTLError
 from schemas.geometry import Shape
+from schemas.locks import folder_lock
 from schemas.manifest import (
     FileEntry,
     Manifest,
@@ -210,8 +213,12 @@ def episodes_digest(entries: Iterable[FileEntry]) -> str:
 
 
 def is_episode(entry: FileEntry) -> bool:
-    """Whether a manifest entry is an episode file."""
-    return bool(entry.split) and entry.path.endswith(".mcap")
+    """Whether a manifest entry is an episode file: an episode name of its split."""
+    return (
+        bool(entry.split)
+        and is_episode_path(entry.path)
+        and entry.path.startswith(f"{entry.split}/")
+    )
 
 
 @dataclass(frozen=True)
@@ -271,6 +278,7 @@ def _write_parquet(target: Path, table: Any) -> None:
             write_statistics=True,
             store_schema=True,
             write_page_index=False,
+            write_page_checksum=True,  # CRC-32 of every page: a flipped bit is an error on read
         ),
     )
 
@@ -346,11 +354,30 @@ def export_parquet(
     root = Path(root)
     if isinstance(shard_rows, bool) or not isinstance(shard_rows, int) or shard_rows < 1:
         raise ExportError(f"shard size must be a positive number of rows, got {shard_rows!r}")
-    manifest = load_manifest(root)
+    _split_episodes(load_manifest(root), splits)  # reported before any folder is made
     out_dir = Path(out) if out is not None else root / DATA_DIR
     rel = _relative_inside(root, out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ExportError(f"--out {out_dir} is a file, not a folder")
+    with contextlib.ExitStack() as locks:
+        # The manifest is read, changed and written back under the corpus lock: a second
+        # export (or a build) cannot lose this one's shards, nor this one theirs.
+        locks.enter_context(folder_lock(root, "datagen export"))
+        if rel is None:
+            locks.enter_context(folder_lock(out_dir, "datagen export"))
+        return _export_locked(root, out_dir, rel, splits, shard_rows, progress, croissant)
+
+
+def _export_locked(
+    root: Path,
+    out_dir: Path,
+    rel: str | None,
+    splits: Sequence[str] | None,
+    shard_rows: int,
+    progress: bool,
+    croissant: bool,
+) -> ExportReport:
+    manifest = load_manifest(root)
     chosen = _split_episodes(manifest, splits)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = ExportReport(root=root, out=out_dir)
@@ -470,8 +497,10 @@ def read_source(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise ExportError(f"{path}: no {SOURCE_KEY!r} record in its Parquet metadata")
     try:
         data = json.loads(raw)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record: {exc}") from None
+    except RecursionError:
+        raise ExportError(f"{path}: its {SOURCE_KEY!r} record nests too deeply") from None
     if not isinstance(data, dict):
         raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record")
     return data

@@ -14,12 +14,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import small_disk
 
 from datagen.build import BuildConfig, BuildError, BuildReport, Executor, build, build_lock
 from datagen.verify import verify_corpus
 from datagen.viewers import VIEWER_FILES
 from schemas import stl
 from schemas.episode import read_episode, read_metadata
+from schemas.locks import LOCK_NAMES
 from schemas.manifest import MANIFEST_NAME, load_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, in_val_share, split_spec
 
@@ -262,17 +264,33 @@ def test_a_second_builder_is_refused_while_one_holds_the_lock(kit, tmp_path: Pat
     root = tmp_path / "locked"
     config = kit.config(root, splits=("train",), episodes=1)
     with build_lock(root):
-        with pytest.raises(BuildError, match="another build is running"):
-            build(config)
         args = ("build", "--split", "train", "--episodes", "1", "--out", str(root))
         result = kit.cli(*args, "--seed", str(kit.seed), "--quiet", *kit.tiny_args)
     assert result.returncode != 0
     lines = kit.error_lines(result.stderr)
-    assert len(lines) == 1 and "another build is running" in lines[0], result.stderr
+    assert len(lines) == 1 and f"in use by PID {os.getpid()} (datagen build)" in lines[0], (
+        result.stderr
+    )
     assert "Traceback" not in result.stderr
     assert not (root / "train").exists()
     # Released: the next build goes ahead.
     assert build(config).built == 1
+
+
+def test_a_symlinked_lock_file_is_refused_and_its_target_untouched(kit, tmp_path: Path) -> None:
+    victim = tmp_path / "victim.txt"
+    victim.write_text("outside the corpus\n")
+    root = tmp_path / "c"
+    root.mkdir()
+    for name in LOCK_NAMES:
+        (root / name).symlink_to("../victim.txt")
+    args = ("build", "--split", "train", "--episodes", "1", "--out", str(root))
+    result = kit.cli(*args, "--seed", str(kit.seed), "--quiet", *kit.tiny_args)
+    assert result.returncode != 0
+    lines = kit.error_lines(result.stderr)
+    assert len(lines) == 1 and "symbolic link" in lines[0], result.stderr
+    assert victim.read_text() == "outside the corpus\n"
+    assert not (root / "train").exists()
 
 
 def test_a_folder_of_another_config_is_refused(kit, corpus: Path, tmp_path: Path) -> None:
@@ -405,3 +423,34 @@ def test_every_episode_records_the_build(kit, corpus: Path) -> None:
     assert {c.width for c in episode.cameras} == {kit.tiny["width"]}
     assert sorted({f.t for f in episode.stream}) == [40, 80]
     assert episode.certificate.robustness >= 0.1 and episode.certificate.collision_free
+
+
+def test_a_full_disk_ends_the_build_in_one_line(kit, tmp_path: Path) -> None:
+    """On a 200 kB disk the episode writer's OSError 28 came out as a traceback."""
+    small_disk.require()
+    disk = tmp_path / "disk"
+    argv = ["build", "--split", "train", "--episodes", "2", "--out", str(disk / "c")]
+    argv += ["--seed", str(kit.seed), "--quiet", "--workers", "1", *kit.tiny_args]
+    script = (
+        "import subprocess, sys\n"
+        f"r = subprocess.run([sys.executable, '-m', 'datagen.cli', *{argv!r}])\n"
+        "sys.exit(r.returncode)\n"
+    )
+    result = small_disk.run(disk, "200k", script)
+    assert result.returncode == 2, result.stderr[-2000:]
+    lines = kit.error_lines(result.stderr)
+    assert len(lines) == 1 and "no space left" in lines[0], result.stderr[-2000:]
+
+
+def test_a_copy_in_a_split_folder_is_left_out_of_the_manifest(kit, corpus_copy: Path) -> None:
+    """'train/train_000000 (copy).mcap' made the build trace back after building, with no
+    manifest written."""
+    copy = corpus_copy / "train" / "train_000000 (copy).mcap"
+    shutil.copy(corpus_copy / "train" / "train_000000.mcap", copy)
+    (corpus_copy / MANIFEST_NAME).unlink()
+    report = build(kit.config(corpus_copy))
+    assert report.manifest is not None and report.built == 0
+    listed = {e.path for e in load_manifest(corpus_copy).files}
+    assert "train/train_000000.mcap" in listed and not any("copy" in p for p in listed)
+    problems = verify_corpus(corpus_copy).problems
+    assert problems == ["train/train_000000 (copy).mcap: on disk but not in the manifest"]
