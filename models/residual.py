@@ -16,9 +16,7 @@ import numpy as np
 import torch
 
 from models.predictors import RetrievalPredictor, RetrievalQuery
-
-#: Batch key of the retrieved paths, float32 ``[B, T, 3]`` (poses t = 1..T).
-RETRIEVED_KEY = "retrieved"
+from models.smsp import RETRIEVED_KEY
 
 
 def attach_retrieved(

@@ -45,10 +45,12 @@ from models.encoders import (
     normalize_xy,
 )
 from models.moe import RoutingInfo, batch_buckets
-from models.residual import RETRIEVED_KEY
 from models.zones import ZoneHead, as_features, bound_zone_features, zone_table
 
 MODEL_NAMES = ("smsp", "baseline")
+#: Batch key of the retrieved expert paths a retrieval-residual model reads, float32
+#: ``[B, T, 3]`` (poses t = 1..T; see :mod:`models.residual`).
+RETRIEVED_KEY = "retrieved"
 
 
 @dataclass
