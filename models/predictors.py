@@ -166,11 +166,12 @@ class ModelPredictor:
             items.append(ds.load(i))
         batch = batch_to(collate_episodes(items), self.device)
         if self.model.cfg.retrieval_residual:
-            from models.residual import attach_retrieved
+            from models.smsp import RETRIEVED_KEY
 
             root = Path(paths[0]).resolve().parent.parent
             split = Path(paths[0]).resolve().parent.name
-            batch = attach_retrieved(batch, self._retrieval(root), leave_out=split == "train")
+            found = self._retrieval(root).retrieved_paths(batch, leave_out=split == "train")
+            batch[RETRIEVED_KEY] = torch.from_numpy(found.astype(np.float32)).to(self.device)
         with torch.no_grad():
             out = self.model.generate(batch)
         poses = out.trajectory.detach().to("cpu", torch.float64).numpy()
@@ -395,6 +396,27 @@ class RetrievalPredictor:
         """
         _, i = self._retrieve(query, leave_out)
         return relocate(self._trajectories[i], query.start_pose)
+
+    def retrieved_paths(self, batch: Mapping[str, Any], leave_out: bool = False) -> FloatArray:
+        """:meth:`retrieved_path` of every item of a collated batch, poses t = 1..T only:
+        ``[B, T, 3]``."""
+        starts = np.asarray(batch["start_pose"].detach().cpu(), dtype=np.float64)
+        horizon = int(batch["horizon"])
+        return np.stack(
+            [
+                self.retrieved_path(
+                    RetrievalQuery(
+                        batch["episode_id"][i],
+                        text,
+                        starts[i].tolist(),
+                        batch["regions"][i],
+                        horizon,
+                    ),
+                    leave_out,
+                )[1:]
+                for i, text in enumerate(batch["formula"])
+            ]
+        )
 
     def predict(self, episodes: Sequence[Episode], paths: Sequence[Path]) -> FloatArray:
         """The retrieved experts, moved to each episode's start pose, ``[B, T+1, 3]``."""

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.predictors import RetrievalPredictor, RetrievalQuery
+from models.predictors import RetrievalPredictor
 from models.smsp import RETRIEVED_KEY
 
 
@@ -32,15 +32,8 @@ def attach_retrieved(
     Returns:
         A new dict; the paths sit on the device of ``batch["start_pose"]``.
     """
-    starts = batch["start_pose"].detach().double().cpu().numpy()
-    horizon = int(batch["horizon"])
-    paths = []
-    for i, text in enumerate(batch["formula"]):
-        query = RetrievalQuery(
-            batch["episode_id"][i], text, starts[i].tolist(), batch["regions"][i], horizon
-        )
-        paths.append(index.retrieved_path(query, leave_out)[1:])
-    retrieved = torch.from_numpy(np.stack(paths).astype(np.float32))
+    found = index.retrieved_paths(batch, leave_out)
+    retrieved = torch.from_numpy(found.astype(np.float32))
     return {**batch, RETRIEVED_KEY: retrieved.to(batch["start_pose"].device)}
 
 
