@@ -5,11 +5,12 @@ them and drives through the rack. A planner with ``K`` candidates keeps them apa
 trained winner-takes-all), and at inference one is chosen here by the same exact checks that
 score it (:func:`models.scoring.batch_certificates`): against the map the model is given
 (encoder ``geometry``), or, for the image models, against the zones their head predicts from
-the views, with no obstacles (they predict none).
+the views, and the occupancy grid their other head predicts (or no obstacles at all).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -17,6 +18,7 @@ import torch
 from torch import Tensor
 
 from models.losses import parsed_formula
+from models.occupancy import path_occupancy
 from models.scoring import batch_certificates
 from models.zones import predicted_regions
 from schemas.certify import Certificate
@@ -35,7 +37,10 @@ def _rank(cert: Certificate) -> tuple[float, ...]:
 
 
 def choose_candidates(
-    candidates: Tensor, batch: Mapping[str, Any], zones: Tensor | None = None
+    candidates: Tensor,
+    batch: Mapping[str, Any],
+    zones: Tensor | None = None,
+    occupancy: Tensor | None = None,
 ) -> Tensor:
     """Index ``[B]`` of the best candidate of each item.
 
@@ -44,6 +49,9 @@ def choose_candidates(
         batch: the collated batch they were planned for.
         zones: ``[B, Z, 5]`` zone table the model predicted (image models), or None to rank
             against the batch's own map.
+        occupancy: ``[B, G, G]`` occupancy logits the model predicted (image models): a
+            candidate's clearance is then judged on them (free where every swept point reads
+            below 0.5), as the image models know no obstacles otherwise.
 
     Returns:
         ``int64 [B]`` indices into ``K``; ties keep the lower index.
@@ -55,9 +63,17 @@ def choose_candidates(
         names = [parsed_formula(t, horizon).regions for t in batch["formula"]]
         view["regions"] = predicted_regions(zones, names, batch["arena"])
         view["obstacle_mask"] = torch.zeros_like(batch["obstacle_mask"])
+    blocked = None
+    if zones is not None and occupancy is not None:
+        blocked = path_occupancy(occupancy, candidates, batch["start_pose"], batch["arena"])
     ranks = [[(0.0,)] * k for _ in range(b)]
     for c in range(k):
         for i, cert in enumerate(batch_certificates(candidates[:, c], view)):
+            if blocked is not None:
+                free = float(blocked[i, c]) < 0.5
+                cert = dataclasses.replace(
+                    cert, collision_free=free, min_clearance=-float(blocked[i, c])
+                )
             ranks[i][c] = _rank(cert)
     best = [max(range(k), key=lambda c, r=row: (r[c], -c)) for row in ranks]
     return torch.tensor(best, dtype=torch.long, device=candidates.device)

@@ -103,6 +103,9 @@ class ModelConfig:
     # read the retrieved expert path (models.residual) and output a zero-initialised
     # correction of it: the planner starts at the retrieval floor (parallel waypoints only)
     retrieval_residual: bool = False
+    # image models: cells per side of the occupancy grid a head predicts from the views (where
+    # the robot's centre would touch a rack), read to choose among candidates; 0 = no head
+    occupancy_grid: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -128,7 +131,11 @@ class ModelConfig:
             "router_temperature",
             "candidates",
         )
-        _non_negative(self, "text_layers", "struct_layers", "moe_layers", "dropout")
+        _non_negative(
+            self, "text_layers", "struct_layers", "moe_layers", "dropout", "occupancy_grid"
+        )
+        if self.occupancy_grid % 2:
+            raise ConfigError(f"occupancy_grid must be even, got {self.occupancy_grid}")
         if len(self.image_size) != 2 or min(self.image_size) < 32:
             raise ConfigError(f"image_size must be (H, W) with both >= 32, got {self.image_size}")
         if len(self.cnn_widths) != 4 or min(self.cnn_widths) < 1:
@@ -175,6 +182,7 @@ class LossConfig:
     w_stl: float = 1.0  # STL hinge [γ − ρ̃]_+
     w_moe: float = 0.01  # MoE regularisers
     w_zone: float = 1.0  # zone head of the image models (corner MSE + circle cross-entropy)
+    w_occ: float = 1.0  # occupancy head of the image models (cell cross-entropy)
     lambda_psi: float = 1.0  # weight of the heading hinge inside the feasibility term
     lambda_bal: float = 1.0  # load-balancing weight inside R_MoE
     lambda_ent: float = 0.1  # gate-entropy weight inside R_MoE
@@ -199,6 +207,7 @@ class LossConfig:
             "w_stl",
             "w_moe",
             "w_zone",
+            "w_occ",
             "lambda_psi",
             "lambda_bal",
             "lambda_ent",
@@ -367,6 +376,7 @@ def tiny() -> RunConfig:
             decoding="parallel",
             head="waypoints",
             candidates=6,
+            occupancy_grid=32,
         ),
     )
 

@@ -42,7 +42,7 @@ from schemas.stl import Formula, parse
 #: Clearance reported where a sample has no obstacle (metres); finite to keep gradients finite.
 FAR = 1.0e3
 
-LOSS_TERMS = ("rec", "end", "obs", "feas", "stl", "moe", "zone")
+LOSS_TERMS = ("rec", "end", "obs", "feas", "stl", "moe", "zone", "occ")
 
 
 def _safe_norm(v: Tensor, dim: int = -1) -> Tensor:
@@ -205,13 +205,15 @@ def composite_loss(
     warm: float = 1.0,
     candidates: Tensor | None = None,
     zones: Tensor | None = None,
+    occupancy: Tensor | None = None,
 ) -> LossOutput:
     """Eq. (11) for predictions ``pred [B, T, 3]``; ``warm`` scales obs/feas/stl/moe weights.
 
     With ``candidates [B, K, T, 3]`` reconstruction and end-point terms train only each item's
     closest candidate (winner takes all), while the obstacle, feasibility and STL terms act on
     every candidate, so each of them is a plan of its own. ``zones`` (the zone table an image
-    model predicted) adds the ``zone`` term, weighted by ``w_zone``.
+    model predicted) adds the ``zone`` term, weighted by ``w_zone``, and ``occupancy`` (its
+    predicted occupancy logits) the ``occ`` term, weighted by ``w_occ``.
     """
     gt = batch["trajectory"]
     if pred.shape != gt.shape:
@@ -249,7 +251,24 @@ def composite_loss(
     if zones is not None:
         terms["zone"] = zone_loss(zones, list(batch["regions"]), batch["arena"])
         total = total + cfg.w_zone * terms["zone"]
+    if occupancy is not None:
+        target = occupancy_target(batch, occupancy.shape[-1])
+        terms["occ"] = F.binary_cross_entropy_with_logits(occupancy, target)
+        total = total + cfg.w_occ * terms["occ"]
     return LossOutput(total, terms, rho)
+
+
+def occupancy_target(batch: Mapping[str, Any], grid: int) -> Tensor:
+    """``float [B, G, G]``: 1 where a robot centred in the cell would overlap an obstacle or
+    leave the arena (:func:`clearance_torch` below 0); rows along y."""
+    arena = batch["arena"]
+    u = (torch.arange(grid, device=arena.device, dtype=arena.dtype) + 0.5) / grid
+    vy, vx = torch.meshgrid(u, u, indexing="ij")
+    unit = torch.stack([vx.flatten(), vy.flatten()], dim=-1)
+    centres = arena[:, None, :2] + unit[None] * (arena[:, 2:] - arena[:, :2])[:, None]
+    with torch.no_grad():
+        occupied = clearance_torch(centres, batch) < 0
+    return occupied.view(-1, grid, grid).to(arena.dtype)
 
 
 def schedule(progress: float, cfg: TrainConfig) -> tuple[float, float]:

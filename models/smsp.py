@@ -45,6 +45,7 @@ from models.encoders import (
     normalize_xy,
 )
 from models.moe import RoutingInfo, batch_buckets
+from models.occupancy import OccupancyHead
 from models.zones import ZoneHead, as_features, bound_zone_features, zone_table
 
 MODEL_NAMES = ("smsp", "baseline")
@@ -63,6 +64,7 @@ class Memory:
     formula_embedding: Tensor  # [B, d] CLS output of the structural encoder
     step_context: Tensor | None = None  # [B, T, d] added to each step's query (or None)
     zones: Tensor | None = None  # [B, Z, 5] zone table predicted from the views (or None)
+    occupancy: Tensor | None = None  # [B, G, G] occupancy logits predicted from the views
 
 
 @dataclass
@@ -73,6 +75,7 @@ class ModelOutput:
     routing: list[RoutingInfo]  # one record per MoE block, tokens flattened over (B, T)
     candidates: Tensor | None = None  # [B, K, T, 3] every candidate path (K > 1 only)
     zones: Tensor | None = None  # [B, Z, 5] zone table predicted from the views (or None)
+    occupancy: Tensor | None = None  # [B, G, G] occupancy logits predicted from the views
 
 
 class SMSP(nn.Module):
@@ -88,6 +91,8 @@ class SMSP(nn.Module):
             self.image_encoder = ImageEncoder(cfg)
             if cfg.bind_zones:
                 self.zone_head = ZoneHead(cfg.d_model, cfg.num_heads)
+            if cfg.occupancy_grid:
+                self.occupancy_head = OccupancyHead(cfg.d_model, cfg.num_heads, cfg.occupancy_grid)
         self.text_encoder = TextEncoder(cfg)
         self.context_encoder = PoseRegionEncoder(cfg.d_model)
         self.structural_encoder = StructuralEncoder(cfg)
@@ -159,7 +164,10 @@ class SMSP(nn.Module):
         context = None
         if self.cfg.step_conditioning:
             context = self._step_context(s, batch["stl_intervals"], batch["stl_mask"], horizon)
-        return Memory(tokens, mask, buckets, cls, context, zone_pred)
+        occupancy = None
+        if self.cfg.encoder != "geometry" and self.cfg.occupancy_grid:
+            occupancy = self.occupancy_head(v)
+        return Memory(tokens, mask, buckets, cls, context, zone_pred, occupancy)
 
     def _step_context(self, s: Tensor, intervals: Tensor, mask: Tensor, horizon: int) -> Tensor:
         """Mean of the structural tokens ``s [B, L, d]`` whose interval ``[a, b]`` (fractions
@@ -250,7 +258,7 @@ class SMSP(nn.Module):
         xy = start_k[..., :2] + dxy.cumsum(dim=1)
         yaw = wrap_angle_torch(start_k[..., 2:3] + dpsi.cumsum(dim=1))
         paths = torch.cat([xy, yaw], dim=-1).view(b, k, t, 3)
-        return ModelOutput(paths[:, 0], infos, paths if k > 1 else None, mem.zones)
+        return ModelOutput(paths[:, 0], infos, paths if k > 1 else None, mem.zones, mem.occupancy)
 
     def forward(
         self,
@@ -304,7 +312,7 @@ class SMSP(nn.Module):
         x = self._queries(self._frames(prev, batch["arena"]), 0, mem)
         h, infos = self.decoder(x, mem.tokens, mem.mask, mem.buckets)
         pose = self._step_pose(prev, self.head(h), batch["limits"])
-        return ModelOutput(pose, infos, zones=mem.zones)
+        return ModelOutput(pose, infos, zones=mem.zones, occupancy=mem.occupancy)
 
     def _autoregressive(
         self,
@@ -326,7 +334,8 @@ class SMSP(nn.Module):
             prev = pose.detach() if detach_feedback else pose
             if gt is not None and use_gt is not None:
                 prev = torch.where(use_gt[:, i, None, None], gt[:, i : i + 1], prev)
-        return ModelOutput(torch.cat(out, dim=1), self.decoder.routing(cache), zones=mem.zones)
+        routing = self.decoder.routing(cache)
+        return ModelOutput(torch.cat(out, dim=1), routing, zones=mem.zones, occupancy=mem.occupancy)
 
     def generate(self, batch: Mapping[str, Any], use_cache: bool = True) -> ModelOutput:
         """Free-running rollout from ``p0`` (no gradient).
@@ -339,7 +348,7 @@ class SMSP(nn.Module):
             if self.cfg.decoding == "parallel":
                 out = self._parallel(batch, mem)
                 if out.candidates is not None:
-                    pick = choose_candidates(out.candidates, batch, out.zones)
+                    pick = choose_candidates(out.candidates, batch, out.zones, out.occupancy)
                     out.trajectory = out.candidates[torch.arange(len(pick)), pick]
                 return out
             if use_cache:
@@ -364,6 +373,7 @@ def _detached(mem: Memory) -> Memory:
         mem.formula_embedding.detach(),
         None if mem.step_context is None else mem.step_context.detach(),
         None if mem.zones is None else mem.zones.detach(),
+        None if mem.occupancy is None else mem.occupancy.detach(),
     )
 
 

@@ -38,7 +38,8 @@ from loaders.collate import collate_episodes
 from loaders.dataset import EpisodeDataset
 from models.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
 from models.config import RunConfig, get_config
-from models.losses import LossOutput, composite_loss, schedule
+from models.losses import LOSS_TERMS, LossOutput, composite_loss, schedule
+from models.occupancy import occupancy_error
 from models.predictors import PredictorError, RetrievalPredictor
 from models.residual import attach_retrieved
 from models.scoring import batch_certificates
@@ -61,6 +62,8 @@ METRIC_FIELDS = (
     "moe",
     "zone",
     "zone_err_m",
+    "occ",
+    "occ_err",
     "balance",
     "entropy",
     "rho",
@@ -237,6 +240,7 @@ def train_step(
         warm=warm,
         candidates=out.candidates,
         zones=out.zones,
+        occupancy=out.occupancy,
     )
     if not torch.isfinite(loss.total):
         raise TrainingError(f"non-finite loss {loss.total.item()} (terms {_floats(loss.terms)})")
@@ -571,7 +575,7 @@ class Trainer:
             "epoch": round(self.step / steps_per_epoch, 4),
             "split": split,
             "loss": float(loss.total.detach()),
-            **{k: terms.get(k, 0.0) for k in ("rec", "end", "obs", "feas", "stl", "moe", "zone")},
+            **{k: terms.get(k, 0.0) for k in LOSS_TERMS},
             "balance": terms.get("balance", 0.0),
             "entropy": terms.get("entropy", 0.0),
             "rho": float(loss.rho.detach().mean()),
@@ -609,11 +613,14 @@ class Trainer:
                     self.cfg.loss,
                     core.cfg.num_buckets,
                     zones=out.zones,
+                    occupancy=out.occupancy,
                 )
                 b = batch["trajectory"].shape[0]
                 extra = {}
                 if out.zones is not None:
                     extra["zone_err_m"] = zone_error_m(out.zones, batch["regions"], batch["arena"])
+                if out.occupancy is not None:
+                    extra["occ_err"] = occupancy_error(out.occupancy, batch)
                 for key, value in {
                     "loss": loss.total,
                     **loss.terms,

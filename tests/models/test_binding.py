@@ -162,3 +162,38 @@ def test_swept_barrier_sees_a_segment_through_an_obstacle_between_two_clear_pose
     poses_only = obstacle_loss(pred, batch, LossConfig(obs_samples=1))
     swept = obstacle_loss(pred, batch, LossConfig(obs_samples=8))
     assert float(poses_only) < 1e-3 < float(swept)
+
+
+def test_image_models_predict_occupancy_and_choose_candidates_on_it():
+    from models.losses import occupancy_target
+    from models.occupancy import path_occupancy
+
+    config = small_config(decoding="parallel", head="waypoints", candidates=2, occupancy_grid=8)
+    model = build_model("smsp", config, seed=0)
+    batch = collate_episodes(make_items(2, seed=1))
+    target = occupancy_target(batch, 8)
+    assert target.shape == (2, 8, 8) and 0 < float(target.mean()) < 1  # racks and walls
+    out = model(batch)
+    assert out.occupancy is not None and out.occupancy.shape == (2, 8, 8)
+    loss = composite_loss(
+        out.trajectory,
+        batch,
+        out.routing,
+        LossConfig(),
+        config.num_buckets,
+        candidates=out.candidates,
+        occupancy=out.occupancy,
+    )
+    assert float(loss.terms["occ"].detach()) > 0
+    loss.total.backward()
+    assert model.occupancy_head.queries.grad is not None
+    # A grid that blocks everything but a path's cells: read along the paths, the blocked one
+    # is the one through the blocked cells.
+    logits = torch.full((1, 8, 8), -10.0)
+    logits[0, 4:, :] = 10.0  # the northern half blocked
+    arena = torch.tensor([[-10.0, -10.0, 10.0, 10.0]])
+    south = torch.tensor([[-5.0, -5.0, 0.0]]).expand(80, 3)
+    north = torch.tensor([[-5.0, 5.0, 0.0]]).expand(80, 3)
+    paths = torch.stack([north, south])[None]
+    read = path_occupancy(logits, paths, torch.tensor([[-5.0, -5.0, 0.0]]), arena)
+    assert read[0, 0] > 0.5 > read[0, 1]
