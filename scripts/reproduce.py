@@ -2,22 +2,27 @@
 """Reproduce the paper's tables: build a corpus, train S-MSP and the baseline, evaluate.
 
     python scripts/reproduce.py --profile cpu            # this machine's scale (CPU)
+    python scripts/reproduce.py --profile gpu-short      # one H100, 16 cores, < 10 minutes
+    python scripts/reproduce.py --profile gpu-short --smoke   # the same steps at smoke size
     python scripts/reproduce.py --profile paper --device cuda   # the published configuration
 
 Writes under ``results/<profile>/``: the corpus, one run folder per trained model, one eval
 folder per model and per reference predictor (expert, stand-still, retrieval of the nearest
 training expert), ``table1.md`` (the paper's Table I over ``schemas.splits.EVAL_SPLITS``, a
 row per method and criterion: strict and the authors'), ``table2.md`` (the γ / k / resolution
-ablations of Table II, All on val and test, both criteria), ``comparison.png`` and
-``learning_curves.png`` (free-running validation success against optimiser steps; the ladder's
-rows also include S-MSP given the map as tokens, ``--encoder geometry``). Every step
-resumes: re-running skips a built corpus, continues a training run from its last checkpoint
-and reuses finished evaluations (re-running those written in an older results format).
+ablations of Table II and the design ablations of the tiny preset, All on val and test, both
+criteria), ``comparison.png`` and ``learning_curves.png`` (free-running validation success
+against optimiser steps; the ladder's rows also include S-MSP reading the retrieved expert
+path, ``model.retrieval_residual``, and S-MSP given the map as tokens, ``--encoder geometry``).
+Every step resumes: re-running skips a built corpus, continues a training run from its last
+checkpoint and reuses finished evaluations (re-running those written in an older results
+format).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -46,6 +51,25 @@ class Profile:
     ablation_steps: int | None = None  # length of each ablation run (None: ablation_epochs)
     eval_limit: int | None = None  # first N episodes per split
     extra_train: list[str] = field(default_factory=list)
+    device: str = "cpu"  # default --device
+    jobs: int = 1  # default --jobs
+    workers: int | None = None  # default --workers (None: every core)
+
+    def smoke(self) -> Profile:
+        """This profile at smoke size: the smoke corpus and 2 steps per run, everything else
+        (ladder, jobs, extra arguments) as it is, for a quick end-to-end check on a CPU."""
+        small = PROFILES["smoke"]
+        return dataclasses.replace(
+            self,
+            corpus=small.corpus,
+            batch_size=small.batch_size,
+            steps=small.steps,
+            ablation_steps=small.ablation_steps,
+            ablation_epochs=min(self.ablation_epochs, small.ablation_epochs),
+            extra_train=[],  # no loader workers on the smoke corpus
+            device="cpu",
+            workers=None,
+        )
 
 
 PROFILES: dict[str, Profile] = {
@@ -86,6 +110,21 @@ PROFILES: dict[str, Profile] = {
         # 32 passes over the 2,000 episodes.
         steps=4000,
         ablation_steps=2000,
+    ),
+    # One H100 with 16 cores, one command of at most 10 minutes: the cpu corpus built by 16
+    # workers (~1 min), the four rungs trained side by side (--jobs 4) at batch 64 with four
+    # loader workers each, every rung evaluated with TSP; no ablations.
+    "gpu-short": Profile(
+        corpus=["--preset", "cpu"],
+        model_config="tiny",
+        epochs=12,
+        batch_size=64,
+        ablation_epochs=0,
+        steps=1500,
+        extra_train=["--num-workers", "3"],
+        device="cuda",
+        jobs=4,
+        workers=16,
     ),
     "paper": Profile(
         corpus=["--preset", "v1"],
@@ -289,21 +328,33 @@ def main(argv: list[str] | None = None) -> int:
         "--profile", choices=sorted(PROFILES), default="cpu", help="corpus and model sizes"
     )
     parser.add_argument("--out", default=None, help="output folder (default: results/<profile>)")
-    parser.add_argument("--device", default="cpu", help="training/eval device: cpu or cuda")
     parser.add_argument(
-        "--workers", type=int, default=os.cpu_count() or 1, help="corpus build workers"
+        "--device", default=None, help="training/eval device: cpu or cuda (default: the profile's)"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="corpus build workers (default: the profile's)"
     )
     parser.add_argument(
         "--jobs",
         type=int,
-        default=1,
-        help="models trained side by side, each on cores/jobs threads (1: one at a time)",
+        default=None,
+        help="models trained side by side, each on cores/jobs threads (default: the profile's)",
     )
     parser.add_argument("--no-ablations", action="store_true", help="skip Table II")
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="the profile at smoke size on the CPU (a 35-episode corpus, 2 steps per run)",
+    )
     args = parser.parse_args(argv)
+    profile = PROFILES[args.profile]
+    if args.smoke:
+        profile = profile.smoke()
+    args.device = args.device or profile.device
+    args.jobs = args.jobs or profile.jobs
+    args.workers = args.workers or profile.workers or os.cpu_count() or 1
     if args.jobs < 1:
         parser.error("--jobs must be at least 1")
-    profile = PROFILES[args.profile]
     out = Path(args.out or f"results/{args.profile}")
     corpus, logs = out / "corpus", out / "logs"
     started = time.perf_counter()
