@@ -378,6 +378,9 @@ def tiny() -> RunConfig:
             candidates=6,
             occupancy_grid=32,
         ),
+        # Summed over the steps, the swept barrier weighs a colliding step as much as the STL
+        # hinge weighs its critical one; averaged (the paper's), it leaves paths in the racks.
+        loss=LossConfig(w_obs=2.0, obs_reduce="sum"),
     )
 
 

@@ -150,6 +150,10 @@ DESIGN_ROWS: list[tuple[str, list[str]]] = [
     ),
     ("K = 1 candidate", ["--set", "model.candidates=1"]),
     (
+        "barrier averaged over the steps (the paper's)",
+        ["--set", "loss.obs_reduce=mean", "--set", "loss.w_obs=1"],
+    ),
+    (
         "autoregressive, scheduled sampling (K = 1)",
         [
             "--decoding",
