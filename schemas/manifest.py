@@ -1,14 +1,18 @@
 """The corpus manifest (``<root>/manifest.json``): what a corpus holds and how to check it.
 
 The manifest lists every episode file with its size and SHA-256; verification, publishing and
-downloading all start from it. A manifest read from elsewhere is untrusted: :func:`load_manifest`
-validates its structure and every path before anything touches the disk.
+downloading all start from it. A corpus may also ship the checkpoints of its reference models
+(``models/<name>/best.pt``): files of no split, listed in ``files`` like any other and
+described in the optional ``models`` section (:class:`ModelEntry`). A manifest read from
+elsewhere is untrusted: :func:`load_manifest` validates its structure and every path before
+anything touches the disk.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
 import tempfile
@@ -31,6 +35,12 @@ MANIFEST_FORMAT_VERSION = 4
 #: Manifest versions read here (2 and 3: corpora of format-2 and format-3 episodes, read as
 #: before).
 READ_MANIFEST_VERSIONS: tuple[int, ...] = (2, 3, 4)
+#: Folder of the reference models' checkpoints in a corpus: ``models/<name>/best.pt``.
+MODELS_DIR = "models"
+#: File name of a reference model's checkpoint in :data:`MODELS_DIR`.
+MODEL_FILE_NAME = "best.pt"
+#: Longest text a ``models`` entry may hold in one field.
+MAX_MODEL_TEXT = 200
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _SEGMENT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _HASH_BLOCK = 1 << 20
@@ -137,6 +147,82 @@ class FileEntry:
             )
 
 
+@dataclass(frozen=True)
+class ModelEntry:
+    """A reference model a corpus ships: its checkpoint (a file of no split, listed in
+    :attr:`Manifest.files` too) and what it is, for people choosing one."""
+
+    name: str  # the model's name in the corpus, e.g. "smsp" (a path segment)
+    path: str  # its checkpoint, e.g. "models/smsp/best.pt"
+    model: str = ""  # the architecture the checkpoint holds (its model_name)
+    config: str = ""  # the name of the run configuration it was trained with
+    step: int | None = None  # the optimiser step it was saved at
+    selected_by: str = ""  # what picked it among the run's checkpoints ("success", "loss")
+    selection_value: float | None = None  # that metric's value (success in %, or the loss)
+    description: str = ""  # one line for people
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not _SEGMENT.match(self.name):
+            raise ManifestError(
+                f"model name {str(self.name)[:40]!r} must be letters, digits, '.', '_' or '-' "
+                "(starting with a letter or digit)"
+            )
+        if len(self.name) > MAX_MODEL_TEXT:
+            raise ManifestError(f"model name {self.name[:40]!r}... is too long")
+        safe_relative_path(self.path)
+        for key in ("model", "config", "selected_by", "description"):
+            value = getattr(self, key)
+            if not isinstance(value, str):
+                raise ManifestError(f"model {self.name}: {key} must be a string")
+            if len(value) > MAX_MODEL_TEXT or any(ord(c) < 32 for c in value):
+                raise ManifestError(
+                    f"model {self.name}: {key} must be one line of at most {MAX_MODEL_TEXT} "
+                    "characters"
+                )
+        step = self.step
+        if step is not None and (type(step) is not int or step < 0):
+            raise ManifestError(f"model {self.name}: step must be a non-negative integer")
+        value = self.selection_value
+        if value is not None and (type(value) not in (int, float) or not math.isfinite(value)):
+            raise ManifestError(f"model {self.name}: selection_value must be a finite number")
+
+    def to_json(self) -> dict[str, Any]:
+        """The entry's object in ``manifest.json`` (its name is the key)."""
+        return {
+            "path": self.path,
+            "model": self.model,
+            "config": self.config,
+            "step": self.step,
+            "selected_by": self.selected_by,
+            "selection_value": self.selection_value,
+            "description": self.description,
+        }
+
+    @classmethod
+    def from_json(cls, name: str, data: Any) -> ModelEntry:
+        """Parse one entry of the ``models`` section (validated as :class:`ModelEntry`)."""
+        if not isinstance(data, dict):
+            raise ManifestError(f"manifest 'models' entry {str(name)[:40]!r} must be an object")
+        try:
+            return cls(
+                name=name,
+                path=data["path"],
+                model=data.get("model", ""),
+                config=data.get("config", ""),
+                step=data.get("step"),
+                selected_by=data.get("selected_by", ""),
+                selection_value=data.get("selection_value"),
+                description=data.get("description", ""),
+            )
+        except KeyError:
+            raise ManifestError(f"model {str(name)[:40]!r}: no 'path' in the manifest") from None
+
+
+def model_path(name: str) -> str:
+    """Where the checkpoint of the reference model ``name`` lives in a corpus."""
+    return f"{MODELS_DIR}/{name}/{MODEL_FILE_NAME}"
+
+
 @dataclass
 class Manifest:
     """The parsed ``manifest.json``."""
@@ -145,6 +231,7 @@ class Manifest:
     config: dict[str, Any]  # the build configuration (preset, seed, counts, rendering options)
     files: list[FileEntry] = field(default_factory=list)  # every episode file, sorted by path
     format_version: int = MANIFEST_FORMAT_VERSION  # version of the episode/manifest format
+    models: dict[str, ModelEntry] = field(default_factory=dict)  # reference models, by name
 
     def __post_init__(self) -> None:
         # Paths are compared case-folded: on a case-insensitive file system "A" and "a" would
@@ -163,6 +250,31 @@ class Manifest:
                     raise ManifestError(
                         f"manifest path {seen[folder]!r} is a file and a folder of {path!r}"
                     )
+        self._check_models()
+
+    def _check_models(self) -> None:
+        """Every model's checkpoint is a listed file of no split, and of one model only."""
+        by_path = {e.path: e for e in self.files}
+        owners: dict[str, str] = {}
+        for name, model in self.models.items():
+            if not isinstance(model, ModelEntry) or model.name != name:
+                raise ManifestError(f"model {str(name)[:40]!r}: entry named {model!r}")
+            entry = by_path.get(model.path)
+            if entry is None or entry.split:
+                raise ManifestError(
+                    f"model {name}: its checkpoint {model.path!r} is not listed in 'files' as a "
+                    "file of no split"
+                )
+            if model.path in owners:
+                raise ManifestError(
+                    f"models {owners[model.path]} and {name} name one checkpoint {model.path!r}"
+                )
+            owners[model.path] = name
+
+    @property
+    def model_paths(self) -> set[str]:
+        """The paths of the reference models' checkpoints."""
+        return {m.path for m in self.models.values()}
 
     @property
     def splits(self) -> dict[str, dict[str, int]]:
@@ -179,7 +291,8 @@ class Manifest:
         return counts
 
     def select(self, splits: Iterable[str] | None = None) -> list[FileEntry]:
-        """Entries of the given splits (all entries when ``splits`` is None)."""
+        """Entries of the given splits (all entries when ``splits`` is None; the models'
+        checkpoints belong to no split)."""
         if splits is None:
             return list(self.files)
         wanted = set(splits)
@@ -191,8 +304,22 @@ class Manifest:
             )
         return [e for e in self.files if e.split in wanted]
 
+    def with_files(self, files: list[FileEntry]) -> Manifest:
+        """This manifest listing only ``files``, and the models whose checkpoint is one."""
+        paths = {e.path for e in files}
+        models = {n: m for n, m in self.models.items() if m.path in paths}
+        return Manifest(
+            generator_version=self.generator_version,
+            config=self.config,
+            files=list(files),
+            format_version=self.format_version,
+            models=models,
+        )
+
     def to_json(self) -> dict[str, Any]:
-        return {
+        """The ``manifest.json`` object; ``models`` only when the corpus ships some, so a
+        manifest without models reads as before."""
+        data = {
             "format_version": self.format_version,
             "generator_version": self.generator_version,
             "config": self.config,
@@ -209,6 +336,9 @@ class Manifest:
                 for e in sorted(self.files, key=lambda e: e.path)
             ],
         }
+        if self.models:
+            data["models"] = {n: self.models[n].to_json() for n in sorted(self.models)}
+        return data
 
     @classmethod
     def from_json(cls, data: Any) -> Manifest:
@@ -233,6 +363,10 @@ class Manifest:
             ]
         except (KeyError, TypeError) as exc:
             raise ManifestError(f"manifest is missing a field: {exc}") from None
+        models = data.get("models", {})
+        if not isinstance(models, dict):
+            raise ManifestError("manifest 'models' must be an object")
+        model_entries = {n: ModelEntry.from_json(n, m) for n, m in models.items()}
         if not isinstance(data.get("generator_version", ""), str):
             raise ManifestError("manifest 'generator_version' must be a string")
         if type(version) is not int or version not in READ_MANIFEST_VERSIONS:
@@ -245,6 +379,7 @@ class Manifest:
             config=dict(data.get("config", {})),
             files=entries,
             format_version=version,
+            models=model_entries,
         )
 
 

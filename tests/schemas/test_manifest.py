@@ -9,9 +9,11 @@ from schemas.manifest import (
     FileEntry,
     Manifest,
     ManifestError,
+    ModelEntry,
     dumps_manifest,
     load_manifest,
     loads_manifest,
+    model_path,
     resolve_inside,
     safe_relative_path,
     save_manifest,
@@ -133,3 +135,85 @@ def test_write_atomic_leaves_no_temp_files(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert target.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+# -- reference models ----------------------------------------------------------------------------
+
+
+def _with_model() -> Manifest:
+    files = [
+        FileEntry("train/train_000000.mcap", 12, SHA, "train", "only-OR"),
+        FileEntry("models/smsp/best.pt", 7, "1" * 64),
+    ]
+    model = ModelEntry(
+        name="smsp",
+        path=model_path("smsp"),
+        model="smsp",
+        config="cpu",
+        step=3000,
+        selected_by="success",
+        selection_value=81.25,
+        description="smsp (config cpu), step 3000, selected on success 81.2 %",
+    )
+    return Manifest(generator_version="0.4.0", config={}, files=files, models={"smsp": model})
+
+
+def test_models_round_trip_as_files_of_no_split(tmp_path):
+    m = _with_model()
+    save_manifest(tmp_path, m)
+    back = load_manifest(tmp_path)
+    assert back.models == m.models and back.model_paths == {"models/smsp/best.pt"}
+    data = json.loads(dumps_manifest(m))
+    assert data["models"]["smsp"]["path"] == "models/smsp/best.pt"
+    assert data["models"]["smsp"]["selection_value"] == 81.25
+    assert {"path": "models/smsp/best.pt", "bytes": 7, "sha256": "1" * 64, "split": ""}.items() <= {
+        **data["files"][0]
+    }.items()
+    # Models belong to no split: a split's selection and its counts leave them out.
+    assert [e.path for e in back.select(["train"])] == ["train/train_000000.mcap"]
+    assert back.splits == {"train": {"all": 1, "only-OR": 1}}
+    # Keeping only the episodes drops the model whose checkpoint is no longer listed.
+    assert back.with_files(back.select(["train"])).models == {}
+
+
+def test_a_manifest_without_models_reads_and_writes_as_before():
+    data = {
+        "format_version": MANIFEST_FORMAT_VERSION,
+        "generator_version": "0.4.0",
+        "config": {},
+        "files": [{"path": "train/a.mcap", "bytes": 1, "sha256": SHA, "split": "train"}],
+    }
+    m = loads_manifest(json.dumps(data))
+    assert m.models == {} and m.model_paths == set()
+    assert "models" not in json.loads(dumps_manifest(m))
+
+
+def _model_json() -> dict:
+    return json.loads(dumps_manifest(_with_model()))
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda d: d.update(models=[1]), "'models' must be an object"),
+        (lambda d: d["models"].update(smsp=1), "must be an object"),
+        (lambda d: d["models"]["smsp"].pop("path"), "no 'path'"),
+        (lambda d: d["models"]["smsp"].update(path="models/x/best.pt"), "not listed"),
+        (lambda d: d["models"]["smsp"].update(path="train/train_000000.mcap"), "no split"),
+        (lambda d: d["models"]["smsp"].update(path="../x"), "unsafe"),
+        (lambda d: d["models"].update({"a b": d["models"]["smsp"]}), "model name"),
+        (lambda d: d["models"].update({"other": d["models"]["smsp"]}), "name one checkpoint"),
+        (lambda d: d["models"]["smsp"].update(step=-1), "step"),
+        (lambda d: d["models"]["smsp"].update(step=1.5), "step"),
+        (lambda d: d["models"]["smsp"].update(selection_value="81"), "selection_value"),
+        (lambda d: d["models"]["smsp"].update(selection_value=float("nan")), "selection_value"),
+        (lambda d: d["models"]["smsp"].update(description="two\nlines"), "one line"),
+        (lambda d: d["models"]["smsp"].update(model=["smsp"]), "model must be a string"),
+        (lambda d: d["models"]["smsp"].update(config="x" * 500), "at most"),
+    ],
+)
+def test_bad_model_entries_are_refused(mutate, message):
+    data = _model_json()
+    mutate(data)
+    with pytest.raises(ManifestError, match=message):
+        loads_manifest(json.dumps(data))
