@@ -31,7 +31,7 @@ from typing import Any
 from datagen.episodes import GroupJob, GroupResult, episode_id, episode_path, run_group
 from schemas import __version__ as GENERATOR_VERSION
 from schemas.errors import ConfigError, WarehouseSTLError
-from schemas.manifest import FileEntry, Manifest, save_manifest, sha256_file
+from schemas.manifest import FileEntry, Manifest, ModelEntry, save_manifest, sha256_file
 from schemas.splits import SPLIT_NAMES, split_spec
 
 #: Episode counts per split of the published presets (all five subsets balanced).
@@ -412,30 +412,32 @@ def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> P
             entries.append(
                 FileEntry(path=name, bytes=path.stat().st_size, sha256=sha256_file(path))
             )
-    entries += _exported_entries(config.out, {e.path for e in entries})
+    kept, models = _exported_entries(config.out, {e.path for e in entries})
     manifest = Manifest(
         generator_version=GENERATOR_VERSION,
         config={**config.content(), "config_hash": config.config_hash},
-        files=entries,
+        files=entries + kept,
+        models=models,
     )
     return save_manifest(config.out, manifest)
 
 
-def _exported_entries(root: Path, taken: set[str]) -> list[FileEntry]:
+def _exported_entries(root: Path, taken: set[str]) -> tuple[list[FileEntry], dict[str, ModelEntry]]:
     """Entries of the existing manifest that are neither episodes nor viewer files (a Parquet
-    export and its Croissant description, :mod:`datagen.export`) whose files are still there
-    at their listed size. They are kept as they are: ``datagen verify`` tells whether they
-    still match the episodes."""
+    export and its Croissant description, :mod:`datagen.export`; the reference models of
+    :mod:`datagen.checkpoints`) whose files are still there at their listed size, and the
+    models whose checkpoint is one of them. They are kept as they are: ``datagen verify``
+    tells whether they still match the episodes."""
     from datagen.viewers import VIEWER_FILES
     from schemas.manifest import MANIFEST_NAME, ManifestError, entry_problem, load_manifest
 
     if not (root / MANIFEST_NAME).is_file():
-        return []
+        return [], {}
     try:
         old = load_manifest(root)
     except ManifestError:
-        return []
-    return [
+        return [], {}
+    kept = [
         e
         for e in old.files
         if e.path not in taken
@@ -443,6 +445,7 @@ def _exported_entries(root: Path, taken: set[str]) -> list[FileEntry]:
         and e.path not in VIEWER_FILES
         and not entry_problem(root, e)[1]
     ]
+    return kept, old.with_files(kept).models
 
 
 def check_compatible(config: BuildConfig) -> None:
