@@ -739,18 +739,26 @@ def _fetch_file(
     raise DownloadError(f"{last} (after {retries + 1} tries)")
 
 
-def _selection(manifest: Manifest, splits: Sequence[str]) -> list[FileEntry]:
-    """Entries of ``splits`` plus the corpus-level files (those without a split)."""
+def _selection(manifest: Manifest, splits: Sequence[str], models: bool) -> list[FileEntry]:
+    """Entries of ``splits`` plus the corpus-level files (those without a split), the
+    reference models' checkpoints only when ``models``."""
     wanted = set(splits)
-    return [e for e in manifest.files if e.split in wanted or not e.split]
+    checkpoints = manifest.model_paths
+    return [
+        e
+        for e in manifest.files
+        if e.split in wanted or (not e.split and (models or e.path not in checkpoints))
+    ]
 
 
-def _local_splits(to: Path) -> set[str]:
-    """Splits a previous complete download into ``to`` holds (empty when there is none)."""
+def _local_selection(to: Path) -> tuple[set[str], bool]:
+    """Splits a previous complete download into ``to`` holds, and whether it holds models
+    (nothing when there is none)."""
     try:
-        return set(load_manifest(to).splits)
+        local = load_manifest(to)
     except (ManifestError, OSError):
-        return set()
+        return set(), False
+    return set(local.splits), bool(local.models)
 
 
 def download(
@@ -761,6 +769,7 @@ def download(
     retries: int = 3,
     progress: bool = True,
     *,
+    models: bool = False,
     backoff_s: float = 0.5,
     stall_timeout_s: float = STALL_TIMEOUT_S,
     min_rate: float = MIN_RATE,
@@ -770,18 +779,23 @@ def download(
     """Download (or complete, or check) a corpus from ``source`` into the folder ``to``.
 
     ``splits`` picks splits (all when None); corpus-level files always come along, and
-    splits an earlier download put in ``to`` are kept listed and checked. Files already
-    present and intact are skipped. A transfer that waits ``stall_timeout_s`` for a byte, or
-    averages less than ``min_rate`` bytes/s over ``rate_window_s``, is ended and tried again
-    from where it stopped (``retries`` times). When file after file is that slow, the whole
-    download gives up after ``stall_budget_s`` seconds without a file completing, every
-    partial file kept for the next run to resume. The local manifest is written only once
-    every file is verified and still the file that was verified. The folder ``to`` is locked
-    for the run (:func:`schemas.locks.folder_lock`): a second download into it is refused.
+    splits an earlier download put in ``to`` are kept listed and checked. The reference
+    models' checkpoints (``models/<name>/best.pt``, files of no split) come with a download
+    of everything, and with a download of some splits only when ``models`` is true (or an
+    earlier download put them in ``to``): ``splits=[], models=True`` fetches the models
+    alone. Files already present and intact are skipped. A transfer that waits
+    ``stall_timeout_s`` for a byte, or averages less than ``min_rate`` bytes/s over
+    ``rate_window_s``, is ended and tried again from where it stopped (``retries`` times).
+    When file after file is that slow, the whole download gives up after ``stall_budget_s``
+    seconds without a file completing, every partial file kept for the next run to resume.
+    The local manifest is written only once every file is verified and still the file that
+    was verified. The folder ``to`` is locked for the run
+    (:func:`schemas.locks.folder_lock`): a second download into it is refused.
 
     Raises:
         ManifestError: an unsafe manifest or an unknown split (before anything is written).
-        DownloadError: naming every file that could not be fetched, after all others
+        DownloadError: ``models`` asked of a source that ships none (before anything is
+            written), or naming every file that could not be fetched, after all others
             completed (no local manifest is written then).
     """
     if workers < 1:
@@ -799,6 +813,8 @@ def download(
     manifest = _read_remote_manifest(src, retries, backoff_s)
     if splits is not None:  # the unknown splits a user asked for, before anything is made
         manifest.select([splits] if isinstance(splits, str) else list(splits))
+        if models and not manifest.models:
+            raise DownloadError(f"{src.description} ships no reference models (--models)")
     with folder_lock(target, "datagen download"):
         return _download_locked(
             source,
@@ -806,6 +822,7 @@ def download(
             manifest,
             target,
             splits,
+            models,
             workers,
             retries,
             progress,
@@ -822,6 +839,7 @@ def _download_locked(
     manifest: Manifest,
     target: Path,
     splits: Sequence[str] | None,
+    models: bool,
     workers: int,
     retries: int,
     progress: bool,
@@ -835,8 +853,9 @@ def _download_locked(
     else:
         requested = [splits] if isinstance(splits, str) else list(splits)
         manifest.select(requested)  # names the unknown splits the user asked for
-        kept = _local_splits(target) & set(manifest.splits)
-        entries = _selection(manifest, sorted(set(requested) | kept))
+        kept, had_models = _local_selection(target)
+        kept &= set(manifest.splits)
+        entries = _selection(manifest, sorted(set(requested) | kept), models or had_models)
 
     target.mkdir(parents=True, exist_ok=True)
     # Every destination is checked before the first byte moves.
@@ -912,13 +931,7 @@ def _download_locked(
             report.failed,
             report,
         )
-    local = Manifest(
-        generator_version=manifest.generator_version,
-        config=manifest.config,
-        files=entries,
-        format_version=manifest.format_version,
-    )
-    save_manifest(target, local)
+    save_manifest(target, manifest.with_files(entries))
     report.manifest_written = True
     report.seconds = time.monotonic() - started
     return report
@@ -970,8 +983,8 @@ def default_target(source: str) -> str:
 
 
 def add_download_arguments(parser: argparse.ArgumentParser) -> None:
-    """The arguments of a download command line: ``[SOURCE] --split --to --workers --retries
-    --quiet`` (``datagen download`` and ``python -m loaders.download``)."""
+    """The arguments of a download command line: ``[SOURCE] --split --models --to --workers
+    --retries --quiet`` (``datagen download`` and ``python -m loaders.download``)."""
     parser.add_argument(
         "source",
         nargs="?",
@@ -984,7 +997,13 @@ def add_download_arguments(parser: argparse.ArgumentParser) -> None:
         action="extend",
         nargs="+",
         metavar="SPLIT",
-        help="split(s) to fetch (default: all)",
+        help="split(s) to fetch (default: all, and the reference models)",
+    )
+    parser.add_argument(
+        "--models",
+        action="store_true",
+        help="also fetch the reference models' checkpoints (models/NAME/best.pt); alone, "
+        "without --split: only them",
     )
     parser.add_argument("--to", default=None, help="target folder (default: the source's name)")
     parser.add_argument("--workers", type=int, default=4, help="parallel transfers")
@@ -995,13 +1014,15 @@ def add_download_arguments(parser: argparse.ArgumentParser) -> None:
 def run_download(args: argparse.Namespace) -> int:
     """Download (or complete) a published corpus from parsed :func:`add_download_arguments`
     and print a summary line; the exit status."""
+    splits = args.splits if args.splits is not None or not args.models else []
     report = download(
         args.source,
         args.to or default_target(args.source),
-        splits=args.splits,
+        splits=splits,
         workers=args.workers,
         retries=args.retries,
         progress=not args.quiet,
+        models=args.models,
     )
     print(report.summary())
     return 0

@@ -27,6 +27,7 @@ from schemas.manifest import (
     FileEntry,
     Manifest,
     ManifestError,
+    ModelEntry,
     load_manifest,
     save_manifest,
 )
@@ -766,3 +767,77 @@ def test_a_second_download_into_one_folder_is_refused(serve, corpus, tmp_path, c
         _quick(server.url, to)
     assert not (to / MANIFEST_NAME).exists()
     assert _quick(server.url, to).manifest_written
+
+
+# --------------------------------------------------------------------------- reference models
+
+
+def _with_models(root: Path) -> Manifest:
+    """The corpus of :func:`make_corpus` plus a viewer file and one reference model."""
+    manifest = make_corpus(root)
+    files = list(manifest.files)
+    for rel, data in (("rerun_blueprint.rbl", b"blueprint"), ("models/smsp/best.pt", b"w" * 5000)):
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_bytes(data)
+        files.append(FileEntry(rel, len(data), hashlib.sha256(data).hexdigest()))
+    model = ModelEntry("smsp", "models/smsp/best.pt", model="smsp", step=40, description="x")
+    manifest = Manifest(manifest.generator_version, manifest.config, files, models={"smsp": model})
+    save_manifest(root, manifest)
+    return manifest
+
+
+def test_models_come_with_everything_or_when_asked(serve, tmp_path, capsys):
+    root = tmp_path / "published"
+    manifest = _with_models(root)
+    server = serve(root)
+    model = "models/smsp/best.pt"
+    # A split alone: its files and the viewer file, not the models.
+    split = tmp_path / "split"
+    _quick(server.url, split, splits=["ood2"])
+    assert (split / "rerun_blueprint.rbl").is_file() and not (split / "models").exists()
+    assert load_manifest(split).models == {}
+    # Asked for: fetched, checked and described in the local manifest; kept by a later split.
+    server.requests.clear()
+    _quick(server.url, split, splits=["ood2"], models=True)
+    assert [p for p, _, _ in server.requests] == [MANIFEST_NAME, model]
+    assert load_manifest(split).models == manifest.models
+    _quick(server.url, split, splits=["test"])
+    local = load_manifest(split)
+    assert local.models == manifest.models and set(local.splits) == {"ood2", "test"}
+    # The models alone (no split), and everything (every split and the models).
+    alone = tmp_path / "alone"
+    assert consumer.main([server.url, "--models", "--to", str(alone), "--quiet"]) == 0
+    capsys.readouterr()
+    local = load_manifest(alone)
+    assert sorted(e.path for e in local.files) == [model, "rerun_blueprint.rbl"]
+    assert not any(alone.glob("*/*.mcap")) and (alone / model).read_bytes() == b"w" * 5000
+    assert load_manifest(alone).models == manifest.models and load_manifest(alone).splits == {}
+    everything = tmp_path / "all"
+    _quick(server.url, everything)
+    assert (everything / MANIFEST_NAME).read_bytes() == (root / MANIFEST_NAME).read_bytes()
+    _assert_identical(root, everything, manifest.files)
+
+
+def test_a_damaged_model_is_refused_like_any_file(serve, tmp_path):
+    root = tmp_path / "published"
+    _with_models(root)
+    server = serve(root)
+    server.corrupt.add("models/smsp/best.pt")
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError, match="sha256 mismatch") as info:
+        _quick(server.url, to, splits=["test"], models=True, retries=1)
+    assert list(info.value.failures) == ["models/smsp/best.pt"]
+    assert not (to / "models" / "smsp" / "best.pt").exists() and not (to / MANIFEST_NAME).exists()
+
+
+def test_models_asked_of_a_corpus_without_any_is_one_line_and_writes_nothing(
+    serve, corpus, tmp_path, capsys
+):
+    root, _ = corpus
+    server = serve(root)
+    to = tmp_path / "copy"
+    with pytest.raises(DownloadError, match="ships no reference models"):
+        _quick(server.url, to, splits=["test"], models=True)
+    assert not to.exists()
+    assert consumer.main([server.url, "--models", "--to", str(to)]) == 2
+    assert "ships no reference models (--models)" in capsys.readouterr().err
