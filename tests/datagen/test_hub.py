@@ -22,11 +22,20 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import yaml
+from fake_checkpoint import fake_checkpoint
 from hub_server import HubServer
 
 from datagen.card import episode_count
+from datagen.checkpoints import add_models
 from datagen.hub import COMMIT_FILES, NO_PARQUET_NOTE
-from schemas.manifest import MANIFEST_NAME, FileEntry, Manifest, load_manifest, save_manifest
+from schemas.manifest import (
+    MANIFEST_NAME,
+    FileEntry,
+    Manifest,
+    load_manifest,
+    save_manifest,
+    sha256_file,
+)
 
 REPO = "org/wstl"
 TOKEN = "hf_test_token"
@@ -375,3 +384,26 @@ def test_offline_downloads_come_from_the_cache(hub, corpus, tmp_path):
     never = hf(hub, tmp_path / "empty", *args, str(tmp_path / "n"), HF_HUB_OFFLINE="1")
     assert never.returncode == 2 and never.stderr.count("\n") == 1
     assert re.search(r"HF_HUB_OFFLINE is set and revision 'main' of org/wstl is not", never.stderr)
+
+
+def test_reference_models_go_to_the_hub_and_come_back_when_asked(hub, tmp_path):
+    root = tmp_path / "corpus"
+    make_hub_corpus(root, train=3)
+    add_models(root, {"smsp": fake_checkpoint(tmp_path / "best.pt")})
+    model = load_manifest(root).models["smsp"]
+    home = tmp_path / "home"
+    done = publish(hub, home, root, "--card", str(_plain_card(tmp_path)))
+    assert done.returncode == 0, done.stderr
+    remote = hub.repos[REPO].files("main")
+    assert remote[model.path].data == (root / model.path).read_bytes()
+    assert remote[model.path].sha256 == sha256_file(root / model.path)
+    split, both = tmp_path / "split", tmp_path / "both"
+    got = hf(hub, home / "reader", "download", f"hf://datasets/{REPO}", "--split", "ood1",
+             "--to", str(split), "--quiet")  # fmt: skip
+    assert got.returncode == 0, got.stderr
+    assert not (split / "models").exists() and load_manifest(split).models == {}
+    got = hf(hub, home / "reader", "download", f"hf://datasets/{REPO}", "--split", "ood1",
+             "--models", "--to", str(both), "--quiet")  # fmt: skip
+    assert got.returncode == 0, got.stderr
+    assert (both / model.path).read_bytes() == (root / model.path).read_bytes()
+    assert load_manifest(both).models == {"smsp": model}

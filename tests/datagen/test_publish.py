@@ -11,9 +11,11 @@ from pathlib import Path
 import fsspec
 import numpy as np
 import pytest
+from fake_checkpoint import fake_checkpoint
 from fsspec.implementations.memory import MemoryFileSystem
 from lock_holder import held
 
+from datagen.checkpoints import add_models
 from datagen.cli import build_parser, main
 from datagen.publish import (
     CARD_NAME,
@@ -424,3 +426,38 @@ def test_a_publish_into_a_folder_in_use_is_refused(corpus, tmp_path, capsys):
     (root / LOCK_NAME).touch()  # a built corpus has one
     with held(root, "datagen build"), pytest.raises(FolderInUseError, match="cannot read it"):
         publish(root, str(target), progress=False, deep=False)
+
+
+def test_reference_models_are_published_and_downloaded_when_asked(
+    corpus, tmp_path, memory_url, http_over_memory
+):
+    root, _ = corpus
+    add_models(root, {"smsp": fake_checkpoint(tmp_path / "runs" / "best.pt")})
+    manifest = load_manifest(root)
+    model = manifest.models["smsp"].path
+    target = tmp_path / "published"
+    publish(root, str(target), progress=False, deep=False)
+    publish(root, memory_url, progress=False, deep=False)
+    fs = fsspec.filesystem("memory")
+    assert (
+        fs.cat_file(f"{memory_url.removeprefix('memory://')}/{model}")
+        == (root / model).read_bytes()
+    )
+    assert (target / model).read_bytes() == (root / model).read_bytes()
+    for source in (str(target), http_over_memory(memory_url)):
+        back = tmp_path / f"back-{source.split(':', 1)[0]}"
+        download(source, back, splits=["ood1"], progress=False)
+        assert not (back / "models").exists() and load_manifest(back).models == {}
+        download(source, back, splits=["ood1"], models=True, progress=False)
+        assert (back / model).read_bytes() == (root / model).read_bytes()
+        assert load_manifest(back).models == manifest.models
+    # The CLI: ``--models`` with a split, and a whole-corpus download brings them too.
+    whole = tmp_path / "whole"
+    assert main(["download", str(target), "--to", str(whole), "--quiet"]) == 0
+    assert (whole / MANIFEST_NAME).read_bytes() == (root / MANIFEST_NAME).read_bytes()
+    some = tmp_path / "some"
+    assert (
+        main(["download", str(target), "--split", "ood1", "--models", "--to", str(some), "--quiet"])
+        == 0
+    )
+    assert (some / model).is_file() and not (some / "train").exists()

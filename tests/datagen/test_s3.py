@@ -16,6 +16,7 @@ from pathlib import Path
 import boto3
 import numpy as np
 import pytest
+from fake_checkpoint import fake_checkpoint
 from moto.moto_server.threaded_moto_server import ThreadedMotoServer
 from moto.moto_server.werkzeug_app import (
     DomainDispatcherApplication,
@@ -25,9 +26,17 @@ from moto.moto_server.werkzeug_app import (
 from s3fs import S3FileSystem
 from werkzeug.serving import make_server
 
+from datagen.checkpoints import add_models
 from datagen.cli import main
 from datagen.publish import publish
-from schemas.manifest import MANIFEST_NAME, FileEntry, Manifest, load_manifest, save_manifest
+from schemas.manifest import (
+    MANIFEST_NAME,
+    FileEntry,
+    Manifest,
+    load_manifest,
+    save_manifest,
+    sha256_file,
+)
 from schemas.transfer import DownloadError, download, part_path
 
 BUCKET = "corpora"
@@ -224,3 +233,21 @@ def test_interrupted_s3_download_resumes(s3, tmp_path):
     }
     for e in manifest.files:
         assert hashlib.sha256((to / e.path).read_bytes()).hexdigest() == e.sha256
+
+
+def test_reference_models_go_to_s3_and_come_back_when_asked(s3, tmp_path, capsys):
+    root = tmp_path / "corpus"
+    make_corpus(root, files=4)
+    add_models(root, {"smsp": fake_checkpoint(tmp_path / "best.pt")})
+    model = load_manifest(root).models["smsp"]
+    url = f"s3://{BUCKET}/models"
+    S3FileSystem.clear_instance_cache()
+    code, _, err = cli(capsys, "publish", str(root), "--to", url, "--files-only", "--quiet")
+    assert code == 0, err
+    head = s3.client().head_object(Bucket=BUCKET, Key=f"models/{model.path}")
+    assert head["Metadata"] == {"sha256": sha256_file(root / model.path)}
+    back = tmp_path / "back"
+    code, _, err = cli(capsys, "download", url, "--split", "ood2", "--models", "--to", str(back))
+    assert code == 0, err
+    assert (back / model.path).read_bytes() == (root / model.path).read_bytes()
+    assert load_manifest(back).models == {"smsp": model} and not (back / "train").exists()
