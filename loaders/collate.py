@@ -7,7 +7,8 @@ batch it returns is the input contract of :mod:`models`:
 key                           type / shape           meaning
 ============================  =====================  ============================================
 ``images``                    uint8 ``[B,V,3,H,W]``  t = 0 camera views, RGB (channels-last in
-                                                     memory unless the dataset says otherwise)
+                                                     memory unless the dataset says otherwise;
+                                                     absent when it reads no views)
 ``K``                         float32 ``[B,V,3,3]``  intrinsics of the (resized) views
 ``world_from_camera``         float32 ``[B,V,4,4]``  camera poses in the world frame
 ``start_pose``                float32 ``[B,3]``      ``(x, y, yaw)`` at t = 0

@@ -459,6 +459,9 @@ class EpisodeDataset(Dataset):
     episode by the next readable one (index order, wrapping; a warning names the file);
     ``"raise"`` raises :class:`schemas.episode.CorruptEpisodeError`. ``cache`` is None,
     ``"memory"`` or a folder for decoded images (see :mod:`loaders.cache`).
+    ``images=False`` reads and decodes no camera view: items have no ``images`` key (for
+    models that use only the map, such as the ``geometry`` encoder); after a file's first read
+    an item then costs no chunk read at all.
     ``channels_last`` (the default) lays image tensors out channels-last in memory, as
     ``torch.channels_last`` does: the shape stays ``[..., 3, H, W]`` and
     ``images.permute(0, 2, 3, 1)`` is a free HWC view. JPEGs then decode straight into the
@@ -469,7 +472,8 @@ class EpisodeDataset(Dataset):
     in the main process and 1 in a ``DataLoader`` worker, where the workers already run in
     parallel. Items and their order do not depend on it.
 
-    An item is a dict: ``images`` uint8 ``[V, 3, H, W]`` (RGB, t = 0), ``K`` ``[V, 3, 3]``,
+    An item is a dict: ``images`` uint8 ``[V, 3, H, W]`` (RGB, t = 0; absent with
+    ``images=False``), ``K`` ``[V, 3, 3]``,
     ``world_from_camera`` ``[V, 4, 4]``, ``start_pose`` ``[3]``, ``trajectory`` ``[T, 3]``
     (t = 1..T), ``arena`` ``[4]`` (x_min, y_min, x_max, y_max), ``limits`` ``[3]`` (d_max,
     dpsi_max, robot_radius), ``obstacles`` ``[O, P, 2]`` with ``obstacle_mask [O]`` and
@@ -492,6 +496,7 @@ class EpisodeDataset(Dataset):
         reduced_decode: bool = True,
         channels_last: bool = True,
         decode_threads: int | None = None,
+        images: bool = True,
     ) -> None:
         split_spec(split)
         if subsets is not None:
@@ -524,6 +529,10 @@ class EpisodeDataset(Dataset):
             raise ValueError(f"reduced_decode must be True or False, got {reduced_decode!r}")
         if not isinstance(channels_last, bool):
             raise ValueError(f"channels_last must be True or False, got {channels_last!r}")
+        if not isinstance(images, bool):
+            raise ValueError(f"images must be True or False, got {images!r}")
+        if not images and frames == "stream":
+            raise ValueError('frames="stream" needs images=True')
         if decode_threads is not None and (
             isinstance(decode_threads, bool)
             or not isinstance(decode_threads, (int, np.integer))
@@ -541,6 +550,7 @@ class EpisodeDataset(Dataset):
         self.on_error = on_error
         self.reduced_decode = reduced_decode
         self.channels_last = channels_last
+        self.images = images
         self.decode_threads = None if decode_threads is None else int(decode_threads)
         self.cache = None if cache is None else ImageCache(cache)
         self.files: list[EpisodeFile] = self._list_files()
@@ -768,6 +778,8 @@ class EpisodeDataset(Dataset):
         key = None
         cached: np.ndarray | None = None
         cached_t: np.ndarray | None = None
+        if not self.images:
+            return self._read(f.path, images=False), None, None, None
         if self.cache is not None:
             try:
                 identity = self.cache.file_identity(f.path)
@@ -1206,12 +1218,13 @@ class EpisodeDataset(Dataset):
         meta = raw.meta
         stream_images: np.ndarray | None = None
         stream_t: np.ndarray | None = None
+        images: np.ndarray | None = None  # stays None with images=False
         if cached is not None:
             if self.frames == "stream":
                 images, stream_images, stream_t = cached[0], cached[1:], cached_t
             else:
                 images = cached
-        else:
+        elif self.images:
             static = [raw.static[n] for n in raw.cameras]
             images = self._decode_views(static, raw.sizes, pool, decoding)
             if self.frames == "stream":
@@ -1228,7 +1241,7 @@ class EpisodeDataset(Dataset):
                 H, W = self._out_size(raw.sizes)
                 empty = (0, len(raw.cameras), *((H, W, 3) if self.channels_last else (3, H, W)))
                 stream_images = np.stack(frames) if frames else np.zeros(empty, dtype=np.uint8)
-        item: Item = {"images": self._image_tensor(images)}
+        item: Item = {} if images is None else {"images": self._image_tensor(images)}
         for key, arr in raw.head.arrays.items():
             item[key] = torch.from_numpy(arr.copy())
         values = raw.head.values
@@ -1256,7 +1269,8 @@ class EpisodeDataset(Dataset):
     def __repr__(self) -> str:
         return (
             f"EpisodeDataset({str(self.root)!r}, split={self.split!r}, episodes={len(self)}, "
-            f"views={self.views!r}, image_size={self.image_size!r}, frames={self.frames!r})"
+            f"views={self.views!r}, image_size={self.image_size!r}, frames={self.frames!r}"
+            f"{'' if self.images else ', images=False'})"
         )
 
 
