@@ -17,6 +17,7 @@ _EXPORTS = {
     "collate_episodes": "loaders.collate",
     "CollateError": "loaders.collate",
     "ImageCache": "loaders.cache",
+    "CachedItems": "loaders.item_cache",
     "Normalization": "loaders.stats",
     "compute_normalization": "loaders.stats",
     "Compose": "loaders.transforms",
