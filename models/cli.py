@@ -12,6 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from loaders.item_cache import DEFAULT_MAX_BYTES
 from models.config import DECODINGS, ENCODERS, PRESETS, get_config
 from models.smsp import MODEL_NAMES
 from schemas.cli import ArgumentParser, add_quiet_argument, run_command
@@ -31,6 +32,13 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="seed of init, shuffling, sampling")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--num-workers", type=int, default=None, help="DataLoader workers")
+    p.add_argument(
+        "--cache-items",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep the episodes' items in memory after their first read (at most "
+        f"{DEFAULT_MAX_BYTES >> 30} GiB per split and process): later epochs read no file",
+    )
     p.add_argument(
         "--resume", action="store_true", help="continue from RUN_DIR/checkpoints/last.pt"
     )
@@ -99,6 +107,7 @@ def run_train(args: argparse.Namespace) -> int:
         resume=args.resume,
         progress=not args.quiet,
         skip_unreadable=args.skip_unreadable,
+        cache_items=args.cache_items,
     )
     unit = " %" if result.selected_on.endswith("success") else ""
     skipped = f"; skipped {result.skipped} unreadable episode(s)" if result.skipped else ""

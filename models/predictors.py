@@ -89,7 +89,8 @@ class ModelPredictor:
 
     The model is loaded with ``models.checkpoint.load_model(path, device)``; episodes are turned
     into the model's input batch by :class:`loaders.EpisodeDataset` (at the model's image
-    size) and :func:`loaders.collate.collate_episodes`.
+    size, decoding no view for a model that reads none) and
+    :func:`loaders.collate.collate_episodes`.
     """
 
     def __init__(
@@ -114,11 +115,13 @@ class ModelPredictor:
 
     def _dataset_index(self, path: Path) -> tuple[Any, int]:
         from loaders.dataset import EpisodeDataset
+        from models.train import reads_images
 
         path = path.resolve()
         key = (str(path.parent.parent), path.parent.name)
         if key not in self._datasets:
-            ds = EpisodeDataset(key[0], key[1], image_size=self.image_size)
+            images = reads_images(self.model.cfg)
+            ds = EpisodeDataset(key[0], key[1], image_size=self.image_size, images=images)
             index = {str(Path(f.path).resolve()): i for i, f in enumerate(ds.files)}
             self._datasets[key] = (ds, index)
         ds, index = self._datasets[key]

@@ -332,8 +332,11 @@ def log_rollout(
 # -- running a checkpoint ------------------------------------------------------------------------
 
 
-def load_item(path: str | os.PathLike[str], image_size: tuple[int, int]) -> dict[str, Any]:
-    """The :class:`loaders.EpisodeDataset` item of one episode file, at ``image_size``.
+def load_item(
+    path: str | os.PathLike[str], image_size: tuple[int, int], *, images: bool = True
+) -> dict[str, Any]:
+    """The :class:`loaders.EpisodeDataset` item of one episode file, at ``image_size``
+    (without camera views when ``images`` is False).
 
     The file need not sit in a corpus: it is opened as the only episode of a one-file split.
     """
@@ -354,7 +357,7 @@ def load_item(path: str | os.PathLike[str], image_size: tuple[int, int]) -> dict
             shutil.copyfile(src, link)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*manifest.*")
-            dataset = EpisodeDataset(tmp, split, image_size=image_size)
+            dataset = EpisodeDataset(tmp, split, image_size=image_size, images=images)
         return dataset.load(0)
 
 
@@ -377,6 +380,7 @@ def rollout(
     from loaders.collate import collate_episodes
     from models.checkpoint import CheckpointError, load_model
     from models.smsp import batch_to
+    from models.train import reads_images
 
     ckpt, ep_path = Path(checkpoint), Path(episode_path)
     if not ckpt.is_file():
@@ -408,7 +412,7 @@ def rollout(
             f"{ep_path} has horizon {episode.horizon}, the model predicts {model.cfg.horizon} steps"
         )
     try:
-        item = load_item(ep_path, tuple(model.cfg.image_size))
+        item = load_item(ep_path, tuple(model.cfg.image_size), images=reads_images(model.cfg))
     except (CorruptEpisodeError, ValueError) as exc:
         raise RolloutError(_one_line(exc)) from None
     batch = batch_to(collate_episodes([item]), dev)

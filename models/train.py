@@ -36,8 +36,9 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from loaders.collate import collate_episodes
 from loaders.dataset import EpisodeDataset
+from loaders.item_cache import DEFAULT_MAX_BYTES, CachedItems
 from models.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
-from models.config import RunConfig, get_config
+from models.config import ModelConfig, RunConfig, get_config
 from models.losses import LossOutput, composite_loss, schedule
 from models.scoring import batch_certificates
 from models.smsp import MODEL_NAMES, SMSP, batch_to, build_model
@@ -112,8 +113,13 @@ def parameter_groups(model: nn.Module, cfg: RunConfig) -> list[dict[str, Any]]:
 
 
 def make_optimizer(model: nn.Module, cfg: RunConfig) -> torch.optim.AdamW:
-    """AdamW over :func:`parameter_groups` with the configured betas."""
-    return torch.optim.AdamW(parameter_groups(model, cfg), betas=cfg.train.betas)
+    """AdamW over :func:`parameter_groups` with the configured betas.
+
+    The update runs on torch's multi-tensor (``foreach``) path on every device: on CPU torch
+    would otherwise loop over the parameters in Python (the ``tiny`` models have about a
+    hundred tensors); the updated weights are bit-for-bit the same.
+    """
+    return torch.optim.AdamW(parameter_groups(model, cfg), betas=cfg.train.betas, foreach=True)
 
 
 class WarmupCosine:
@@ -150,10 +156,17 @@ class _SkipSampler(Sampler[int]):
         return max(0, len(self.base) - self.skip)  # type: ignore[arg-type]
 
 
+def reads_images(cfg: ModelConfig) -> bool:
+    """Whether a model of ``cfg`` reads camera views (the ``geometry`` encoder reads only the
+    map's obstacles and zones): the datasets of a model that reads none decode none."""
+    return cfg.encoder != "geometry"
+
+
 def open_split(
     root: str | os.PathLike[str], split: str, cfg: RunConfig, *, on_error: str = "raise"
 ) -> EpisodeDataset | None:
-    """``loaders.EpisodeDataset`` of ``split`` at the model's image size, None when absent.
+    """``loaders.EpisodeDataset`` of ``split`` at the model's image size, None when absent;
+    without camera views for a model that reads none (:func:`reads_images`).
 
     Raises:
         loaders.dataset.CorpusError: the split holds no episodes, or the manifest does
@@ -161,7 +174,13 @@ def open_split(
     """
     if not (Path(root) / split).is_dir():
         return None
-    return EpisodeDataset(root, split, image_size=cfg.model.image_size, on_error=on_error)
+    return EpisodeDataset(
+        root,
+        split,
+        image_size=cfg.model.image_size,
+        on_error=on_error,
+        images=reads_images(cfg.model),
+    )
 
 
 def check_readable(data: EpisodeDataset, split: str, skip: bool) -> int:
@@ -642,6 +661,8 @@ def train(
     resume: bool = False,
     progress: bool = True,
     skip_unreadable: bool = False,
+    cache_items: bool = True,
+    cache_bytes: int = DEFAULT_MAX_BYTES,
 ) -> TrainResult:
     """Train ``model_name`` on the corpus at ``data_dir`` (its ``train`` and ``val`` splits).
 
@@ -649,6 +670,13 @@ def train(
     is a :class:`TrainingError` before any step, or with ``skip_unreadable`` left out and
     counted in ``TrainResult.skipped``; so is damage found later, while training, in this
     process (``DataLoader`` workers warn about what they skip).
+
+    With ``cache_items`` each split's items stay in memory after their first read
+    (:class:`loaders.item_cache.CachedItems`, at most ``cache_bytes`` per split and
+    process), so later epochs and validations read no file; the items and so the run are the
+    same as without. With ``DataLoader`` workers the main process reads the ``train`` cache
+    full before the first step and each epoch's workers, forked from it, share it (``val``
+    is then not cached: its workers last one validation).
     """
     cfg = get_config(config) if isinstance(config, str) else config
     root = Path(data_dir)
@@ -666,7 +694,16 @@ def train(
         skipped += check_readable(val_data, "val", skip_unreadable)
     out = Path(run_dir) if run_dir is not None else Path("runs") / f"{model_name}-{cfg.name}"
     trainer = Trainer(model_name, cfg, out, device=device, resume=resume, progress=progress)
-    result = trainer.fit(train_data, val_data)
+    fit_train: Dataset = train_data
+    fit_val: Dataset | None = val_data
+    if cache_items:
+        cached = CachedItems(train_data, cache_bytes)
+        if cfg.train.num_workers > 0:  # the workers of each epoch start from this cache
+            cached.fill()
+        elif val_data is not None:  # validation reads the same first batches every time
+            fit_val = CachedItems(val_data, cache_bytes)
+        fit_train = cached
+    result = trainer.fit(fit_train, fit_val)
     found = len(train_data.skipped) + (len(val_data.skipped) if val_data is not None else 0)
     result.skipped = skipped + found
     return result
@@ -681,6 +718,7 @@ __all__: Sequence[str] = (
     "make_optimizer",
     "open_split",
     "parameter_groups",
+    "reads_images",
     "train",
     "train_step",
 )
