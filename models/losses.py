@@ -33,7 +33,7 @@ from models.config import LossConfig, TrainConfig
 from models.moe import RoutingInfo, moe_regularizers
 from models.smsp import wrap_angle_torch
 from models.stl_torch import predicate_signals_torch, robustness
-from schemas.stl import Formula, parse
+from schemas.stl import Formula, parse, region_map
 
 #: Clearance reported where a sample has no obstacle (metres); finite to keep gradients finite.
 FAR = 1.0e3
@@ -133,20 +133,43 @@ def parsed_formula(text: str, horizon: int) -> Formula:
 
 
 def smooth_robustness(pred: Tensor, batch: Mapping[str, Any], k: float) -> Tensor:
-    """Smooth robustness ``[B]`` of each item's formula over ``[p0; p̂]``."""
+    """Smooth robustness ``[B]`` of each item's formula over ``[p0; p̂]``.
+
+    Items are grouped by formula, so that each is compiled once; when every item names the
+    same regions, the predicate signals of the whole batch are computed in one pass and each
+    group reads its rows (the same values as signals computed group by group).
+    """
     horizon = int(batch["horizon"])
     full = torch.cat([batch["start_pose"][:, None, :2], pred[..., :2]], dim=1)
     groups: dict[str, list[int]] = {}
     for i, text in enumerate(batch["formula"]):
         groups.setdefault(text, []).append(i)
+    regions: Sequence[Any] = batch["regions"]
+    shared = _batch_signals(full, regions) if len(groups) > 1 else None
     rho = pred.new_zeros(pred.shape[0])
     for text, rows in groups.items():
         formula = parsed_formula(text, horizon)
         index = torch.tensor(rows, device=pred.device)
-        regions: Sequence[Any] = [batch["regions"][i] for i in rows]
-        signals = predicate_signals_torch(full[index], regions)
+        if shared is not None:
+            signals = {name: shared[name][index] for name in formula.regions}
+        else:
+            signals = predicate_signals_torch(full[index], [regions[i] for i in rows])
         rho = rho.index_put((index,), robustness(formula, signals, k=k))
     return rho
+
+
+def _batch_signals(full: Tensor, regions: Sequence[Any]) -> dict[str, Tensor] | None:
+    """Predicate signals ``name -> [B, T+1]`` of every item, or None when the items do not
+    all name the same regions."""
+    if len(regions) != full.shape[0]:
+        return None
+    try:
+        names = [sorted(region_map(item)) for item in regions]
+    except (TypeError, ValueError):  # left to the group-by-group path to report
+        return None
+    if any(n != names[0] for n in names[1:]):
+        return None
+    return predicate_signals_torch(full, regions)
 
 
 @dataclass

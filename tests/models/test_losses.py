@@ -102,6 +102,58 @@ def test_smooth_robustness_groups_formulas_and_tracks_exact_value():
     assert pred.grad.abs().sum() > 0
 
 
+def _robustness_group_by_group(pred, batch, k):
+    """The smooth robustness as it was computed before the batch's signals were shared:
+    the signals of each formula's rows computed apart."""
+    from models.losses import parsed_formula
+    from models.stl_torch import predicate_signals_torch
+    from models.stl_torch import robustness as smooth
+
+    full = torch.cat([batch["start_pose"][:, None, :2], pred[..., :2]], dim=1)
+    groups: dict[str, list[int]] = {}
+    for i, text in enumerate(batch["formula"]):
+        groups.setdefault(text, []).append(i)
+    rho = pred.new_zeros(pred.shape[0])
+    for text, rows in groups.items():
+        index = torch.tensor(rows)
+        signals = predicate_signals_torch(full[index], [batch["regions"][i] for i in rows])
+        formula = parsed_formula(text, int(batch["horizon"]))
+        rho = rho.index_put((index,), smooth(formula, signals, k=k))
+    return rho
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_shared_signals_give_the_same_robustness_and_gradients(dtype):
+    from schemas.geometry import Region
+
+    batch = make_batch(8, seed=4)
+    # Region A in three shapes across the items, so signals are computed shape by shape.
+    regions = [list(r) for r in batch["regions"]]
+    for i in (1, 5):
+        regions[i][0] = Region.rect("A", (-6.0, 6.0), (2.0, 1.5))
+    regions[3][0] = Region.polygon("A", [(-7.0, 5.0), (-5.0, 5.0), (-5.5, 7.0), (-6.5, 7.5)])
+    batch["regions"] = regions
+    noise = torch.randn(batch["trajectory"].shape, generator=torch.Generator().manual_seed(0))
+    results = []
+    for fn in (smooth_robustness, _robustness_group_by_group):
+        pred = (batch["trajectory"].to(dtype) + 0.5 * noise.to(dtype)).requires_grad_(True)
+        rho = fn(pred, batch, 300.0)
+        (rho * torch.arange(1.0, 9.0, dtype=dtype)).sum().backward()
+        results.append((rho.detach(), pred.grad))
+    assert len(set(batch["formula"])) > 1
+    assert torch.equal(results[0][0], results[1][0])
+    assert torch.equal(results[0][1], results[1][1])
+    # Items naming different regions take the group-by-group path, with the same values.
+    batch["regions"] = [r[:3] if i == 2 else r for i, r in enumerate(regions)]
+    batch["formula"] = [
+        ("F[1,5](agent in A)" if i == 2 else f) for i, f in enumerate(batch["formula"])
+    ]
+    pred = batch["trajectory"].to(dtype)
+    assert torch.equal(
+        smooth_robustness(pred, batch, 300.0), _robustness_group_by_group(pred, batch, 300.0)
+    )
+
+
 def test_reconstruction_wraps_yaw():
     batch = make_batch(1)
     pred = batch["trajectory"].clone()
