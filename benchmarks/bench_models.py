@@ -271,7 +271,7 @@ def breakdown(args: argparse.Namespace) -> None:
                 t6 = time.perf_counter()
                 if epoch:
                     marks = (t0, t1, t2, t3, t4, t5, t6)
-                    for p, a, b in zip(phases, marks, marks[1:], strict=True):
+                    for p, a, b in zip(phases, marks[:-1], marks[1:], strict=True):
                         times[p].append(1e3 * (b - a))
         med = [statistics.median(times[p]) for p in phases]
         print(f"| {key} | " + " | ".join(f"{m:.1f}" for m in med) + f" | {sum(med):.1f} |")
