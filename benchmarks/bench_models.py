@@ -18,8 +18,9 @@ second of wall time, loading included, validation not) come from its ``metrics.c
 With ``--baseline CHECKOUT`` every run is repeated with that checkout's code, alternating
 round after round (which one goes first alternates too), each run a process of its own whose
 ``PYTHONPATH`` is its checkout; ``new / baseline`` is the ratio of the best rounds and, in
-brackets, the median of the per-round ratios. ``--breakdown`` adds where one training step's
-time goes (this checkout only)::
+brackets, the median of the per-round ratios. CPU milliseconds per sample (of the whole
+``train`` call, all threads) move least with load from other processes. ``--breakdown`` adds
+where one training step's time goes (this checkout only)::
 
     python benchmarks/bench_models.py --corpus ROOT --baseline ../main [--rounds 5]
 
@@ -147,12 +148,21 @@ def measure_training(root: str, key: str, epochs: int, threads: int) -> dict[str
         model={"encoder": encoder},
         train={"max_steps": steps, "log_every": per_epoch, "val_every": steps, "val_batches": 1},
     )
+    cpu = time.process_time()
     with tempfile.TemporaryDirectory(prefix="bench-models-") as tmp:
         result = train(root, name, cfg, run_dir=tmp, progress=False)
+    cpu = time.process_time() - cpu
     rates = [float(row["samples_per_s"]) for row in result.history]
     later = rates[1:] or rates
     # Every window holds the same number of samples: their rate is the harmonic mean.
-    return {"first": rates[0], "later": len(later) / sum(1.0 / r for r in later), "steps": steps}
+    return {
+        "first": rates[0],
+        "later": len(later) / sum(1.0 / r for r in later),
+        "steps": steps,
+        # CPU of the whole call (all threads; the datasets' opening and the one validation
+        # batch included) per training sample: what load from other processes moves least.
+        "cpu_ms": 1e3 * cpu / (steps * cfg.train.batch_size),
+    }
 
 
 def _run_child(checkout: Path, args: argparse.Namespace, key: str) -> dict[str, float]:
@@ -208,16 +218,23 @@ def training_table(args: argparse.Namespace) -> None:
         return
     print(
         "| model | epoch 1: new | baseline | new / baseline | later epochs: new | baseline "
-        "| new / baseline |"
+        "| new / baseline | CPU ms per sample: new | baseline | baseline / new |"
     )
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| --- |" + " ---: |" * 9)
     for key in TRAIN_MODELS:
         cells = []
         for part in ("first", "later"):
             new = [x[part] for x in runs[key, "new"]]
             old = [x[part] for x in runs[key, "baseline"]]
             cells += [f"{max(new):.1f}", f"{max(old):.1f}", _ratio(new, old)]
+        new = [1.0 / x["cpu_ms"] for x in runs[key, "new"]]
+        old = [1.0 / x["cpu_ms"] for x in runs[key, "baseline"]]
+        cells += [f"{1 / max(new):.1f}", f"{1 / max(old):.1f}", _ratio(new, old)]
         print(f"| {key} | " + " | ".join(cells) + " |")
+    print("\nper round, later epochs (new / baseline samples/s):")
+    for key in TRAIN_MODELS:
+        pairs = zip(runs[key, "new"], runs[key, "baseline"], strict=True)
+        print(f"- {key}: " + ", ".join(f"{a['later']:.1f} / {b['later']:.1f}" for a, b in pairs))
 
 
 def breakdown(args: argparse.Namespace) -> None:
