@@ -60,19 +60,24 @@ def build_corpus(out: Path, seed: int) -> None:
     subprocess.run(cmd, check=True)
 
 
-def run_one(corpus: str, model: str, seed: int, steps: int, run_dir: str) -> dict:
+def run_one(
+    corpus: str, model: str, seed: int, steps: int, run_dir: str, settings: list[str]
+) -> dict:
     """Train one model with one seed and score both checkpoints on the training episodes."""
     import torch
     from torch.utils.data import DataLoader
 
     from loaders.collate import collate_episodes
     from models.checkpoint import load_model
-    from models.config import get_config
+    from models.config import get_config, parse_settings
     from models.scoring import batch_certificates
     from models.train import Trainer, open_split
 
     torch.set_num_threads(1)
-    cfg = get_config("tiny").replace(train={"max_steps": steps, "seed": seed})
+    cfg = get_config("tiny")
+    sections = parse_settings(cfg, settings)
+    sections.setdefault("train", {}).update(max_steps=steps, seed=seed)
+    cfg = cfg.replace(**sections)
     data = open_split(corpus, "train", cfg)
     tic = time.perf_counter()
     result = Trainer(model, cfg, run_dir, progress=False).fit(data)
@@ -113,6 +118,14 @@ def main() -> None:
     parser.add_argument("--build-seed", type=int, default=0, help="seed of the corpus build")
     parser.add_argument("--jobs", type=int, default=2, help="runs trained at once")
     parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    parser.add_argument(
+        "--set",
+        dest="settings",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a field of the tiny config, as smsp train --set (repeatable)",
+    )
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="bench_overfit_") as tmp:
@@ -121,12 +134,15 @@ def main() -> None:
         jobs = [(m, s) for m in args.models for s in args.seeds]
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
             futures = [
-                pool.submit(run_one, str(corpus), m, s, args.steps, f"{tmp}/run-{m}-{s}")
+                pool.submit(
+                    run_one, str(corpus), m, s, args.steps, f"{tmp}/run-{m}-{s}", args.settings
+                )
                 for m, s in jobs
             ]
             rows = [f.result() for f in futures]
 
-    print(f"\n{EPISODES} train episodes of one layout, tiny config, {args.steps} steps\n")
+    changed = f" with {' '.join(args.settings)}" if args.settings else ""
+    print(f"\n{EPISODES} train episodes of one layout, tiny config{changed}, {args.steps} steps\n")
     print("| model | seed | checkpoint | success % | STL met % | collision-free % | error m |")
     print("| --- | ---: | --- | ---: | ---: | ---: | ---: |")
     for row in rows:
