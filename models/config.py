@@ -171,6 +171,12 @@ class ModelConfig:
         return 2 * self.num_bands + 1
 
 
+def reads_images(cfg: ModelConfig) -> bool:
+    """Whether a model of ``cfg`` reads camera views (the ``geometry`` encoder reads only the
+    map's obstacles and zones): the datasets of a model that reads none decode none."""
+    return cfg.encoder != "geometry"
+
+
 @dataclass(frozen=True)
 class LossConfig:
     """Weights and constants of the composite loss, Eq. (11)."""

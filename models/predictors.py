@@ -21,6 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from models.config import reads_images
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.episode_names import is_episode_path
@@ -140,7 +141,6 @@ class ModelPredictor:
 
     def _dataset_index(self, path: Path) -> tuple[Any, int]:
         from loaders.dataset import EpisodeDataset
-        from models.train import reads_images
 
         path = path.resolve()
         key = (str(path.parent.parent), path.parent.name)

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
+from models.config import reads_images
 from models.moe import FREE_BUCKET, RoutingInfo, batch_buckets
 from models.predictors import PredictorError, RetrievalPredictor
 from models.residual import attach_retrieved
@@ -382,7 +383,6 @@ def rollout(
     from loaders.collate import collate_episodes
     from models.checkpoint import CheckpointError, load_model
     from models.smsp import batch_to
-    from models.train import reads_images
 
     ckpt, ep_path = Path(checkpoint), Path(episode_path)
     if not ckpt.is_file():

@@ -38,7 +38,7 @@ from loaders.collate import collate_episodes
 from loaders.dataset import EpisodeDataset
 from loaders.item_cache import DEFAULT_MAX_BYTES, CachedItems
 from models.checkpoint import CHECKPOINT_FORMAT, load_checkpoint, save_checkpoint
-from models.config import ModelConfig, RunConfig, get_config
+from models.config import RunConfig, get_config, reads_images
 from models.losses import LOSS_TERMS, LossOutput, composite_loss, schedule
 from models.occupancy import occupancy_error
 from models.predictors import PredictorError, RetrievalPredictor
@@ -163,12 +163,6 @@ class _SkipSampler(Sampler[int]):
 
     def __len__(self) -> int:
         return max(0, len(self.base) - self.skip)  # type: ignore[arg-type]
-
-
-def reads_images(cfg: ModelConfig) -> bool:
-    """Whether a model of ``cfg`` reads camera views (the ``geometry`` encoder reads only the
-    map's obstacles and zones): the datasets of a model that reads none decode none."""
-    return cfg.encoder != "geometry"
 
 
 def open_split(
