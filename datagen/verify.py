@@ -166,6 +166,20 @@ def _row_problem(
     return ""
 
 
+#: First generator version of today's templates (interleaved window lengths): the checks of
+#: what a template draws apply from it on; older files were drawn by the templates of their
+#: own version.
+WINDOWED_GENERATOR = (0, 4, 0)
+
+
+def _version(text: str) -> tuple[int, ...]:
+    """``"0.4.0"`` → ``(0, 4, 0)``; anything unparsable counts as the newest."""
+    try:
+        return tuple(int(part) for part in text.split("."))
+    except ValueError:
+        return (10**9,)
+
+
 def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     """Decode one episode and recompute everything that can be checked locally."""
     from datagen.layout_checks import layout_family_of
@@ -212,8 +226,9 @@ def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
         problems.append(
             f"{rel_path}: template {ep.template_id!r} is not from the {spec.template_pool!r} pool"
         )
-    drawn = drawn_problems(ep.template_id, formula, ep.horizon)
-    problems.extend(f"{rel_path}: {p}" for p in drawn)
+    if _version(ep.generator_version) >= WINDOWED_GENERATOR:  # older ones: older templates
+        drawn = drawn_problems(ep.template_id, formula, ep.horizon)
+        problems.extend(f"{rel_path}: {p}" for p in drawn)
     if not spec.admits_formula(summary.formula):
         share = "outside" if spec.formulas == "val" else "inside"
         problems.append(
