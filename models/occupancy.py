@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.losses import occupancy_target, swept_points
+from models.readout import LatentReadout
 
 
 class OccupancyHead(nn.Module):
@@ -29,21 +30,12 @@ class OccupancyHead(nn.Module):
         if grid % 2:
             raise ValueError(f"occupancy grid must be even, got {grid}")
         self.grid = grid
-        blocks = (grid // 2) ** 2
-        self.queries = nn.Parameter(torch.randn(blocks, d_model) * 0.02)
-        self.norm = nn.LayerNorm(d_model)
-        self.attn = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
-        self.out = nn.Sequential(
-            nn.LayerNorm(d_model), nn.Linear(d_model, d_model), nn.GELU(), nn.Linear(d_model, 4)
-        )
+        self.readout = LatentReadout(d_model, num_heads, (grid // 2) ** 2, 4)
 
     def forward(self, latents: Tensor) -> Tensor:
         """Logits ``[B, G, G]`` (rows along y, as :func:`models.losses.occupancy_target`)."""
         b, half = latents.shape[0], self.grid // 2
-        q = self.queries.expand(b, -1, -1)
-        kv = self.norm(latents)
-        h = q + self.attn(q, kv, kv, need_weights=False)[0]
-        logits = self.out(h).view(b, half, half, 2, 2)  # block row, block col, sub row, sub col
+        logits = self.readout(latents).view(b, half, half, 2, 2)  # block row/col, sub row/col
         return logits.permute(0, 1, 3, 2, 4).reshape(b, self.grid, self.grid)
 
 

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.readout import LatentReadout
 from schemas.geometry import Region
 from schemas.stl import StlToken
 
@@ -105,19 +106,11 @@ class ZoneHead(nn.Module):
 
     def __init__(self, d_model: int, num_heads: int) -> None:
         super().__init__()
-        self.queries = nn.Parameter(torch.randn(NUM_ZONE_ROWS, d_model) * 0.02)
-        self.norm = nn.LayerNorm(d_model)
-        self.attn = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
-        self.out = nn.Sequential(
-            nn.LayerNorm(d_model), nn.Linear(d_model, d_model), nn.GELU(), nn.Linear(d_model, 5)
-        )
+        self.readout = LatentReadout(d_model, num_heads, NUM_ZONE_ROWS, ZONE_FEATURES)
 
     def forward(self, latents: Tensor) -> Tensor:
         """Raw predictions ``[B, Z, 5]``: corners in [-1, 1] and a circle logit."""
-        q = self.queries.expand(latents.shape[0], -1, -1)
-        kv = self.norm(latents)
-        h = q + self.attn(q, kv, kv, need_weights=False)[0]
-        raw = self.out(h)
+        raw = self.readout(latents)
         return torch.cat([torch.tanh(raw[..., :4]), raw[..., 4:5]], dim=-1)
 
 

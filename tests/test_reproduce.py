@@ -21,8 +21,9 @@ def test_gpu_short_profile_at_smoke_size_builds_trains_and_evaluates(tmp_path):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     table = (out / "table1.md").read_text()
-    for row in ("Retrieval", "S-MSP, retrieval residual + TSP", "S-MSP, geometry tokens"):
-        assert f"| {row} |" in table
+    rows = ("Retrieval", "S-MSP, retrieval residual + TSP", "S-MSP, geometry tokens (privileged)")
+    for row in rows:
+        assert f"| {row} | strict |" in table
     for rung in ("baseline", "smsp", "smsp-residual", "smsp-geometry"):
         results = json.loads((out / "eval" / rung / "results.json").read_text())
         assert results["splits"][0] == "test"

@@ -120,7 +120,7 @@ def test_image_models_predict_the_zones_and_train_the_head():
     )
     assert float(loss.terms["zone"].detach()) > 0
     loss.total.backward()
-    assert model.zone_head.queries.grad is not None
+    assert model.zone_head.readout.queries.grad is not None
     assert model.image_encoder.latents.grad.abs().sum() > 0
 
 
@@ -186,7 +186,7 @@ def test_image_models_predict_occupancy_and_choose_candidates_on_it():
     )
     assert float(loss.terms["occ"].detach()) > 0
     loss.total.backward()
-    assert model.occupancy_head.queries.grad is not None
+    assert model.occupancy_head.readout.queries.grad is not None
     # A grid that blocks everything but a path's cells: read along the paths, the blocked one
     # is the one through the blocked cells.
     logits = torch.full((1, 8, 8), -10.0)
