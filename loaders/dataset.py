@@ -54,7 +54,11 @@ from schemas.episode import (
     read_summary,
 )
 from schemas.episode_messages import region_from_message
-from schemas.episode_model import rotation_from_quaternion
+from schemas.episode_model import (
+    MAX_IMAGE_BYTES,
+    MAX_IMAGE_MESSAGE_BYTES,
+    rotation_from_quaternion,
+)
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import ManifestError, load_manifest, resolve_inside
 from schemas.mcap_index import MESSAGE_HEAD_SIZE, chunk_records, message_at, message_index
@@ -408,8 +412,15 @@ _Fetched = tuple[_Raw, np.ndarray | None, np.ndarray | None, str | None]
 
 def _image_in(data: memoryview, chunk: int, offset: int) -> tuple[_Image, _ImageAt]:
     """The ``CompressedImage`` message ``data`` (at ``offset`` in the records of ``chunk``)
-    and where its image bytes lie."""
+    and where its image bytes lie. The message, then its image, must be within the limits of
+    :mod:`schemas.episode_model` (from their declared sizes, before any byte is decoded)."""
+    if len(data) > MAX_IMAGE_MESSAGE_BYTES:
+        raise ValueError(
+            f"an image message of {len(data)} bytes (at most {MAX_IMAGE_MESSAGE_BYTES})"
+        )
     fmt, start, stop = _compressed_image(data)
+    if stop - start > MAX_IMAGE_BYTES:
+        raise ValueError(f"an image of {stop - start} bytes (at most {MAX_IMAGE_BYTES})")
     pixels = data[start:stop]
     hw = jpeg_size(pixels)
     return _Image(fmt, pixels, hw), _ImageAt(chunk, offset + start, offset + stop, fmt, hw)

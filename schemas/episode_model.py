@@ -80,6 +80,18 @@ VIEWER_TOPICS: tuple[str, ...] = (TOPIC_MAP_OBSTACLES, TOPIC_MAP_ZONES, TOPIC_PA
 
 #: Chunks close after this many uncompressed bytes.
 CHUNK_SIZE = 1 << 20
+#: Largest encoded image (the ``data`` of one ``CompressedImage``: a t = 0 view or a stream
+#: frame) the writer writes and the readers accept; real ones are tens of KiB.
+MAX_IMAGE_BYTES = 8 << 20
+#: Largest serialised ``CompressedImage`` message: its image and 64 KiB for its other fields.
+MAX_IMAGE_MESSAGE_BYTES = MAX_IMAGE_BYTES + (64 << 10)
+#: Most uncompressed bytes the chunks holding an episode's images may declare in all (checked
+#: from the chunk index before any chunk is read); the writer keeps the images themselves
+#: :data:`FILE_IMAGE_HEADROOM` below it, for the t = 0 messages that share their chunk.
+MAX_FILE_IMAGE_BYTES = 128 << 20
+#: What the writer leaves of :data:`MAX_FILE_IMAGE_BYTES` to record headers and the other
+#: t = 0 messages of the chunk that holds the t = 0 images.
+FILE_IMAGE_HEADROOM = 4 * CHUNK_SIZE
 _NS = 1_000_000_000
 _CAMERA_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _IMAGE_MAGIC = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
@@ -317,6 +329,8 @@ def _check_image(data: bytes, fmt: str, what: str) -> None:
         raise ValueError(f"{what}: data must be bytes, got {type(data).__name__}")
     if not data.startswith(_IMAGE_MAGIC[fmt]):
         raise ValueError(f"{what}: data is not a {fmt} file")
+    if len(data) > MAX_IMAGE_BYTES:
+        raise ValueError(f"{what}: {len(data)} bytes (an image holds at most {MAX_IMAGE_BYTES})")
 
 
 def _check_int(value: Any, what: str, minimum: int) -> int:
@@ -475,6 +489,13 @@ class Episode:
             keys.append((frame.t, order[frame.camera]))
         if any(a >= b for a, b in zip(keys, keys[1:], strict=False)):
             raise ValueError("stream frames must be unique and sorted by (t, camera order)")
+        image_bytes = sum(len(i.data) for i in self.images.values())
+        image_bytes += sum(len(f.data) for f in self.stream)
+        if image_bytes > MAX_FILE_IMAGE_BYTES - FILE_IMAGE_HEADROOM:
+            raise ValueError(
+                f"images of {image_bytes} bytes in all (an episode holds at most "
+                f"{MAX_FILE_IMAGE_BYTES - FILE_IMAGE_HEADROOM})"
+            )
         steps = self.horizon + 1
         self.trajectory = _frozen_array(self.trajectory, (steps, 3), "trajectory")
         self.v = _frozen_array(self.v, (steps,), "v")

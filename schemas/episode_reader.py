@@ -32,6 +32,9 @@ from schemas.certify import Certificate
 from schemas.episode_messages import _point_list, region_from_message
 from schemas.episode_model import (
     _NS,
+    MAX_FILE_IMAGE_BYTES,
+    MAX_IMAGE_BYTES,
+    MAX_IMAGE_MESSAGE_BYTES,
     METADATA_KEYS,
     METADATA_NAME,
     READ_FORMAT_VERSIONS,
@@ -139,6 +142,26 @@ class FileSummary:
     data_end: int = 0  # where the data section's DataEnd record starts (chunks lie before it)
 
 
+def check_image_budget(index: mcap_index.SummaryIndex) -> None:
+    """Check, from the chunk index alone, that the chunks holding images declare no more than
+    the images' limits allow: at most :data:`~schemas.episode_model.MAX_IMAGE_MESSAGE_BYTES`
+    for each message they hold and :data:`~schemas.episode_model.MAX_FILE_IMAGE_BYTES` in all.
+    Raises ``ValueError`` for a chunk or a file over its budget, before any chunk is read."""
+    images = {cid for cid, (topic, _) in index.channel_schemas.items() if _is_image(topic)}
+    mcap_index.check_chunk_budget(
+        index.chunks,
+        images,
+        per_message=MAX_IMAGE_MESSAGE_BYTES,
+        per_file=MAX_FILE_IMAGE_BYTES,
+        what="image",
+    )
+
+
+def _is_image(topic: str) -> bool:
+    m = _CAMERA_TOPIC.match(topic)
+    return m is not None and m.group(2) == "image"
+
+
 def read_summary(f: IO[bytes]) -> FileSummary:
     """The channels, chunk indexes and ``episode`` metadata of an open episode file.
 
@@ -151,6 +174,7 @@ def read_summary(f: IO[bytes]) -> FileSummary:
     """
     index = mcap_index.read_summary_index(f, METADATA_NAME)
     metadata = _checked_metadata(list(index.metadata))
+    check_image_budget(index)
     return FileSummary(index.channels, index.chunks, metadata, index.size, index.data_end)
 
 
@@ -232,7 +256,15 @@ def _decode(
             raise ValueError(
                 f"topic {topic} has schema {schema}, expected {cls.DESCRIPTOR.full_name}"
             )
-        into.add(topic, log_time, cls.FromString(data))
+        if cls is CompressedImage:
+            mcap_index.check_message_size(data, MAX_IMAGE_MESSAGE_BYTES, topic, log_time)
+        message = cls.FromString(data)
+        if cls is CompressedImage and len(message.data) > MAX_IMAGE_BYTES:  # type: ignore[attr-defined]
+            raise ValueError(
+                f"the image on {topic} at log time {log_time} has {len(message.data)} bytes "  # type: ignore[attr-defined]
+                f"(at most {MAX_IMAGE_BYTES})"
+            )
+        into.add(topic, log_time, message)
 
 
 def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
@@ -390,6 +422,7 @@ def read_episode(path: str | os.PathLike[str], *, stream: bool = True) -> Episod
         with open(path, "rb") as f:
             index = mcap_index.read_summary_index(f, METADATA_NAME)
             meta = _checked_metadata(list(index.metadata))
+            check_image_budget(index)
             mcap_index.check_data_section(f, index.data_end + mcap_index.DATA_END_SIZE)
             for ci in index.chunks:
                 mcap_index.read_chunk_header(f, ci)

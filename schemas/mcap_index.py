@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 import struct
 import threading
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Container, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import IO, Any
 
@@ -386,6 +386,64 @@ def check_chunk_index(ci: ChunkIndex, data_end: int, previous_end: int = 0) -> N
             )
 
 
+def chunk_message_count(ci: ChunkIndex) -> int | None:
+    """How many messages the message index records of a chunk list, from the length its chunk
+    index declares for them (each record is a header and 16 bytes a message); None for a chunk
+    without message indexes. Raises ``ValueError`` for a length that fits no such records."""
+    channels = len(ci.message_index_offsets)
+    if not channels:
+        return None
+    entries = ci.message_index_length - channels * _MESSAGE_INDEX_HEAD.size
+    if entries < 0 or entries % 16:
+        raise ValueError(
+            f"chunk index of the chunk at {ci.chunk_start_offset}: message index length "
+            f"{ci.message_index_length} fits no message index records of {channels} channels"
+        )
+    return entries // 16
+
+
+def check_chunk_budget(
+    chunks: Iterable[ChunkIndex],
+    channels: Container[int],
+    *,
+    per_message: int,
+    per_file: int,
+    what: str,
+) -> None:
+    """Check what the chunk indexes declare for the chunks that hold messages of ``channels``
+    (or may: a chunk without message indexes), before any of them is read.
+
+    Each such chunk may declare at most ``per_message`` bytes (and a message header) for each
+    message its message indexes list, and all of them together at most ``per_file``
+    uncompressed bytes. Raises ``ValueError`` naming the first chunk (or the file) over its
+    budget; ``what`` names the messages, e.g. ``"image"``.
+    """
+    total = 0
+    for ci in chunks:
+        offsets = ci.message_index_offsets
+        if offsets and not any(cid in channels for cid in offsets):
+            continue
+        n = chunk_message_count(ci)
+        if n is not None and ci.uncompressed_size > n * (per_message + _MESSAGE_HEAD.size):
+            raise ValueError(
+                f"the chunk at {ci.chunk_start_offset} declares {ci.uncompressed_size} bytes "
+                f"for {n} message(s) (at most {per_message} bytes for each {what})"
+            )
+        total += ci.uncompressed_size
+        if total > per_file:
+            raise ValueError(
+                f"the chunks holding {what}s declare more than {per_file} bytes (at most "
+                f"{per_file} a file)"
+            )
+
+
+def check_message_size(data: Any, limit: int, what: str, log_time: int) -> None:
+    """Refuse a message of more than ``limit`` bytes (from its record's declared length,
+    before it is decoded); ``what`` and ``log_time`` name it in the error."""
+    if len(data) > limit:
+        raise ValueError(f"{what} at log time {log_time} has {len(data)} bytes (at most {limit})")
+
+
 def read_chunk_header(f: IO[bytes], ci: ChunkIndex) -> None:
     """Check that the Chunk record ``ci`` points at is the chunk it describes (opcode, record
     length, times, sizes, compression and, for zstd, the frame's content size).
@@ -617,6 +675,12 @@ def check_indexes(buf: bytes, chunks: tuple[ChunkIndex, ...], data_end: int) -> 
         (compressed,) = _U64.unpack_from(buf, head)
         if compressed != at + 9 + length - head - 8:
             raise ValueError(f"{where}: its records length disagrees with its record length")
+        # Only a chunk the (limit-checked) chunk index lists is decompressed.
+        if len(found_chunks) >= len(chunks):
+            raise ValueError(f"the chunk index lists {len(chunks)} chunks, the file holds more")
+        listed = chunks[len(found_chunks)]
+        if (listed.chunk_start_offset, listed.uncompressed_size) != (at, size):
+            raise ValueError(f"the chunk index disagrees with the chunk at {at}")
         records_bytes = decompress_chunk(
             memoryview(buf)[head + 8 : at + 9 + length], compression, size, crc, where
         )

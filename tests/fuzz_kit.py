@@ -686,3 +686,25 @@ class Tally:
     def others(self) -> int:
         """Inputs that ended in anything but a project error or a correct result."""
         return sum(n for k, n in self.outcomes.items() if k.startswith("OTHER"))
+
+
+def write_padded(path: Any, episode: Any, pads: dict[int, int]) -> None:
+    """Write ``episode`` to ``path`` with stream frame ``k`` (its position in
+    ``episode.stream``) padded with ``pads[k]`` zero bytes after its image: a file that every
+    checksum passes, whose images the writer's own limits would refuse (lifted for the write).
+    Zeros compress to almost nothing, so a small file declares large frames."""
+    import dataclasses
+
+    from schemas import episode_model
+    from schemas.episode import StreamFrame, write_episode
+
+    limits = (episode_model.MAX_IMAGE_BYTES, episode_model.MAX_FILE_IMAGE_BYTES)
+    episode_model.MAX_IMAGE_BYTES = episode_model.MAX_FILE_IMAGE_BYTES = 1 << 40
+    try:
+        stream = [
+            StreamFrame(f.t, f.camera, f.data + bytes(pads.get(k, 0)), f.format)
+            for k, f in enumerate(episode.stream)
+        ]
+        write_episode(path, dataclasses.replace(episode, stream=stream))
+    finally:
+        episode_model.MAX_IMAGE_BYTES, episode_model.MAX_FILE_IMAGE_BYTES = limits

@@ -389,3 +389,14 @@ def test_a_croissant_nested_200000_deep_is_a_problem(kit, corpus_copy: Path) -> 
     save_manifest(corpus_copy, replace(manifest, files=[*manifest.files, entry]))
     report = verify_corpus(corpus_copy)
     assert any("nests too deeply" in p for p in report.problems), report.format()
+
+
+def test_a_padded_stream_frame_is_one_problem(kit, corpus_copy: Path) -> None:
+    """Stream JPEGs padded with 40 MiB of zeros once passed verify (0 problems, 2.7 GB)."""
+    path = corpus_copy / TARGET
+    fuzz_kit.write_padded(path, read_episode(path), {0: 40 << 20, 1: 40 << 20})
+    kit.refresh_entry(corpus_copy, TARGET)
+    report = verify_corpus(corpus_copy)
+    found = _problems_naming(report, f"{TARGET}: ")
+    assert len(found) == 1 and "at most" in found[0] and "\n" not in found[0], report.format()
+    assert report.episodes_decoded == kit.episodes * len(SPLIT_NAMES) - 1

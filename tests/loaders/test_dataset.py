@@ -742,3 +742,39 @@ def test_static_frames_read_only_the_chunks_of_t0(corpus: Path, tmp_path: Path) 
     _assert_items_equal(EpisodeDataset(root, "val")[0], want)
     with pytest.raises(CorruptEpisodeError, match="val_000000.mcap"):
         EpisodeDataset(root, "val", frames="stream")[0]
+
+
+@pytest.mark.parametrize("frames", ["static", "stream"])
+def test_a_padded_stream_frame_is_an_episode_error_and_skipped(
+    corpus: Path, tmp_path: Path, frames: str
+) -> None:
+    """A stream image padded with 40 MiB of zeros (a file 1 KiB larger, every CRC right) once
+    cost one item 1.6 GB: refused from the chunk index before its chunk is read."""
+    root = tmp_path / "c"
+    shutil.copytree(corpus, root)
+    victim = root / "val" / "val_000001.mcap"
+    fuzz_kit.write_padded(victim, read_episode(victim), {1: 40 << 20})
+    with pytest.raises(CorruptEpisodeError, match=r"val_000001.mcap: .*at most \d+ bytes"):
+        EpisodeDataset(root, "val", frames=frames)[1]
+    ds = EpisodeDataset(root, "val", frames=frames, on_error="skip")
+    with pytest.warns(UserWarning, match="val_000001.mcap"):
+        assert ds[1]["episode_id"] == "val_000002"
+
+
+def test_an_image_over_the_limit_in_its_message_is_refused() -> None:
+    from loaders.dataset import _image_in
+    from schemas.episode import MAX_IMAGE_BYTES, MAX_IMAGE_MESSAGE_BYTES
+
+    too_long = memoryview(bytes(MAX_IMAGE_MESSAGE_BYTES + 1))
+    with pytest.raises(ValueError, match="an image message of"):
+        _image_in(too_long, 0, 0)
+    size = MAX_IMAGE_BYTES + 1  # field 2 (data), length-delimited
+    varint = bytearray()
+    while True:
+        byte, size = size & 0x7F, size >> 7
+        varint.append(byte | (0x80 if size else 0))
+        if not size:
+            break
+    message = memoryview(b"\x12" + bytes(varint) + bytes(MAX_IMAGE_BYTES + 1))
+    with pytest.raises(ValueError, match="an image of"):
+        _image_in(message, 0, 0)

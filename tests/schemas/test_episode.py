@@ -895,3 +895,69 @@ def test_reading_needs_no_simulator_planner_or_torch() -> None:
         "assert not heavy, heavy\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def _decompressed_sizes(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The sizes of the chunks decompressed from now on (in this process)."""
+    from schemas import mcap_index
+
+    sizes: list[int] = []
+    real = mcap_index.decompress_chunk
+
+    def spy(data, compression, size, *args, **kwargs):  # type: ignore[no-untyped-def]
+        sizes.append(size)
+        return real(data, compression, size, *args, **kwargs)
+
+    monkeypatch.setattr(mcap_index, "decompress_chunk", spy)
+    return sizes
+
+
+def test_a_padded_frame_is_refused_from_its_declared_size(
+    tmp_path: Path, episode: Episode, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stream JPEG padded with 40 MiB of zeros (every CRC right, a file of a few KiB more)
+    once passed every reader, which decompressed and kept it: refused from the chunk index,
+    before its chunk is read, by every reader."""
+    path = tmp_path / "val_000042.mcap"
+    fuzz_kit.write_padded(path, episode, {0: 40 << 20})
+    assert path.stat().st_size < 1 << 20
+    sizes = _decompressed_sizes(monkeypatch)
+    for read in (read_episode, check_index, read_metadata):
+        with pytest.raises(CorruptEpisodeError, match=r"declares \d+ bytes for 1 message"):
+            read(path)
+    assert max(sizes, default=0) < episode_model.MAX_IMAGE_BYTES
+
+
+def test_a_padded_frame_among_others_is_refused_before_it_is_decoded(
+    tmp_path: Path, episode: Episode
+) -> None:
+    """A frame under its chunk's budget (its chunk holds three) is refused from its message's
+    declared length, before protobuf copies it."""
+    path = tmp_path / "val_000042.mcap"
+    fuzz_kit.write_padded(path, episode, {2: 10 << 20})
+    with pytest.raises(CorruptEpisodeError, match=r"/cameras/cam2/image at log time \d+ has"):
+        read_episode(path)
+
+
+def test_the_images_of_a_file_have_a_budget(
+    tmp_path: Path, episode: Episode, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from schemas import episode_reader
+
+    path = tmp_path / "val_000042.mcap"
+    fuzz_kit.write_padded(path, episode, {0: 2 << 20, 3: 2 << 20})
+    read_episode(path)  # within the limits
+    monkeypatch.setattr(episode_reader, "MAX_FILE_IMAGE_BYTES", 3 << 20)
+    with pytest.raises(CorruptEpisodeError, match="chunks holding images declare more than"):
+        read_episode(path, stream=False)
+
+
+def test_the_writer_keeps_within_the_image_limits(
+    episode: Episode, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    big = episode.stream[0].data + bytes(episode_model.MAX_IMAGE_BYTES)
+    with pytest.raises(ValueError, match="an image holds at most"):
+        StreamFrame(t=STRIDE, camera="cam0", data=big, format="png")
+    monkeypatch.setattr(episode_model, "MAX_FILE_IMAGE_BYTES", episode_model.FILE_IMAGE_HEADROOM)
+    with pytest.raises(ValueError, match="an episode holds at most 0"):
+        dataclasses.replace(episode)
