@@ -44,6 +44,7 @@ from schemas.episode import Episode, read_episode
 from schemas.episode_names import is_episode_path
 from schemas.errors import WarehouseSTLError
 from schemas.geometry import Shape
+from schemas.json_limits import JsonDepthError, loads_bounded
 from schemas.locks import folder_lock
 from schemas.manifest import (
     FileEntry,
@@ -496,11 +497,11 @@ def read_source(path: str | os.PathLike[str]) -> dict[str, Any]:
     if raw is None:
         raise ExportError(f"{path}: no {SOURCE_KEY!r} record in its Parquet metadata")
     try:
-        data = json.loads(raw)
+        data = loads_bounded(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record: {exc}") from None
-    except RecursionError:
-        raise ExportError(f"{path}: its {SOURCE_KEY!r} record nests too deeply") from None
+    except JsonDepthError as exc:
+        raise ExportError(f"{path}: its {SOURCE_KEY!r} record nests too deeply ({exc})") from None
     if not isinstance(data, dict):
         raise ExportError(f"{path}: unreadable {SOURCE_KEY!r} record")
     return data

@@ -40,6 +40,7 @@ from datagen.croissant import CROISSANT_NAME
 from datagen.export import episodes_digest, is_episode, read_source
 from datagen.parquet_columns import parse_shard_name, shard_entries
 from schemas.episode_names import EpisodeNameError, parse_episode_path
+from schemas.json_limits import JsonDepthError, loads_bounded
 from schemas.locks import LOCK_NAMES, folder_lock
 from schemas.manifest import (
     MANIFEST_NAME,
@@ -413,7 +414,7 @@ def _croissant_problems(root: Path, manifest: Manifest, shards: list[FileEntry])
     if CROISSANT_NAME not in listed or not path.is_file():
         return []
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = loads_bounded(path.read_text(encoding="utf-8"))
         described = {
             d["contentUrl"]: d["sha256"]
             for d in data.get("distribution", [])
@@ -421,8 +422,10 @@ def _croissant_problems(root: Path, manifest: Manifest, shards: list[FileEntry])
         }
     except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, KeyError, TypeError):
         return [f"{CROISSANT_NAME}: not a Croissant description written by datagen export"]
-    except RecursionError:
-        return [f"{CROISSANT_NAME}: its JSON nests too deeply to be a Croissant description"]
+    except JsonDepthError as exc:
+        return [
+            f"{CROISSANT_NAME}: its JSON nests too deeply to be a Croissant description ({exc})"
+        ]
     here = {e.split for e in manifest.files if e.split}
     # A download of some splits lists only their shards: the others are described, not here.
     unlisted = {

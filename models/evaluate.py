@@ -48,6 +48,7 @@ from schemas.certify import (
 from schemas.cli import add_quiet_argument
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.errors import WarehouseSTLError
+from schemas.json_limits import JsonDepthError, loads_bounded
 from schemas.manifest import write_atomic
 from schemas.splits import EVAL_SPLITS, split_index, split_spec
 
@@ -429,13 +430,13 @@ def load_results(path: str | os.PathLike[str]) -> dict[str, Any]:
     if p.is_dir():
         p = p / "results.json"
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        data = loads_bounded(p.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise EvalError(f"no results file at {p}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise EvalError(f"{p} is not valid JSON: {exc}") from None
-    except RecursionError:
-        raise EvalError(f"{p}: its JSON nests too deeply to be a results.json") from None
+    except JsonDepthError as exc:
+        raise EvalError(f"{p}: its JSON nests too deeply to be a results.json ({exc})") from None
     if not isinstance(data, dict) or "format" not in data:
         raise EvalError(f"{p} is not a results.json of smsp eval")
     if data["format"] != RESULTS_FORMAT:

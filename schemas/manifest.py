@@ -22,6 +22,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from schemas.errors import DiskFullError, WarehouseSTLError, is_disk_full
+from schemas.json_limits import JsonDepthError, loads_bounded
 from schemas.splits import SPLIT_NAMES
 
 MANIFEST_NAME = "manifest.json"
@@ -386,11 +387,11 @@ class Manifest:
 def loads_manifest(text: str | bytes) -> Manifest:
     """Parse and validate manifest JSON text."""
     try:
-        data = json.loads(text)
+        data = loads_bounded(text)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ManifestError(f"manifest is not valid JSON: {exc}") from None
-    except RecursionError:
-        raise ManifestError("manifest JSON nests too deeply") from None
+    except JsonDepthError as exc:
+        raise ManifestError(f"manifest JSON nests too deeply: {exc}") from None
     return Manifest.from_json(data)
 
 

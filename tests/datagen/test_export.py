@@ -300,3 +300,14 @@ def test_shards_carry_page_checksums_and_a_flipped_bit_is_found(exported):
     _relist(exported, rel)
     problems = verify_corpus(exported).problems
     assert len(problems) == 1 and problems[0].startswith(f"{rel}: its rows cannot be read")
+
+
+@pytest.mark.parametrize("depth", [100, 200_000])
+def test_a_shard_metadata_record_nested_deep_is_an_export_error(tmp_path, depth):
+    from datagen.export import read_source
+
+    path = tmp_path / "train-00000-of-00001.parquet"
+    table = pa.table({"x": [1]}).replace_schema_metadata({SOURCE_KEY: "[" * depth + "]" * depth})
+    pq.write_table(table, path)
+    with pytest.raises(ExportError, match=f"nests too deeply .*nested {depth} deep"):
+        read_source(path)

@@ -614,3 +614,10 @@ def test_eval_scores_the_manifests_episodes_not_a_glob(corpus, tmp_path_factory)
     (corpus / "ood1").symlink_to(elsewhere / "ood1")
     assert len(split_episode_files(corpus, "test")) == 7  # six, and test_000099
     assert split_episode_files(corpus, "ood1") == []
+
+
+@pytest.mark.parametrize("depth", [100, 200_000])
+def test_a_results_json_nested_deep_is_an_eval_error(tmp_path, depth):
+    (tmp_path / "results.json").write_text('{"format": ' + "[" * depth + "]" * depth + "}")
+    with pytest.raises(EvalError, match=f"nests too deeply .*nested {depth + 1} deep"):
+        load_results(tmp_path)

@@ -101,7 +101,10 @@ def test_round_trip_and_counts(tmp_path):
         (lambda d: d.update(format_version=2.0), "format_version"),
         (lambda d: d.update(files=[1]), "objects"),
         (lambda d: d.update(generator_version=[1]), "generator_version"),
-        (lambda d: d["files"][0].update(split=json.loads("[" * 500 + "]" * 500)), "string"),
+        (
+            lambda d: d["files"][0].update(split=json.loads("[" * 500 + "]" * 500)),
+            "nests too deeply",
+        ),
         (lambda d: d["files"][0].update(split="12"), "unknown split '12'"),
         (lambda d: d["files"][0].update(path="train/" + "x" * 300), "longer than 255"),
         (lambda d: d["files"][0].update(path="a/" * 600 + "x"), "longer than 1024"),
@@ -217,3 +220,9 @@ def test_bad_model_entries_are_refused(mutate, message):
     mutate(data)
     with pytest.raises(ManifestError, match=message):
         loads_manifest(json.dumps(data))
+
+
+def test_a_manifest_nested_deeper_than_the_bound_is_refused_as_such():
+    """100 levels: within Python's recursion limit, beyond any manifest's nesting."""
+    with pytest.raises(ManifestError, match="nests too deeply: JSON nested 101 deep"):
+        loads_manifest(b'{"files": ' + b"[" * 100 + b"]" * 100 + b"}")
