@@ -38,6 +38,8 @@ from schemas.transfer import match_hf_url
 HF_CARD_NAME = "README.md"
 #: The Hub recommends commits of under 100 files.
 COMMIT_FILES = 100
+#: Files the Hub keeps in a dataset repository of its own accord: never deleted as stale.
+HUB_OWN_FILES: tuple[str, ...] = (".gitattributes",)
 #: Where the files a card links go when their own path cannot be kept.
 FIGURES_FOLDER = "figures"
 NO_PARQUET_NOTE = (
@@ -75,6 +77,7 @@ class HubResult:
     commits: int = 0
     commit: str = ""  # the revision's commit once the publish completed
     notes: list[str] = field(default_factory=list)
+    removed: list[str] = field(default_factory=list)  # files the new manifest no longer lists
 
 
 def parse_hf_target(target: str) -> tuple[str, str | None]:
@@ -226,17 +229,21 @@ def publish_to_hub(
     card: str | os.PathLike[str] | None = None,
     tag: str | None = None,
     progress: bool = True,
+    keep_stale: bool = False,
 ) -> HubResult:
     """Publish the (already verified) corpus at ``root`` to ``hf://datasets/ORG/NAME[@rev]``.
 
     ``token`` defaults to the Hub client's (``HF_TOKEN``, else ``hf auth login``); ``card`` to
     :func:`default_card`; ``tag`` to ``v<generator_version>``. An existing tag is never moved.
+    Once the new manifest is there, every file of the revision that neither it nor the card
+    lists, other than the Hub's own :data:`HUB_OWN_FILES`, is deleted (in commits of their
+    own) unless ``keep_stale``: the revision then holds exactly this corpus.
     """
     repo_id, revision = parse_hf_target(target)
     base = Path(root)
     hub = hub_card(base, manifest, card)  # before any network: a bad card costs nothing
     try:
-        from huggingface_hub import CommitOperationAdd, HfApi
+        from huggingface_hub import CommitOperationAdd, CommitOperationDelete, HfApi
         from huggingface_hub.hf_api import RepoFile
         from huggingface_hub.utils import (
             are_progress_bars_disabled,
@@ -289,6 +296,12 @@ def publish_to_hub(
             send(corpus, f"Add WarehouseSTL corpus files (generator {version})")
             send(card_files, "Update the dataset card")
             send([last], "Add manifest.json")
+            published = {i.path for i in (*corpus, *card_files, last)} | set(HUB_OWN_FILES)
+            stale = sorted(set(remote) - published)
+            if stale and not keep_stale:
+                _delete(api, CommitOperationDelete, repo_id, revision, stale, version)
+                result.removed = stale
+                result.commits += -(-len(stale) // COMMIT_FILES)
             info = api.repo_info(repo_id, repo_type="dataset", revision=revision)
             result.commit = str(info.sha or "")
             result.notes += _tag_release(api, repo_id, tag or f"v{version}", result.commit)
@@ -325,6 +338,22 @@ def _send(
         result.commits += 1
         result.uploaded += len(batch)
         result.bytes_uploaded += sum(i.size for i in batch)
+
+
+def _delete(
+    api: Any, delete: Any, repo_id: str, revision: str | None, paths: list[str], version: str
+) -> None:
+    """Delete ``paths`` from the revision, :data:`COMMIT_FILES` per commit."""
+    for start in range(0, len(paths), COMMIT_FILES):
+        batch = paths[start : start + COMMIT_FILES]
+        api.create_commit(
+            repo_id,
+            [delete(path_in_repo=p) for p in batch],
+            commit_message=f"Remove {len(batch)} file(s) the manifest of generator {version} "
+            "no longer lists",
+            repo_type="dataset",
+            revision=revision,
+        )
 
 
 def _tag_release(api: Any, repo_id: str, tag: str, commit: str) -> list[str]:

@@ -381,10 +381,11 @@ def publish(
     (default: the project's ``DATASET_CARD.md``), ``tag`` the release tag (default:
     ``v<generator_version>``). Re-running finishes an interrupted publish.
 
-    A folder that holds an earlier publish ends up holding exactly the new manifest's files
-    (and the card): what it no longer lists is deleted, unless ``keep_stale``; the temporary
-    files of an interrupted publish always go. The target folder is locked for the run, and
-    the corpus is read under a reader's lock (no build or export may change it meanwhile).
+    A folder or Hub revision that holds an earlier publish ends up holding exactly the new
+    manifest's files (and the card): what it no longer lists is deleted, unless
+    ``keep_stale``; the temporary files of an interrupted publish always go. The target
+    folder is locked for the run, and the corpus is read under a reader's lock (no build or
+    export may change it meanwhile).
     """
     started = time.monotonic()
     base = Path(root).expanduser()
@@ -425,12 +426,19 @@ def _publish_locked(
     if hub_target:
         try:
             hub = publish_to_hub(
-                base, manifest, to, token=token, card=card, tag=tag, progress=progress
+                base,
+                manifest,
+                to,
+                token=token,
+                card=card,
+                tag=tag,
+                progress=progress,
+                keep_stale=keep_stale,
             )
         except HubPublishError as exc:
             raise PublishError(str(exc)) from None
         files, uploaded, skipped, sent = hub.files, hub.uploaded, hub.skipped, hub.bytes_uploaded
-        notes = hub.notes
+        notes, removed = hub.notes, hub.removed
     else:
         items = _published_files(base, manifest)
         files = len(items)
@@ -512,8 +520,9 @@ def add_publish_parser(subparsers: Any) -> argparse.ArgumentParser:
     pub.add_argument(
         "--keep-stale",
         action="store_true",
-        help="folder targets: keep the files of an earlier publish that the new manifest no "
-        "longer lists (default: delete them, so the target holds exactly this corpus)",
+        help="folder and hf:// targets: keep the files of an earlier publish that the new "
+        "manifest no longer lists (default: delete them, so the target holds exactly this "
+        "corpus)",
     )
     add_quiet_argument(pub)
     pub.set_defaults(run=run_publish)

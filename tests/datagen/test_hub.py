@@ -407,3 +407,25 @@ def test_reference_models_go_to_the_hub_and_come_back_when_asked(hub, tmp_path):
     assert got.returncode == 0, got.stderr
     assert (both / model.path).read_bytes() == (root / model.path).read_bytes()
     assert load_manifest(both).models == {"smsp": model}
+
+
+def test_a_republish_deletes_what_the_new_manifest_no_longer_lists(hub, tmp_path, card):
+    """Republishing once never deleted: 7 stale shards, load_dataset got 20 rows for 10."""
+    root = tmp_path / "corpus"
+    manifest = make_hub_corpus(root, train=5)
+    home = tmp_path / "home"
+    assert publish(hub, home, root, "--card", str(card)).returncode == 0
+    before = set(hub.repos[REPO].files("main"))
+    gone = ["train/train_000004.mcap", "ood1/ood1_000001.mcap", "croissant.json"]
+    save_manifest(root, replace(manifest, files=[e for e in manifest.files if e.path not in gone]))
+
+    kept = publish(hub, home, root, "--card", str(card), "--keep-stale")
+    assert kept.returncode == 0, kept.stderr
+    assert "removed" not in kept.stdout and set(hub.repos[REPO].files("main")) == before
+
+    done = publish(hub, home, root, "--card", str(card))
+    assert done.returncode == 0, done.stderr
+    assert "3 no longer listed removed" in done.stdout, done.stdout
+    assert set(hub.repos[REPO].files("main")) == before - set(gone)
+    again = publish(hub, home, root, "--card", str(card))
+    assert again.returncode == 0 and "removed" not in again.stdout
