@@ -60,8 +60,9 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--decoding",
         choices=DECODINGS,
         default=None,
-        help="autoregressive (the paper's: each step fed the previous pose) or parallel "
-        "(all steps at once from the start pose)",
+        help="parallel (the tiny default: all steps at once from the start pose, 6 candidate "
+        "paths) or autoregressive (the paper's: each step fed the previous pose; one path of "
+        "bounded deltas unless --set says otherwise)",
     )
     p.add_argument(
         "--set",
@@ -111,6 +112,10 @@ def run_train(args: argparse.Namespace) -> int:
     }
     for section, values in parse_settings(cfg, args.settings).items():
         sections[section].update(values)
+    if sections["model"].get("decoding") == "autoregressive":
+        # The step-by-step decoder predicts one bounded delta per step and one path.
+        sections["model"].setdefault("head", "bounded")
+        sections["model"].setdefault("candidates", 1)
     cfg = cfg.replace(**sections)
     result = train(
         args.data,

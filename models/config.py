@@ -343,8 +343,9 @@ def _parse_value(text: str, current: Any, where: str) -> Any:
             return tuple(type(current[0])(v) for v in text.split(","))
         return type(current)(text)
     except (ValueError, IndexError):
-        kind = type(current).__name__
-        raise ConfigError(f"{where}={text!r}: expected a {kind} like {current!r}") from None
+        kind = {"int": "an integer", "float": "a number", "tuple": "comma-separated values"}
+        expected = kind.get(type(current).__name__, f"a {type(current).__name__}")
+        raise ConfigError(f"{where}={text!r}: expected {expected} such as {current!r}") from None
 
 
 def parse_settings(cfg: RunConfig, settings: Sequence[str]) -> dict[str, dict[str, Any]]:
