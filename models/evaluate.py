@@ -49,6 +49,7 @@ from schemas.cli import add_quiet_argument
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.json_limits import JsonDepthError, loads_bounded
+from schemas.locks import folder_lock
 from schemas.manifest import write_atomic
 from schemas.splits import EVAL_SPLITS, split_index, split_spec
 
@@ -535,8 +536,24 @@ def evaluate(
 
     ``limit`` keeps the first ``limit`` episode files (sorted by name) of each split. With
     ``tsp`` every prediction is also repaired, episode ``i`` of a split with a generator
-    seeded by ``(seed, split, i)``, so results do not depend on batching.
+    seeded by ``(seed, split, i)``, so results do not depend on batching. The corpus is read
+    under a reader's lock (:func:`schemas.locks.folder_lock`): while a writer (a build, an
+    export) holds it, the evaluation is refused with the writer's PID.
     """
+    with folder_lock(data_root, "smsp eval", shared=True):
+        return _evaluate(predictor, data_root, splits, tsp, limit, progress, batch_size, seed)
+
+
+def _evaluate(
+    predictor: Predictor,
+    data_root: str | os.PathLike[str],
+    splits: Sequence[str],
+    tsp: TspConfig | None,
+    limit: int | None,
+    progress: bool,
+    batch_size: int,
+    seed: int,
+) -> EvalResult:
     root = Path(data_root)
     if not root.is_dir():
         raise EvalError(f"corpus folder does not exist: {root}")

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from lock_holder import held
 
 from models.cli import build_parser
 from models.evaluate import (
@@ -47,6 +48,7 @@ from schemas import stl
 from schemas.certify import certify
 from schemas.episode import Camera, EncodedImage, Episode, read_episode, write_episode
 from schemas.geometry import Arena, Obstacle, ObstacleField, Region, wrap_angle
+from schemas.locks import FolderInUseError
 from schemas.manifest import MANIFEST_NAME, FileEntry, Manifest, save_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS
 
@@ -621,3 +623,11 @@ def test_a_results_json_nested_deep_is_an_eval_error(tmp_path, depth):
     (tmp_path / "results.json").write_text('{"format": ' + "[" * depth + "]" * depth + "}")
     with pytest.raises(EvalError, match=f"nests too deeply .*nested {depth + 1} deep"):
         load_results(tmp_path)
+
+
+def test_an_evaluation_is_refused_while_a_writer_holds_the_corpus(corpus):
+    with held(corpus, "datagen export") as pid:
+        with pytest.raises(FolderInUseError, match=f"PID {pid}"):
+            evaluate(ExpertPredictor(), corpus, splits=["test"], progress=False)
+    with held(corpus, "datagen verify", shared=True):  # another reader: both read
+        assert evaluate(ExpertPredictor(), corpus, splits=["test"], progress=False).scores
