@@ -626,8 +626,7 @@ def test_a_results_json_nested_deep_is_an_eval_error(tmp_path, depth):
 
 
 def test_an_evaluation_is_refused_while_a_writer_holds_the_corpus(corpus):
-    with held(corpus, "datagen export") as pid:
-        with pytest.raises(FolderInUseError, match=f"PID {pid}"):
-            evaluate(ExpertPredictor(), corpus, splits=["test"], progress=False)
+    with held(corpus, "datagen export") as pid, pytest.raises(FolderInUseError, match=str(pid)):
+        evaluate(ExpertPredictor(), corpus, splits=["test"], progress=False)
     with held(corpus, "datagen verify", shared=True):  # another reader: both read
         assert evaluate(ExpertPredictor(), corpus, splits=["test"], progress=False).scores
