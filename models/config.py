@@ -23,6 +23,7 @@ HEADS = ("bounded", "free", "waypoints")
 DECODINGS = ("autoregressive", "parallel")
 OBS_REDUCTIONS = ("mean", "sum", "max")
 POSITION_LOSSES = ("mse", "huber")
+CANDIDATE_TERMS = ("all", "best")
 
 
 def _positive(obj: object, *names: str) -> None:
@@ -202,6 +203,9 @@ class LossConfig:
     # points per segment where the barrier measures the swept footprint's clearance (1: the
     # poses only; 8 spaces them ≤ 0.19 m apart at the default 1.5 m step)
     obs_samples: int = 8
+    # with K candidates, the STL, barrier and feasibility terms act on "all" of them, or only
+    # on each item's "best" (the one nearest to meeting the formula clear of the racks)
+    candidate_terms: str = "all"
 
     def __post_init__(self) -> None:
         _non_negative(
@@ -223,6 +227,7 @@ class LossConfig:
         _positive(self, "stl_k", "obs_sharpness", "huber_delta", "obs_samples")
         _choice(self, "obs_reduce", OBS_REDUCTIONS)
         _choice(self, "position_loss", POSITION_LOSSES)
+        _choice(self, "candidate_terms", CANDIDATE_TERMS)
 
 
 SELECTION_METRICS = ("success", "loss")

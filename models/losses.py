@@ -113,16 +113,21 @@ def obstacle_loss(pred: Tensor, batch: Mapping[str, Any], cfg: LossConfig) -> Te
     """Barrier ``softplus(β·(m − clearance))/β`` per step, where the clearance is the least
     over ``cfg.obs_samples`` points of the step's segment; reduced over time by
     ``cfg.obs_reduce`` (mean, sum or max) and averaged over the batch."""
+    return obstacle_terms(pred, batch, cfg).mean()
+
+
+def obstacle_terms(pred: Tensor, batch: Mapping[str, Any], cfg: LossConfig) -> Tensor:
+    """:func:`obstacle_loss` of each item, ``[B]``."""
     pts = swept_points(pred, batch["start_pose"], cfg.obs_samples)
     b, t, n = pts.shape[:3]
     sd = clearance_torch(pts.reshape(b, t * n, 2), batch).view(b, t, n).amin(-1)
     beta = cfg.obs_sharpness
     barrier = F.softplus(beta * (cfg.obs_margin - sd)) / beta  # [B, T]
     if cfg.obs_reduce == "sum":
-        return barrier.sum(-1).mean()
+        return barrier.sum(-1)
     if cfg.obs_reduce == "max":
-        return barrier.amax(-1).mean()
-    return barrier.mean()
+        return barrier.amax(-1)
+    return barrier.mean(-1)
 
 
 def position_error(dxy: Tensor, cfg: LossConfig) -> Tensor:
@@ -136,11 +141,16 @@ def position_error(dxy: Tensor, cfg: LossConfig) -> Tensor:
 
 def feasibility_loss(pred: Tensor, start: Tensor, limits: Tensor, lambda_psi: float) -> Tensor:
     """Hinges on step length and wrapped heading change, mean over steps and batch."""
+    return feasibility_terms(pred, start, limits, lambda_psi).mean()
+
+
+def feasibility_terms(pred: Tensor, start: Tensor, limits: Tensor, lambda_psi: float) -> Tensor:
+    """:func:`feasibility_loss` of each item, ``[B]``."""
     full = torch.cat([start[:, None], pred], dim=1)
     step = _safe_norm(full[:, 1:, :2] - full[:, :-1, :2])
     turn = wrap_angle_torch(full[:, 1:, 2] - full[:, :-1, 2]).abs()
     over = F.relu(step - limits[:, None, 0]) + lambda_psi * F.relu(turn - limits[:, None, 1])
-    return over.mean()
+    return over.mean(-1)
 
 
 @functools.lru_cache(maxsize=4096)
@@ -254,10 +264,16 @@ def composite_loss(
         winner = fit.detach().argmin(-1)
         pick = torch.arange(b, device=fit.device)
         rec, end = rec_i.view(b, k)[pick, winner].mean(), end_i.view(b, k)[pick, winner].mean()
-    obs = obstacle_loss(paths, view, cfg)
-    feas = feasibility_loss(paths, view["start_pose"], view["limits"], cfg.lambda_psi)
+    obs_i = obstacle_terms(paths, view, cfg)
+    feas_i = feasibility_terms(paths, view["start_pose"], view["limits"], cfg.lambda_psi)
     rho_all = smooth_robustness(paths, view, cfg.stl_k)
-    stl = F.relu(cfg.gamma - rho_all).mean()
+    stl_i = F.relu(cfg.gamma - rho_all)
+    if winner is not None and cfg.candidate_terms == "best":
+        # Only each item's candidate nearest to meeting the formula clear of the racks.
+        plan = (cfg.w_obs * obs_i + cfg.w_feas * feas_i + cfg.w_stl * stl_i).view(b, k)
+        best = plan.detach().argmin(-1)
+        obs_i, feas_i, stl_i = (t.view(b, k)[pick, best] for t in (obs_i, feas_i, stl_i))
+    obs, feas, stl = obs_i.mean(), feas_i.mean(), stl_i.mean()
     rho = rho_all if winner is None else rho_all.view(-1, candidates.shape[1])[pick, winner]
     terms = {"rec": rec, "end": end, "obs": obs, "feas": feas, "stl": stl}
     if routing:

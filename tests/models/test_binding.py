@@ -197,3 +197,17 @@ def test_image_models_predict_occupancy_and_choose_candidates_on_it():
     paths = torch.stack([north, south])[None]
     read = path_occupancy(logits, paths, torch.tensor([[-5.0, -5.0, 0.0]]), arena)
     assert read[0, 0] > 0.5 > read[0, 1]
+
+
+def test_best_candidate_terms_act_on_the_candidate_nearest_to_a_plan():
+    batch = collate_episodes(make_items(2, seed=1))
+    expert = batch["trajectory"]
+    noise = torch.randn(2, 2, 80, 3, generator=torch.Generator().manual_seed(0)) * 3
+    candidates = torch.cat([noise + expert[:, None], expert[:, None]], dim=1)  # expert last
+    args = (expert, batch, [], None, 7)
+    alone = composite_loss(expert, batch, [], LossConfig(), 7)
+    best = composite_loss(*args[:3], LossConfig(candidate_terms="best"), 7, candidates=candidates)
+    every = composite_loss(*args[:3], LossConfig(), 7, candidates=candidates)
+    for term in ("obs", "stl", "feas"):
+        assert torch.allclose(best.terms[term], alone.terms[term], atol=1e-6)
+    assert float(every.terms["obs"]) > float(best.terms["obs"])
