@@ -208,11 +208,27 @@ class LossOutput:
     rho: Tensor  # [B] smooth robustness of the predictions (the winning candidate's)
 
 
+#: What the per-candidate terms read of a batch (the views and the rest are not repeated).
+CANDIDATE_KEYS = (
+    "trajectory",
+    "start_pose",
+    "limits",
+    "arena",
+    "obstacles",
+    "obstacle_mask",
+    "vertex_mask",
+    "formula",
+    "regions",
+    "horizon",
+)
+
+
 def repeat_items(batch: Mapping[str, Any], k: int) -> dict[str, Any]:
-    """The batch with every item repeated ``k`` times in place (item i → rows i·k..i·k+k−1),
-    the layout of candidates flattened from ``[B, K, ...]``."""
+    """The batch's :data:`CANDIDATE_KEYS` with every item repeated ``k`` times in place (item
+    i → rows i·k..i·k+k−1), the layout of candidates flattened from ``[B, K, ...]``."""
     out: dict[str, Any] = {}
-    for key, value in batch.items():
+    for key in CANDIDATE_KEYS:
+        value = batch[key]
         if isinstance(value, Tensor) and value.ndim > 0:
             out[key] = value.repeat_interleave(k, dim=0)
         elif isinstance(value, list):
@@ -274,7 +290,7 @@ def composite_loss(
         best = plan.detach().argmin(-1)
         obs_i, feas_i, stl_i = (t.view(b, k)[pick, best] for t in (obs_i, feas_i, stl_i))
     obs, feas, stl = obs_i.mean(), feas_i.mean(), stl_i.mean()
-    rho = rho_all if winner is None else rho_all.view(-1, candidates.shape[1])[pick, winner]
+    rho = rho_all if winner is None else rho_all.view(b, k)[pick, winner]
     terms = {"rec": rec, "end": end, "obs": obs, "feas": feas, "stl": stl}
     if routing:
         reg = moe_regularizers(routing, num_buckets)

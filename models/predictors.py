@@ -332,6 +332,7 @@ class RetrievalPredictor:
                 if z in c:
                     self._centres[i, j] = c[z]
         self._keys = {"regions": np.array(by_regions), "structure": np.array(by_structure)}
+        self._picked: dict[tuple[Any, ...], int] = {}
 
     def __len__(self) -> int:
         return len(self.episode_ids)
@@ -397,7 +398,18 @@ class RetrievalPredictor:
             leave_out: never retrieve the query's own episode (a training episode asking
                 for its neighbour, as the retrieval-residual planner trains).
         """
-        _, i = self._retrieve(query, leave_out)
+        # A trainer asks for the same episodes every epoch: the choice is kept per query.
+        key = (
+            query.episode_id,
+            query.formula,
+            tuple(query.start_pose),
+            tuple((r.name, tuple(r.center)) for r in query.regions),
+            query.horizon,
+            leave_out,
+        )
+        i = self._picked.get(key)
+        if i is None:
+            i = self._picked[key] = self._retrieve(query, leave_out)[1]
         return relocate(self._trajectories[i], query.start_pose)
 
     def retrieved_paths(self, batch: Mapping[str, Any], leave_out: bool = False) -> FloatArray:
