@@ -265,14 +265,16 @@ def evaluate(
     threads: int | None = None,
 ) -> dict:
     """``smsp eval`` of one predictor into ``out``, reused when it is there already for the
-    same splits in the current results format and newer than the checkpoint."""
+    same splits in the current results format and newer than the corpus and the checkpoint."""
     from models.evaluate import EvalError, load_results
 
     results = out / "results.json"
     try:
         done = load_results(results)
-        # Reused for the same splits, unless the checkpoint changed since (a resumed run).
-        stale = checkpoint is not None and results.stat().st_mtime < checkpoint.stat().st_mtime
+        # Reused for the same splits, unless the corpus was (re)built or the checkpoint changed
+        # since (a resumed run): results committed with an older corpus are not reused.
+        inputs = [corpus / "manifest.json"] + ([checkpoint] if checkpoint is not None else [])
+        stale = any(results.stat().st_mtime < p.stat().st_mtime for p in inputs)
         if done["splits"] == splits.split(",") and not stale:
             return done
     except EvalError:  # not there yet, or written in an older format: (re)run it

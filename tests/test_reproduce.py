@@ -29,3 +29,43 @@ def test_gpu_short_profile_at_smoke_size_builds_trains_and_evaluates(tmp_path):
         assert results["splits"][0] == "test"
         assert (out / "runs" / rung / "checkpoints" / "best.pt").is_file()
     assert (out / "learning_curves.png").stat().st_size > 0
+
+
+def _load_reproduce():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "scripts" / "reproduce.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["reproduce"] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_an_evaluation_is_reused_only_while_newer_than_its_corpus_and_checkpoint(tmp_path):
+    import os
+
+    from models.evaluate import CRITERIA, RESULTS_FORMAT
+
+    reproduce = _load_reproduce()
+    corpus, out = tmp_path / "corpus", tmp_path / "eval" / "retrieval"
+    corpus.mkdir()
+    out.mkdir(parents=True)
+    manifest, results = corpus / "manifest.json", out / "results.json"
+    manifest.write_text("{}")
+    done = {"format": RESULTS_FORMAT, "splits": ["test", "val"], **{c: {} for c in CRITERIA}}
+    results.write_text(json.dumps(done))
+    ran: list[list[str]] = []
+    reproduce.run = lambda cmd, log, threads=None: ran.append(cmd)
+    profile = reproduce.PROFILES["smoke"]
+
+    def evaluate() -> None:
+        reproduce.evaluate(
+            profile, corpus, out, tmp_path / "log", "retrieval", None, "test,val", "cpu", False
+        )
+
+    os.utime(manifest, (1_000, 1_000))
+    evaluate()
+    assert ran == []  # newer than the corpus: reused
+    os.utime(manifest, (results.stat().st_mtime + 10,) * 2)
+    evaluate()  # the corpus was rebuilt after the evaluation: evaluated again
+    assert len(ran) == 1 and "retrieval" in ran[0]
