@@ -305,18 +305,23 @@ def evaluate(
 
 
 def ablation_table(title: str, rows: list[tuple[str, dict]]) -> list[str]:
-    """One Table II block: All success on val and test, strict and with the authors' criteria."""
+    """One Table II block: All success on val and test (strict and with the authors' criteria),
+    and STL met and collision-free on test."""
     lines = [
         f"**{title}**",
         "",
-        "| setting | Val Acc. | Test Acc. | Val Acc. (authors') | Test Acc. (authors') |",
-        "|---|---:|---:|---:|---:|",
+        "| setting | Val Acc. | Test Acc. | Val Acc. (authors') | Test Acc. (authors') "
+        "| Test STL met | Test collision-free |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name, data in rows:
         cells = [
             _pct(data[criterion].get(split, {}).get("all"))
             for criterion in ("success", "success_authors")
             for split in ("val", "test")
+        ]
+        cells += [
+            _pct(data[key].get("test", {}).get("all")) for key in ("stl_ok", "collision_free")
         ]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return [*lines, ""]
@@ -346,7 +351,20 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="models trained side by side, each on cores/jobs threads (default: the profile's)",
     )
-    parser.add_argument("--no-ablations", action="store_true", help="skip Table II")
+    parser.add_argument(
+        "--ablations",
+        choices=("all", "design", "none"),
+        default="all",
+        help="Table II: every group, only d) (the formula reading, decoding and candidates "
+        "of the geometry model), or none",
+    )
+    parser.add_argument(
+        "--no-ablations",
+        dest="ablations",
+        action="store_const",
+        const="none",
+        help="skip Table II (the same as --ablations none)",
+    )
     parser.add_argument(
         "--smoke",
         action="store_true",
@@ -484,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
         out / "learning_curves.png",
     )
 
-    if not args.no_ablations and profile.ablation_epochs > 0:
+    if args.ablations != "none" and profile.ablation_epochs > 0:
         lines = [
             "Ablations of S-MSP (success rate on all of val and test, %, strict and with the "
             "authors' criteria), "
@@ -495,12 +513,18 @@ def main(argv: list[str] | None = None) -> int:
             ),
             "",
         ]
+        # The design rows train the geometry model: the choices they switch off act on how the
+        # formula is read against the map, which the image models at this scale do not yet
+        # locate (their rows would all read 0).
+        design = [(name, ["--encoder", "geometry", *extra]) for name, extra in DESIGN_ROWS]
         groups = [
             ("a) margin γ", [(f"γ = {g}", ["--gamma", str(g)]) for g in profile.gammas]),
             ("b) sharpness k", [(f"k = {k:g}", ["--stl-k", str(k)]) for k in profile.ks]),
             ("c) image resolution", [(f"{s}", ["--image-size", s]) for s in profile.image_sizes]),
-            ("d) reading the formula, decoding, candidates", DESIGN_ROWS),
+            ("d) reading the formula, decoding, candidates (the map as tokens)", design),
         ]
+        if args.ablations == "design":
+            groups = groups[-1:]
 
         def ablation_tag(extra: list[str]) -> str:
             # The default setting of each factor is the same run: train it once.

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -69,3 +71,22 @@ def test_an_evaluation_is_reused_only_while_newer_than_its_corpus_and_checkpoint
     os.utime(manifest, (results.stat().st_mtime + 10,) * 2)
     evaluate()  # the corpus was rebuilt after the evaluation: evaluated again
     assert len(ran) == 1 and "retrieval" in ran[0]
+
+
+@pytest.mark.slow
+def test_design_ablations_alone_train_the_geometry_model_and_write_table_two(tmp_path):
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reproduce.py"), "--profile", "smoke"]
+        + ["--ablations", "design", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    table = (out / "table2.md").read_text()
+    assert "d) reading the formula" in table and "a) margin" not in table
+    assert "| K = 1 candidate |" in table and "Test STL met" in table
+    for run in (out / "runs").glob("ablation-*"):
+        assert json.loads((run / "config.json").read_text())["model"]["encoder"] == "geometry"
+    assert len(list((out / "runs").glob("ablation-*"))) == 6
