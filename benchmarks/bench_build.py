@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from figures_file import FiguresFile, settings_of
+
 from datagen.build import BuildConfig, BuildReport, build
 from schemas import __version__
 from schemas.cli import HelpFormatter
@@ -57,8 +59,22 @@ def _run(
     return build(config)
 
 
-def compare_geometry_only(split: str, episodes: int, seed: int, preset: str) -> None:
-    """Rendered vs geometry-only build of the same episodes (one worker each), side by side."""
+def _report(r: BuildReport, sizes: list[int]) -> dict:
+    return {
+        "wall_s": r.seconds,
+        "episodes": r.built,
+        "episodes_per_s": r.episodes_per_second,
+        "ms_per_episode_by_stage": {s: 1000 * r.stage_seconds[s] / r.built for s in STAGES},
+        "mib_per_episode_mean": statistics.mean(sizes) / (1 << 20),
+    }
+
+
+def compare_geometry_only(split: str, episodes: int, seed: int, preset: str) -> dict:
+    """Rendered vs geometry-only build of the same episodes (one worker each), side by side.
+
+    Returns:
+        The figures of both builds, for the figures file.
+    """
     from dataclasses import replace
 
     from schemas.episode import read_episode
@@ -94,9 +110,18 @@ def compare_geometry_only(split: str, episodes: int, seed: int, preset: str) -> 
         print(f"| {name} | {r.seconds:.1f} | {r.episodes_per_second:.2f} | {mib:.3f} | {cells} |")
     ratio = reports["geometry-only"].episodes_per_second / reports["rendered"].episodes_per_second
     print(f"\nStages in ms per episode. Geometry-only / rendered: {ratio:.1f}× episodes/s.")
+    return {
+        "mode": "geometry-only",
+        "preset": preset,
+        "split": split,
+        "equal_without_images": same,
+        "builds": {name: _report(r, sizes[name]) for name, r in reports.items()},
+        "geometry_over_rendered_episodes_per_s": ratio,
+    }
 
 
 def main() -> None:
+    record = FiguresFile("bench_build")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--episodes", type=int, default=32, help="episodes per run")
     ap.add_argument("--split", default="train", help="split to build")
@@ -110,9 +135,11 @@ def main() -> None:
     ap.add_argument(
         "--preset", default="cpu", help="content settings of --geometry-only (train layouts)"
     )
+    record.add_argument(ap)
     args = ap.parse_args()
     if args.geometry_only:
-        compare_geometry_only(args.split, args.episodes, args.seed, args.preset)
+        figures = compare_geometry_only(args.split, args.episodes, args.seed, args.preset)
+        record.write(args.json, figures, settings_of(args))
         return
     counts = [int(w) for w in args.workers.split(",")]
 
@@ -188,6 +215,18 @@ def main() -> None:
             f"step rides in the /tf chunks, so compare with an older build of the same seed for "
             f"the whole cost); the four clouds are built in {ms:.1f} ms per episode."
         )
+    figures = {
+        "mode": "workers",
+        "split": args.split,
+        "identical_bytes": identical,
+        "runs": {str(w): _report(r, sizes) for w, r in reports.items()},
+        "speedup_over_first": {str(w): r.episodes_per_second / base for w, r in reports.items()},
+        "faster_than_real_time": REAL_TIME_EPISODE_S * best.episodes_per_second,
+        "bytes_per_episode": {"mean": statistics.mean(sizes), "min": min(sizes), "max": max(sizes)},
+        "cloud_chunk_kib": None if clouds is None else clouds[0],
+        "cloud_build_ms": None if clouds is None else clouds[1],
+    }
+    record.write(args.json, figures, settings_of(args))
 
 
 def _cloud_costs(files: list[Path]) -> tuple[float, float] | None:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from figures_file import FiguresFile, settings_of
 
 from datagen.expert import ExpertConfig, ExpertPlanner, plan_expert, planner_for
 from datagen.layouts import FAMILIES, generate_layout
@@ -94,8 +95,14 @@ def plan_and_measure(planner: ExpertPlanner, layout: Any, task: TaskSpec, seed: 
     )
 
 
-def print_comparison(before: Sequence[Run], after: Sequence[Run], target: float) -> None:
-    """Both configs on the same tasks: yield, time, clearance, robustness, with ratios."""
+def print_comparison(
+    before: Sequence[Run], after: Sequence[Run], target: float
+) -> dict[str, dict[str, float]]:
+    """Both configs on the same tasks: yield, time, clearance, robustness, with ratios.
+
+    Returns:
+        The rows of each config, ``{"margin only": {...}, "preferred": {...}}``.
+    """
 
     def rows(runs: Sequence[Run]) -> dict[str, float]:
         ok = [r for r in runs if r.accepted]
@@ -145,6 +152,7 @@ def print_comparison(before: Sequence[Run], after: Sequence[Run], target: float)
         f"{np.median(gain):.2f}x; accepted only with margin-only legs {lost}, only with the "
         f"preferred clearance {won}.\n"
     )
+    return {"margin only": a, "preferred": b}
 
 
 def _fmt(x: float, share: bool) -> str:
@@ -154,6 +162,7 @@ def _fmt(x: float, share: bool) -> str:
 
 
 def main() -> None:
+    record = FiguresFile("bench_expert")
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0], formatter_class=HelpFormatter
     )
@@ -161,6 +170,7 @@ def main() -> None:
     parser.add_argument("--tasks", type=int, default=None, help="tasks per (group, subset) row")
     parser.add_argument("--layouts", type=int, default=2, help="layouts per family")
     parser.add_argument("--seed", type=int, default=0, help="benchmark seed")
+    record.add_argument(parser)
     args = parser.parse_args()
     per_row = args.tasks or (4 if args.quick else 12)
     if per_row < 1 or args.layouts < 1:
@@ -237,7 +247,7 @@ def main() -> None:
         f"\nLayout generation {gen_s:.1f} s for {sum(map(len, layouts.values()))} layouts; "
         f"planner preparation (clearance grid) median {np.median(prep):.3f} s per layout.\n"
     )
-    print_comparison(runs["margin only"], runs["preferred"], target)
+    compared = print_comparison(runs["margin only"], runs["preferred"], target)
 
     # Side by side: shared per-layout planner (grid + zone legs cached) vs a fresh one per task.
     subset_cold = sampled[:: max(1, len(sampled) // 20)]
@@ -264,6 +274,31 @@ def main() -> None:
         f"\nfresh / shared mean time ratio: {np.mean(cold) / np.mean(warm):.1f}x "
         f"(identical trajectories: yes)"
     )
+    figures = {
+        "tasks": len(mine),
+        "preferred_clearance_m": target,
+        # The per-row table and its "all" row are the default config's: clearance 0.4 m on.
+        "default_config": {
+            "preferred_clearance_m": target,
+            "accepted_share": acc / len(mine),
+            "planning_s_median": float(np.median(all_times)),
+            "planning_s_p95": float(np.percentile(all_times, 95)),
+            "min_certified_rho": float(min(r.rho for r in mine if r.accepted)),
+            "rejections": dict(sorted(total_rej.items())),
+        },
+        "layout_generation_s": gen_s,
+        "planner_preparation_s_median": float(np.median(prep)),
+        # The same tasks, interleaved, without the preference and with it.
+        "clearance_off": {"preferred_clearance_m": 0.0, **compared["margin only"]},
+        "clearance_on": {"preferred_clearance_m": target, **compared["preferred"]},
+        "shared_vs_fresh": {
+            "tasks": len(warm),
+            "shared_s_median": float(np.median(warm)),
+            "fresh_s_median": float(np.median(cold)),
+            "fresh_over_shared_mean": float(np.mean(cold) / np.mean(warm)),
+        },
+    }
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from figures_file import FiguresFile, settings_of
 
 from loaders.collate import collate_episodes
 from models.config import get_config
@@ -184,8 +185,12 @@ def _ratio(new: list[float], old: list[float]) -> str:
     return f"{best:.2f}× ({paired:.2f}×)"
 
 
-def training_table(args: argparse.Namespace) -> None:
-    """Print the training rate of every model, paired against ``--baseline`` if given."""
+def training_table(args: argparse.Namespace) -> dict:
+    """Print the training rate of every model, paired against ``--baseline`` if given.
+
+    Returns:
+        Every run's figures, per model and side, for the figures file.
+    """
     sides = {"new": REPO}
     if args.baseline:
         sides["baseline"] = Path(args.baseline).resolve()
@@ -202,6 +207,12 @@ def training_table(args: argparse.Namespace) -> None:
                 runs[key, side].append(_run_child(sides[side], args, key))
         print(f"round {r + 1}/{args.rounds} done, load average {_load()}", file=sys.stderr)
     steps = runs[next(iter(runs))][0]["steps"]
+    figures = {
+        "mode": "training",
+        "corpus": str(args.corpus),
+        "baseline": None if not args.baseline else str(args.baseline),
+        "runs": {f"{key} | {side}": got for (key, side), got in runs.items()},
+    }
     print(
         f"training samples/s of models.train.train, tiny config, {args.threads} torch threads, "
         f"{args.epochs} epochs ({steps:.0f} steps of 4) of {args.corpus}; best of "
@@ -215,7 +226,7 @@ def training_table(args: argparse.Namespace) -> None:
             got = runs[key, "new"]
             first = max(x["first"] for x in got)
             print(f"| {key} | {first:.1f} | {max(x['later'] for x in got):.1f} |")
-        return
+        return figures
     print(
         "| model | epoch 1: new | baseline | new / baseline | later epochs: new | baseline "
         "| new / baseline | CPU ms per sample: new | baseline | baseline / new |"
@@ -235,12 +246,13 @@ def training_table(args: argparse.Namespace) -> None:
     for key in TRAIN_MODELS:
         pairs = zip(runs[key, "new"], runs[key, "baseline"], strict=True)
         print(f"- {key}: " + ", ".join(f"{a['later']:.1f} / {b['later']:.1f}" for a, b in pairs))
+    return figures
 
 
-def breakdown(args: argparse.Namespace) -> None:
+def breakdown(args: argparse.Namespace) -> dict[str, dict[str, float]]:
     """Print where one training step's time goes, per model (this checkout), in ms: loading
     (the trainer's dataset, its item cache filled), forward, loss, backward, clipping and the
-    optimiser, at teacher forcing 0.5 (two-pass sampling)."""
+    optimiser, at teacher forcing 0.5 (two-pass sampling); returns the medians per model."""
     from torch.utils.data import DataLoader
 
     from loaders.collate import collate_episodes
@@ -253,6 +265,7 @@ def breakdown(args: argparse.Namespace) -> None:
     print(f"\nms per training step (batch 4) by phase, {args.threads} threads, medians:\n")
     print("| model | " + " | ".join(phases) + " | total |")
     print("| --- |" + " ---: |" * (len(phases) + 1))
+    result: dict[str, dict[str, float]] = {}
     for key, (name, encoder) in TRAIN_MODELS.items():
         cfg = get_config("tiny").replace(model={"encoder": encoder})
         data = open_split(args.corpus, "train", cfg)
@@ -292,9 +305,19 @@ def breakdown(args: argparse.Namespace) -> None:
                         times[p].append(1e3 * (b - a))
         med = [statistics.median(times[p]) for p in phases]
         print(f"| {key} | " + " | ".join(f"{m:.1f}" for m in med) + f" | {sum(med):.1f} |")
+        result[key] = {**dict(zip(phases, med, strict=True)), "total": sum(med)}
+    return result
+
+
+def record_default(record: FiguresFile) -> str:
+    """The default ``--json`` value of ``record`` (the latency figures' file)."""
+    parser = argparse.ArgumentParser()
+    record.add_argument(parser)
+    return parser.get_default("json")
 
 
 def main() -> None:
+    record = FiguresFile("bench_models")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
     ap.add_argument(
         "--threads", type=int, default=None, help="torch CPU threads (default 1; 2 with --corpus)"
@@ -307,6 +330,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=3, help="epochs per training run")
     ap.add_argument("--breakdown", action="store_true", help="time each phase of a step too")
     ap.add_argument("--measure", default=None, help=argparse.SUPPRESS)  # one run, as JSON
+    record.add_argument(ap)
     args = ap.parse_args()
     if args.repeats < 1 or args.rounds < 1 or args.epochs < 1:
         raise SystemExit("--repeats, --rounds and --epochs must be at least 1")
@@ -318,9 +342,12 @@ def main() -> None:
         print(json.dumps(measure_training(args.corpus, args.measure, args.epochs, args.threads)))
         return
     if args.corpus:
-        training_table(args)
+        figures = training_table(args)
         if args.breakdown:
-            breakdown(args)
+            figures["breakdown_ms_per_step"] = breakdown(args)
+        if args.json == record_default(record):
+            args.json = str(Path(args.json).with_name("bench_models_training.json"))
+        record.write(args.json, figures, settings_of(args))
         return
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -377,6 +404,17 @@ def main() -> None:
         speed = rows[n]["ms/traj uncached b=1"] / rows[n]["ms/traj b=1"]
         print(f"\n{n}: KV cache speed-up over uncached decoding at b=1: {speed:.1f}×", end="")
     print()
+    figures = {
+        "mode": "latency",
+        "config": "tiny",
+        "decoding": cfg.model.decoding,
+        "candidates": cfg.model.candidates,
+        "models": rows,
+        "smsp_over_baseline": {
+            c: rows["smsp"][c] / rows["baseline"][c] if rows["baseline"][c] else None for c in cols
+        },
+    }
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":

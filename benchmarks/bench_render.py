@@ -9,6 +9,7 @@ import argparse
 import time
 
 import numpy as np
+from figures_file import FiguresFile, settings_of
 
 from datagen.layouts import generate_layout
 from datagen.render import SceneRenderer
@@ -16,9 +17,11 @@ from schemas.cli import HelpFormatter
 
 
 def main() -> None:
+    record = FiguresFile("bench_render")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--layouts", type=int, default=2, help="layouts to render")
     ap.add_argument("--frames", type=int, default=6, help="robot poses per layout")
+    record.add_argument(ap)
     args = ap.parse_args()
     t_build, t_static, t_comp, t_full, mismatch, pixels = [], [], [], [], 0, 0
     for seed in range(args.layouts):
@@ -54,6 +57,19 @@ def main() -> None:
     print(f"| stream frame, full re-render | {full_s:.4f} | 1.0× |")
     print(f"| stream frame, composited | {comp_s:.4f} | {full_s / comp_s:.0f}× faster |")
     print(f"\npixels differing composited vs. full: {mismatch} of {pixels}")
+    figures = {
+        "views": n_views,
+        "height": cam.height,
+        "width": cam.width,
+        "scene_build_s_per_layout": float(np.mean(t_build)),
+        "static_views_s_per_layout": float(np.mean(t_static)),
+        "stream_frame_full_s": full_s,
+        "stream_frame_composited_s": comp_s,
+        "composited_speedup": full_s / comp_s,
+        "pixels_differing": mismatch,
+        "pixels_compared": pixels,
+    }
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":

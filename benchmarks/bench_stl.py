@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from figures_file import FiguresFile, settings_of
 
 from models.stl_torch import predicate_signals_torch
 from models.stl_torch import robustness as smooth_robustness
@@ -82,6 +83,7 @@ def best_time(fn: Callable[[], object], repeats: int) -> float:
 
 
 def main() -> None:
+    record = FiguresFile("bench_stl")
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0], formatter_class=HelpFormatter
     )
@@ -92,6 +94,7 @@ def main() -> None:
     parser.add_argument("--k", type=float, default=300.0, help="smooth temperature")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random traces")
+    record.add_argument(parser)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
@@ -125,6 +128,7 @@ def main() -> None:
     )
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     worst_exact = worst_smooth = 0.0
+    formulas = []
     for f in PAPER_EXAMPLES:
         rho = robustness(f, signals)
         ref = [reference_monitor(f, s, 0) for s in ref_signals]
@@ -137,6 +141,15 @@ def main() -> None:
         )
         t_smooth = best_time(lambda f=f: smooth_pass(f), 3) / args.traces
         worst_exact, worst_smooth = max(worst_exact, t_exact), max(worst_smooth, t_smooth)
+        formulas.append(
+            {
+                "formula": str(f),
+                "exact_us_per_trace": t_exact * 1e6,
+                "reference_us_per_trace": t_ref * 1e6,
+                "smooth_fwd_bwd_us_per_trace": t_smooth * 1e6,
+                "satisfied_share": float(np.mean(rho > 0)),
+            }
+        )
         print(
             f"| `{f}` | {t_exact * 1e6:.3f} | {t_ref * 1e6:.1f} | {t_ref / t_exact:,.0f}× "
             f"| {t_smooth * 1e6:.2f} | {np.mean(rho > 0):.1%} |"
@@ -151,6 +164,23 @@ def main() -> None:
         f"smooth fwd+bwd ≤ {SMOOTH_TARGET_US:g} µs/trace (worst {worst_smooth * 1e6:.2f}: "
         f"{'met' if worst_smooth * 1e6 <= SMOOTH_TARGET_US else 'MISSED'})"
     )
+    figures = {
+        "formulas": formulas,
+        "exact_us_per_trace": {
+            "min": min(r["exact_us_per_trace"] for r in formulas),
+            "max": worst_exact * 1e6,
+        },
+        "smooth_fwd_bwd_us_per_trace": {
+            "min": min(r["smooth_fwd_bwd_us_per_trace"] for r in formulas),
+            "max": worst_smooth * 1e6,
+        },
+        "predicate_signals_us_per_trace": {
+            "numpy": t_sig / args.traces * 1e6,
+            "torch": t_sig_torch / args.traces * 1e6,
+        },
+        "targets_us_per_trace": {"exact": EXACT_TARGET_US, "smooth": SMOOTH_TARGET_US},
+    }
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":

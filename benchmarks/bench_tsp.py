@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from figures_file import FiguresFile, settings_of
 
 from models.tsp import TspConfig, repair
 from schemas.cli import HelpFormatter
@@ -31,11 +32,13 @@ def _load_cases_module():
 
 
 def main() -> None:
+    record = FiguresFile("bench_tsp")
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0], formatter_class=HelpFormatter
     )
     parser.add_argument("--cases", type=int, default=60, help="perturbed experts to repair")
     parser.add_argument("--seed", type=int, default=0, help="seed of the cases")
+    record.add_argument(parser)
     args = parser.parse_args()
     cases_mod = _load_cases_module()
     cases = cases_mod.perturbed_cases(args.seed, args.cases)
@@ -60,6 +63,22 @@ def main() -> None:
         print(
             f"| {label} | {m} | {100 * rate:.1f}% | {trees:.2f} | {ms:.1f} | {ms / base_ms:.2f}x |"
         )
+    figures = {
+        "cases": len(cases),
+        "H": default.H,
+        "configs": [
+            {
+                "config": label,
+                "M": m,
+                "repaired_share": rate,
+                "trees_per_episode": trees,
+                "ms_per_episode": ms,
+                "time_vs_default": ms / base_ms,
+            }
+            for label, m, rate, trees, ms in rows
+        ],
+    }
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":
