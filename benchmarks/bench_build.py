@@ -139,7 +139,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.geometry_only:
         figures = compare_geometry_only(args.split, args.episodes, args.seed, args.preset)
-        record.write(args.json, figures, settings_of(args))
+        record.write(record.variant(args.json, "bench_build_geometry"), figures, settings_of(args))
         return
     counts = [int(w) for w in args.workers.split(",")]
 

@@ -483,9 +483,13 @@ FAMILIES = [fam_pairs, fam_kill, fam_names, fam_padded, fam_bombs, fam_disk]
 
 
 def main(argv: list[str] | None = None) -> int:
+    from figures_file import FiguresFile, settings_of
+
+    record = FiguresFile("bench_commands")
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=HelpFormatter)
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice")
     p.add_argument("--work", type=Path, help="scratch folder (default: a temporary one)")
+    record.add_argument(p)
     a = p.parse_args(argv)
     rng = np.random.default_rng(a.seed)
     t0 = time.perf_counter()
@@ -525,6 +529,22 @@ def main(argv: list[str] | None = None) -> int:
     for o in odd:
         print("\n" + o)
     print(json.dumps({"anything_else": len(odd)}))
+    figures = {
+        "families": [
+            {
+                "family": fam.name,
+                "note": fam.note,
+                "cases": len(fam.outcomes),
+                **{k: sum(1 for kind, _ in fam.outcomes if kind == k) for k in KINDS},
+                "max_peak_rss_mib": max((r for _, r in fam.outcomes), default=None),
+            }
+            for fam in families
+        ],
+        "all": {"cases": sum(total.values()), **total},
+        "anything_else": len(odd),
+        "seconds": time.perf_counter() - t0,
+    }
+    record.write(a.json, figures, settings_of(a))
     return 1 if odd else 0
 
 

@@ -16,6 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from figures_file import FiguresFile, settings_of
+
 from datagen.build import BuildConfig, build
 from datagen.export import export_parquet
 from schemas.cli import HelpFormatter
@@ -23,9 +25,11 @@ from schemas.manifest import load_manifest
 
 
 def main() -> None:
+    record = FiguresFile("bench_export")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--corpus", type=Path, default=None, help="corpus to export (default: build)")
     ap.add_argument("--rounds", type=int, default=3, help="exports to time")
+    record.add_argument(ap)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = args.corpus
@@ -59,6 +63,17 @@ def main() -> None:
             f"\nParquet {row_bytes / 1024:.1f} KiB per row, MCAP {mcap_bytes / 1024:.1f} KiB per "
             f"episode file; identical bytes in every round: {len(digests) == 1}"
         )
+    figures = {
+        "episodes": rows,
+        "shards": len(report.shards),
+        "cpu_ms_per_episode_later_rounds": 1e3 * statistics.median(cpu[later]) / rows,
+        "wall_ms_per_episode_later_rounds": 1e3 * statistics.median(wall[later]) / rows,
+        "cpu_ms_per_episode_first_round": 1e3 * cpu[0] / rows,
+        "parquet_kib_per_row": row_bytes / 1024,
+        "mcap_kib_per_episode": mcap_bytes / 1024,
+        "identical_bytes": len(digests) == 1,
+    }
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":

@@ -29,13 +29,13 @@ build --preset cpu`` corpus) or from a tiny corpus built here. Every random choi
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from figures_file import FiguresFile, settings_of
 
 from schemas.cli import HelpFormatter
 
@@ -99,6 +99,7 @@ def table(reports: list[fc.Report], seconds: dict[str, float]) -> str:
 
 
 def main() -> int:
+    record = FiguresFile("bench_fuzz")
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n")[0], formatter_class=HelpFormatter
     )
@@ -107,7 +108,7 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=8, help="episodes of --split to damage")
     parser.add_argument("--scale", type=float, default=1.0, help="inputs per campaign, times")
     parser.add_argument("--seed", type=int, default=2024)
-    parser.add_argument("--json", type=Path, default=None, help="also write the tallies here")
+    record.add_argument(parser)
     args = parser.parse_args()
 
     n = {k: max(1, round(v * args.scale)) for k, v in SIZES.items()}
@@ -145,8 +146,13 @@ def main() -> int:
     problems = [p for r in reports for p in r.problems()]
     for line in problems:
         print(f"- {line}")
-    if args.json is not None:
-        args.json.write_text(json.dumps([fc.dump(r) for r in reports], indent=2) + "\n")
+    figures = {
+        "source": source,
+        "campaigns": [fc.dump(r) for r in reports],
+        "seconds": seconds,
+        "problems": len(problems),
+    }
+    record.write(args.json, figures, settings_of(args))
     return 1 if problems else 0
 
 

@@ -206,7 +206,11 @@ def trainer_rates(root: Path, split: str, steps: int) -> dict[float, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from figures_file import FiguresFile, settings_of
+
     from schemas.cli import HelpFormatter
+
+    record = FiguresFile("bench_loader")
 
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n")[0], formatter_class=HelpFormatter
@@ -221,6 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=4, help="passes over the episodes")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--trainer-steps", type=int, default=6, help="0: no trainer rows")
+    record.add_argument(parser)
     args = parser.parse_args(argv)
     if min(args.rounds, args.repeats, args.batch_size, args.episodes) < 1:
         parser.error("--rounds, --repeats, --batch-size and --episodes must be >= 1")
@@ -314,6 +319,30 @@ def main(argv: list[str] | None = None) -> int:
         )
     for tf, rate in trainer.items():
         print(f"| trainer, tiny S-MSP train_step, teacher forcing {tf:g} | {rate:.1f} | | | | |")
+    figures = {
+        "source": source,
+        "samples_per_epoch": n,
+        "rows": [
+            {
+                "row": name,
+                "side": side,
+                "samples_per_s": n / wall,
+                "cpu_ms_per_sample": 1e3 * cpu / n,
+                "new_over_baseline_best": (
+                    best[name, "baseline"][0] / wall
+                    if side == "new" and (name, "baseline") in best
+                    else None
+                ),
+                "new_over_baseline_paired": (
+                    statistics.median(pairs[name]) if side == "new" and pairs.get(name) else None
+                ),
+            }
+            for (name, side), (wall, cpu) in best.items()
+        ],
+        "trainer_samples_per_s": {f"teacher forcing {tf:g}": r for tf, r in trainer.items()},
+        "loaders_from": {side: str(path) for side, path in where.items()},
+    }
+    record.write(args.json, figures, settings_of(args))
     return 0
 
 

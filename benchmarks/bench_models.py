@@ -309,13 +309,6 @@ def breakdown(args: argparse.Namespace) -> dict[str, dict[str, float]]:
     return result
 
 
-def record_default(record: FiguresFile) -> str:
-    """The default ``--json`` value of ``record`` (the latency figures' file)."""
-    parser = argparse.ArgumentParser()
-    record.add_argument(parser)
-    return parser.get_default("json")
-
-
 def main() -> None:
     record = FiguresFile("bench_models")
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=HelpFormatter)
@@ -345,9 +338,7 @@ def main() -> None:
         figures = training_table(args)
         if args.breakdown:
             figures["breakdown_ms_per_step"] = breakdown(args)
-        if args.json == record_default(record):
-            args.json = str(Path(args.json).with_name("bench_models_training.json"))
-        record.write(args.json, figures, settings_of(args))
+        record.write(record.variant(args.json, "bench_models_training"), figures, settings_of(args))
         return
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)

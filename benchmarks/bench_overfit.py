@@ -16,7 +16,6 @@ is judged against seed noise (one episode of 8 is 12.5 points)::
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import subprocess
 import sys
@@ -24,6 +23,8 @@ import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+from figures_file import FiguresFile, settings_of
 
 from schemas.cli import HelpFormatter
 
@@ -108,6 +109,7 @@ def _fmt(values: list[float], digits: int = 1) -> str:
 
 
 def main() -> None:
+    record = FiguresFile("bench_overfit")
     parser = argparse.ArgumentParser(
         description=__doc__.splitlines()[0], formatter_class=HelpFormatter
     )
@@ -117,7 +119,6 @@ def main() -> None:
     parser.add_argument("--corpus", type=Path, default=None, help="reuse or build here")
     parser.add_argument("--build-seed", type=int, default=0, help="seed of the corpus build")
     parser.add_argument("--jobs", type=int, default=2, help="runs trained at once")
-    parser.add_argument("--json", type=Path, default=None, help="also write the rows here")
     parser.add_argument(
         "--set",
         dest="settings",
@@ -126,6 +127,7 @@ def main() -> None:
         metavar="SECTION.FIELD=VALUE",
         help="override a field of the tiny config, as smsp train --set (repeatable)",
     )
+    record.add_argument(parser)
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="bench_overfit_") as tmp:
@@ -165,8 +167,8 @@ def main() -> None:
             ]
             secs = statistics.fmean(r["train_s"] for r in mine)
             print(f"| {model} | {name}.pt | {' | '.join(cells)} | {secs:.0f} |")
-    if args.json is not None:
-        args.json.write_text(json.dumps(rows, indent=2))
+    figures = {"episodes": EPISODES, "steps": args.steps, "settings": args.settings, "rows": rows}
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from figures_file import FiguresFile, settings_of
+
 from schemas.manifest import load_manifest
 
 STAGES = ("build", "verify", "export", "publish-folder", "publish-s3", "download")
@@ -137,6 +139,7 @@ def _tree_bytes(root: Path) -> int:
 
 
 def main() -> None:
+    record = FiguresFile("bench_release")
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -147,6 +150,7 @@ def main() -> None:
     ap.add_argument("--split", default="test", help="split downloaded back from S3")
     ap.add_argument("--from-stage", choices=STAGES, default="build", help="first stage to run")
     ap.add_argument("--keep", action="store_true", help="keep the folder copy")
+    record.add_argument(ap)
     args = ap.parse_args()
     if args.from_stage == "download":
         ap.error("the S3 copy lives only while the run does: start at publish-s3 or earlier")
@@ -220,10 +224,14 @@ def main() -> None:
             row["episodes"] += 1
             row["bytes"] += f.bytes
     figures.update(preset=args.preset, seed=args.seed, splits=per_split)
+    # One entry per invocation (a resumed run adds one): which stages, on what, under what load.
+    facts = {**record.run_facts(settings_of(args)), "stages": todo}
+    figures["runs"] = [*figures.get("runs", []), facts]
     tmp = figures_path.with_suffix(".tmp")
     tmp.write_text(json.dumps(figures, indent=2) + "\n")
     tmp.replace(figures_path)
     print_tables(figures)
+    record.write(args.json, figures, settings_of(args))
 
 
 def print_tables(figures: dict[str, Any]) -> None:

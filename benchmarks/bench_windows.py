@@ -15,6 +15,8 @@ import argparse
 from collections import defaultdict
 from pathlib import Path
 
+from figures_file import FiguresFile, settings_of
+
 from datagen.build import PRESETS
 from datagen.episodes import subset_of
 from datagen.seeding import Purpose, derive_rng
@@ -89,10 +91,12 @@ def corpus_lengths(root: Path) -> Lengths:
 
 
 def main() -> None:
+    record = FiguresFile("bench_windows")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS), help="episode counts")
     ap.add_argument("--seed", type=int, default=0, help="build seed")
     ap.add_argument("--corpus", type=Path, default=None, help="read a built corpus instead")
+    record.add_argument(ap)
     args = ap.parse_args()
 
     train, held = window_lengths("train"), window_lengths("heldout")
@@ -116,6 +120,7 @@ def main() -> None:
     print("| split | subset | op | windows | lengths | outside the training range |")
     print("| --- | --- | --- | ---: | --- | ---: |")
     outside_total = 0
+    drawn = []
     for split in SPLIT_NAMES:
         for subset in SUBSETS:
             for op in ("F", "G"):
@@ -126,6 +131,10 @@ def main() -> None:
                 outside = sum(not (span and span[0] <= n <= span[1]) for n in xs)
                 if split_spec(split).template_pool == "heldout":
                     outside_total += outside
+                drawn.append(
+                    {"split": split, "subset": subset, "op": op, "windows": len(xs),
+                     "lengths": sorted(set(xs)), "outside_training_range": outside}
+                )  # fmt: skip
                 print(
                     f"| {split} | {subset} | {op} | {len(xs)} | {_spans(xs)} | "
                     f"{outside if split_spec(split).template_pool == 'heldout' else '—'} |"
@@ -134,6 +143,8 @@ def main() -> None:
         f"\nHeld-out windows outside the training range of their subset and operator: "
         f"{outside_total}"
     )
+    figures = {"source": source, "drawn": drawn, "heldout_outside_training_range": outside_total}
+    record.write(args.json, figures, settings_of(args))
 
 
 if __name__ == "__main__":

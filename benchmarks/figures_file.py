@@ -83,13 +83,20 @@ class FiguresFile:
 
     def add_argument(self, parser: argparse.ArgumentParser) -> None:
         """Add ``--json PATH`` to ``parser``."""
-        default = RESULTS / f"{self.name}.json"
         parser.add_argument(
             "--json",
-            default=str(default.relative_to(REPO)),
+            default=self.default_json(),
             metavar="PATH",
             help="write the figures here as JSON, relative to the repository root ('-' for none)",
         )
+
+    def default_json(self, stem: str | None = None) -> str:
+        """The default ``--json`` value: ``results/benchmarks/<stem or name>.json``."""
+        return str((RESULTS / f"{stem or self.name}.json").relative_to(REPO))
+
+    def variant(self, path: str, stem: str) -> str:
+        """``path``, or where it is the default, the default of a variant (another mode)."""
+        return self.default_json(stem) if path == self.default_json() else path
 
     def run_facts(self, settings: dict[str, Any] | None = None) -> dict[str, Any]:
         """The ``run`` block: command, versions, commit, date, machine, load and wall time."""
