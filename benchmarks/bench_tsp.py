@@ -46,14 +46,15 @@ def main() -> None:
     configs = [("default", default)] + [
         (f"M={m}", dataclasses.replace(default, M=m)) for m in (16, 32, 128) if m != default.M
     ] + [("no smoothing", dataclasses.replace(default, smoothing=0.0))]  # fmt: skip
-    rows = []
+    rows, cpu_ms = [], {}
     for label, cfg in configs:
-        ok, triggered, t0 = 0, 0, time.perf_counter()
+        ok, triggered, t0, c0 = 0, 0, time.perf_counter(), time.process_time()
         for i, (case, bad) in enumerate(cases):
             result = repair(bad, case["task"], np.random.default_rng(i), cfg)
             ok += cases_mod.cert(result.trajectory, case["task"]).success
             triggered += result.triggered
         ms = 1000.0 * (time.perf_counter() - t0) / len(cases)
+        cpu_ms[label] = 1000.0 * (time.process_time() - c0) / len(cases)
         rows.append((label, cfg.M, ok / len(cases), triggered / len(cases), ms))
     base_ms = rows[0][4]
     print(f"TSP on {len(cases)} perturbed experts (T = 80, H = {default.H})\n")
@@ -73,6 +74,7 @@ def main() -> None:
                 "repaired_share": rate,
                 "trees_per_episode": trees,
                 "ms_per_episode": ms,
+                "cpu_ms_per_episode": cpu_ms[label],
                 "time_vs_default": ms / base_ms,
             }
             for label, m, rate, trees, ms in rows

@@ -11,8 +11,9 @@ the git commit (and whether the measured code, tracked files of the packages and
 ``benchmarks/``, differed from it), the date (UTC), the machine (CPU
 cores, platform, Python, torch where loaded), the load average (1, 5, 15 min) at the start and
 at the end, whether the machine was under load at the start (1-minute load average at least
-half the cores: another process held a core) and the wall time. ``tests/test_figures.py``
-checks the figures quoted in the README, the dataset card and ``docs/`` against these files.
+half the cores: another process held a core), the wall time and the CPU time of the process.
+``tests/test_figures.py`` checks the figures quoted in the README, the dataset card and
+``docs/`` against these files.
 """
 
 from __future__ import annotations
@@ -78,6 +79,7 @@ class FiguresFile:
     def __init__(self, name: str) -> None:
         self.name = name
         self.started = time.perf_counter()
+        self.cpu_started = time.process_time()
         self.date = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
         self.load_start = _loadavg()
 
@@ -124,6 +126,9 @@ class FiguresFile:
             "under_load": under_load(self.load_start, cores),
             "nice": os.nice(0) if hasattr(os, "nice") else None,
             "wall_s": round(time.perf_counter() - self.started, 3),
+            # CPU seconds of this process (not of its children): against wall_s, the share
+            # of a core the benchmark got.
+            "cpu_s": round(time.process_time() - self.cpu_started, 3),
             "settings": settings or {},
         }
 
