@@ -105,9 +105,10 @@ PROFILES: dict[str, Profile] = {
         batch_size=16,
         ablation_epochs=4,
         image_sizes=("96x144", "64x96"),
-        # About 25 min per model alone on 2 CPU cores (two-pass sampling trains ~45 samples/s
-        # there), 80 min for the three with --jobs 3: 4,000 steps of 16 are 64k samples,
-        # 32 passes over the 2,000 episodes.
+        # About 27 min per model alone on 2 idle CPU cores (the 0.4.0 tiny image models train
+        # ~40 samples/s there after the first epoch: results/benchmarks/
+        # bench_models_training.json); the three 0.3.0 models took 1 h 49 min with --jobs 3:
+        # 4,000 steps of 16 are 64k samples, 32 passes over the 2,000 episodes.
         steps=4000,
         ablation_steps=2000,
     ),
