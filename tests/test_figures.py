@@ -326,6 +326,7 @@ STL_QUOTES = [
 
 # Rendering (bench_render).
 RENDER_QUOTES = [
+    load_quote(BENCH, "bench_render"),
     Quote(
         README,
         "static views {} s per layout; a stream frame with the composited robot {} s ({}× faster "
@@ -543,6 +544,7 @@ def tsp(label: str, key: str) -> Callable[[dict[str, Any]], float]:
 
 # The TSP safety filter (bench_tsp).
 TSP_QUOTES = [
+    load_quote(BENCH, "bench_tsp"),
     Quote(
         README,
         "{} perturbed experts | 0.4.0, under load: repairs {} % at {} ms per episode (M = {}; {} "
@@ -601,6 +603,8 @@ class Row:
 #: README Figures rows and what backs them, by the start of the row's first cell.
 ROWS: dict[str, Row] = {
     "STL robustness": Row(("bench_stl",), settings=("10,000", "80", "20", "80")),
+    "Rendering": Row(("bench_render",), settings=("4", "480", "720", "1")),
+    "TSP safety filter": Row(("bench_tsp",)),
     "The `v1` release": Row(
         ("release",),
         settings=("13,200",),
@@ -687,7 +691,7 @@ def test_every_figures_row_is_backed_or_listed() -> None:
 def test_figures_row_numbers_come_from_files(key: str) -> None:
     row = ROWS[key]
     cells = next(c for c in figures_rows() if row_key(c) == key)
-    text = " ".join(cells[:2])
+    text = " | ".join(cells[:2])
     for state in row.states if row.states is not None else run_states(row.files[0]):
         assert state in text, f"Figures row {key!r} should say {state!r}"
     for quote in QUOTES:
