@@ -84,7 +84,7 @@ def load_quote(doc: str, name: str, row: str = "") -> Quote:
     """The load a benchmark ran under, as its section (or Figures row) says it."""
     return Quote(
         doc,
-        "load average {}–{}, {} CPU s in {} s of wall time",
+        "load average {} at the start and {} at the end, {} CPU s in {} s of wall time",
         name,
         (
             V(lambda r: r["load_average"]["start"][0], ".0f", run=True),
@@ -269,17 +269,32 @@ OVERFIT_QUOTES = [
         "the parallel, six-path `tiny` default of 0.4.0 {} % (seeds {}–{})",
         "bench_overfit",
         (
-            V(lambda f: _mean_success(f, "smsp"), ".1f"),
+            V(lambda f: _mean(f, "smsp", "success"), ".1f"),
             V(lambda f: min(r["seed"] for r in f["rows"] if r["model"] == "smsp"), "d"),
             V(lambda f: max(r["seed"] for r in f["rows"] if r["model"] == "smsp"), "d"),
         ),
         row="Do the models learn?",
     ),
+    Quote(
+        TRAINING,
+        "the default, parallel with K = 6 and the summed barrier, {} / {} / {} % at {} m (seeds "
+        "{} and {})",
+        "bench_overfit",
+        (
+            V(lambda f: _mean(f, "smsp", "success"), ".1f"),
+            V(lambda f: _mean(f, "smsp", "stl_ok"), ".0f"),
+            V(lambda f: _mean(f, "smsp", "collision_free"), ".0f"),
+            V(lambda f: _mean(f, "smsp", "error_m"), ".2f"),
+            V(lambda f: min(r["seed"] for r in f["rows"] if r["model"] == "smsp"), "d"),
+            V(lambda f: max(r["seed"] for r in f["rows"] if r["model"] == "smsp"), "d"),
+        ),
+    ),
 ]
 
 
-def _mean_success(f: dict[str, Any], model: str) -> float:
-    rows = [r["best"]["success"] for r in f["rows"] if r["model"] == model]
+def _mean(f: dict[str, Any], model: str, key: str) -> float:
+    """The mean over seeds of ``best.pt``'s ``key`` for ``model``."""
+    rows = [r["best"][key] for r in f["rows"] if r["model"] == model]
     return sum(rows) / len(rows)
 
 
@@ -366,6 +381,7 @@ def off(key: str) -> Callable[[dict[str, Any]], float]:
 
 # The expert planner (bench_expert): both settings of the preferred clearance, interleaved.
 EXPERT_QUOTES = [
+    load_quote(BENCH, "bench_expert"),
     Quote(
         README,
         "{} tasks | 0.4.0, under load, the preferred {} m clearance on (the default): {} % "
@@ -458,6 +474,7 @@ STAGES = ("layout", "render", "plan", "stream", "encode", "write")
 
 # The corpus build (bench_build, 1 and 2 workers).
 BUILD_QUOTES = [
+    load_quote(BENCH, "bench_build"),
     Quote(
         README,
         "{} episodes | generator 0.4.0, under load: {} episodes/s with 2 workers ({}× one worker)",
@@ -508,6 +525,13 @@ def ratio(key: str) -> Callable[[dict[str, Any]], float]:
 
 # Inference latency of the tiny models (bench_models without --corpus).
 MODELS_QUOTES = [
+    load_quote(BENCH, "bench_models"),
+    Quote(
+        BENCH,
+        'Against the paper\'s "no added latency" (ratio ≤ 1.15): {} at batch 1, {} at batch 16.',
+        "bench_models",
+        (V(ratio("ms/traj b=1"), ".3f"), V(ratio("ms/traj b=16"), ".2f")),
+    ),
     Quote(
         README,
         "S-MSP {}, baseline {} (ratio {}; {} at batch 16",
@@ -605,6 +629,9 @@ ROWS: dict[str, Row] = {
     "STL robustness": Row(("bench_stl",), settings=("10,000", "80", "20", "80")),
     "Rendering": Row(("bench_render",), settings=("4", "480", "720", "1")),
     "TSP safety filter": Row(("bench_tsp",)),
+    "Expert planner": Row(("bench_expert",), settings=("1",)),
+    "Corpus build": Row(("bench_build",), settings=("1",)),
+    "Models": Row(("bench_models",), settings=("1", "1.15")),
     "The `v1` release": Row(
         ("release",),
         settings=("13,200",),
@@ -636,10 +663,15 @@ NOT_YET_BACKED: tuple[str, ...] = (
 )
 
 #: Other figures of the documents with no file yet, checked to be still there so this list
-#: stays honest: the cpu protocol's wall time.
-NOT_YET_BACKED_TEXT: tuple[tuple[str, str], ...] = ((TRAINING, "1 h 49 min"),)
+#: stays honest: the cpu protocol's wall time, and the clearance of the 300-task planner run
+#: (``bench_expert.py`` without ``--quick``; the file holds a 100-task run).
+NOT_YET_BACKED_TEXT: tuple[tuple[str, str], ...] = (
+    (TRAINING, "1 h 49 min"),
+    (CARD, "the median minimum swept clearance is 0.48 m (p10 0.31 m, p90 0.77 m)"),
+    (CORPUS, "the median minimum swept clearance is 0.48 m"),
+)
 
-NUMBER = re.compile(r"(?<![\w.])\d[\d,]*(?:\.\d+)?(?!\w)")
+NUMBER = re.compile(r"(?<![\w.,])(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?![\w.])")
 VERSION = re.compile(r"\b\d+\.\d+\.\d+\b")
 
 
