@@ -89,11 +89,13 @@ class FiguresFile:
             "--json",
             default=self.default_json(),
             metavar="PATH",
-            help="write the figures here as JSON, relative to the repository root ('-' for none)",
+            help="write the figures here as JSON (default: under results/benchmarks/ in the "
+            "repository; '-' for none)",
         )
 
     def default_json(self, stem: str | None = None) -> str:
-        """The default ``--json`` value: ``results/benchmarks/<stem or name>.json``."""
+        """The default ``--json`` value: ``results/benchmarks/<stem or name>.json``, a path
+        relative to the repository root (any other relative path is the working folder's)."""
         return str((RESULTS / f"{stem or self.name}.json").relative_to(REPO))
 
     def variant(self, path: str, stem: str) -> str:
@@ -138,7 +140,8 @@ class FiguresFile:
         """Write ``{"benchmark", "figures", "run"}`` to ``path`` (temp file, then rename).
 
         Args:
-            path: the ``--json`` value: relative to the repository root, or ``-`` for none.
+            path: the ``--json`` value, or ``-`` for none; a path in ``results/benchmarks/``
+                is the repository's, any other relative path the working folder's.
             figures: the measured values.
             settings: the benchmark's options (its parsed arguments).
 
@@ -148,7 +151,7 @@ class FiguresFile:
         if path in (None, "", "-"):
             return None
         out = Path(path)
-        if not out.is_absolute():
+        if not out.is_absolute() and out.parent == RESULTS.relative_to(REPO):
             out = REPO / out
         out.parent.mkdir(parents=True, exist_ok=True)
         doc = {"benchmark": self.name, "figures": figures, "run": self.run_facts(settings)}
