@@ -599,6 +599,41 @@ TSP_QUOTES = [
     ),
 ]
 
+# The Parquet export (bench_export).
+EXPORT_QUOTES = [
+    load_quote(BENCH, "bench_export"),
+    Quote(
+        README,
+        "{} CPU ms per episode; a row takes {} KiB against {} KiB for the episode file",
+        "bench_export",
+        (
+            V(lambda f: f["cpu_ms_per_episode_later_rounds"], ".1f"),
+            V(lambda f: f["parquet_kib_per_row"], ".1f"),
+            V(lambda f: f["mcap_kib_per_episode"], ",.0f"),
+        ),
+        row="Parquet export",
+    ),
+    Quote(
+        BENCH,
+        "| `export_parquet` (read, row, write, hash) | {} | {} |",
+        "bench_export",
+        (
+            V(lambda f: f["cpu_ms_per_episode_later_rounds"], ".1f"),
+            V(lambda f: f["cpu_ms_per_episode_first_round"], ".1f"),
+        ),
+    ),
+    Quote(
+        BENCH,
+        "({} ms per episode, waiting for a core). A row takes {} KiB against {} KiB",
+        "bench_export",
+        (
+            V(lambda f: f["wall_ms_per_episode_later_rounds"], ",.0f"),
+            V(lambda f: f["parquet_kib_per_row"], ".1f"),
+            V(lambda f: f["mcap_kib_per_episode"], ",.0f"),
+        ),
+    ),
+]
+
 QUOTES: list[Quote] = [
     *RELEASE_QUOTES,
     *TRAINING_QUOTES,
@@ -610,6 +645,7 @@ QUOTES: list[Quote] = [
     *BUILD_QUOTES,
     *MODELS_QUOTES,
     *TSP_QUOTES,
+    *EXPORT_QUOTES,
 ]
 
 
@@ -632,6 +668,7 @@ ROWS: dict[str, Row] = {
     "Expert planner": Row(("bench_expert",), settings=("1",)),
     "Corpus build": Row(("bench_build",), settings=("1",)),
     "Models": Row(("bench_models",), settings=("1", "1.15")),
+    "Parquet export": Row(("bench_export",)),
     "The `v1` release": Row(
         ("release",),
         settings=("13,200",),
@@ -658,7 +695,6 @@ NOT_YET_BACKED: tuple[str, ...] = (
     "[Loading]",  # bench_loader --baseline CHECKOUT --rounds 7, under a corpus build
     "[Robustness to hostile input]",  # bench_fuzz, 828 s
     "[Whole commands under hostile use]",  # bench_commands
-    "[Parquet export]",  # bench_export beside three training processes
     "[Reading the formula against the map]",  # scripts/reproduce.py --profile cpu
 )
 
