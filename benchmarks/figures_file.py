@@ -7,7 +7,7 @@ repository; ``--json -`` writes none) and writes one JSON object::
 
 ``figures`` holds the measured values, unrounded, under the names the printed tables use;
 ``run`` says what was measured and where: the command line, the package and generator version,
-the git commit (and whether the measured code, tracked files of the packages and
+the git commit at the start (and whether the measured code, tracked files of the packages and
 ``benchmarks/``, differed from it), the date (UTC), the machine (CPU
 cores, platform, Python, torch where loaded), the load average (1, 5, 15 min) at the start and
 at the end, whether the machine was under load at the start (1-minute load average at least
@@ -82,6 +82,10 @@ class FiguresFile:
         self.cpu_started = time.process_time()
         self.date = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
         self.load_start = _loadavg()
+        # The code measured is the code at the start: a commit made while a long run goes on
+        # is not that run's.
+        self.commit = _git("rev-parse", "HEAD")
+        self.dirty = _git("status", "--porcelain", "--untracked-files=no", "--", *CODE)
 
     def add_argument(self, parser: argparse.ArgumentParser) -> None:
         """Add ``--json PATH`` to ``parser``."""
@@ -115,13 +119,12 @@ class FiguresFile:
         if "torch" in sys.modules:
             machine["torch"] = sys.modules["torch"].__version__
             machine["torch_threads"] = sys.modules["torch"].get_num_threads()
-        dirty = _git("status", "--porcelain", "--untracked-files=no", "--", *CODE)
         return {
             "command": " ".join(["python", f"benchmarks/{self.name}.py", *sys.argv[1:]]),
             "package_version": __version__,
             "generator_version": __version__,
-            "commit": _git("rev-parse", "HEAD"),
-            "commit_dirty": None if dirty is None else bool(dirty),
+            "commit": self.commit,
+            "commit_dirty": None if self.dirty is None else bool(self.dirty),
             "date": self.date,
             "machine": machine,
             "load_average": {"start": self.load_start, "end": _loadavg()},
