@@ -244,6 +244,13 @@ def add_view_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("view", help="show an episode in Rerun")
     p.add_argument("episode", help="episode .mcap file")
     p.add_argument("--save", default=None, help="write an .rrd recording instead of viewing")
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="send the recording to a running viewer or relay (e.g. one of `rerun --serve-web`): "
+        "a port or rerun+http://HOST:PORT/relay; default: spawn a viewer (needs a display)",
+    )
     p.set_defaults(run=run_view)
     return p
 
@@ -255,7 +262,7 @@ def run_view(args: argparse.Namespace) -> int:
     if not Path(args.episode).is_file():
         raise CliError(f"no such episode file: {args.episode}")
     save = _writable_file(args.save) if args.save else None
-    out = view_episode(args.episode, save=save)
+    out = view_episode(args.episode, save=save, connect=args.connect)
     if out is not None:
         print(f"saved {out}")
     return 0

@@ -8,8 +8,16 @@ imported only when a function here is called (the ``viz`` extra).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -37,7 +45,8 @@ _OBSTACLE_COLORS = {
 
 
 class ViewerUnavailableError(WarehouseSTLError, RuntimeError):
-    """Rerun, which the viewers need, is not installed."""
+    """No viewer can open: Rerun (the ``viz`` extra) is not installed, there is no display,
+    or the viewer did not start."""
 
 
 def rerun_module() -> Any:
@@ -49,6 +58,145 @@ def rerun_module() -> Any:
             "viewing needs Rerun: pip install 'warehouse-stl[viz]'"
         ) from None
     return rr
+
+
+#: Port a spawned Rerun viewer listens on for recordings (Rerun's default).
+VIEWER_PORT = 9876
+#: Seconds a spawned viewer has to start listening, then to stay up once it listens (a viewer
+#: that cannot open its window exits right after it starts listening).
+SPAWN_TIMEOUT_S = 20.0
+SPAWN_SETTLE_S = 1.5
+_RELAY_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_RUST_SOURCE = re.compile(r" at \S+\.rs:\d+:")
+
+
+def display_problem(
+    env: Mapping[str, str] | None = None, platform: str | None = None
+) -> str | None:
+    """Why no viewer window can open here, or None when one may.
+
+    On Linux a window needs an X or Wayland display (``DISPLAY``, ``WAYLAND_DISPLAY`` or
+    ``WAYLAND_SOCKET``); other systems are not checked here.
+    """
+    env = os.environ if env is None else env
+    platform = sys.platform if platform is None else platform
+    if not platform.startswith("linux"):
+        return None
+    if any(env.get(name) for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")):
+        return None
+    return "there is no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+
+
+def relay_url(target: str) -> tuple[str, str, int]:
+    """A ``--connect`` target as ``(url, host, port)``: a port number (``9876``), or a URL
+    ``rerun+http://HOST:PORT/relay`` as ``rerun --serve-web`` or a viewer prints it."""
+    text = target.strip()
+    if text.isdigit():
+        text = f"rerun+http://127.0.0.1:{text}/relay"
+    try:
+        parts = urlsplit(text)
+        port = parts.port
+    except ValueError:
+        parts, port = None, None
+    if parts is None or parts.scheme not in _RELAY_SCHEMES or not parts.hostname:
+        raise ViewerUnavailableError(
+            f"--connect wants a port or a URL rerun+http://HOST:PORT/relay, got {target!r}"
+        )
+    if port is None:
+        port = 443 if parts.scheme == "rerun+https" else VIEWER_PORT
+    return text, parts.hostname, port
+
+
+def _listening(host: str, port: int, timeout: float = 0.5) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def _viewer_error(log: Any) -> str:
+    """The last line a failed viewer printed, without colours and source locations."""
+    log.seek(0)
+    lines = [_ANSI.sub("", ln).strip() for ln in log.read().decode(errors="replace").splitlines()]
+    lines = [ln for ln in lines if ln]
+    if not lines:
+        return "it printed nothing"
+    return _RUST_SOURCE.sub("", lines[-1]).removeprefix("Error: ")
+
+
+def spawn_viewer(port: int = VIEWER_PORT, hint: str = "") -> str:
+    """Start a Rerun viewer listening on ``port`` (or use the one already there) and return
+    the URL to send recordings to.
+
+    Raises:
+        ViewerUnavailableError: the viewer exited or never listened; the message ends with
+            ``hint``.
+    """
+    url = f"rerun+http://127.0.0.1:{port}/relay"
+    if _listening("127.0.0.1", port):
+        return url
+    cmd = [sys.executable, "-m", "rerun", "--port", str(port), "--expect-data-soon"]
+    cmd += ["--memory-limit", "75%"]
+    with tempfile.TemporaryFile() as log:
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+            start_new_session=True,  # the viewer outlives this command
+        )
+        deadline, since = time.monotonic() + SPAWN_TIMEOUT_S, None
+        while True:
+            if proc.poll() is not None:
+                reason = f"it exited: {_viewer_error(log)}"
+                break
+            now = time.monotonic()
+            if since is None and _listening("127.0.0.1", port):
+                since = now
+            if since is not None and now - since >= SPAWN_SETTLE_S:
+                return url
+            if now > deadline:
+                reason = f"it did not listen on port {port} within {SPAWN_TIMEOUT_S:.0f} s"
+                break
+            time.sleep(0.1)
+    raise ViewerUnavailableError(f"the Rerun viewer did not start: {reason}{hint}")
+
+
+def open_viewer(rec: Any, connect: str | None = None, hint: str = "") -> None:
+    """Send ``rec`` to a viewer: the relay or viewer at ``connect``, else a spawned one.
+
+    Checked before anything is sent, so that a viewer that cannot open is an error, not a
+    stream of log lines: ``connect`` must accept connections; without it there must be a
+    display (:func:`display_problem`) and the spawned viewer must start.
+
+    Raises:
+        ViewerUnavailableError: no viewer can open; the message ends with ``hint``.
+    """
+    url = check_viewer(connect, hint)
+    rec.connect_grpc(url if url is not None else spawn_viewer(hint=hint))
+
+
+def check_viewer(connect: str | None = None, hint: str = "") -> str | None:
+    """Check, without starting anything, that :func:`open_viewer` may succeed: something
+    listens at ``connect``, or (without it) there is a display (:func:`display_problem`).
+
+    Returns:
+        The URL of ``connect``, or None when a viewer is to be spawned.
+
+    Raises:
+        ViewerUnavailableError: it cannot; the message ends with ``hint``.
+    """
+    if connect is not None:
+        url, host, port = relay_url(connect)
+        if not _listening(host, port, timeout=2.0):
+            raise ViewerUnavailableError(f"no Rerun viewer or relay listens at {url}{hint}")
+        return url
+    problem = display_problem()
+    if problem is not None:
+        raise ViewerUnavailableError(f"cannot open the Rerun viewer: {problem}{hint}")
+    return None
 
 
 def _prism(polygon: np.ndarray, height: float) -> tuple[np.ndarray, np.ndarray]:
