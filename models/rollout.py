@@ -43,10 +43,12 @@ from schemas.errors import WarehouseSTLError
 from schemas.viz import (
     TIMELINE,
     camera_grid,
+    check_viewer,
     log_cameras,
     log_robustness,
     log_scene,
     log_trajectory,
+    open_viewer,
     rerun_module,
     scene_view,
     task_markdown,
@@ -62,8 +64,42 @@ COLORS: dict[str, tuple[int, int, int]] = {
 }
 
 
+#: What ``smsp rollout`` suggests when no viewer can open.
+HEADLESS_HINT = (
+    "; write a recording with --save FILE.rrd (then `rerun --serve-web FILE.rrd` shows it in "
+    "a browser), or draw the episode with `datagen render EPISODE --out ep.png` (with "
+    "--predictions FILE from `smsp predict`)"
+)
+
+
 class RolloutError(WarehouseSTLError, ValueError):
     """A rollout that cannot run: missing or unreadable checkpoint or episode, bad input."""
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """What :func:`rollout` made: the saved recording and the exact certificates."""
+
+    path: Path | None  # the .rrd written, None when the recording went to a viewer
+    episode_id: str
+    certificates: dict[str, Certificate]  # by trajectory: expert, prediction (, repaired)
+
+    def summary(self) -> str:
+        """The prediction's (and the repair's) robustness, success and collisions in one line,
+        e.g. ``val_000003: rho=+0.120 success=yes collision-free=yes (strict); with TSP: ...``.
+        """
+
+        def line(c: Certificate) -> str:
+            yes = {True: "yes", False: "no"}
+            return (
+                f"rho={c.robustness:+.3f} success={yes[c.success]} "
+                f"collision-free={yes[c.collision_free]}"
+            )
+
+        text = f"{self.episode_id}: {line(self.certificates['prediction'])} (strict)"
+        if "repaired" in self.certificates:
+            text += f"; with TSP: {line(self.certificates['repaired'])}"
+        return text + f"; expert rho={self.certificates['expert'].robustness:+.3f}"
 
 
 def _one_line(exc: BaseException) -> str:
@@ -373,12 +409,19 @@ def rollout(
     *,
     seed: int = 0,
     spawn: bool = True,
-) -> Path | None:
+    connect: str | None = None,
+) -> RolloutResult:
     """Roll a checkpoint out on one episode and show it in Rerun, or save it as ``.rrd``.
 
     With ``tsp`` the prediction is also repaired by TSP with a generator seeded by ``seed``.
-    Without ``save`` the recording goes to a spawned viewer (``spawn``) and None is returned.
-    Raises :class:`RolloutError` for missing or unreadable inputs.
+    Without ``save`` the recording goes to a viewer (``spawn``): the viewer or relay at
+    ``connect`` (a port or ``rerun+http://HOST:PORT/relay``), else a spawned one; that a
+    viewer can open is checked before the model runs.
+
+    Raises:
+        RolloutError: missing or unreadable inputs.
+        ViewerUnavailableError: without ``save``, no viewer can open (no display and no
+            ``connect``, nothing listening at ``connect``, or the viewer did not start).
     """
     from loaders.collate import collate_episodes
     from models.checkpoint import CheckpointError, load_model
@@ -399,6 +442,8 @@ def rollout(
         rr = rerun_module()
     except RuntimeError as exc:  # the viz extra is not installed
         raise RolloutError(str(exc)) from None
+    if save is None and spawn:  # fail before the model runs when no viewer can open
+        check_viewer(connect, HEADLESS_HINT)
     try:
         episode = read_episode(ep_path)
     except CorruptEpisodeError as exc:
@@ -448,22 +493,22 @@ def rollout(
     rec = rr.RecordingStream("warehouse_stl", recording_id=f"{episode.episode_id}-rollout")
     if save is None:
         if spawn:
-            rec.spawn()
-        log_rollout(episode, prediction, routing, rec, repaired)
-        return None
+            open_viewer(rec, connect=connect, hint=HEADLESS_HINT)
+        certificates = log_rollout(episode, prediction, routing, rec, repaired)
+        return RolloutResult(None, episode.episode_id, certificates)
     out_path = Path(save)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(f".{out_path.name}.tmp{os.getpid()}")
     try:
         rec.save(str(tmp))
-        log_rollout(episode, prediction, routing, rec, repaired)
+        certificates = log_rollout(episode, prediction, routing, rec, repaired)
         rec.flush()
         rec.disconnect()
         os.replace(tmp, out_path)
     finally:
         if tmp.exists():
             tmp.unlink()
-    return out_path
+    return RolloutResult(out_path, episode.episode_id, certificates)
 
 
 # -- command line --------------------------------------------------------------------------------
@@ -480,28 +525,39 @@ def add_rollout_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--tsp", action="store_true", help="also show the TSP-repaired trajectory")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--seed", type=int, default=0, help="seed of the TSP repair")
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="send the recording to a running viewer or relay (e.g. one of `rerun --serve-web`): "
+        "a port or rerun+http://HOST:PORT/relay; default: spawn a viewer (needs a display)",
+    )
     p.set_defaults(run=run_rollout)
     return p
 
 
 def run_rollout(args: argparse.Namespace) -> int:
-    """Show a model's rollout on one episode in Rerun."""
-    path = rollout(
+    """Show a model's rollout on one episode in Rerun (or save it); print its certificates."""
+    result = rollout(
         args.checkpoint,
         args.episode,
         save=args.save,
         tsp=args.tsp,
         device=args.device,
         seed=args.seed,
+        connect=args.connect,
     )
-    if path is not None:
-        print(f"saved {path}")
+    print(result.summary())
+    if result.path is not None:
+        print(f"saved {result.path}")
     return 0
 
 
 __all__ = [
     "COLORS",
+    "HEADLESS_HINT",
     "RolloutError",
+    "RolloutResult",
     "StepRouting",
     "add_rollout_parser",
     "bucket_label",

@@ -140,8 +140,10 @@ def _model_rollout(checkpoint: Path, path: Path) -> tuple[np.ndarray, Any, dict[
 def test_rollout_with_tsp_writes_a_recording_that_rerun_verifies(
     checkpoints, episode_path, tmp_path
 ):
-    out = rollout(checkpoints["still"], episode_path, save=tmp_path / "rollout.rrd", tsp=True)
+    result = rollout(checkpoints["still"], episode_path, save=tmp_path / "rollout.rrd", tsp=True)
+    out = result.path
     assert out == tmp_path / "rollout.rrd"
+    assert not result.certificates["prediction"].success  # standing still fails the task
     assert out.stat().st_size > 10_000
     assert not list(tmp_path.glob(".*tmp*")), "the temporary file must be replaced"
 
@@ -191,7 +193,7 @@ def test_rollout_with_tsp_writes_a_recording_that_rerun_verifies(
 def test_recorded_trajectory_routing_and_robustness_are_the_models(
     checkpoints, episode_path, tmp_path
 ):
-    out = rollout(checkpoints["smsp"], episode_path, save=tmp_path / "smsp.rrd")
+    out = rollout(checkpoints["smsp"], episode_path, save=tmp_path / "smsp.rrd").path
     data = _read_rrd(out)
     assert not any(e.startswith("world/repaired") for e in data)
     episode = read_episode(episode_path)
@@ -240,7 +242,7 @@ def test_recorded_trajectory_routing_and_robustness_are_the_models(
 
 
 def test_baseline_rollout_logs_buckets_but_no_gates(checkpoints, episode_path, tmp_path):
-    out = rollout(checkpoints["baseline"], episode_path, save=tmp_path / "baseline.rrd")
+    out = rollout(checkpoints["baseline"], episode_path, save=tmp_path / "baseline.rrd").path
     data = _read_rrd(out)
     assert "moe/bucket" in data
     assert len(_scalars(data, "moe/bucket")[1]) == 80
@@ -323,15 +325,57 @@ def _run(argv: list[str]) -> int:
 def test_cli_saves_and_reports(checkpoints, episode_path, tmp_path, capsys):
     out = tmp_path / "cli.rrd"
     rc = _run(
-        ["--checkpoint", str(checkpoints["smsp"]), "--episode", str(episode_path)]
-        + [
-            "--save",
-            str(out),
-        ]
+        ["--checkpoint", str(checkpoints["still"]), "--episode", str(episode_path)]
+        + ["--save", str(out), "--tsp"]
     )
     assert rc == 0
     assert out.stat().st_size > 0
-    assert capsys.readouterr().out.strip() == f"saved {out}"
+    summary, saved = capsys.readouterr().out.strip().splitlines()
+    assert saved == f"saved {out}"
+    # Standing still at the start fails the task without touching anything; TSP repairs it.
+    episode = read_episode(episode_path, stream=False)
+    still = episode.certify(np.tile(np.asarray(episode.start_pose), (81, 1)))
+    assert summary.startswith(
+        f"{episode.episode_id}: rho={still.robustness:+.3f} success=no collision-free=yes "
+        "(strict); with TSP: rho="
+    ), summary
+    assert f"expert rho={episode.certificate.robustness:+.3f}" in summary
+
+
+def _without_display(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(name, raising=False)
+
+
+def test_cli_without_a_display_fails_in_one_line_naming_save(
+    checkpoints, episode_path, monkeypatch, capsys
+):
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is made on Linux")
+    _without_display(monkeypatch)
+    rc = _run(["--checkpoint", str(checkpoints["smsp"]), "--episode", str(episode_path)])
+    assert rc == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.count("\n") == 1, captured.err
+    assert captured.err.startswith("smsp rollout: error: cannot open the Rerun viewer: ")
+    assert "--save FILE.rrd" in captured.err and "datagen render" in captured.err
+
+
+def test_cli_connect_to_nothing_fails_in_one_line(checkpoints, episode_path, capsys):
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rc = _run(
+        ["--checkpoint", str(checkpoints["smsp"]), "--episode", str(episode_path)]
+        + ["--connect", str(port)]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert f"no Rerun viewer or relay listens at rerun+http://127.0.0.1:{port}/relay" in err
 
 
 @pytest.mark.parametrize("case", ["no-checkpoint", "bad-checkpoint", "no-episode", "bad-episode"])
