@@ -295,6 +295,7 @@ def run_card(args: argparse.Namespace) -> int:
 def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``datagen --help``."""
     from datagen.checkpoints import add_models_parser
+    from datagen.episode_figure import add_render_parser
     from datagen.export import add_export_parser
     from datagen.publish import add_download_parser, add_publish_parser
 
@@ -304,6 +305,7 @@ def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentPars
         add_verify_parser,
         add_info_parser,
         add_view_parser,
+        add_render_parser,
         add_card_parser,
         add_export_parser,
         add_models_parser,
