@@ -376,44 +376,53 @@ def top_down_map(layout: Layout, size: int, cameras: Sequence[CameraModel] = ())
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def preview_image(layout: Layout, views: Sequence[View], tile_width: int = 360) -> np.ndarray:
-    """All views in a two-column grid next to a top-down map (RGB uint8)."""
+_PREVIEW_BACKGROUND = (238, 238, 238)
+_PREVIEW_TEXT = (25, 25, 25)
+
+
+def _label(canvas: np.ndarray, text: str, x: int, y: int, swatch: Sequence[int] | None) -> None:
+    """``text`` with its baseline at ``y``, after a colour square when ``swatch`` is given."""
+    if swatch is not None:
+        cv2.rectangle(canvas, (x, y - 12), (x + 12, y), tuple(int(c) for c in swatch), -1)
+        cv2.rectangle(canvas, (x, y - 12), (x + 12, y), _PREVIEW_TEXT, 1)
+        x += 18
+    cv2.putText(canvas, text, (x, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, _PREVIEW_TEXT, 1, cv2.LINE_AA)
+
+
+def preview_image(
+    layout: Layout, views: Sequence[View], tile_width: int = 360, gap: int = 12
+) -> np.ndarray:
+    """All views in a two-column grid next to a top-down map (RGB uint8).
+
+    The tiles stand apart by ``gap`` pixels, each labelled above its image with its camera
+    name and the colour of its footprint on the map; the map is labelled with the layout id.
+    """
     if not views:
         raise ValueError("preview needs at least one view")
     cam = views[0].camera
     tile_h = int(round(tile_width * cam.height / cam.width))
     cols = 1 if len(views) == 1 else 2
     rows = math.ceil(len(views) / cols)
-    grid = np.zeros((rows * tile_h, cols * tile_width, 3), np.uint8)
+    label_h = 24
+    grid_w = cols * tile_width + (cols - 1) * gap
+    grid_h = rows * (label_h + tile_h) + (rows - 1) * gap
+    side = max(grid_h - label_h, 240)
+    map_x = gap + grid_w + 2 * gap
+    width = map_x + side + gap
+    height = gap + max(grid_h, label_h + side) + gap
+    canvas = np.empty((height, width, 3), np.uint8)
+    canvas[:] = _PREVIEW_BACKGROUND
     for i, v in enumerate(views):
         r, c = divmod(i, cols)
+        x = gap + c * (tile_width + gap)
+        y = gap + r * (label_h + tile_h + gap)
         tile = cv2.resize(v.rgb, (tile_width, tile_h), interpolation=cv2.INTER_AREA)
-        cv2.putText(
-            tile,
-            v.camera.name,
-            (6, 18),
-            cv2.FONT_HERSHEY_SIMPLEX,
-            0.55,
-            (255, 255, 0),
-            2,
-            cv2.LINE_AA,
-        )
-        grid[r * tile_h : (r + 1) * tile_h, c * tile_width : (c + 1) * tile_width] = tile
-    side = max(grid.shape[0], 240)
+        canvas[y + label_h : y + label_h + tile_h, x : x + tile_width] = tile
+        _label(canvas, v.camera.name, x, y + label_h - 7, _CAM_BGR[i % len(_CAM_BGR)][::-1])
     panel = top_down_map(layout, side, [v.camera for v in views])
-    cv2.putText(
-        panel,
-        f"{layout.layout_id} ({layout.family})",
-        (8, side - 10),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.5,
-        (255, 255, 255),
-        1,
-        cv2.LINE_AA,
-    )
-    if grid.shape[0] < side:
-        grid = np.pad(grid, ((0, side - grid.shape[0]), (0, 0), (0, 0)))
-    return np.concatenate([grid, panel], axis=1)
+    canvas[gap + label_h : gap + label_h + side, map_x : map_x + side] = panel
+    _label(canvas, f"{layout.layout_id} (family {layout.family})", map_x, gap + label_h - 7, None)
+    return canvas
 
 
 def write_png(path: str | os.PathLike[str], rgb: np.ndarray) -> Path:
