@@ -8,8 +8,10 @@ imported only when a function here is called (the ``viz`` extra).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -64,7 +66,7 @@ def rerun_module() -> Any:
 VIEWER_PORT = 9876
 #: Seconds a spawned viewer has to start listening, then to stay up once it listens (a viewer
 #: that cannot open its window exits right after it starts listening).
-SPAWN_TIMEOUT_S = 20.0
+SPAWN_TIMEOUT_S = 30.0
 SPAWN_SETTLE_S = 1.5
 _RELAY_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
@@ -137,7 +139,7 @@ def spawn_viewer(port: int = VIEWER_PORT, hint: str = "") -> str:
     url = f"rerun+http://127.0.0.1:{port}/relay"
     if _listening("127.0.0.1", port):
         return url
-    cmd = [sys.executable, "-m", "rerun", "--port", str(port), "--expect-data-soon"]
+    cmd = [sys.executable, "-m", "rerun_cli", "--port", str(port), "--expect-data-soon"]
     cmd += ["--memory-limit", "75%"]
     with tempfile.TemporaryFile() as log:
         proc = subprocess.Popen(
@@ -159,6 +161,11 @@ def spawn_viewer(port: int = VIEWER_PORT, hint: str = "") -> str:
                 return url
             if now > deadline:
                 reason = f"it did not listen on port {port} within {SPAWN_TIMEOUT_S:.0f} s"
+                with contextlib.suppress(OSError):  # the viewer and the launcher before it
+                    if hasattr(os, "killpg"):
+                        os.killpg(proc.pid, signal.SIGTERM)
+                    else:
+                        proc.terminate()
                 break
             time.sleep(0.1)
     raise ViewerUnavailableError(f"the Rerun viewer did not start: {reason}{hint}")
