@@ -18,7 +18,7 @@ import io
 import math
 import os
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -328,13 +328,13 @@ def _decode(data: bytes) -> PILImage.Image:
         return im.convert("RGB")
 
 
-def _camera_images(episode: Episode, step: int) -> dict[str, tuple[PILImage.Image, int]]:
+def _latest_images(episode: Episode, step: int) -> dict[str, tuple[bytes, int]]:
     """Per camera: the latest image at or before ``step`` (t = 0: the static view) and its t."""
     chosen: dict[str, tuple[bytes, int]] = {n: (i.data, 0) for n, i in episode.images.items()}
     for f in episode.stream:
         if f.t <= step and f.camera in chosen and f.t >= chosen[f.camera][1]:
             chosen[f.camera] = (f.data, f.t)
-    return {name: (_decode(data), t) for name, (data, t) in chosen.items()}
+    return chosen
 
 
 @dataclass(frozen=True)
@@ -511,6 +511,7 @@ class _Figure:
         self.layout = _layout(episode, title, len(self.legend))
         self.frame = _MapFrame(episode, MAP_SIZE)
         self.base = _map_base(episode, self.frame)
+        self._decoded: dict[tuple[str, int], PILImage.Image] = {}
         self.details = (
             f"split {episode.split}, subset {episode.subset}, template {episode.template_id}; "
             f"layout {episode.layout_id} (family {episode.layout_family}); "
@@ -521,7 +522,11 @@ class _Figure:
         if step is not None and not 0 <= step <= self.episode.horizon:
             raise FigureError(f"step must be in 0..{self.episode.horizon}, got {step}")
         map_img = _draw_paths(self.base, self.episode, self.frame, self.paths, step)
-        cameras = _camera_images(self.episode, 0 if step is None else step)
+        cameras = {}
+        for name, (data, t) in _latest_images(self.episode, step or 0).items():
+            if (name, t) not in self._decoded:
+                self._decoded[name, t] = _decode(data)
+            cameras[name] = (self._decoded[name, t], t)
         details = self.details if step is None else f"t = {step}; {self.details}"
         return _compose(self.episode, self.layout, map_img, cameras, self.legend, details)
 
@@ -531,18 +536,24 @@ def animation_frames(
     prediction: FloatArray | None = None,
     *,
     prediction_label: str = "prediction",
-) -> list[PILImage.Image]:
-    """One figure per step ``t = 0..T`` (see :func:`episode_figure`)."""
+) -> Iterator[PILImage.Image]:
+    """One figure per step ``t = 0..T``, made as they are asked for (see
+    :func:`episode_figure`)."""
     figure = _Figure(episode, prediction, prediction_label)
-    return [figure.draw(t) for t in range(episode.horizon + 1)]
+    for t in range(episode.horizon + 1):
+        yield figure.draw(t)
 
 
-def _gif_bytes(frames: Sequence[PILImage.Image]) -> bytes:
+def _gif_bytes(frames: Iterable[PILImage.Image]) -> bytes:
     """The frames as a looping GIF, all on the first frame's palette (so that what does not
-    move stays the same pixels and compresses away)."""
+    move stays the same pixels and compresses away); each frame is reduced to its palette as
+    it comes, so that only the small indexed frames are held."""
     image_mod, _, _ = _pil()
-    palette = frames[0].quantize(colors=255, method=image_mod.Quantize.MEDIANCUT)
-    indexed = [f.quantize(palette=palette, dither=image_mod.Dither.NONE) for f in frames]
+    it = iter(frames)
+    first = next(it)
+    palette = first.quantize(colors=255, method=image_mod.Quantize.MEDIANCUT)
+    indexed = [first.quantize(palette=palette, dither=image_mod.Dither.NONE)]
+    indexed += [f.quantize(palette=palette, dither=image_mod.Dither.NONE) for f in it]
     buf = io.BytesIO()
     indexed[0].save(
         buf, format="GIF", save_all=True, append_images=indexed[1:], duration=FRAME_MS, loop=0
