@@ -244,6 +244,13 @@ def add_view_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("view", help="show an episode in Rerun")
     p.add_argument("episode", help="episode .mcap file")
     p.add_argument("--save", default=None, help="write an .rrd recording instead of viewing")
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="send the recording to a running viewer or relay (e.g. one of `rerun --serve-web`): "
+        "a port or rerun+http://HOST:PORT/relay; default: spawn a viewer (needs a display)",
+    )
     p.set_defaults(run=run_view)
     return p
 
@@ -255,7 +262,7 @@ def run_view(args: argparse.Namespace) -> int:
     if not Path(args.episode).is_file():
         raise CliError(f"no such episode file: {args.episode}")
     save = _writable_file(args.save) if args.save else None
-    out = view_episode(args.episode, save=save)
+    out = view_episode(args.episode, save=save, connect=args.connect)
     if out is not None:
         print(f"saved {out}")
     return 0
@@ -288,6 +295,7 @@ def run_card(args: argparse.Namespace) -> int:
 def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``datagen --help``."""
     from datagen.checkpoints import add_models_parser
+    from datagen.episode_figure import add_render_parser
     from datagen.export import add_export_parser
     from datagen.publish import add_download_parser, add_publish_parser
 
@@ -297,6 +305,7 @@ def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentPars
         add_verify_parser,
         add_info_parser,
         add_view_parser,
+        add_render_parser,
         add_card_parser,
         add_export_parser,
         add_models_parser,
