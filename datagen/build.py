@@ -106,6 +106,9 @@ class BuildConfig:
     executor: Executor = Executor.LOCAL  # local processes or Ray
     address: str | None = None  # Ray cluster address; None starts a local instance
     progress: bool = True  # show a progress bar
+    # Train episodes of the corpus at ``out`` when this build leaves ``train`` out (read from
+    # its manifest by :func:`build`); None: the preset's train count.
+    corpus_train: int | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -142,9 +145,9 @@ class BuildConfig:
             raise ConfigError(f"--train-layouts must be at least 1, got {n}")
         blocks = self.train_blocks
         if n > blocks:
-            n_train, per = self.count("train"), self.episodes_per_layout
+            per = self.episodes_per_layout
             raise ConfigError(
-                f"--train-layouts {n} is more than {n_train} train episode(s) fill at "
+                f"--train-layouts {n} is more than {self.train_source} fill at "
                 f"{per} per layout (at most {blocks}); lower it, or --episodes-per-layout"
             )
 
@@ -153,9 +156,34 @@ class BuildConfig:
         return self.episodes if self.episodes is not None else PRESETS[self.preset][split]
 
     @property
+    def train_count(self) -> int:
+        """Train episodes the training layouts are spread over.
+
+        This build's own train count when it builds ``train``; otherwise the train episodes
+        of the corpus it adds to (:attr:`corpus_train`), else the preset's: ``--episodes``
+        sizes the splits a build makes, so ``--split val --episodes 40`` leaves the train
+        split, and so the training layouts, of the preset as they are.
+        """
+        if "train" in self.splits:
+            return self.count("train")
+        if self.corpus_train is not None:
+            return self.corpus_train
+        return PRESETS[self.preset]["train"]
+
+    @property
+    def train_source(self) -> str:
+        """Where :attr:`train_count` comes from, for messages."""
+        n = self.train_count
+        if "train" in self.splits:
+            return f"the {n} train episode(s) of this build"
+        if self.corpus_train is not None:
+            return f"the {n} train episode(s) of the corpus in {self.out}"
+        return f"the {n} train episode(s) of --preset {self.preset}"
+
+    @property
     def train_blocks(self) -> int:
         """Blocks of ``episodes_per_layout`` train episodes (the last one may be short)."""
-        return -(-self.count("train") // self.episodes_per_layout)
+        return -(-self.train_count // self.episodes_per_layout)
 
     @property
     def layouts_in_train(self) -> int:
@@ -291,9 +319,53 @@ def plan_jobs(config: BuildConfig) -> tuple[list[GroupJob], int, int]:
     return jobs, complete, total
 
 
-def _die_with_parent(parent_alive: Any) -> None:
-    """Pool worker initializer: end this worker as soon as the builder is gone, so that no
-    worker writes on after a ``kill -9`` of the builder has released the corpus lock.
+#: Called in the builder with (split, index, written) for each finished episode.
+EpisodeHook = Callable[[str, int, bool], None]
+
+
+@contextlib.contextmanager
+def _quiet_fds() -> Iterator[None]:
+    """Send what C code writes to this process's stdout and stderr to /dev/null meanwhile
+    (pybullet prints a "pybullet build time" banner when it is imported)."""
+    import sys
+
+    with contextlib.suppress(AttributeError, ValueError):
+        sys.stdout.flush()
+        sys.stderr.flush()
+    try:
+        saved = [os.dup(1), os.dup(2)]
+    except OSError:  # no such descriptor: nothing to silence
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
+def _import_quietly(render: bool) -> None:
+    """Import the native libraries of a build without their start-up output. An import that
+    fails is left to fail, with its message, where the build needs the library."""
+    import importlib
+
+    names = ["ompl.base", "ompl.geometric", *(["pybullet"] if render else [])]
+    with _quiet_fds():
+        for name in names:
+            with contextlib.suppress(Exception):
+                importlib.import_module(name)
+
+
+def _init_worker(parent_alive: Any, events: Any, render: bool) -> None:
+    """Pool worker initializer: leave Ctrl-C to the builder, report each finished episode
+    on ``events``, import the native libraries quietly, and end this worker as soon as the
+    builder is gone, so that no worker writes on after a ``kill -9`` of the builder has
+    released the corpus lock.
 
     ``parent_alive`` is the read end of a pipe whose write end only the builder holds: a
     thread waits on it and ends the process at its end of file. On Linux the kernel also
@@ -305,6 +377,9 @@ def _die_with_parent(parent_alive: Any) -> None:
     import sys
     import threading
 
+    from datagen import episodes
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the builder stops the pool on Ctrl-C
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             libc = ctypes.CDLL(None, use_errno=True)
@@ -316,11 +391,18 @@ def _die_with_parent(parent_alive: Any) -> None:
         os._exit(1)  # a temporary file may stay behind: the next build removes it
 
     threading.Thread(target=watch, name="datagen-parent-watch", daemon=True).start()
+    if events is not None:
+        episodes.set_episode_hook(lambda split, index, ok: events.put((split, index, ok)))
+    _import_quietly(render)
 
 
 @contextlib.contextmanager
-def worker_pool(workers: int) -> Iterator[Any]:
-    """A pool of ``workers`` build processes (forkserver) that stop when this process dies."""
+def worker_pool(workers: int, events: Any = None, render: bool = True) -> Iterator[Any]:
+    """A pool of ``workers`` build processes (forkserver) that stop when this process dies.
+
+    With ``events`` (a queue of the same context), each worker puts ``(split, index,
+    written)`` on it after each episode it finishes.
+    """
     import multiprocessing as mp
 
     # forkserver: pybullet and OMPL keep process-global state that must not be forked mid-use.
@@ -330,8 +412,8 @@ def worker_pool(workers: int) -> Iterator[Any]:
         with ctx.Pool(
             processes=workers,
             maxtasksperchild=64,
-            initializer=_die_with_parent,
-            initargs=(alive_r,),
+            initializer=_init_worker,
+            initargs=(alive_r, events, render),
         ) as pool:
             yield pool
     finally:
@@ -339,13 +421,44 @@ def worker_pool(workers: int) -> Iterator[Any]:
         alive_r.close()
 
 
-def _run_local(jobs: Sequence[GroupJob], workers: int) -> Iterator[GroupResult]:
+def _run_local(
+    jobs: Sequence[GroupJob], workers: int, render: bool, on_episode: EpisodeHook
+) -> Iterator[GroupResult]:
+    from datagen import episodes
+
     if workers == 1:
-        for job in jobs:
-            yield run_group(job)
+        _import_quietly(render)
+        episodes.set_episode_hook(on_episode)
+        try:
+            for job in jobs:
+                yield run_group(job)
+        finally:
+            episodes.set_episode_hook(None)
         return
-    with worker_pool(workers) as pool:
-        yield from pool.imap_unordered(run_group, jobs)
+    import multiprocessing as mp
+
+    events = mp.get_context("forkserver").SimpleQueue()
+
+    def drain() -> None:
+        while not events.empty():
+            on_episode(*events.get())
+
+    try:
+        with worker_pool(workers, events, render) as pool:
+            results = pool.imap_unordered(run_group, jobs)
+            while True:
+                try:
+                    result = results.next(timeout=0.2)
+                except mp.TimeoutError:
+                    drain()
+                    continue
+                except StopIteration:
+                    break
+                drain()
+                yield result
+            drain()
+    finally:
+        events.close()
 
 
 def _run_ray(jobs: Sequence[GroupJob], workers: int, address: str | None) -> Iterator[GroupResult]:
@@ -448,91 +561,346 @@ def _exported_entries(root: Path, taken: set[str]) -> tuple[list[FileEntry], dic
     return kept, old.with_files(kept).models
 
 
+#: The command-line option of each content field (None: only the library sets it).
+CONTENT_FLAGS: dict[str, str | None] = {
+    "seed": "--seed",
+    "views": "--views",
+    "height": "--height",
+    "width": "--width",
+    "frame_stride": "--frame-stride",
+    "episodes_per_layout": "--episodes-per-layout",
+    "train_layouts": "--train-layouts",
+    "image_format": "--image-format",
+    "jpeg_quality": None,
+    "max_attempts": None,
+    "render": "--no-render",
+}
+
+
+def _as_option(name: str, value: Any) -> str:
+    """The command-line words that give ``name`` the value ``value``."""
+    flag = CONTENT_FLAGS.get(name)
+    if name == "render":
+        return "without --no-render" if value else "--no-render"
+    if flag is None:
+        return f"BuildConfig({name}={value!r}) (no command-line option)"
+    return f"{flag} {value}"
+
+
+def config_differences(recorded: dict[str, Any], config: BuildConfig) -> list[str]:
+    """What differs between the content config ``recorded`` (a manifest's ``config``, plus
+    ``generator_version`` when known) and ``config``, one phrase per field: the field, both
+    values and the option that gives the recorded one."""
+    phrases: list[str] = []
+    version = recorded.get("generator_version")
+    if version is not None and version != GENERATOR_VERSION:
+        phrases.append(
+            f"this corpus was built by generator {version}, this is {GENERATOR_VERSION} "
+            f"(build it with warehouse-stl {version})"
+        )
+    for name, new in config.content().items():
+        if name not in recorded or recorded[name] == new:
+            continue
+        old = recorded[name]
+        note = ""
+        if name == "train_layouts" and config.train_layouts is None:
+            note = (
+                f" (without --train-layouts: the preset's, at most one per block of "
+                f"{config.train_source})"
+            )
+        phrases.append(
+            f"this corpus was built with {_as_option(name, old)} ({name}={old!r}), this build "
+            f"asks for {new!r}{note}"
+        )
+    return phrases
+
+
+def _mismatch(where: str, recorded: dict[str, Any], config: BuildConfig) -> BuildError:
+    phrases = config_differences(recorded, config)
+    if not phrases:
+        return BuildError(
+            f"{where} was built with another config (config_hash "
+            f"{recorded.get('config_hash')}, this build {config.config_hash}); rerun with the "
+            f"options that built it or use another --out"
+        )
+    fixes = [
+        _as_option(name, recorded[name])
+        for name, new in config.content().items()
+        if name in recorded and recorded[name] != new
+    ]
+    rerun = f"rerun with {' '.join(fixes)} or use another --out" if fixes else "use another --out"
+    return BuildError(f"{where} holds another config: {'; '.join(phrases)}: {rerun}")
+
+
 def check_compatible(config: BuildConfig) -> None:
-    """Refuse to add to a corpus folder that was built with another content config."""
+    """Refuse to add to a corpus folder that was built with another content config; the
+    error names each field that differs, both values and the option that would match."""
     from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
 
     if not (config.out / MANIFEST_NAME).exists():
         _check_episodes_compatible(config)
         return
     try:
-        existing = load_manifest(config.out).config.get("config_hash")
+        manifest = load_manifest(config.out)
     except ManifestError as exc:
         raise BuildError(f"{config.out}: {exc}") from None
+    existing = manifest.config.get("config_hash")
     if existing and existing != config.config_hash:
-        raise BuildError(
-            f"{config.out} holds a corpus built with another config (config_hash {existing}, "
-            f"this build {config.config_hash}); choose another --out"
-        )
+        recorded = {**manifest.config, "generator_version": manifest.generator_version}
+        raise _mismatch(str(config.out), recorded, config)
 
 
 def _check_episodes_compatible(config: BuildConfig) -> None:
-    """Without a manifest (an interrupted build), the episodes on disk decide the config."""
+    """Without a manifest (an interrupted build), the episodes on disk decide the config;
+    they record only some of its fields (the generator version and the frame stride)."""
     from schemas.episode import CorruptEpisodeError, read_metadata
 
     for split in SPLIT_NAMES:
         folder = config.out / split
         for path in sorted(folder.glob(f"{split}_*.mcap")) if folder.is_dir() else []:
             try:
-                existing = read_metadata(path).get("config_hash")
+                meta = read_metadata(path)
             except (CorruptEpisodeError, OSError):
                 continue
-            if existing != config.config_hash:
-                raise BuildError(
-                    f"{path} was built with another config (config_hash {existing}, this "
-                    f"build {config.config_hash}); choose another --out"
-                )
+            if meta.get("config_hash") != config.config_hash:
+                recorded: dict[str, Any] = {"config_hash": meta.get("config_hash")}
+                if "generator_version" in meta:
+                    recorded["generator_version"] = meta["generator_version"]
+                with contextlib.suppress(KeyError, ValueError):
+                    recorded["frame_stride"] = int(meta["frame_stride"])
+                raise _mismatch(str(path), recorded, config)
             break
+
+
+def _corpus_train_count(config: BuildConfig) -> BuildConfig:
+    """``config`` with :attr:`BuildConfig.corpus_train` read from the manifest at its
+    ``out`` when it leaves ``train`` out and the corpus there lists train episodes."""
+    from dataclasses import replace
+
+    from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
+
+    if "train" in config.splits or config.corpus_train is not None:
+        return config
+    if not (config.out / MANIFEST_NAME).is_file():
+        return config
+    try:
+        manifest = load_manifest(config.out)
+    except ManifestError:
+        return config  # check_compatible reports it
+    n = sum(1 for e in manifest.files if e.split == "train" and e.path.endswith(".mcap"))
+    return replace(config, corpus_train=n) if n else config
 
 
 ProgressHook = Callable[[GroupResult], None]
 
+# Per-episode figures of one worker for the estimate a build prints first: generator 0.4.0,
+# `python benchmarks/bench_build.py --geometry-only --episodes 40` (docs/benchmarks.md): a
+# rendered episode at the defaults (4 JPEG views of 480×720, a stream frame every 10 of 80
+# steps) takes 0.288 s and 1.243 MiB, a geometry-only one 0.059 s and 0.095 MiB; the rest
+# is the images, which scale with their count and pixels.
+_GEOMETRY_SECONDS = 0.059
+_GEOMETRY_BYTES = 0.095 * 2**20
+_IMAGE_SECONDS = 0.288 - _GEOMETRY_SECONDS  # at the reference image load below
+_IMAGE_BYTES = (1.243 - 0.095) * 2**20
+_REFERENCE_IMAGES = 4 * (1 + 80 // 10)  # views × (static view + stream frames)
+_REFERENCE_PIXELS = 480 * 720
+_PNG_BYTES_FACTOR = 4.0  # PNG files of these renders are several times their JPEG size
 
-def build(config: BuildConfig, on_group: ProgressHook | None = None) -> BuildReport:
+
+@dataclass(frozen=True)
+class BuildEstimate:
+    """A rough expectation of a build's output size and wall time (see :func:`estimate`)."""
+
+    episodes: int  # episodes to build
+    bytes: float  # bytes of their files
+    seconds: float  # wall time with the build's workers
+
+    def format(self) -> str:
+        """``about 16.4 GiB and 35 min``."""
+        return f"about {_format_bytes(self.bytes)} and {_format_seconds(self.seconds)}"
+
+
+def estimate(config: BuildConfig, episodes: int) -> BuildEstimate:
+    """Expected bytes and wall time of ``episodes`` episodes built with ``config``.
+
+    Scaled from per-episode figures of generator 0.4.0 on a 2-core machine by the images
+    an episode holds (views, stream frames, pixels; none with ``render`` false) and by the
+    workers (at most the CPU count for local builds): an estimate, not a measurement.
+    """
+    seconds, size = _GEOMETRY_SECONDS, _GEOMETRY_BYTES
+    if config.render:
+        from schemas.stl import DEFAULT_HORIZON
+
+        images = config.views * (1 + DEFAULT_HORIZON // config.frame_stride)
+        load = images / _REFERENCE_IMAGES * (config.height * config.width) / _REFERENCE_PIXELS
+        seconds += _IMAGE_SECONDS * load
+        size += _IMAGE_BYTES * load * (_PNG_BYTES_FACTOR if config.image_format == "png" else 1)
+    parallel = config.workers
+    if config.executor is Executor.LOCAL:
+        parallel = max(1, min(config.workers, os.cpu_count() or 1))
+    return BuildEstimate(episodes, episodes * size, episodes * seconds / parallel)
+
+
+def _format_bytes(n: float) -> str:
+    for unit, scale in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n:.0f} B"
+
+
+def _format_seconds(s: float) -> str:
+    if s < 60:
+        return f"{max(s, 1):.0f} s"
+    if s < 3600:
+        return f"{s / 60:.0f} min"
+    return f"{int(s // 3600)} h {int(s % 3600 // 60):02d} min"
+
+
+@dataclass(frozen=True)
+class BuildPlan:
+    """What a build is about to do, handed to ``before_start`` of :func:`build`."""
+
+    config: BuildConfig  # the config, with the corpus's train count filled in
+    total: int  # episodes of the requested splits
+    complete: int  # of them already complete on disk
+    estimate: BuildEstimate  # of the episodes still to build
+
+    @property
+    def to_build(self) -> int:
+        """Episodes this run will make."""
+        return self.total - self.complete
+
+    def line(self) -> str:
+        """One line for people: what will be made, where, and the estimate."""
+        c = self.config
+        images = (
+            f"{c.views} {c.image_format.upper()} view(s) of {c.height}×{c.width}"
+            if c.render
+            else "geometry only"
+        )
+        counts = f"--preset {c.preset}" if c.episodes is None else f"--episodes {c.episodes}"
+        done = f"; {self.complete} already on disk" if self.complete else ""
+        return (
+            f"building {self.to_build} episode(s) into {c.out} ({', '.join(c.splits)}; "
+            f"{counts}; {images}): {self.estimate.format()} with {c.workers} worker(s), an "
+            f"estimate from per-episode figures{done}"
+        )
+
+
+class BuildInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a build; the message says what is kept and how to resume."""
+
+
+def _episodes_on_disk(config: BuildConfig) -> int:
+    n = 0
+    for split in config.splits:
+        folder = config.out / split
+        if folder.is_dir():
+            n += sum(1 for _ in folder.glob(f"{split}_*.mcap"))
+    return n
+
+
+def build(
+    config: BuildConfig,
+    on_group: ProgressHook | None = None,
+    before_start: Callable[[BuildPlan], None] | None = None,
+) -> BuildReport:
     """Build (or resume) the requested splits of a corpus, then write its viewer files and
-    its manifest."""
+    its manifest.
+
+    ``before_start`` sees the plan (episodes to make, the estimate) once the folder is locked
+    and checked, before any episode is made; an error it raises ends the build there. Ctrl-C
+    stops the workers and raises :class:`BuildInterrupted`, whose message counts the
+    episodes kept on disk (a rerun of the same build resumes from them).
+    """
     from datagen.viewers import write_viewer_files
 
     report = BuildReport()
     start = time.perf_counter()
     with build_lock(config.out):
+        config = _corpus_train_count(config)
         check_compatible(config)
         _remove_stale_temp_files(config.out, config.splits)
         jobs, report.skipped, total = plan_jobs(config)
-        hashes: dict[tuple[str, int], str] = {}
-        bar = _progress_bar(config, total, report.skipped)
-        try:
-            results = (
-                _run_ray(jobs, config.workers, config.address)
-                if config.executor is Executor.RAY
-                else _run_local(jobs, config.workers)
+        if before_start is not None:
+            plan = BuildPlan(
+                config, total, report.skipped, estimate(config, total - report.skipped)
             )
-            for result in results:
-                for index, digest in result.written:
-                    hashes[(result.split, index)] = digest
-                report.built += len(result.written)
-                report.failed.extend(
-                    f"{episode_id(result.split, i)}: {why}" for i, why in result.failed
-                )
-                report.rejections.update(result.rejections)
-                report.stage_seconds.update(result.stage_seconds)
-                if bar is not None:
-                    bar.update(len(result.written) + len(result.failed))
-                    elapsed = time.perf_counter() - start
-                    bar.set_postfix(
-                        eps=f"{report.built / max(elapsed, 1e-9):.2f}/s",
-                        rejected=sum(report.rejections.values()),
-                        failed=len(report.failed),
-                    )
-                if on_group is not None:
-                    on_group(result)
-        finally:
-            if bar is not None:
-                bar.close()
-        write_viewer_files(config.out, config.views)
-        report.manifest = write_manifest(config, hashes)
+            before_start(plan)
+        try:
+            hashes = _run_jobs(config, jobs, report, total, start, on_group)
+            write_viewer_files(config.out, config.views)
+            report.manifest = write_manifest(config, hashes)
+        except KeyboardInterrupt:
+            kept = _episodes_on_disk(config)
+            raise BuildInterrupted(
+                f"interrupted: {kept} of {total} episode(s) are on disk; run the same command "
+                f"again to resume (it keeps them and builds the rest)"
+            ) from None
     report.seconds = time.perf_counter() - start
     return report
+
+
+def _run_jobs(
+    config: BuildConfig,
+    jobs: Sequence[GroupJob],
+    report: BuildReport,
+    total: int,
+    start: float,
+    on_group: ProgressHook | None,
+) -> dict[tuple[str, int], str]:
+    """Run ``jobs``, filling ``report`` and a per-episode bar; the digests written."""
+    hashes: dict[tuple[str, int], str] = {}
+    bar = _progress_bar(config, total, report.skipped)
+    counted: set[tuple[str, int]] = set()
+    failed_now = 0
+
+    def on_episode(split: str, index: int, written: bool) -> None:
+        nonlocal failed_now
+        if (split, index) in counted:
+            return
+        counted.add((split, index))
+        failed_now += not written
+        if bar is not None:
+            bar.update(1)
+            if not written:
+                _postfix(bar, report, failed_now)
+
+    results = (
+        _run_ray(jobs, config.workers, config.address)
+        if config.executor is Executor.RAY
+        else _run_local(jobs, config.workers, config.render, on_episode)
+    )
+    try:
+        for result in results:
+            for index, digest in result.written:
+                hashes[(result.split, index)] = digest
+            report.built += len(result.written)
+            report.failed.extend(
+                f"{episode_id(result.split, i)}: {why}" for i, why in result.failed
+            )
+            report.rejections.update(result.rejections)
+            report.stage_seconds.update(result.stage_seconds)
+            # Episodes whose own report has not come (Ray reports whole groups).
+            for index, _ in result.written:
+                on_episode(result.split, index, True)
+            for index, _ in result.failed:
+                on_episode(result.split, index, False)
+            if bar is not None:
+                _postfix(bar, report, len(report.failed))
+            if on_group is not None:
+                on_group(result)
+    finally:
+        results.close()  # stops the workers first when the loop ends early
+        if bar is not None:
+            bar.close()
+    return hashes
+
+
+def _postfix(bar: Any, report: BuildReport, failed: int) -> None:
+    bar.set_postfix_str(
+        f"rejected draws {sum(report.rejections.values())}, failed {failed}", refresh=False
+    )
 
 
 def _progress_bar(config: BuildConfig, total: int, initial: int) -> Any:
@@ -542,20 +910,35 @@ def _progress_bar(config: BuildConfig, total: int, initial: int) -> Any:
         from tqdm import tqdm
     except ImportError:
         return None
-    return tqdm(total=total, initial=initial, unit="ep", desc="build", dynamic_ncols=True)
+    return tqdm(
+        total=total,
+        initial=initial,
+        unit=" episodes",
+        desc="build",
+        dynamic_ncols=True,
+        smoothing=0.1,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} "
+        "[{elapsed}<{remaining}, {rate_noinv_fmt}{postfix}]",
+    )
 
 
 __all__ = [
+    "CONTENT_FLAGS",
     "PRESETS",
     "PRESET_TRAIN_LAYOUTS",
     "BuildConfig",
     "BuildError",
+    "BuildEstimate",
+    "BuildInterrupted",
+    "BuildPlan",
     "BuildReport",
     "Executor",
     "GroupJob",
     "GroupResult",
     "build",
+    "config_differences",
     "episode_id",
+    "estimate",
     "episode_path",
     "worker_pool",
 ]

@@ -12,6 +12,7 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from schemas.cli import EXIT_ERROR, ArgumentParser, add_quiet_argument, run_command
 from schemas.errors import WarehouseSTLError
@@ -152,6 +153,7 @@ def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         help="geometry-only: the same layouts, tasks, experts and camera calibrations as a "
         "rendered build of the seed, but no images (the state track; no pybullet needed)",
     )
+    p.add_argument("--yes", action="store_true", help="start a full v1 build without asking")
     add_quiet_argument(p)
     p.set_defaults(run=run_build)
     return p
@@ -181,7 +183,7 @@ def run_build(args: argparse.Namespace) -> int:
         address=args.address,
         progress=not args.quiet,
     )
-    report = build(config)
+    report = build(config, before_start=_build_announcer(args))
     rejected = ", ".join(f"{k} {v}" for k, v in report.rejections.most_common()) or "none"
     print(
         f"built {report.built} episode(s), {report.skipped} already complete, "
@@ -192,6 +194,35 @@ def run_build(args: argparse.Namespace) -> int:
     for line in report.failed:
         print(f"  failed {line}", file=sys.stderr)
     return 1 if report.failed else 0
+
+
+def _build_announcer(args: argparse.Namespace) -> Callable[[Any], None]:
+    """The ``before_start`` of ``datagen build``: print the plan and its estimate; on a
+    terminal, have a full ``v1`` build (the default) confirmed unless ``--yes``."""
+    from datagen.build import BuildError
+
+    def announce(plan: Any) -> None:
+        ask = (
+            plan.config.preset == "v1"
+            and plan.config.episodes is None
+            and plan.to_build > 0
+            and not args.yes
+            and sys.stdin.isatty()
+        )
+        if args.quiet and not ask:
+            return
+        print(plan.line(), file=sys.stderr, flush=True)
+        if not ask:
+            return
+        sys.stderr.write("start this build? [y/N] (--yes skips this question) ")
+        sys.stderr.flush()
+        answer = sys.stdin.readline()
+        if answer.strip().lower() not in ("y", "yes"):
+            raise BuildError(
+                "nothing built; a smaller build: --preset mini or cpu, or --episodes N"
+            )
+
+    return announce
 
 
 def add_verify_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,22 @@ from schemas.stl import SUBSETS
 
 #: Seconds per time step of every episode.
 DT = 1.0
+
+#: Called by :func:`run_group` with ``(split, index, written)`` after each episode it
+#: finishes (the builder's progress bar); set with :func:`set_episode_hook`.
+_episode_hook: Callable[[str, int, bool], None] | None = None
+
+
+def set_episode_hook(hook: Callable[[str, int, bool], None] | None) -> None:
+    """Have :func:`run_group` call ``hook(split, index, written)`` after each episode of this
+    process (None: no call)."""
+    global _episode_hook
+    _episode_hook = hook
+
+
+def _episode_done(split: str, index: int, written: bool) -> None:
+    if _episode_hook is not None:
+        _episode_hook(split, index, written)
 
 
 def episode_id(split: str, index: int) -> str:
@@ -181,6 +197,7 @@ def run_group(job: GroupJob) -> GroupResult:
             stages["plan"] += time.perf_counter() - t0
             if expert is None or task is None or not expert.accepted:
                 result.failed.append((index, last_reason or "no task drawn"))
+                _episode_done(job.split, index, False)
                 continue
             trajectory = np.asarray(expert.trajectory, dtype=np.float64)
 
@@ -231,6 +248,7 @@ def run_group(job: GroupJob) -> GroupResult:
             write_episode(path, episode)
             stages["write"] += time.perf_counter() - t0
             result.written.append((index, sha256_file(path)))
+            _episode_done(job.split, index, True)
     return result
 
 

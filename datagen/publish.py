@@ -40,7 +40,7 @@ from schemas.manifest import (
     resolve_inside,
     sha256_file,
 )
-from schemas.transfer import add_download_arguments, run_download
+from schemas.transfer import add_download_arguments, byte_bar, run_download
 
 CARD_NAME = "DATASET_CARD.md"
 _CHUNK = 1 << 20
@@ -340,16 +340,10 @@ def _put_unless_there(
 
 
 class _ProgressBar:
-    """A byte progress bar (tqdm when installed and wanted) used as a context manager."""
+    """A byte progress bar in MiB (tqdm when installed and wanted), as a context manager."""
 
     def __init__(self, total: int, enabled: bool) -> None:
-        self._tqdm: Any = None
-        if enabled:
-            try:
-                from tqdm.auto import tqdm
-            except ImportError:
-                return
-            self._tqdm = tqdm(total=total, unit="B", unit_scale=True, unit_divisor=1024)
+        self._tqdm: Any = byte_bar(total, "publish") if enabled else None
 
     def __enter__(self) -> Callable[[int], None]:
         return self._tqdm.update if self._tqdm is not None else (lambda n: None)

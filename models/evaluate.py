@@ -272,6 +272,8 @@ class EvalResult:
         lines.extend(_table_rows(self.to_dict()))
         lines += ["", _details_header(self.tsp_config is not None)]
         lines.extend(_details_rows(self.to_dict()))
+        if self.tsp_config is not None:
+            lines += ["", TSP_LEGEND]
         return "\n".join(lines) + "\n"
 
     def to_csv(self) -> str:
@@ -382,10 +384,19 @@ _DETAIL_LABELS: dict[str, str] = {
 }
 
 
+#: What the TSP columns of the details table count (printed under it).
+TSP_LEGEND = (
+    "TSP triggered: % of episodes in which TSP's trigger fired; TSP changed path: % of "
+    "episodes in which TSP replaced at least one segment of the predicted path (a change, "
+    "not a success: the `+ TSP` rows give the success after TSP); displacements: how far "
+    "TSP moved the path's poses (mean, max), in metres."
+)
+
+
 def _details_header(with_tsp: bool) -> str:
     cols = ["Method", "Split", "n", *(_DETAIL_LABELS[c] for c in RATES), "Mean ρ"]
     if with_tsp:
-        cols += ["TSP triggered", "TSP repaired", "Mean disp. (m)", "Max disp. (m)"]
+        cols += ["TSP triggered", "TSP changed path", "Mean disp. (m)", "Max disp. (m)"]
     return "| " + " | ".join(cols) + " |\n|---|---|" + "---:|" * (len(cols) - 2)
 
 

@@ -17,6 +17,7 @@ from typing import Any
 from schemas.errors import DiskFullError, WarehouseSTLError, is_disk_full
 
 __all__ = [
+    "EXIT_BROKEN_PIPE",
     "EXIT_ERROR",
     "EXIT_INTERRUPTED",
     "MAX_MESSAGE_CHARS",
@@ -32,6 +33,8 @@ __all__ = [
 EXIT_ERROR = 2
 #: Exit code after Ctrl-C (128 + SIGINT), as shells report it.
 EXIT_INTERRUPTED = 130
+#: Exit code when the reader of the output went away (128 + SIGPIPE): ``datagen info | head``.
+EXIT_BROKEN_PIPE = 141
 
 #: Errors reported in one line: the project's own, and the OS errors that name a path the
 #: user gave (missing, not permitted, a folder for a file or the other way round).
@@ -118,6 +121,19 @@ def _disk_full_message(exc: BaseException) -> str:
     )
 
 
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the flush at exit finds no closed pipe to complain
+    about."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):  # no file descriptor (a captured stream)
+        pass
+
+
 def run_command(
     prog: str,
     run: Callable[[argparse.Namespace], int],
@@ -129,15 +145,22 @@ def run_command(
 
     Returns ``run``'s exit code, :data:`EXIT_ERROR` after a project error
     (:class:`~schemas.errors.WarehouseSTLError`) or an OS error on a user's path, and
-    :data:`EXIT_INTERRUPTED` after Ctrl-C; a full disk or quota (``ENOSPC``, ``EDQUOT``,
-    whatever library met it) is a user error too. Any other exception is a bug and propagates with
-    its traceback, unless ``user_errors`` (a further test) accepts it.
+    :data:`EXIT_INTERRUPTED` after Ctrl-C (with the interrupt's message when it has one,
+    such as what a build keeps), and :data:`EXIT_BROKEN_PIPE`, quietly, when the output's
+    reader has gone (``| head``); a full disk or quota (``ENOSPC``, ``EDQUOT``, whatever
+    library met it) is a user error too. Any other exception is a bug and propagates with its
+    traceback, unless ``user_errors`` (a further test) accepts it.
     """
     try:
-        return int(run(args))
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
+        code = int(run(args))
+        sys.stdout.flush()  # a closed pipe shows here, not at exit
+        return code
+    except KeyboardInterrupt as exc:
+        print(f"{prog}: {one_line(exc) if str(exc) else 'interrupted'}", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        _silence_stdout()
+        return EXIT_BROKEN_PIPE
     except Exception as exc:
         if is_disk_full(exc):
             print(f"{prog}: error: {_disk_full_message(exc)}", file=sys.stderr)

@@ -31,6 +31,7 @@ import os
 import re
 import shutil
 import stat
+import sys
 import threading
 import time
 import urllib.error
@@ -518,6 +519,24 @@ def _open_source(source: str, pace: _Pace | None = None) -> _Source:
 # --------------------------------------------------------------------------- download
 
 
+def byte_bar(total: int, desc: str) -> Any:
+    """A tqdm bar labelled ``desc`` that counts bytes and shows them in MiB, as the summary
+    lines do; None when tqdm is not installed."""
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        return None
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=" MiB",
+        unit_scale=1 / 2**20,
+        dynamic_ncols=True,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} MiB "
+        "[{elapsed}<{remaining}, {rate_noinv_fmt}]",
+    )
+
+
 class _Progress:
     """A thread-safe byte counter with an optional tqdm bar."""
 
@@ -526,12 +545,7 @@ class _Progress:
         self.transferred = 0
         self._bar: Any = None
         if enabled:
-            try:
-                from tqdm.auto import tqdm
-            except ImportError:
-                tqdm = None
-            if tqdm is not None:
-                self._bar = tqdm(total=total, unit="B", unit_scale=True, unit_divisor=1024)
+            self._bar = byte_bar(total, "download")
 
     def advance(self, n: int, *, transferred: bool) -> None:
         with self._lock:
@@ -867,6 +881,8 @@ def _download_locked(
         bytes_total=sum(e.bytes for e in entries),
     )
     _check_free_space(target, entries, destinations)
+    if progress:
+        print(_size_line(src.description, target, entries, destinations), file=sys.stderr)
 
     bar = _Progress(report.bytes_total, progress)
     verified: dict[str, tuple[_Identity, str]] = {}
@@ -956,6 +972,32 @@ def _read_remote_manifest(src: _Source, retries: int, backoff_s: float) -> Manif
     raise DownloadError(f"cannot read the manifest of {src.description}: {last}")
 
 
+def _size_line(
+    description: str, target: Path, entries: list[FileEntry], dest: dict[str, Path]
+) -> str:
+    """One line before a download starts: files, bytes, and what is already there (a file
+    of the listed size, checked before it is kept)."""
+    present = [
+        e
+        for e in entries
+        if dest[e.path].is_file()
+        and not dest[e.path].is_symlink()
+        and dest[e.path].stat().st_size == e.bytes
+    ]
+    total = sum(e.bytes for e in entries)
+    have = sum(e.bytes for e in present)
+    return (
+        f"{len(entries)} files ({_size(total)}) from {description} into {target}: "
+        f"{len(present)} already present ({_size(have)}, checked before they are kept), "
+        f"{_size(total - have)} to fetch"
+    )
+
+
+def _size(n: int) -> str:
+    """``16.4 GiB``, ``310.2 MiB``: bytes in the unit of the summaries."""
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
 def _check_free_space(target: Path, entries: list[FileEntry], dest: dict[str, Path]) -> None:
     """Refuse to start when the bytes still to come do not fit: a file present with its size
     needs nothing more, a ``.part`` being resumed only what it lacks."""
@@ -976,10 +1018,15 @@ def _check_free_space(target: Path, entries: list[FileEntry], dest: dict[str, Pa
 
 
 def default_target(source: str) -> str:
-    """The folder name a download of ``source`` goes to by default (its last path segment)."""
+    """The folder name a download of ``source`` goes to by default: the last segment of its
+    path (the repository of ``hf://``), never a URL's host and port (a URL without a path
+    gives ``warehouse-stl``)."""
     base = source.split("@", 1)[0] if source.startswith("hf://") else source
+    parsed = urllib.parse.urlsplit(base)
+    if parsed.scheme in ("http", "https"):
+        base = urllib.parse.unquote(parsed.path)
     name = base.rstrip("/").rsplit("/", 1)[-1]
-    return name or "warehouse-stl"
+    return name if name and name not in (".", "..") else "warehouse-stl"
 
 
 def add_download_arguments(parser: argparse.ArgumentParser) -> None:
@@ -1039,6 +1086,7 @@ __all__ = [
     "DownloadError",
     "DownloadReport",
     "add_download_arguments",
+    "byte_bar",
     "default_target",
     "download",
     "part_path",
