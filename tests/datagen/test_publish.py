@@ -461,3 +461,11 @@ def test_reference_models_are_published_and_downloaded_when_asked(
         == 0
     )
     assert (some / model).is_file() and not (some / "train").exists()
+
+
+def test_the_publish_bar_is_labelled_and_counts_mib_as_the_summary(corpus, tmp_path, capsys):
+    root, _ = corpus
+    report = publish(root, str(tmp_path / "public"), deep=False)
+    err = capsys.readouterr().err
+    assert "publish: " in err and "100%" in err
+    assert " MiB" in err and " MB" not in err and "MiB" in report.summary()

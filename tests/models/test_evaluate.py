@@ -20,6 +20,7 @@ from models.evaluate import (
     CRITERIA,
     RATES,
     RESULTS_FORMAT,
+    TSP_LEGEND,
     EvalError,
     EvalResult,
     evaluate,
@@ -313,6 +314,9 @@ def test_tsp_never_lowers_success(corpus):
     )
     assert all(s.repaired.success and s.tsp_triggered == 0 for s in result.scores)
     assert all(s.repaired.success_authors for s in result.scores)
+    md = result.to_markdown()  # what the TSP columns count is said under the table
+    assert "| TSP triggered | TSP changed path |" in md and "TSP repaired" not in md
+    assert md.rstrip().endswith(TSP_LEGEND) and "not a success" in TSP_LEGEND
     assert result.rate("success", repaired=True)["test"][ALL] == 100.0
     assert result.rate("success_authors", repaired=True)["test"][ALL] == 100.0
 

@@ -460,6 +460,11 @@ def test_resolve_source(monkeypatch):
             resolve_source(bad)
     assert default_target(DEFAULT_SOURCE) == "warehouse-stl-v1"
     assert default_target("hf://datasets/a/b@v2") == "b"
+    # A URL's folder is the last part of its path, never its host and port.
+    assert default_target("http://127.0.0.1:8765") == "warehouse-stl"
+    assert default_target("http://127.0.0.1:8765/") == "warehouse-stl"
+    assert default_target("https://x.org:8443/corpora/my%20corpus/") == "my corpus"
+    assert default_target("https://x.org/c/..") == "warehouse-stl"
 
 
 def test_bad_arguments_and_missing_source(tmp_path):
@@ -470,11 +475,21 @@ def test_bad_arguments_and_missing_source(tmp_path):
 
 
 def test_progress_bar_reaches_the_end(serve, corpus, tmp_path, capsys):
-    root, _ = corpus
+    root, manifest = corpus
     server = serve(root)
     download(server.url, tmp_path / "copy", splits=["ood2"], progress=True)
     assert (tmp_path / "copy" / MANIFEST_NAME).exists()
-    assert "100%" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "100%" in err and "download: " in err and " MiB" in err and " MB" not in err
+    # Before the first byte: one line of files, bytes and what is already there.
+    entries = [e for e in manifest.files if e.split in ("ood2", "")]
+    size = sum(e.bytes for e in entries) / 2**20
+    assert err.startswith(f"{len(entries)} files ({size:.1f} MiB) from ")
+    assert "0 already present (0.0 MiB" in err.splitlines()[0]
+    download(server.url, tmp_path / "copy", progress=True)
+    first = capsys.readouterr().err.splitlines()[0]
+    assert f"{len(manifest.files)} files (" in first
+    assert f"{len(entries)} already present ({size:.1f} MiB" in first
 
 
 def test_consumer_entry_point_reuses_the_core_without_torch(serve, corpus, tmp_path, capsys):
