@@ -787,8 +787,9 @@ class BuildPlan:
         )
 
 
-class BuildInterrupted(KeyboardInterrupt):
-    """Ctrl-C stopped a build; the message says what is kept and how to resume."""
+class _BuildInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped a build; the message says what is kept and how to resume (a
+    KeyboardInterrupt still, so that no ``except Exception`` swallows it)."""
 
 
 def _episodes_on_disk(config: BuildConfig) -> int:
@@ -810,7 +811,7 @@ def build(
 
     ``before_start`` sees the plan (episodes to make, the estimate) once the folder is locked
     and checked, before any episode is made; an error it raises ends the build there. Ctrl-C
-    stops the workers and raises :class:`BuildInterrupted`, whose message counts the
+    stops the workers and raises a :class:`KeyboardInterrupt` whose message counts the
     episodes kept on disk (a rerun of the same build resumes from them).
     """
     from datagen.viewers import write_viewer_files
@@ -833,7 +834,7 @@ def build(
             report.manifest = write_manifest(config, hashes)
         except KeyboardInterrupt:
             kept = _episodes_on_disk(config)
-            raise BuildInterrupted(
+            raise _BuildInterrupted(
                 f"interrupted: {kept} of {total} episode(s) are on disk; run the same command "
                 f"again to resume (it keeps them and builds the rest)"
             ) from None
@@ -929,7 +930,6 @@ __all__ = [
     "BuildConfig",
     "BuildError",
     "BuildEstimate",
-    "BuildInterrupted",
     "BuildPlan",
     "BuildReport",
     "Executor",
