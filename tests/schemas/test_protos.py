@@ -109,3 +109,17 @@ def test_region_shape_enum_matches_geometry() -> None:
     for shape in Shape:
         assert pb.Region.Shape.Value(shape.name) == shape.value
     assert set(pb.Region.Shape.keys()) == {"SHAPE_UNSPECIFIED"} | {s.name for s in Shape}
+
+
+def test_the_proto_header_states_the_current_format_version() -> None:
+    from schemas.episode_model import FORMAT_VERSION
+
+    header = []
+    for line in (PROTO_DIR / "warehouse_stl.proto").read_text().splitlines():
+        if not line.startswith("//"):
+            break
+        header.append(line)
+    text = " ".join(header)
+    assert f"format version {FORMAT_VERSION}," in text
+    assert "docs/format.md" in text
+    assert "DESIGN" not in (PROTO_DIR / "warehouse_stl.proto").read_text()
