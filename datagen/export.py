@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import hashlib
 import json
 import math
@@ -33,12 +34,14 @@ from pathlib import Path
 from typing import Any
 
 from datagen.parquet_columns import (
+    COLUMNS,
     Column,
     columns_for,
     parse_shard_name,
     shard_entries,
     shard_name,
 )
+from schemas.certify import Certificate
 from schemas.cli import add_quiet_argument
 from schemas.episode import Episode, read_episode
 from schemas.episode_names import is_episode_path
@@ -134,37 +137,24 @@ def _floats(values: Iterable[Any]) -> list[Any]:
     return [_floats(v) if isinstance(v, (list, tuple)) else float(v) for v in values]
 
 
+#: Fields of :class:`~schemas.episode_model.Episode` and of its certificate: a column named
+#: after one (and not made in :func:`episode_row` from it) holds that field as it is.
+EPISODE_FIELDS: frozenset[str] = frozenset(f.name for f in dataclasses.fields(Episode))
+CERTIFICATE_FIELDS: frozenset[str] = frozenset(f.name for f in dataclasses.fields(Certificate))
+
+
 def episode_row(ep: Episode) -> dict[str, Any]:
-    """The export row of an episode (Python values of the Arrow layout)."""
-    cert = ep.certificate
-    row: dict[str, Any] = {
-        "episode_id": ep.episode_id,
-        "split": ep.split,
-        "subset": ep.subset,
-        "layout_family": ep.layout_family,
-        "layout_id": ep.layout_id,
-        "template_id": ep.template_id,
-        "formula": ep.formula,
-        "seed": ep.seed,
-        "generator_version": ep.generator_version,
-        "config_hash": ep.config_hash,
-        "horizon": ep.horizon,
-        "dt": ep.dt,
-        "d_max": ep.d_max,
-        "dpsi_max": ep.dpsi_max,
-        "robot_radius": ep.robot_radius,
+    """The export row of an episode (Python values of the Arrow layout).
+
+    A column named after a field of the episode (its metadata and task figures) or of its
+    certificate holds that field; the others are made here from the episode's arrays, arena,
+    zones, obstacles, cameras and images.
+    """
+    made: dict[str, Any] = {
         "start_pose": _floats(ep.start_pose),
         "trajectory": ep.trajectory.tolist(),
         "speed": ep.v.tolist(),
         "turn_rate": ep.w.tolist(),
-        "robustness": cert.robustness,
-        "min_clearance": cert.min_clearance,
-        "max_step": cert.max_step,
-        "max_turn": cert.max_turn,
-        "stl_ok": cert.stl_ok,
-        "collision_free": cert.collision_free,
-        "feasible": cert.feasible,
-        "planner": cert.planner,
         "arena": {
             "x_min": ep.arena.x_min,
             "x_max": ep.arena.x_max,
@@ -198,6 +188,16 @@ def episode_row(ep: Episode) -> dict[str, Any]:
             for c in ep.cameras
         ],
     }
+    row: dict[str, Any] = {}
+    for col in COLUMNS:
+        if col.name in made:
+            row[col.name] = made[col.name]
+        elif col.name in EPISODE_FIELDS:
+            row[col.name] = getattr(ep, col.name)
+        elif col.name in CERTIFICATE_FIELDS:
+            row[col.name] = getattr(ep.certificate, col.name)
+        else:  # pragma: no cover - a column nothing fills (tests/datagen checks them all)
+            raise KeyError(f"no value for export column {col.name!r}")
     for name, image in ep.images.items():
         path = f"{ep.episode_id}_{name}.{_EXTENSIONS[image.format]}"
         row[f"image_{name}"] = {"bytes": image.data, "path": path}

@@ -311,3 +311,26 @@ def test_a_shard_metadata_record_nested_deep_is_an_export_error(tmp_path, depth)
     pq.write_table(table, path)
     with pytest.raises(ExportError, match=f"nests too deeply .*nested {depth} deep"):
         read_source(path)
+
+
+def test_a_row_holds_each_field_of_the_episode_model_that_names_a_column():
+    import dataclasses
+
+    from datagen.export import episode_row
+    from datagen.parquet_columns import COLUMNS, columns_for
+    from loaders.testing import make_episode
+    from schemas.episode import METADATA_KEYS, Episode
+
+    ep = make_episode(np.random.default_rng(3), "train", 7, views=2)
+    row = episode_row(ep)
+    assert list(row) == [c.name for c in columns_for(sorted(ep.images))]
+    fields = {f.name for f in dataclasses.fields(Episode)}
+    named = [c.name for c in COLUMNS if c.name in fields and not c.shape]
+    # The metadata record's values are columns (all but the format version and frame stride).
+    assert set(METADATA_KEYS) - {"format_version", "frame_stride"} <= set(named)
+    for name in named:
+        assert row[name] == getattr(ep, name)
+        assert type(row[name]) is type(getattr(ep, name))
+    cert = {f.name for f in dataclasses.fields(type(ep.certificate))}
+    for name in (c.name for c in COLUMNS if c.name in cert):
+        assert row[name] == getattr(ep.certificate, name)
