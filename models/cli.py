@@ -158,17 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _worker_error(exc: BaseException) -> bool:
-    """Whether ``exc`` is a DataLoader worker's CorruptEpisodeError: it comes back as a
-    RuntimeError holding the worker's traceback, whose last line is the error itself."""
-    return isinstance(exc, RuntimeError) and "CorruptEpisodeError" in str(exc)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``smsp`` console script."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    return run_command(f"smsp {args.verb}", args.run, args, user_errors=_worker_error)
+    # A DataLoader worker's CorruptEpisodeError reaches here as a CorruptEpisodeError (it is
+    # constructible from the worker's message), so it is a user error like any other.
+    return run_command(f"smsp {args.verb}", args.run, args)
 
 
 if __name__ == "__main__":

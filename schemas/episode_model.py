@@ -89,6 +89,8 @@ MAX_IMAGE_MESSAGE_BYTES = MAX_IMAGE_BYTES + (64 << 10)
 #: from the chunk index before any chunk is read); the writer keeps the images themselves
 #: :data:`FILE_IMAGE_HEADROOM` below it, for the t = 0 messages that share their chunk.
 MAX_FILE_IMAGE_BYTES = 128 << 20
+#: Largest side, in pixels, of a camera image a calibration may declare (real ones: 480x720).
+MAX_IMAGE_SIDE = 16384
 #: What the writer leaves of :data:`MAX_FILE_IMAGE_BYTES` to record headers and the other
 #: t = 0 messages of the chunk that holds the t = 0 images.
 FILE_IMAGE_HEADROOM = 4 * CHUNK_SIZE
@@ -99,15 +101,45 @@ _ROTATION_TOLERANCE = 1e-6
 
 
 class CorruptEpisodeError(WarehouseSTLError):
-    """An episode file is truncated, damaged, incomplete or of another format version."""
+    """An episode file is truncated, damaged, incomplete or of another format version.
 
-    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+    Made from the file's path and the reason, its message is ``"<path>: <reason>"``. Made
+    from one message, as ``torch.utils.data.DataLoader`` re-raises a worker's error in the
+    main process (the worker's traceback, whose last line is the error), it keeps that
+    message and takes ``path`` and ``reason`` from its last line, so a worker's error is still
+    a ``CorruptEpisodeError`` where it is caught.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], reason: str | None = None) -> None:
+        if reason is None:  # one message, e.g. a DataLoader worker's traceback
+            message = os.fspath(path)
+            self.path, self.reason = _path_and_reason(message)
+            super().__init__(message)
+            return
         self.path = os.fspath(path)
         self.reason = reason
         super().__init__(f"{self.path}: {reason}")
 
     def __reduce__(self) -> tuple[type[CorruptEpisodeError], tuple[str, str]]:
         return (type(self), (self.path, self.reason))
+
+
+def _path_and_reason(message: str) -> tuple[str, str]:
+    """``(path, reason)`` of the last line of ``message`` that reads ``[Class: ]path: reason``
+    (``("", message)`` when no line does)."""
+    prefix = f"{CorruptEpisodeError.__module__}.{CorruptEpisodeError.__name__}: "
+    for line in reversed(message.strip().splitlines()):
+        line = line.strip()
+        if line.startswith(prefix):
+            line = line[len(prefix) :]
+        elif line.startswith(f"{CorruptEpisodeError.__name__}: "):
+            line = line[len(CorruptEpisodeError.__name__) + 2 :]
+        else:
+            continue
+        path, sep, reason = line.partition(": ")
+        if sep:
+            return path, reason
+    return "", message.strip()
 
 
 def camera_image_topic(camera: str) -> str:

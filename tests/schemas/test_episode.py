@@ -961,3 +961,24 @@ def test_the_writer_keeps_within_the_image_limits(
     monkeypatch.setattr(episode_model, "MAX_FILE_IMAGE_BYTES", episode_model.FILE_IMAGE_HEADROOM)
     with pytest.raises(ValueError, match="an episode holds at most 0"):
         dataclasses.replace(episode)
+
+
+def test_a_corrupt_episode_error_is_made_again_from_its_message() -> None:
+    """As a DataLoader re-raises a worker's error: from one message, its last line the error."""
+    import pickle
+
+    first = CorruptEpisodeError("train/train_000001.mcap", "chunk CRC: expected 1, got 2")
+    text = (
+        "Caught CorruptEpisodeError in DataLoader worker process 0.\n"
+        "Original Traceback (most recent call last):\n"
+        '  File "x.py", line 1, in f\n'
+        f"{type(first).__module__}.CorruptEpisodeError: {first}\n"
+    )
+    again = CorruptEpisodeError(text)
+    assert (again.path, again.reason) == (first.path, first.reason)
+    assert str(again) == text
+    assert (first.path, first.reason) == ("train/train_000001.mcap", "chunk CRC: expected 1, got 2")
+    copy = pickle.loads(pickle.dumps(again))
+    assert (type(copy), copy.path, copy.reason) == (CorruptEpisodeError, first.path, first.reason)
+    plain = CorruptEpisodeError("no class name here")
+    assert (plain.path, plain.reason) == ("", "no class name here")
