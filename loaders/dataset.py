@@ -1,11 +1,12 @@
 """``EpisodeDataset``: a map-style torch dataset over the MCAP episodes of one corpus split.
 
-An item reads only the chunks that hold the topics it needs (the t = 0 chunk holds the task,
-layout, cameras, static images and expert trajectory; stream images live in chunks of their
-own and are not touched with ``frames="static"``), decodes only the messages it uses, checks
-the CRC of every chunk it reads, and decodes the selected views' JPEGs with libjpeg-turbo
-(``simplejpeg``; at a reduced DCT scale when a smaller ``image_size`` allows). Images are
-channels-last in memory unless ``channels_last=False``.
+Files are read by :mod:`schemas.episode_head`: an item reads only the chunks that hold the
+topics it needs (the t = 0 chunk holds the task, layout, cameras, static images and expert
+trajectory; stream images live in chunks of their own and are not touched with
+``frames="static"``), decodes only the messages it uses, checks the CRC of every chunk it reads
+and the metadata record against the messages, and decodes the selected views' JPEGs with
+libjpeg-turbo (:mod:`loaders.decode`; at a reduced DCT scale when a smaller ``image_size``
+allows). Images are channels-last in memory unless ``channels_last=False``.
 
 Each process keeps, per file version (size, mtime, inode), the file's summary and its parsed
 t = 0 messages other than images (of the first :data:`HEAD_CACHE_FILES` files it reads), so a
@@ -21,89 +22,65 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import threading
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
-from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
-from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
-from mcap.exceptions import McapError
-from mcap.records import ChunkIndex
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from loaders.cache import ImageCache, cache_key
+from loaders.decode import REDUCTION_FACTORS, decode_rgb, opencv, reduction_factor
 from schemas.episode import (
     PARSE_ERRORS,
     SUBSETS,
-    TOPIC_MAP,
-    TOPIC_TASK,
-    TOPIC_TF_STATIC,
-    TOPIC_TRAJECTORY,
     CorruptEpisodeError,
-    camera_calibration_topic,
-    camera_image_topic,
+    FileSummary,
     read_metadata,
     read_summary,
 )
-from schemas.episode_messages import region_from_message
-from schemas.episode_model import (
-    MAX_IMAGE_BYTES,
-    MAX_IMAGE_MESSAGE_BYTES,
-    rotation_from_quaternion,
+from schemas.episode_head import (
+    EpisodeHead,
+    ImageBytes,
+    ImageRef,
+    check_place,
+    read_head,
+    read_images,
+    stream_images,
 )
+from schemas.episode_messages import region_from_message
 from schemas.errors import WarehouseSTLError
+from schemas.jpeg import jpeg_size
 from schemas.manifest import ManifestError, load_manifest, resolve_inside
-from schemas.mcap_index import MESSAGE_HEAD_SIZE, chunk_records, message_at, message_index
 from schemas.proto import warehouse_stl_pb2 as pb
 from schemas.splits import split_spec
 from schemas.stl import StlToken
 
-try:
-    from zstandard import ZstdError
-except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without it
-    ZstdError = McapError  # type: ignore[assignment,misc]
+__all__ = [
+    "DECODE_THREADS_MAX",
+    "HEAD_CACHE_FILES",
+    "REDUCTION_FACTORS",
+    "CorpusError",
+    "EpisodeDataset",
+    "EpisodeFile",
+    "available_cpus",
+    "decode_rgb",
+    "jpeg_size",
+    "make_loader",
+    "reduction_factor",
+]
 
 Item = dict[str, Any]
 FRAMES = ("static", "stream")
 ON_ERROR = ("raise", "skip")
 # Bumped whenever decoded pixels for the same options would change.
 _PIXEL_VERSION = 2
-_STATIC_TOPICS = (TOPIC_TASK, TOPIC_MAP, TOPIC_TF_STATIC, TOPIC_TRAJECTORY)
 _READ_ERRORS = (*PARSE_ERRORS, OSError)
-
-
-_MODULES: dict[str, Any] = {}
-
-
-def _imported(module: str, package: str, purpose: str) -> Any:
-    """``module``, or an ImportError that says which package to install for ``purpose``
-    (looked up once: this runs for every decoded image)."""
-    found = _MODULES.get(module)
-    if found is not None:
-        return found
-    import importlib
-
-    try:
-        found = _MODULES[module] = importlib.import_module(module)
-    except ImportError:  # pragma: no cover - exercised only without the package
-        raise ImportError(f"{purpose} needs {package}: pip install {package}") from None
-    return found
-
-
-def _cv2() -> Any:
-    return _imported("cv2", "opencv-python-headless", "decoding episode images")
-
-
-def _simplejpeg() -> Any:
-    return _imported("simplejpeg", "simplejpeg", "decoding episode JPEGs")
 
 
 class CorpusError(WarehouseSTLError, ValueError):
@@ -120,42 +97,26 @@ class EpisodeFile:
     subset: str  # STL subset ("" when unknown)
 
 
-@dataclass
+@dataclass(frozen=True)
 class _FileIndex:
-    """Summary facts of one episode file: enough to find its messages without re-parsing."""
+    """The summary of one episode file: enough to find its messages without re-parsing."""
 
-    ident: tuple[int, int, int]  # (size, mtime_ns, inode) of the file they were read from
-    meta: dict[str, str]  # the ``episode`` metadata record
-    channels: dict[str, int]  # topic -> channel id
-    chunks: list[ChunkIndex]  # the chunk index records the dataset reads, in file order
+    ident: tuple[int, int, int]  # (size, mtime_ns, inode) of the file it was read from
+    summary: FileSummary  # channels, chunk indexes and the ``episode`` metadata record
 
 
 @dataclass(frozen=True)
 class _Head:
-    """The parsed t = 0 messages of one episode file other than images (read-only arrays)."""
+    """What the dataset keeps of one episode file's head (read-only arrays)."""
 
-    ident: tuple[int, int, int]  # (size, mtime_ns, inode) of the file they were read from
+    ident: tuple[int, int, int]  # (size, mtime_ns, inode) of the file it was read from
     task: pb.Task
-    layout: pb.Layout
     cameras: tuple[str, ...]  # selected camera names, in order
     sizes: tuple[tuple[int, int], ...]  # native (height, width) per selected camera
-    K: np.ndarray  # [V, 3, 3] float64, native resolution
-    world_from_camera: np.ndarray  # [V, 4, 4] float64
     poses: np.ndarray  # [T+1, 3] float64
     arrays: dict[str, np.ndarray]  # fields copied into each item: K (items' size) and more
     values: dict[str, Any]  # immutable item fields (see _item_fields)
-    images: dict[str, _ImageAt]  # where each t = 0 image's bytes lie, by topic
-
-
-class _ImageAt(NamedTuple):
-    """Where one image's bytes lie in a file: chunk (position in the chunk index list) and
-    byte range of the decompressed records, with its format and JPEG size (if a JPEG)."""
-
-    chunk: int
-    start: int
-    stop: int
-    format: str
-    jpeg_hw: tuple[int, int] | None
+    images: dict[str, ImageRef]  # where each t = 0 image's bytes lie, by camera name
 
 
 @dataclass
@@ -164,8 +125,8 @@ class _Raw:
 
     meta: dict[str, str]  # the ``episode`` metadata record (read-only)
     head: _Head  # the parsed t = 0 messages, shared by every read of the file
-    static: dict[str, _Image]  # t = 0 image per selected camera
-    stream: dict[int, dict[str, _Image]]  # t -> camera -> image
+    static: dict[str, ImageBytes]  # t = 0 image per selected camera
+    stream: dict[int, dict[str, ImageBytes]]  # t -> camera -> image
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -183,8 +144,6 @@ def _yaw(qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
     return np.where(yaw <= -math.pi, yaw + 2.0 * math.pi, yaw)
 
 
-#: Largest side of a camera image an episode may declare (real ones are 480x720).
-MAX_IMAGE_SIDE = 16384
 #: Most padded obstacle vertices (``O * P``) an item may hold (real layouts: a few hundred).
 MAX_OBSTACLE_POINTS = 1 << 20
 
@@ -251,90 +210,6 @@ def _scaled_intrinsics(
     return out
 
 
-#: Reduced-size decoding factors of libjpeg's DCT scaling, largest first.
-REDUCTION_FACTORS = (8, 4, 2)
-# JPEG start-of-frame markers (baseline, progressive, lossless, ...): 0xC0..0xCF but not
-# DHT (0xC4), JPG (0xC8) and DAC (0xCC).
-_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-_BE16 = struct.Struct(">H")
-
-
-def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
-    """``(height, width)`` from the frame header of JPEG ``data``; None for other formats."""
-    if bytes(data[:3]) != b"\xff\xd8\xff":
-        return None
-    at, n = 2, len(data)
-    while at + 9 <= n:
-        if data[at] != 0xFF:
-            return None
-        marker = data[at + 1]
-        if marker == 0xFF:  # fill byte
-            at += 1
-            continue
-        if marker in _SOF_MARKERS:
-            (h,) = _BE16.unpack_from(data, at + 5)
-            (w,) = _BE16.unpack_from(data, at + 7)
-            return (h, w) if h > 0 and w > 0 else None
-        if marker in (0xD9, 0xDA):  # end of image / start of scan before any frame header
-            return None
-        (length,) = _BE16.unpack_from(data, at + 2)
-        at += 2 + length
-    return None
-
-
-def reduction_factor(stored: tuple[int, int], size: tuple[int, int]) -> int:
-    """The largest of :data:`REDUCTION_FACTORS` by which a ``stored`` (H, W) JPEG may be
-    decoded before the area resize to ``size``: the reduced image must still be at least
-    ``size`` in both dimensions. 1 when none fits (no reduced decoding)."""
-    for f in REDUCTION_FACTORS:
-        if size[0] * f <= stored[0] and size[1] * f <= stored[1]:
-            return f
-    return 1
-
-
-def decode_rgb(
-    data: bytes | memoryview,
-    factor: int = 1,
-    *,
-    out: np.ndarray | None = None,
-    stored: tuple[int, int] | None = None,
-) -> np.ndarray:
-    """RGB ``[h, w, 3]`` uint8 pixels of one encoded image; a JPEG is decoded at ``1/factor``
-    scale (a DCT-domain reduction: ``h = ceil(height / factor)``).
-
-    JPEGs are decoded by libjpeg-turbo through ``simplejpeg``, into ``out`` when given (a
-    C-contiguous array of exactly the decoded shape), else into a new array: the same pixels as
-    ``cv2.imdecode``. ``stored`` is the JPEG's ``(height, width)`` when
-    the caller already has it. Other formats (PNG) go through ``cv2.imdecode`` at full size.
-    Raises ``ValueError`` for data that does not decode.
-    """
-    if stored is None:
-        stored = jpeg_size(data)
-    if stored is not None:
-        h, w = -(-stored[0] // factor), -(-stored[1] // factor)
-        if out is not None and (out.shape != (h, w, 3) or not out.flags.c_contiguous):
-            raise ValueError(f"output {out.shape} does not fit the decoded {(h, w, 3)}")
-        return _simplejpeg().decode_jpeg(
-            data, "RGB", min_height=h, min_width=w, min_factor=factor, buffer=out
-        )
-    if factor != 1:
-        raise ValueError("reduced decoding needs a JPEG")
-    cv2 = _cv2()
-    try:
-        pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
-    except cv2.error as exc:
-        raise ValueError(str(exc)) from exc
-    if pixels is None or pixels.ndim != 3:
-        raise ValueError("not a decodable image")
-    if out is not None:
-        if out.shape != pixels.shape:
-            raise ValueError(f"output {out.shape} does not fit the decoded {pixels.shape}")
-        out[...] = pixels
-        return out
-    return pixels
-
-
-_LOCAL = threading.local()
 _CACHE_LOCK = threading.Lock()
 #: Episode files whose chunk index and parsed t = 0 messages (task, layout, calibration,
 #: trajectory) each process keeps: the first ones it reads, about 10 KiB each (80 MiB for
@@ -351,79 +226,8 @@ def _remember(cache: dict[str, Any], key: str, value: Any) -> None:
             cache[key] = value
 
 
-class _Image(NamedTuple):
-    """The fields of a ``foxglove.CompressedImage`` that decoding needs, sharing the chunk's
-    buffer instead of copying the image bytes."""
-
-    format: str
-    data: memoryview
-    jpeg_hw: tuple[int, int] | None = None  # (height, width) from its JPEG header, if known
-
-
-def _varint(buf: memoryview, at: int) -> tuple[int, int]:
-    if at < len(buf) and buf[at] < 0x80:  # one byte: tags and short lengths
-        return buf[at], at + 1
-    value = shift = 0
-    while True:
-        if at >= len(buf) or shift > 63:
-            raise ValueError("truncated or overlong protobuf varint")
-        byte = buf[at]
-        at += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, at
-        shift += 7
-
-
-def _compressed_image(buf: memoryview) -> tuple[str, int, int]:
-    """``format`` and the byte range of ``data`` in a serialised ``foxglove.CompressedImage``
-    (fields 3 and 2), read from the protobuf wire format; other fields are skipped."""
-    fmt = ""
-    start = stop = 0
-    at, n = 0, len(buf)
-    while at < n:
-        key, at = _varint(buf, at)
-        field, wire = key >> 3, key & 7
-        if wire == 2:
-            size, at = _varint(buf, at)
-            if at + size > n:
-                raise ValueError("truncated CompressedImage field")
-            if field == 2:
-                start, stop = at, at + size
-            elif field == 3:
-                fmt = bytes(buf[at : at + size]).decode()
-            at += size
-        elif wire == 0:
-            _, at = _varint(buf, at)
-        elif wire == 1:
-            at += 8
-        elif wire == 5:
-            at += 4
-        else:
-            raise ValueError(f"CompressedImage has a field of wire type {wire}")
-    if at != n:
-        raise ValueError("truncated CompressedImage message")
-    return fmt, start, stop
-
-
 # (messages, cached pixels, cached stream times, cache key)
 _Fetched = tuple[_Raw, np.ndarray | None, np.ndarray | None, str | None]
-
-
-def _image_in(data: memoryview, chunk: int, offset: int) -> tuple[_Image, _ImageAt]:
-    """The ``CompressedImage`` message ``data`` (at ``offset`` in the records of ``chunk``)
-    and where its image bytes lie. The message, then its image, must be within the limits of
-    :mod:`schemas.episode_model` (from their declared sizes, before any byte is decoded)."""
-    if len(data) > MAX_IMAGE_MESSAGE_BYTES:
-        raise ValueError(
-            f"an image message of {len(data)} bytes (at most {MAX_IMAGE_MESSAGE_BYTES})"
-        )
-    fmt, start, stop = _compressed_image(data)
-    if stop - start > MAX_IMAGE_BYTES:
-        raise ValueError(f"an image of {stop - start} bytes (at most {MAX_IMAGE_BYTES})")
-    pixels = data[start:stop]
-    hw = jpeg_size(pixels)
-    return _Image(fmt, pixels, hw), _ImageAt(chunk, offset + start, offset + stop, fmt, hw)
 
 
 #: Most threads that read the items of a batch in the main process when ``decode_threads`` is
@@ -923,221 +727,73 @@ class EpisodeDataset(Dataset):
         return list(self.views)
 
     def _file_index(self, fh: Any, path: str) -> _FileIndex:
-        """The summary facts of one file, parsed once per process and file version."""
+        """The summary of one file, parsed once per process and file version."""
         st = os.fstat(fh.fileno())
         ident = (st.st_size, st.st_mtime_ns, st.st_ino)
         hit = self._indexes.get(path)
         if hit is not None and hit.ident == ident:
             return hit
-        summary = read_summary(fh)  # metadata keys and format version checked
-        if not summary.chunks:
-            raise ValueError("the file has no chunk index")
-        # Only the chunks this dataset reads: with static frames, those holding t = 0.
-        stream = self.frames == "stream"
-        chunks = [c for c in summary.chunks if stream or c.message_start_time == 0]
-        index = _FileIndex(ident, summary.metadata, summary.channels, chunks)
+        index = _FileIndex(ident, read_summary(fh))  # metadata keys and format version checked
         _remember(self._indexes, path, index)
         return index
 
-    def _messages(
-        self, fh: Any, index: _FileIndex, topics: Sequence[str], *, static: bool
-    ) -> Iterator[tuple[str, int, memoryview, int, int]]:
-        """``(topic, log_time, data, chunk, offset)`` of ``topics`` at log time 0 (``static``)
-        or after it: ``data`` lies at ``offset`` in the records of chunk ``chunk`` (its position
-        in ``index.chunks``).
-
-        Only chunks whose index lists one of the channels in that time range are read; each
-        is decompressed and CRC-checked once, and its message index gives the offsets of the
-        wanted messages, so no other record of the chunk is parsed.
-        """
-        ids = {index.channels[t]: t for t in topics if t in index.channels}
-        for position, ci in enumerate(index.chunks):
-            if static and ci.message_start_time > 0:
-                continue
-            if not static and ci.message_end_time < 1:
-                continue
-            offsets = {c: o for c, o in ci.message_index_offsets.items() if c in ids}
-            if not offsets:
-                continue
-            fh.seek(ci.chunk_start_offset)
-            blob = fh.read(ci.chunk_length + ci.message_index_length)
-            if len(blob) != ci.chunk_length + ci.message_index_length:
-                raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = chunk_records(blob, ci)
-            for cid, offset in offsets.items():
-                at_index = offset - ci.chunk_start_offset
-                for log_time, at in message_index(blob, at_index, cid, len(records)):
-                    if (log_time == 0) != static:
-                        continue
-                    channel, stored_time, data = message_at(records, at)
-                    if channel != cid or stored_time != log_time:
-                        raise ValueError(f"message index of {ids[cid]} points at another record")
-                    yield ids[cid], log_time, data, position, at + MESSAGE_HEAD_SIZE
-
-    def _images_at(
-        self, fh: Any, index: _FileIndex, images: Sequence[tuple[str, _ImageAt]]
-    ) -> dict[str, _Image]:
-        """The images at known places: each chunk holding one is read, decompressed and
-        CRC-checked once; no record is parsed."""
-        out: dict[str, _Image] = {}
-        for position in sorted({at.chunk for _, at in images}):
-            ci = index.chunks[position]
-            fh.seek(ci.chunk_start_offset)
-            blob = fh.read(ci.chunk_length)
-            if len(blob) != ci.chunk_length:
-                raise EOFError(f"chunk at {ci.chunk_start_offset} is truncated")
-            records = chunk_records(blob, ci)
-            for topic, at in images:
-                if at.chunk == position:
-                    if at.stop > len(records):
-                        raise ValueError(f"{topic} lies outside its chunk")
-                    out[topic] = _Image(at.format, records[at.start : at.stop], at.jpeg_hw)
-        return out
-
-    def _head(self, fh: Any, path: str, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
+    def _head(self, fh: Any, path: str, index: _FileIndex) -> tuple[_Head, dict[str, ImageBytes]]:
         """The file's parsed t = 0 messages (cached per process and file version), and the
         t = 0 images of all cameras when they had to be read for it (empty on a cache hit)."""
         head = self._heads.get(path)
         if head is not None and head.ident == index.ident:
             return head, {}
-        head, static = self._parse_head(fh, path, index)
+        episode_head, static = read_head(fh, index.summary)
+        check_place(index.summary.metadata, path, self.split)
+        head = self._dataset_head(index.ident, episode_head)
         _remember(self._heads, path, head)
         return head, static
 
-    def _parse_head(self, fh: Any, path: str, index: _FileIndex) -> tuple[_Head, dict[str, _Image]]:
-        meta = index.meta
-        topics = index.channels
-        static_topics = [t for t in _STATIC_TOPICS if t in topics]
-        if len(static_topics) != len(_STATIC_TOPICS):
-            missing = sorted(set(_STATIC_TOPICS) - set(topics))
-            raise ValueError(f"missing topics {missing}")
-        calib_topics = sorted(t for t in topics if t.endswith("/calibration"))
-        image_topics = sorted(t for t in topics if t.endswith("/image"))
-
-        msgs: dict[str, Any] = {}
-        calibs: dict[str, CameraCalibration] = {}
-        static: dict[str, _Image] = {}
-        located: dict[str, _ImageAt] = {}
-        wanted = [*static_topics, *calib_topics, *image_topics]
-        for topic, _, data, chunk, offset in self._messages(fh, index, wanted, static=True):
-            if topic == TOPIC_TASK:
-                msgs[topic] = pb.Task.FromString(data)
-            elif topic == TOPIC_MAP:
-                msgs[topic] = pb.Layout.FromString(data)
-            elif topic == TOPIC_TF_STATIC:
-                msgs[topic] = FrameTransforms.FromString(data)
-            elif topic == TOPIC_TRAJECTORY:
-                msgs[topic] = PosesInFrame.FromString(data)
-            elif topic.endswith("/calibration"):
-                calibs[topic] = CameraCalibration.FromString(data)
-            else:
-                static[topic], located[topic] = _image_in(data, chunk, offset)
-        for topic in static_topics:
-            if topic not in msgs:
-                raise ValueError(f"no message on {topic} at t=0")
-        task: pb.Task = msgs[TOPIC_TASK]
-        layout: pb.Layout = msgs[TOPIC_MAP]
-        tf_static: FrameTransforms = msgs[TOPIC_TF_STATIC]
-        horizon = int(meta["horizon"])
-        # The metadata record has no CRC of its own (the summary's covers only its place):
-        # every value an item carries is checked against a CRC-checked message or the file's
-        # place in the corpus.
-        if (task.horizon, task.formula, task.subset, task.template_id, task.dt) != (
-            horizon,
-            meta["formula"],
-            meta["subset"],
-            meta["template_id"],
-            float(meta["dt"]),
-        ):
-            raise ValueError("/task disagrees with the metadata record")
-        if (layout.layout_id, layout.family) != (meta["layout_id"], meta["layout_family"]):
-            raise ValueError("/map disagrees with the metadata record")
-        if meta["split"] != self.split or meta["episode_id"] != Path(path).stem:
-            raise ValueError(
-                f"the metadata record names episode {meta['episode_id']!r} of split "
-                f"{meta['split']!r}, the file is {self.split}/{Path(path).name}"
-            )
-
-        names = [tf.child_frame_id for tf in tf_static.transforms]
-        cameras = self._select_cameras(names)
-        by_name = {tf.child_frame_id: tf for tf in tf_static.transforms}
-        V = len(cameras)
-        K = np.zeros((V, 3, 3))
-        pose = np.zeros((V, 4, 4))
-        sizes = []
-        for v, name in enumerate(cameras):
-            calib = calibs.get(camera_calibration_topic(name))
-            if calib is None or len(calib.K) != 9:
-                raise ValueError(f"camera {name} has no calibration")
-            K[v] = np.asarray(calib.K).reshape(3, 3)
-            if not (0 < calib.height <= MAX_IMAGE_SIDE and 0 < calib.width <= MAX_IMAGE_SIDE):
-                raise ValueError(
-                    f"camera {name} has images of {calib.width}x{calib.height} (each side "
-                    f"1..{MAX_IMAGE_SIDE})"
-                )
-            sizes.append((int(calib.height), int(calib.width)))
-            tf = by_name[name]
-            r = tf.rotation
-            pose[v, :3, :3] = rotation_from_quaternion((r.x, r.y, r.z, r.w))
-            pose[v, :3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
-            pose[v, 3, 3] = 1.0
-
-        traj: PosesInFrame = msgs[TOPIC_TRAJECTORY]
-        if len(traj.poses) != horizon + 1:
-            raise ValueError(f"{TOPIC_TRAJECTORY} has {len(traj.poses)} poses, need {horizon + 1}")
+    def _dataset_head(self, ident: tuple[int, int, int], eh: EpisodeHead) -> _Head:
+        """What items of this dataset take from a file's head: the selected cameras' arrays
+        (``K`` at the items' size) and the fields no option changes."""
+        cameras = self._select_cameras(list(eh.cameras))
+        rows = [eh.cameras.index(name) for name in cameras]
+        K = eh.K[rows]
+        pose = eh.world_from_camera[rows]
+        sizes = [eh.sizes[r] for r in rows]
+        traj = eh.trajectory
         q = np.array(
             [(p.position.x, p.position.y, p.orientation.z, p.orientation.w) for p in traj.poses]
         )
         poses = np.stack([q[:, 0], q[:, 1], _yaw(q[:, 2], q[:, 3])], axis=-1)
-        for arr in (K, pose, poses):
-            arr.setflags(write=False)  # shared by every item of this file
-        arrays, values = _item_fields(task, layout, pose, poses)
+        poses.setflags(write=False)  # shared by every item of this file
+        arrays, values = _item_fields(eh.task, eh.layout, pose, poses)
         if self.image_size is not None:  # the intrinsics of the resized views, once per file
             K_item = _scaled_intrinsics(K, sizes, self.image_size).astype(np.float32)
         else:
             K_item = K.astype(np.float32)
         K_item.setflags(write=False)
-        arrays = {"K": K_item, **arrays}
-        head = _Head(
-            ident=index.ident,
-            task=task,
-            layout=layout,
+        return _Head(
+            ident=ident,
+            task=eh.task,
             cameras=tuple(cameras),
             sizes=tuple(sizes),
-            K=K,
-            world_from_camera=pose,
             poses=poses,
-            arrays=arrays,
+            arrays={"K": K_item, **arrays},
             values=values,
-            images=located,
+            images=eh.images,
         )
-        return head, static
 
     def _read_open(self, fh: Any, path: str, *, images: bool) -> _Raw:
         index = self._file_index(fh, path)
-        meta = index.meta
+        meta = index.summary.metadata
         head, static = self._head(fh, path, index)
         cameras = head.cameras
-        static_sel: dict[str, _Image] = {}
-        stream: dict[int, dict[str, _Image]] = {}
+        static_sel: dict[str, ImageBytes] = {}
+        stream: dict[int, dict[str, ImageBytes]] = {}
         if images and head.images:  # a geometry-only episode has no image to read
             if not static:  # the head came from the cache: read (and check) the image chunk
-                topics = [camera_image_topic(n) for n in cameras]
-                located = [(t, head.images[t]) for t in topics if t in head.images]
-                static = self._images_at(fh, index, located)
-            for name in cameras:
-                img = static.get(camera_image_topic(name))
-                if img is None:
-                    raise ValueError(f"camera {name} has no image at t=0")
-                static_sel[name] = img
+                static = read_images(fh, {n: head.images[n] for n in cameras})
+            static_sel = {name: static[name] for name in cameras}
             if self.frames == "stream":
-                dt_ns = float(meta["dt"]) * 1e9
-                sel_topics = {camera_image_topic(n): n for n in cameras}
-                for topic, log_time, data, chunk, offset in self._messages(
-                    fh, index, list(sel_topics), static=False
-                ):
-                    t = round(log_time / dt_ns)
-                    stream.setdefault(t, {})[sel_topics[topic]] = _image_in(data, chunk, offset)[0]
+                for t, name, image in stream_images(fh, index.summary, cameras):
+                    stream.setdefault(t, {})[name] = image
         return _Raw(meta=meta, head=head, static=static_sel, stream=stream)
 
     # ------------------------------------------------------------------ decoding
@@ -1151,7 +807,7 @@ class EpisodeDataset(Dataset):
 
     def _decode_views(
         self,
-        images: Sequence[_Image],
+        images: Sequence[ImageBytes],
         sizes: Sequence[tuple[int, int]],
         pool: ThreadPoolExecutor | None = None,
         decoding: list[Future[None]] | None = None,
@@ -1187,7 +843,7 @@ class EpisodeDataset(Dataset):
 
     def _decode_view(
         self,
-        img: _Image,
+        img: ImageBytes,
         v: int,
         stored: tuple[int, int] | None,
         factor: int,
@@ -1196,7 +852,7 @@ class EpisodeDataset(Dataset):
     ) -> None:
         """Decode view ``v`` (stored at ``size``, decoded at ``1/factor`` scale) into ``out``,
         resized to it: ``[H, W, 3]`` when channels-last, else ``[3, H, W]``."""
-        cv2 = _cv2()
+        cv2 = opencv()
         h, w = size
         H, W = out.shape[:2] if self.channels_last else out.shape[1:]
         decoded = (-(-h // factor), -(-w // factor))

@@ -35,6 +35,7 @@ from schemas.episode_model import (
     MAX_FILE_IMAGE_BYTES,
     MAX_IMAGE_BYTES,
     MAX_IMAGE_MESSAGE_BYTES,
+    MAX_IMAGE_SIDE,
     METADATA_KEYS,
     METADATA_NAME,
     READ_FORMAT_VERSIONS,
@@ -94,6 +95,64 @@ def _checked_metadata(records: list[dict[str, str]]) -> dict[str, str]:
             f"(this reader reads {', '.join(map(str, READ_FORMAT_VERSIONS))})"
         )
     return meta
+
+
+def check_metadata_values(meta: dict[str, str], task: pb.Task, layout: pb.Layout) -> None:
+    """Check the values of the ``episode`` metadata record against the ``/task`` and ``/map``
+    messages: horizon, time step, formula, subset and template of the task, id and family of
+    the layout (what every reader of this module checks).
+
+    The record has no CRC of its own (the summary's covers only its place), so every value a
+    reader passes on is checked against a CRC-checked message. Raises ``ValueError`` for a
+    disagreement (or a value that does not parse).
+    """
+    if (task.horizon, task.dt, task.formula, task.subset, task.template_id) != (
+        int(meta["horizon"]),
+        float(meta["dt"]),
+        meta["formula"],
+        meta["subset"],
+        meta["template_id"],
+    ):
+        raise ValueError("/task disagrees with the metadata record")
+    if (layout.layout_id, layout.family) != (meta["layout_id"], meta["layout_family"]):
+        raise ValueError("/map disagrees with the metadata record")
+
+
+def camera_pose(tf: FrameTransform) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """The ``world_from_camera`` matrix (4x4 float64) and the rotation quaternion ``(x, y, z,
+    w)`` of a camera's ``/tf_static`` transform, which must have the world frame as parent.
+    Raises ``ValueError`` for another parent or a zero or non-finite quaternion."""
+    if tf.parent_frame_id != WORLD_FRAME:
+        raise ValueError(f"/tf_static: camera {tf.child_frame_id} is not a child of {WORLD_FRAME}")
+    r, t = tf.rotation, tf.translation
+    q = (r.x, r.y, r.z, r.w)
+    pose = np.eye(4)
+    pose[:3, :3] = rotation_from_quaternion(q)
+    pose[:3, 3] = (t.x, t.y, t.z)
+    return pose, q
+
+
+def camera_intrinsics(name: str, calib: CameraCalibration) -> tuple[np.ndarray, tuple[int, int]]:
+    """The intrinsics ``K`` (3x3 float64) and image ``(height, width)`` of camera ``name``'s
+    calibration message; each side must be within 1..:data:`MAX_IMAGE_SIDE`.
+    Raises ``ValueError`` for a ``K`` of other than 9 values or a side out of range."""
+    if len(calib.K) != 9:
+        raise ValueError(f"camera {name} has no calibration")
+    if not (0 < calib.height <= MAX_IMAGE_SIDE and 0 < calib.width <= MAX_IMAGE_SIDE):
+        raise ValueError(
+            f"camera {name} has images of {calib.width}x{calib.height} (each side "
+            f"1..{MAX_IMAGE_SIDE})"
+        )
+    return np.array(calib.K, dtype=np.float64).reshape(3, 3), (int(calib.height), int(calib.width))
+
+
+def time_step(log_time: int, dt: float, camera: str) -> int:
+    """The time step of an image of ``camera`` at ``log_time`` (nanoseconds), which must be
+    exactly a step's log time; raises ``ValueError`` for one between steps."""
+    t = round(log_time / (dt * _NS))
+    if log_time_ns(t, dt) != log_time:
+        raise ValueError(f"image of {camera} at log time {log_time} is not on a time step")
+    return t
 
 
 def read_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
@@ -275,27 +334,22 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
     tf_static: FrameTransforms = msgs.once(TOPIC_TF_STATIC)  # type: ignore[assignment]
     cert_msg: pb.Certificate = msgs.once(TOPIC_CERTIFICATE)  # type: ignore[assignment]
     horizon, dt = int(meta["horizon"]), float(meta["dt"])
-    if (task.horizon, task.dt, task.formula) != (horizon, dt, meta["formula"]):
-        raise ValueError("/task disagrees with the metadata record")
+    check_metadata_values(meta, task, layout)
 
     cameras: list[Camera] = []
     images: dict[str, EncodedImage] = {}
     frames: list[StreamFrame] = []
     for tf in tf_static.transforms:
         name = tf.child_frame_id
-        if tf.parent_frame_id != WORLD_FRAME:
-            raise ValueError(f"/tf_static: camera {name} is not a child of {WORLD_FRAME}")
+        pose, q = camera_pose(tf)
         calib: CameraCalibration = msgs.once(camera_calibration_topic(name))  # type: ignore[assignment]
-        q = (tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w)
-        pose = np.eye(4)
-        pose[:3, :3] = rotation_from_quaternion(q)
-        pose[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
+        K, (height, width) = camera_intrinsics(name, calib)
         cameras.append(
             Camera(
                 name=name,
-                width=calib.width,
-                height=calib.height,
-                K=np.array(calib.K, dtype=np.float64).reshape(3, 3),
+                width=width,
+                height=height,
+                K=K,
                 world_from_camera=pose,
                 rotation_xyzw=q,
             )
@@ -306,11 +360,7 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
                     raise ValueError(f"camera {name} has more than one image at t=0")
                 images[name] = EncodedImage(data=img.data, format=img.format)  # type: ignore[attr-defined]
             elif stream:
-                t = round(log_time / (dt * _NS))
-                if log_time_ns(t, dt) != log_time:
-                    raise ValueError(
-                        f"image of {name} at log time {log_time} is not on a time step"
-                    )
+                t = time_step(log_time, dt, name)
                 frames.append(StreamFrame(t=t, camera=name, data=img.data, format=img.format))  # type: ignore[attr-defined]
     known = {c.name for c in cameras}
     for topic in msgs.by_topic:

@@ -423,6 +423,22 @@ def test_loader_takes_a_sampler_and_a_collate_fn_of_the_callers(corpus: Path, wo
         make_loader(ds, batch_size=2, sampler=picked, shuffle=True)
 
 
+def test_a_workers_corrupt_episode_reaches_the_caller_as_its_own_type(
+    corrupt_corpus: Path,
+) -> None:
+    from schemas.cli import one_line
+
+    ds = EpisodeDataset(corrupt_corpus, "train", views=1, image_size=(24, 36))
+    loader = make_loader(ds, batch_size=2, num_workers=1, sampler=[0, 2])
+    with pytest.raises(CorruptEpisodeError) as caught:
+        list(loader)
+    err = caught.value
+    assert "DataLoader worker process" in str(err)  # the worker's traceback is kept
+    assert err.path == str(corrupt_corpus / "train" / "train_000002.mcap")
+    assert "CRC" in err.reason
+    assert one_line(err) == f"{err.path}: {err.reason}"
+
+
 # ----------------------------------------------------------------------------- cache
 
 
@@ -762,12 +778,12 @@ def test_a_padded_stream_frame_is_an_episode_error_and_skipped(
 
 
 def test_an_image_over_the_limit_in_its_message_is_refused() -> None:
-    from loaders.dataset import _image_in
     from schemas.episode import MAX_IMAGE_BYTES, MAX_IMAGE_MESSAGE_BYTES
+    from schemas.episode_head import image_in
 
     too_long = memoryview(bytes(MAX_IMAGE_MESSAGE_BYTES + 1))
     with pytest.raises(ValueError, match="an image message of"):
-        _image_in(too_long, 0, 0)
+        image_in(too_long, None, 0)  # type: ignore[arg-type]
     size = MAX_IMAGE_BYTES + 1  # field 2 (data), length-delimited
     varint = bytearray()
     while True:
@@ -777,4 +793,4 @@ def test_an_image_over_the_limit_in_its_message_is_refused() -> None:
             break
     message = memoryview(b"\x12" + bytes(varint) + bytes(MAX_IMAGE_BYTES + 1))
     with pytest.raises(ValueError, match="an image of"):
-        _image_in(message, 0, 0)
+        image_in(message, None, 0)  # type: ignore[arg-type]
