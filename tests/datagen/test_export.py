@@ -325,7 +325,7 @@ def test_a_row_holds_each_field_of_the_episode_model_that_names_a_column():
     row = episode_row(ep)
     assert list(row) == [c.name for c in columns_for(sorted(ep.images))]
     fields = {f.name for f in dataclasses.fields(Episode)}
-    named = [c.name for c in COLUMNS if c.name in fields and not c.shape]
+    named = [c.name for c in COLUMNS if c.name in fields and not c.shape and not c.members]
     # The metadata record's values are columns (all but the format version and frame stride).
     assert set(METADATA_KEYS) - {"format_version", "frame_stride"} <= set(named)
     for name in named:
