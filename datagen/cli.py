@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from datagen.extras import GEN_MODULES, VERIFY_MODULES, require_extra
 from schemas.cli import EXIT_ERROR, ArgumentParser, add_quiet_argument, run_command
 from schemas.errors import WarehouseSTLError
 
@@ -60,6 +61,7 @@ def run_layout(args: argparse.Namespace) -> int:
     """Write a layout's preview PNG (and GLB)."""
     from dataclasses import replace
 
+    require_extra("gen", GEN_MODULES, "generating a layout")
     from datagen.assets import export_glb
     from datagen.cameras import CameraRigConfig
     from datagen.layouts import LayoutConfig, generate_layout
@@ -159,6 +161,8 @@ def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
 
 def run_build(args: argparse.Namespace) -> int:
     """Build the requested splits; exit 1 when an episode failed."""
+    needed = GEN_MODULES if args.render else tuple(m for m in GEN_MODULES if m != "pybullet")
+    require_extra("gen", needed, "building a corpus")
     from datagen.build import BuildConfig, Executor, build
     from schemas.splits import SPLIT_NAMES
 
@@ -205,6 +209,12 @@ def add_verify_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="first delete the files the manifest does not list (temporary files of an "
         "interrupted write, stale shards, copies, odd names), then verify",
     )
+    p.add_argument(
+        "--files-only",
+        action="store_true",
+        help="check the files against the manifest only (sizes, SHA-256, nothing missing or "
+        "unlisted, the export's shards), decoding no episode; needs no [gen] extra",
+    )
     add_quiet_argument(p)
     p.set_defaults(run=run_verify)
     return p
@@ -214,7 +224,17 @@ def run_verify(args: argparse.Namespace) -> int:
     """Print the verification report; exit 1 when the corpus has a problem."""
     from datagen.verify import verify_corpus
 
-    report = verify_corpus(args.dir, workers=args.workers, progress=not args.quiet, fix=args.fix)
+    if not args.files_only:
+        require_extra(
+            "gen", VERIFY_MODULES, "checking the episodes", "check the files only: --files-only"
+        )
+    report = verify_corpus(
+        args.dir,
+        workers=args.workers,
+        progress=not args.quiet,
+        fix=args.fix,
+        files_only=args.files_only,
+    )
     print(report.format())
     return 0 if report.ok else 1
 

@@ -112,9 +112,16 @@ def check_corpus_files(root: str | os.PathLike[str], *, hashes: bool = True) -> 
 
 def _checked_manifest(root: Path, verify: bool, deep: bool) -> Manifest:
     if verify and deep:
+        from datagen.extras import VERIFY_MODULES, require_extra
         from datagen.verify import verify_corpus
 
         load_manifest(root)  # a missing or unsafe manifest is reported as such
+        require_extra(
+            "gen",
+            VERIFY_MODULES,
+            "checking the episodes before publishing",
+            "check the files only: --files-only",
+        )
         problems = verify_corpus(root, workers=os.cpu_count() or 1).problems
     else:
         problems = check_corpus_files(root, hashes=verify)

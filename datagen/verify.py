@@ -530,7 +530,12 @@ def _split_rules(
 
 
 def verify_corpus(
-    root: str | Path, *, workers: int = 1, progress: bool = False, fix: bool = False
+    root: str | Path,
+    *,
+    workers: int = 1,
+    progress: bool = False,
+    fix: bool = False,
+    files_only: bool = False,
 ) -> VerifyReport:
     """Verify a corpus folder; the report lists every problem found.
 
@@ -538,7 +543,9 @@ def verify_corpus(
     build, export or publish writes into it, verify refuses instead of checking a folder in
     the middle of a change. With ``fix``, the files the manifest does not list (temporary
     files, stale shards, copies, odd names) are deleted first (:func:`remove_unlisted`) and
-    listed in :attr:`VerifyReport.removed`.
+    listed in :attr:`VerifyReport.removed`. With ``files_only``, only the files are checked
+    against the manifest (and the Parquet export against its listing): no episode is decoded,
+    which needs none of the generator's dependencies.
 
     Raises ``FileNotFoundError`` when ``root`` is not a folder (there is no corpus to report on).
     """
@@ -547,15 +554,21 @@ def verify_corpus(
         raise FileNotFoundError(f"no corpus folder at {root}")
     removed = remove_unlisted(root) if fix and (root / MANIFEST_NAME).is_file() else []
     with folder_lock(root, "datagen verify", shared=True):
-        report = _verify_locked(root, workers, progress)
+        report = _verify_locked(root, workers, progress, files_only)
     report.removed = removed
     return report
 
 
-def _verify_locked(root: Path, workers: int, progress: bool) -> VerifyReport:
+def _verify_locked(root: Path, workers: int, progress: bool, files_only: bool) -> VerifyReport:
     report = VerifyReport(root=root)
     file_problems, episodes, report.files_checked = _files_problems(root, workers, report.notes)
     report.problems.extend(file_problems)
+    if files_only:
+        report.notes.append(
+            f"files only: {len(episodes)} episode(s) not decoded, certificates and split rules "
+            "not checked (datagen verify without --files-only does)"
+        )
+        return report
     results = _map(_check_one, [(str(root), p) for p in episodes], workers)
     if progress:
         try:
