@@ -59,7 +59,14 @@ from schemas.manifest import (
     sha256_file,
 )
 
+#: Where the v1 corpus is to be published on the Hugging Face Hub; nothing is there yet.
 DEFAULT_SOURCE = "hf://datasets/warehouse-stl/warehouse-stl-v1"
+#: Said when the default source cannot be read: what it is, and how to name another.
+DEFAULT_SOURCE_HINT = (
+    f"the corpus is not published at the default source {DEFAULT_SOURCE} yet: name a source, "
+    "e.g. datagen download FOLDER (a published folder, an http(s):// or s3:// URL, or "
+    "hf://datasets/ORG/NAME)"
+)
 HF_DEFAULT_ENDPOINT = "https://huggingface.co"
 PART_SUFFIX = ".part"
 MAX_MANIFEST_BYTES = 64 << 20  # a manifest larger than this is refused unread
@@ -809,8 +816,13 @@ def download(
     pace = _Pace(float(stall_timeout_s), float(min_rate), float(rate_window_s))
     started = time.monotonic()
     target = Path(to).expanduser()
-    src = _open_source(source, pace)
-    manifest = _read_remote_manifest(src, retries, backoff_s)
+    try:
+        src = _open_source(source, pace)
+        manifest = _read_remote_manifest(src, retries, backoff_s)
+    except DownloadError as exc:
+        if source != DEFAULT_SOURCE:
+            raise
+        raise DownloadError(f"{exc}; {DEFAULT_SOURCE_HINT}", exc.failures, exc.report) from None
     if splits is not None:  # the unknown splits a user asked for, before anything is made
         manifest.select([splits] if isinstance(splits, str) else list(splits))
         if models and not manifest.models:
@@ -1030,6 +1042,7 @@ def run_download(args: argparse.Namespace) -> int:
 
 __all__ = [
     "DEFAULT_SOURCE",
+    "DEFAULT_SOURCE_HINT",
     "HF_DEFAULT_ENDPOINT",
     "MIN_RATE",
     "PART_SUFFIX",

@@ -5,6 +5,7 @@ the generator says so in one line."""
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,7 @@ import pytest
 
 from datagen.extras import GEN_MODULES
 from schemas.manifest import FileEntry, Manifest, save_manifest
+from schemas.transfer import DEFAULT_SOURCE
 
 # Imports of these fail in the child, as if only `warehouse-stl[hub]` were installed.
 ABSENT = ("pybullet", "trimesh", "ompl", "cv2", "torch", "PIL", "pyarrow", "rerun")
@@ -123,3 +125,15 @@ def test_verify_and_publish_files_only_need_no_generator_extras(tmp_path: Path) 
     done = _datagen(["publish", str(source), "--to", str(copy), "--files-only"], ABSENT)
     assert done.returncode == 2 and "val/val_000002.mcap" in done.stderr, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("source", [None, "hf://datasets/org/other"], ids=["default", "named"])
+def test_the_default_source_says_it_is_not_published_yet(tmp_path: Path, source: str | None):
+    env = os.environ | {"HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf")}
+    argv = ["download", *([source] if source else []), "--to", str(tmp_path / "d"), "--quiet"]
+    child = VERB.format(absent=(), argv=argv)
+    done = subprocess.run([sys.executable, "-c", child], capture_output=True, text=True, env=env)
+    assert done.returncode == 2 and len(done.stderr.splitlines()) == 1, done.stderr
+    hint = f"the corpus is not published at the default source {DEFAULT_SOURCE} yet"
+    assert (hint in done.stderr) == (source is None)
+    assert ("name a source, e.g. datagen download FOLDER" in done.stderr) == (source is None)
