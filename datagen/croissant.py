@@ -32,16 +32,25 @@ from datagen.parquet_columns import (
 )
 from schemas import __version__
 from schemas.errors import WarehouseSTLError
-from schemas.manifest import MANIFEST_FORMAT_VERSION, FileEntry, Manifest, write_atomic
+from schemas.manifest import FileEntry, Manifest, write_atomic
 from schemas.splits import SPLIT_NAMES, SPLITS
 
 CROISSANT_NAME = "croissant.json"
 CONFORMS_TO = "http://mlcommons.org/croissant/1.1"
-#: Where the published corpus lives (the default source of ``datagen download``).
+#: Where the v1 corpus is to be published (the default source of ``datagen download``);
+#: nothing is published there yet.
 HUB_URL = "https://huggingface.co/datasets/warehouse-stl/warehouse-stl-v1"
 LICENSE_URL = "https://creativecommons.org/licenses/by/4.0/"
-#: Release date of this version of the corpus and toolchain.
-DATE_RELEASED = "2026-12-17"
+#: The corpus built so far: v1, by generator 0.3.0 (corpus format 3), built and verified on
+#: this date, published to a folder and to a test S3 bucket, not to the Hub.
+V1_GENERATOR = "0.3.0"
+V1_FORMAT = 3
+V1_BUILT = "2026-12-17"
+#: Where the corpus and the toolchain stand, as the citation says it.
+RELEASE_STATUS = (
+    f"Not yet published: the v1 corpus (generator {V1_GENERATOR}, corpus format {V1_FORMAT}) was "
+    f"built and verified on {V1_BUILT}; the URL is where it will be published"
+)
 PARQUET = "application/x-parquet"
 TITLE = (
     "WarehouseSTL: a procedurally generated corpus for end-to-end planning from multi-view "
@@ -59,11 +68,10 @@ def bibtex(version: str = __version__) -> str:
         "@misc{warehousestl,\n"
         f"  title   = {{{TITLE}}},\n"
         "  author  = {{WarehouseSTL developers}},\n"
-        f"  year    = {{{DATE_RELEASED[:4]}}},\n"
+        f"  year    = {{{V1_BUILT[:4]}}},\n"
         f"  version = {{{version}}},\n"
         f"  url     = {{{HUB_URL}}},\n"
-        f"  note    = {{Version {version} (corpus format {MANIFEST_FORMAT_VERSION}), released "
-        f"{DATE_RELEASED}}}\n"
+        f"  note    = {{Version {version}. {RELEASE_STATUS}}}\n"
         "}"
     )
 
@@ -271,7 +279,9 @@ def croissant(manifest: Manifest, cameras: Sequence[str]) -> dict[str, Any]:
         "conformsTo": CONFORMS_TO,
         "citeAs": bibtex(version),
         "creator": {"@type": "sc:Organization", "name": "WarehouseSTL developers"},
-        "datePublished": DATE_RELEASED,
+        # Croissant recommends a publication date; until the corpus is published, the date
+        # the v1 corpus was built and verified (citeAs says it is not published yet).
+        "datePublished": V1_BUILT,
         "keywords": [
             "signal temporal logic",
             "motion planning",

@@ -1,15 +1,14 @@
-"""``CITATION.cff`` and the BibTeX entries of the README and the card say the same thing as
-the code: version, release date, URL."""
+"""``CITATION.cff``, ``pyproject.toml`` and the BibTeX entries of the README and the card say
+the same thing as the code: version, what was built and when, what is not published, URLs."""
 
 from __future__ import annotations
 
-import datetime
 import re
 from pathlib import Path
 
 import pytest
 
-from datagen.croissant import DATE_RELEASED, HUB_URL, TITLE, bibtex
+from datagen.croissant import HUB_URL, RELEASE_STATUS, TITLE, V1_BUILT, V1_GENERATOR, bibtex
 from schemas import __version__
 from schemas.transfer import DEFAULT_SOURCE, HF_DEFAULT_ENDPOINT
 
@@ -24,9 +23,15 @@ def test_citation_cff_parses_and_carries_the_package_version():
     project_version = re.search(r'^version = "([^"]+)"$', pyproject, re.M)
     assert cff["cff-version"] == "1.2.0"
     assert cff["version"] == __version__ == project_version.group(1)
-    assert cff["date-released"] == datetime.date.fromisoformat(DATE_RELEASED)
+    assert "date-released" not in cff  # nothing is released yet
+    assert "Nothing is published yet" in cff["message"]
+    assert f"generator {V1_GENERATOR}" in cff["message"] and V1_BUILT in cff["message"]
     assert cff["title"] == TITLE
-    assert cff["url"] == HUB_URL == cff["repository"]
+    assert cff["url"] == HUB_URL
+    table = pyproject.split("\n[project.urls]\n", 1)[1].split("\n\n", 1)[0]
+    urls = dict(re.findall(r'^(\w+) = "([^"]+)"$', table, re.M))
+    assert cff["repository-code"] == urls["Repository"] != HUB_URL
+    assert urls["Dataset"] == HUB_URL
     assert cff["authors"] == [{"name": "WarehouseSTL developers"}]
     assert set(cff["license"]) == {"CC-BY-4.0", "Apache-2.0"}
 
@@ -42,4 +47,5 @@ def test_readme_and_card_hold_the_bibtex_entry(doc):
     text = (ROOT / doc).read_text(encoding="utf-8")
     entry = bibtex()
     assert entry in text
-    assert f"version = {{{__version__}}}" in entry and HUB_URL in entry and DATE_RELEASED in entry
+    assert f"version = {{{__version__}}}" in entry and HUB_URL in entry and RELEASE_STATUS in entry
+    assert "released" not in entry.replace("not released", "")
