@@ -252,7 +252,7 @@ def fam_pairs(base: Path, work: Path, rng: np.random.Generator) -> Family:
 
     for i in range(2):  # two trainings into one --out
         out = work / f"pair-run{i}"
-        argv = smsp("train", "--data", str(base), "--out", str(out), "--max-steps", "2")
+        argv = smsp("train", str(base), "--out", str(out), "--max-steps", "2")
         argv += ["--batch-size", "2", "--quiet"]
         runs = pair(argv, argv, float(rng.uniform(0, 0.3)))
 
@@ -393,14 +393,14 @@ def _bomb(archive: zipfile.ZipFile, name: str, shape: tuple[int, ...], zeros: in
 def fam_bombs(base: Path, work: Path, rng: np.random.Generator) -> Family:
     fam = Family("memory bombs")
     honest_file = work / "honest.npz"
-    r = run(smsp("predict", "--data", str(base), "--out", str(honest_file), "--predictor",
-                 "expert", "--splits", "test", "--quiet"), work)  # fmt: skip
+    r = run(smsp("predict", str(base), "--out", str(honest_file), "--predictor",
+                 "expert", "--split", "test", "--quiet"), work)  # fmt: skip
     if r.rc != 0:
         fam.add("anything else", r, "could not write the honest predictions")
         return fam
 
     def score(path: Path) -> Run:
-        return run(smsp("eval", "--data", str(base), "--splits", "test", "--predictions",
+        return run(smsp("eval", str(base), "--split", "test", "--predictions",
                         str(path), "--out", str(work / "eval-out"), "--quiet"), work)  # fmt: skip
 
     honest = score(honest_file)
@@ -473,7 +473,7 @@ def fam_disk(base: Path, work: Path, rng: np.random.Generator) -> Family:
         fam.add("error" if is_error(r, space) else "anything else", r, f"export on {size}")
     for size in ("64k", "1m"):
         m = work / f"disk-train-{size}"
-        argv = smsp("train", "--data", str(base), "--out", str(m / "r"), "--max-steps", "2")
+        argv = smsp("train", str(base), "--out", str(m / "r"), "--max-steps", "2")
         r = on_tmpfs(size, m, [*argv, "--batch-size", "2", "--quiet"])
         fam.add("error" if is_error(r, space) else "anything else", r, f"train on {size}")
     return fam

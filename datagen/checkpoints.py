@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from schemas.cli import add_corpus_argument
 from schemas.errors import WarehouseSTLError
 from schemas.locks import folder_lock
 from schemas.manifest import (
@@ -316,7 +317,7 @@ def add_models_parser(subparsers: Any) -> argparse.ArgumentParser:
         "models",
         help="list a corpus's reference models, or ship checkpoints with it (models/NAME/best.pt)",
     )
-    p.add_argument("dir", type=Path, help="corpus folder (holds manifest.json)")
+    add_corpus_argument(p, dest="dir", type=Path)
     p.add_argument(
         "--add",
         action="append",

@@ -13,17 +13,18 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from schemas.cli import EXIT_ERROR, ArgumentParser, add_quiet_argument, run_command
+from schemas.cli import (
+    EXIT_ERROR,
+    ArgumentParser,
+    add_corpus_argument,
+    add_quiet_argument,
+    add_split_argument,
+    add_version_argument,
+    run_command,
+)
 from schemas.errors import WarehouseSTLError
 
 EXIT_USAGE = EXIT_ERROR
-
-
-class _Parser(ArgumentParser):
-    """An argument parser whose errors are one line on stderr and exit code 2."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 class CliError(WarehouseSTLError):
@@ -82,15 +83,9 @@ def run_layout(args: argparse.Namespace) -> int:
 def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``datagen build``."""
     from datagen.build import PRESETS
-    from schemas.splits import SPLIT_NAMES
 
     p = sub.add_parser("build", help="build (or resume) corpus splits")
-    p.add_argument(
-        "--split",
-        default="all",
-        choices=[*SPLIT_NAMES, "all"],
-        help="split to build",
-    )
+    add_split_argument(p, default="all", help="splits to build: a comma list, repeatable, or all")
     p.add_argument(
         "--preset",
         default="v1",
@@ -103,7 +98,7 @@ def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         default=None,
         help="episodes per requested split (overrides the preset)",
     )
-    p.add_argument("--out", default="corpus", help="corpus folder")
+    p.add_argument("--out", default="corpus", metavar="CORPUS", help="corpus folder to write")
     p.add_argument("--seed", type=int, default=0, help="build seed")
     p.add_argument(
         "--workers",
@@ -160,11 +155,10 @@ def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
 def run_build(args: argparse.Namespace) -> int:
     """Build the requested splits; exit 1 when an episode failed."""
     from datagen.build import BuildConfig, Executor, build
-    from schemas.splits import SPLIT_NAMES
 
     config = BuildConfig(
         out=Path(args.out),
-        splits=SPLIT_NAMES if args.split == "all" else (args.split,),
+        splits=tuple(args.splits),
         preset=args.preset,
         episodes=args.episodes,
         seed=args.seed,
@@ -197,7 +191,7 @@ def run_build(args: argparse.Namespace) -> int:
 def add_verify_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``datagen verify``."""
     p = sub.add_parser("verify", help="check a corpus: files, episodes, certificates, splits")
-    p.add_argument("dir", help="corpus folder")
+    add_corpus_argument(p, dest="dir")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes")
     p.add_argument(
         "--fix",
@@ -222,7 +216,7 @@ def run_verify(args: argparse.Namespace) -> int:
 def add_info_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``datagen info``."""
     p = sub.add_parser("info", help="counts, bytes, robustness and path statistics")
-    p.add_argument("dir", help="corpus folder")
+    add_corpus_argument(p, dest="dir")
     p.add_argument("--json", action="store_true", help="print JSON instead of tables")
     p.set_defaults(run=run_info)
     return p
@@ -264,7 +258,7 @@ def run_view(args: argparse.Namespace) -> int:
 def add_card_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``datagen card``."""
     p = sub.add_parser("card", help="fill the statistics section of the dataset card")
-    p.add_argument("dir", help="corpus folder")
+    add_corpus_argument(p, dest="dir")
     p.add_argument("--card", default="DATASET_CARD.md", help="card to update")
     p.add_argument("--recipe", default=None, help="the command that built the corpus")
     p.add_argument(
@@ -307,8 +301,9 @@ def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentPars
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``datagen`` parser with every verb registered."""
-    parser = _Parser(prog="datagen", description="WarehouseSTL corpus generator")
-    sub = parser.add_subparsers(dest="verb", required=True, parser_class=_Parser)
+    parser = ArgumentParser(prog="datagen", description="WarehouseSTL corpus generator")
+    add_version_argument(parser)
+    sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
     for add in verbs():
         add(sub)
     return parser

@@ -39,7 +39,7 @@ from datagen.parquet_columns import (
     shard_entries,
     shard_name,
 )
-from schemas.cli import add_quiet_argument
+from schemas.cli import add_corpus_argument, add_quiet_argument, add_split_argument
 from schemas.episode import Episode, read_episode
 from schemas.episode_names import is_episode_path
 from schemas.errors import WarehouseSTLError
@@ -517,10 +517,6 @@ def iter_shards(folder: str | os.PathLike[str]) -> Iterator[Path]:
 # -- command line --------------------------------------------------------------------------------
 
 
-def _split_list(text: str) -> list[str]:
-    return [s.strip() for s in text.split(",") if s.strip()]
-
-
 def run_export(args: argparse.Namespace) -> int:
     """Write the Parquet shards and ``croissant.json``, or only ``croissant.json``."""
     try:
@@ -537,7 +533,7 @@ def run_export(args: argparse.Namespace) -> int:
     report = export_parquet(
         args.dir,
         args.out,
-        splits=_split_list(args.splits) if args.splits else None,
+        splits=args.splits,
         shard_rows=args.shard_size,
         progress=not args.quiet,
     )
@@ -550,7 +546,7 @@ def add_export_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "export", help="export a corpus as Parquet shards (datasets, the Hub viewer) + Croissant"
     )
-    p.add_argument("dir", type=Path, help="corpus folder (holds manifest.json)")
+    add_corpus_argument(p, dest="dir", type=Path)
     p.add_argument(
         "--format",
         default="parquet",
@@ -559,9 +555,11 @@ def add_export_parser(subparsers: Any) -> argparse.ArgumentParser:
         "shards the manifest lists",
     )
     p.add_argument(
-        "--out", type=Path, default=None, help=f"folder of the shards (default: DIR/{DATA_DIR})"
+        "--out", type=Path, default=None, help=f"folder of the shards (default: CORPUS/{DATA_DIR})"
     )
-    p.add_argument("--splits", default=None, help="comma-separated splits (default: all)")
+    add_split_argument(
+        p, default="all", corpus="dir", help="splits to export: a comma list, repeatable, or all"
+    )
     p.add_argument(
         "--shard-size",
         type=int,

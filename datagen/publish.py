@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.hub import HF_CARD_NAME, HubPublishError, parse_hf_target, publish_to_hub
-from schemas.cli import add_quiet_argument
+from schemas.cli import add_corpus_argument, add_quiet_argument
 from schemas.errors import WarehouseSTLError
 from schemas.locks import LOCK_NAMES, folder_lock
 from schemas.manifest import (
@@ -499,7 +499,7 @@ def add_publish_parser(subparsers: Any) -> argparse.ArgumentParser:
     pub = subparsers.add_parser(
         "publish", help="publish a corpus to a folder, an fsspec URL or hf://datasets/ORG/NAME"
     )
-    pub.add_argument("dir", type=Path, help="corpus folder (holds manifest.json)")
+    add_corpus_argument(pub, dest="dir", type=Path)
     pub.add_argument("--to", required=True, help="target folder, URL or hf://datasets/ORG/NAME")
     pub.add_argument("--no-verify", action="store_true", help="check sizes only, not SHA-256")
     pub.add_argument(

@@ -4,17 +4,16 @@
 :func:`ensure_corpus` makes a folder hold the wanted splits, touching the network only when
 something is missing. From a shell::
 
-    python -m loaders.download [SOURCE] --split test ood1 --to data/warehouse-stl-v1
+    python -m loaders.download [SOURCE] --split test,ood1 --to data/warehouse-stl-v1
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from schemas.cli import HelpFormatter, run_command
+from schemas.cli import ArgumentParser, add_version_argument, run_command
 from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
 from schemas.transfer import (
     DEFAULT_SOURCE,
@@ -81,11 +80,10 @@ def _complete(root: Path, splits: Sequence[str], verify: bool) -> bool:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line: download SOURCE into a folder; one summary line, exit 2 on errors."""
-    parser = argparse.ArgumentParser(
-        prog="python -m loaders.download",
-        description="Download the WarehouseSTL corpus.",
-        formatter_class=HelpFormatter,
+    parser = ArgumentParser(
+        prog="python -m loaders.download", description="Download the WarehouseSTL corpus."
     )
+    add_version_argument(parser)
     add_download_arguments(parser)
     return run_command("download", run_download, parser.parse_args(argv))
 

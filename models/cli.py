@@ -15,23 +15,79 @@ from typing import Any
 from loaders.item_cache import DEFAULT_MAX_BYTES
 from models.config import DECODINGS, ENCODERS, PRESETS, get_config, parse_settings
 from models.smsp import MODEL_NAMES
-from schemas.cli import ArgumentParser, add_quiet_argument, run_command
+from schemas.cli import (
+    EXIT_ERROR,
+    ArgumentParser,
+    add_corpus_argument,
+    add_quiet_argument,
+    add_version_argument,
+    run_command,
+)
+
+
+def _preset_default(section: str, name: str) -> str:
+    """``(default: from --config: tiny X, paper Y)``: the value each preset gives a config
+    field that an option overrides (one value when the presets agree)."""
+
+    def text(value: object) -> str:
+        if isinstance(value, tuple):
+            return "x".join(map(str, value))
+        return str(value)
+
+    values = {
+        preset: text(getattr(getattr(make(), section), name)) for preset, make in PRESETS.items()
+    }
+    if len(set(values.values())) == 1:
+        return f"(default: {next(iter(values.values()))}, from --config)"
+    shown = ", ".join(f"{preset} {value}" for preset, value in values.items())
+    return f"(default: from --config: {shown})"
 
 
 def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``smsp train``."""
     p = subparsers.add_parser("train", help="train S-MSP or the baseline on a corpus")
     p.add_argument("--model", choices=MODEL_NAMES, default="smsp", help="S-MSP or the baseline")
-    p.add_argument("--data", required=True, help="corpus folder (with train/ and optional val/)")
+    add_corpus_argument(
+        p, dest="data", aliases=("--data",), help="corpus folder (with train/ and optional val/)"
+    )
     p.add_argument("--config", choices=sorted(PRESETS), default="tiny", help="preset")
     p.add_argument("--out", default=None, help="run folder (default: runs/<model>-<config>)")
-    p.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps")
-    p.add_argument("--epochs", type=int, default=None, help="epochs of the schedule")
-    p.add_argument("--batch-size", type=int, default=None, help="episodes per step per process")
-    p.add_argument("--lr", type=float, default=None, help="base learning rate")
-    p.add_argument("--seed", type=int, default=None, help="seed of init, shuffling, sampling")
+
+    def preset(section: str, name: str, help: str) -> str:
+        return f"{help} {_preset_default(section, name)}"
+
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help=preset("train", "max_steps", "stop after N optimiser steps (0: --epochs decide)"),
+    )
+    p.add_argument(
+        "--epochs", type=int, default=None, help=preset("train", "epochs", "epochs of the schedule")
+    )
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help=preset("train", "batch_size", "episodes per step per process"),
+    )
+    p.add_argument(
+        "--lr", type=float, default=None, help=preset("train", "lr", "base learning rate")
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help=preset("train", "seed", "seed of init, shuffling, sampling"),
+    )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--num-workers", type=int, default=None, help="DataLoader workers")
+    p.add_argument(
+        "--num-workers",
+        type=int,
+        default=None,
+        help=preset("train", "num_workers", "DataLoader workers"),
+    )
     p.add_argument(
         "--cache-items",
         action=argparse.BooleanOptionalAction,
@@ -47,22 +103,46 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="start over in a run folder that holds a run (its checkpoints and metrics go)",
     )
-    p.add_argument("--gamma", type=float, default=None, help="margin γ of the STL hinge")
-    p.add_argument("--stl-k", type=float, default=None, help="smooth robustness sharpness k")
-    p.add_argument("--image-size", type=_image_size, default=None, help="views resized to HxW")
+    p.add_argument(
+        "--gamma",
+        type=float,
+        default=None,
+        help=preset("loss", "gamma", "margin γ of the STL hinge"),
+    )
+    p.add_argument(
+        "--stl-k",
+        type=float,
+        default=None,
+        help=preset("loss", "stl_k", "smooth robustness sharpness k"),
+    )
+    p.add_argument(
+        "--image-size",
+        type=_image_size,
+        default=None,
+        metavar="HxW",
+        help=preset("model", "image_size", "views resized to HxW"),
+    )
     p.add_argument(
         "--encoder",
         choices=ENCODERS,
         default=None,
-        help="images (default), or geometry: obstacles and zones as tokens, a diagnostic bound",
+        help=preset(
+            "model",
+            "encoder",
+            "images, or geometry: obstacles and zones as tokens, a diagnostic bound",
+        ),
     )
     p.add_argument(
         "--decoding",
         choices=DECODINGS,
         default=None,
-        help="parallel (the tiny default: all steps at once from the start pose, 6 candidate "
-        "paths) or autoregressive (the paper's: each step fed the previous pose; one path of "
-        "bounded deltas unless --set says otherwise)",
+        help=preset(
+            "model",
+            "decoding",
+            "parallel (all steps at once from the start pose, 6 candidate paths) or "
+            "autoregressive (each step fed the previous pose; one path of bounded deltas "
+            "unless --set says otherwise)",
+        ),
     )
     p.add_argument(
         "--set",
@@ -152,6 +232,7 @@ def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
 def build_parser() -> argparse.ArgumentParser:
     """The ``smsp`` parser with every verb registered."""
     parser = ArgumentParser(prog="smsp", description="S-MSP planner tools")
+    add_version_argument(parser)
     sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
     for add in verbs():
         add(sub)
@@ -167,7 +248,10 @@ def _worker_error(exc: BaseException) -> bool:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``smsp`` console script."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_ERROR
     return run_command(f"smsp {args.verb}", args.run, args, user_errors=_worker_error)
 
 

@@ -45,7 +45,7 @@ from schemas.certify import (
     Certificate,
     certify_authors,
 )
-from schemas.cli import add_quiet_argument
+from schemas.cli import add_corpus_argument, add_quiet_argument, add_split_argument
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.json_limits import JsonDepthError, loads_bounded
@@ -671,18 +671,25 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         "eval", help="success rates per split and subset (the paper's Table I)"
     )
     p.add_argument("--checkpoint", default=None, help="checkpoint of the model predictor")
-    p.add_argument("--data", required=True, help="corpus folder (<data>/<split>/*.mcap)")
-    p.add_argument(
-        "--splits", default=",".join(EVAL_SPLITS), help="comma-separated splits to evaluate"
+    add_corpus_argument(
+        p, dest="data", aliases=("--data",), help="corpus folder (CORPUS/<split>/*.mcap)"
+    )
+    add_split_argument(
+        p,
+        default=",".join(EVAL_SPLITS),
+        corpus="data",
+        help="splits to evaluate: a comma list, repeatable, or all (the corpus's)",
     )
     p.add_argument("--tsp", action="store_true", help="also score TSP-repaired trajectories")
-    p.add_argument("--out", default=None, help="folder for results.md/.csv/.json")
+    p.add_argument(
+        "--out", default=None, help="folder for results.md/.csv/.json (default: print only)"
+    )
     p.add_argument(
         "--predictor",
         choices=PREDICTORS,
         default=None,
         help="what to score: a checkpoint (the default), the expert, standing still, or "
-        "retrieval of the nearest training expert (<data>/train)",
+        "retrieval of the nearest training expert (CORPUS/train)",
     )
     p.add_argument(
         "--predictions",
@@ -694,7 +701,9 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--name", default=None, help="method name in the tables (default: the predictor's)"
     )
-    p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
+    p.add_argument(
+        "--limit", type=int, default=None, help="first N episodes of each split (default: all)"
+    )
     p.add_argument("--device", default="cpu", help="model predictor device: cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
     p.add_argument("--seed", type=int, default=0, help="seed of the TSP samplers")
@@ -748,7 +757,7 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.out is not None:
         check_out_folder(args.out)
     predictor = _predictor(args)
-    splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+    splits = args.splits
     result = evaluate(
         predictor,
         args.data,

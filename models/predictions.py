@@ -11,7 +11,7 @@ A predictions file maps every evaluated episode to its predicted trajectory:
   T + 1 lists of 3 floats, the same poses).
 
 Values are float64 or float32 (widened to float64) and finite. The file must hold one entry
-for every episode evaluated (every episode of ``--splits``, or the first ``--limit`` of each)
+for every episode evaluated (every episode of ``--split``, or the first ``--limit`` of each)
 and none for an episode outside those splits; :class:`PredictionsError` names what is missing,
 extra, duplicated or malformed. :func:`write_predictions` writes either format and
 ``smsp predict`` writes the predictions of any built-in predictor, so that the round trip
@@ -43,7 +43,7 @@ from models.predictors import (
     make_predictor,
     split_episode_files,
 )
-from schemas.cli import add_quiet_argument
+from schemas.cli import add_corpus_argument, add_quiet_argument, add_split_argument
 from schemas.episode import CorruptEpisodeError, Episode, read_episode, read_metadata
 from schemas.manifest import write_atomic_with
 from schemas.splits import EVAL_SPLITS, split_spec
@@ -478,19 +478,26 @@ def add_predict_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "predict", help="write a predictor's trajectories as a predictions file for smsp eval"
     )
-    p.add_argument("--data", required=True, help="corpus folder (<data>/<split>/*.mcap)")
+    add_corpus_argument(
+        p, dest="data", aliases=("--data",), help="corpus folder (CORPUS/<split>/*.mcap)"
+    )
     p.add_argument("--out", required=True, help="predictions file to write (.npz or .parquet)")
     p.add_argument(
         "--predictor",
         choices=PREDICTORS,
         default="model",
-        help="a checkpoint, the expert, standing still, or retrieval (<data>/train)",
+        help="a checkpoint, the expert, standing still, or retrieval (CORPUS/train)",
     )
     p.add_argument("--checkpoint", default=None, help="checkpoint of the model predictor")
-    p.add_argument(
-        "--splits", default=",".join(EVAL_SPLITS), help="comma-separated splits to predict"
+    add_split_argument(
+        p,
+        default=",".join(EVAL_SPLITS),
+        corpus="data",
+        help="splits to predict: a comma list, repeatable, or all (the corpus's)",
     )
-    p.add_argument("--limit", type=int, default=None, help="first N episodes of each split")
+    p.add_argument(
+        "--limit", type=int, default=None, help="first N episodes of each split (default: all)"
+    )
     p.add_argument("--device", default="cpu", help="model predictor device: cpu, cuda, cuda:N")
     p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
     add_quiet_argument(p)
@@ -507,7 +514,7 @@ def run_predict(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise PredictionsError(f"--batch-size must be a positive integer, got {args.batch_size}")
     predictor = make_predictor(args.predictor, args.checkpoint, args.device, data_root=args.data)
-    splits = [s.strip() for s in args.splits.split(",") if s.strip()]
+    splits = args.splits
     path = predict_to_file(
         predictor,
         args.data,

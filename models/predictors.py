@@ -499,6 +499,6 @@ def make_predictor(
         return ModelPredictor(checkpoint, device)
     if kind == "retrieval":
         if data_root is None:
-            raise PredictorError("the retrieval predictor needs the corpus folder (--data)")
+            raise PredictorError("the retrieval predictor needs the corpus folder (data_root)")
         return RetrievalPredictor(data_root)
     raise PredictorError(f"unknown predictor {kind!r} (expected one of {', '.join(PREDICTORS)})")

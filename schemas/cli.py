@@ -1,9 +1,15 @@
-"""What every command line of the project shares: help format, ``--quiet``, error reporting.
+"""What every command line of the project shares: help format, ``--quiet``, ``--version``,
+the grammar of a corpus and of its splits, error reporting.
 
 A verb of a CLI is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its
 parser and sets ``run=run_<verb>`` with ``set_defaults``; ``run_<verb>(args)`` is a thin
 entry point over the library that returns the exit code. :func:`run_command` runs it and
 turns the errors a user causes into one line on stderr.
+
+Every verb that reads a corpus takes it as the positional ``CORPUS``
+(:func:`add_corpus_argument`); every verb that takes splits takes them as ``--split``
+(:func:`add_split_argument`): a comma list, repeatable, or ``all``. An argument error prints
+the verb's usage and one line ``PROG: error: ...``, and exits with :data:`EXIT_ERROR`.
 """
 
 from __future__ import annotations
@@ -11,20 +17,29 @@ from __future__ import annotations
 import argparse
 import re
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from schemas.errors import DiskFullError, WarehouseSTLError, is_disk_full
 
 __all__ = [
+    "ALL_SPLITS",
     "EXIT_ERROR",
     "EXIT_INTERRUPTED",
     "MAX_MESSAGE_CHARS",
     "USER_ERRORS",
     "ArgumentParser",
     "HelpFormatter",
+    "SplitListAction",
+    "add_corpus_argument",
     "add_quiet_argument",
+    "add_split_argument",
+    "add_version_argument",
+    "corpus_splits",
     "one_line",
+    "package_version",
+    "parse_split_list",
     "run_command",
 ]
 
@@ -51,23 +66,129 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
     """Help that appends ``(default: ...)`` to each option with a default, keeping the
     description's line breaks.
 
-    Flags (``store_true``) and options whose default is ``None`` print no default: their
-    help says what happens without them.
+    Flags (``store_true``), repeatable options that start empty, and options whose default
+    is ``None`` print no default: their help says what happens without them. A list of
+    splits prints as its comma list.
     """
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.default is None or isinstance(action, argparse._StoreConstAction):
+        if (
+            action.default is None
+            or isinstance(action, argparse._StoreConstAction)
+            or (isinstance(action.default, list | tuple) and not action.default)
+        ):
             return action.help
         return super()._get_help_string(action)
 
 
+#: Checks run on a parser's namespace once it is parsed: ``check(parser, namespace)``.
+_PostParseCheck = Callable[[argparse.ArgumentParser, argparse.Namespace], None]
+
+
 class ArgumentParser(argparse.ArgumentParser):
     """An argument parser whose help is formatted by :class:`HelpFormatter`; pass it as
-    ``parser_class`` to ``add_subparsers`` so that each verb's help is too."""
+    ``parser_class`` to ``add_subparsers`` so that each verb's help is too.
+
+    An argument error prints the usage and one line ``PROG: error: MESSAGE`` on stderr and
+    exits with :data:`EXIT_ERROR`. The arguments of :func:`add_corpus_argument` and
+    :func:`add_split_argument` are checked once the whole command line is parsed.
+    """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         kwargs.setdefault("formatter_class", HelpFormatter)
         super().__init__(*args, **kwargs)
+        self._post_parse_checks: list[_PostParseCheck] = []
+        self._corpus_aliases: tuple[str, ...] = ()
+
+    def add_check(self, check: _PostParseCheck) -> None:
+        """Run ``check(parser, namespace)`` once a command line is parsed; it calls
+        ``parser.error`` for a usage error."""
+        self._post_parse_checks.append(check)
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        """Print the usage and ``PROG: error: MESSAGE`` (one line); exit :data:`EXIT_ERROR`."""
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_ERROR, f"{self.prog}: error: {one_line(Exception(message))}\n")
+
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        """Parse ``args``; ``--data X`` (the corpus's former option) counts as ``X``."""
+        argv = list(sys.argv[1:] if args is None else args)
+        if self._corpus_aliases:
+            argv = _corpus_alias_as_positional(argv, self._corpus_aliases)
+        parsed, extras = super().parse_known_args(argv, namespace)
+        for check in self._post_parse_checks:
+            check(self, parsed)
+        return parsed, extras
+
+
+def _corpus_alias_as_positional(argv: list[str], aliases: tuple[str, ...]) -> list[str]:
+    """``argv`` with each ``ALIAS VALUE`` or ``ALIAS=VALUE`` (before any ``--``) replaced by
+    ``VALUE``, so that the value is read as the positional corpus."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--":
+            out.extend(argv[i:])
+            break
+        name, eq, value = arg.partition("=")
+        if name in aliases and eq:
+            out.append(value)
+        elif arg in aliases and i + 1 < len(argv):
+            out.append(argv[i + 1])
+            i += 1
+        else:
+            out.append(arg)
+        i += 1
+    return out
+
+
+def package_version() -> str:
+    """The installed version of the ``warehouse-stl`` package, or :data:`schemas.__version__`
+    when it is not installed (run from a source tree)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("warehouse-stl")
+    except PackageNotFoundError:
+        from schemas import __version__
+
+        return __version__
+
+
+def add_version_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--version`` (print ``PROG VERSION`` and exit 0) to ``parser``."""
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"%(prog)s {package_version()}",
+        help="print the version and exit",
+    )
+
+
+def add_corpus_argument(
+    parser: argparse.ArgumentParser,
+    *,
+    dest: str = "corpus",
+    help: str = "corpus folder (holds manifest.json)",
+    aliases: Sequence[str] = (),
+    type: Callable[[str], Any] | None = None,
+) -> None:
+    """Add the positional ``CORPUS`` (the corpus folder a verb reads) to ``parser``.
+
+    ``aliases`` are former option spellings (``--data``) still accepted, and not listed in
+    the help: ``--data X`` is ``X``. ``type`` converts the folder (``str`` by default).
+    ``parser`` must be an :class:`ArgumentParser`.
+    """
+    parser.add_argument(dest, metavar="CORPUS", type=type, help=help)
+    if aliases:
+        if not isinstance(parser, ArgumentParser):
+            raise TypeError("a corpus alias needs a schemas.cli.ArgumentParser")
+        parser._corpus_aliases = (*parser._corpus_aliases, *aliases)
+        # Reached only without a value: argparse then says "expected one argument".
+        parser.add_argument(*aliases, dest=f"_{dest}_alias", help=argparse.SUPPRESS)
 
 
 def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
@@ -77,6 +198,126 @@ def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
     """
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--no-progress", dest="quiet", action="store_true", help=argparse.SUPPRESS)
+
+
+#: The split name that stands for every split (of the corpus, where the verb reads one).
+ALL_SPLITS = "all"
+
+
+def _split_names() -> tuple[str, ...]:
+    from schemas.splits import SPLIT_NAMES
+
+    return SPLIT_NAMES
+
+
+def parse_split_list(text: str) -> list[str]:
+    """The split names of a comma list such as ``test,ood1`` (spaces around names ignored,
+    duplicates dropped); ``all`` may be one of them.
+
+    Raises:
+        argparse.ArgumentTypeError: for an empty list or a name that is not a split, with
+            the valid names.
+    """
+    names = list(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
+    valid = (*_split_names(), ALL_SPLITS)
+    unknown = [s for s in names if s not in valid]
+    if unknown or not names:
+        what = f"unknown split {', '.join(map(repr, unknown))}" if unknown else "no split named"
+        raise argparse.ArgumentTypeError(f"{what} (valid: {', '.join(valid)})")
+    return names
+
+
+class SplitListAction(argparse.Action):
+    """``--split a,b``, ``--split a --split b``, ``--split all``: the names of every
+    occurrence, in order, without duplicates (the default goes at the first occurrence)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: Any) -> None:
+        kwargs.setdefault("type", parse_split_list)
+        kwargs.setdefault("metavar", "SPLIT[,SPLIT...]")
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: Any,
+        option_string: str | None = None,
+    ) -> None:
+        """Add the names of one occurrence to those of the earlier ones."""
+        given = getattr(namespace, f"_{self.dest}_given", False)
+        earlier = list(getattr(namespace, self.dest) or []) if given else []
+        setattr(namespace, self.dest, list(dict.fromkeys([*earlier, *values])))
+        setattr(namespace, f"_{self.dest}_given", True)
+
+
+def corpus_splits(corpus: str | Path) -> tuple[str, ...] | None:
+    """The splits a corpus folder holds, in table order: those its ``manifest.json`` lists
+    episodes of, or without a manifest its split sub-folders; ``None`` when the folder or
+    its manifest cannot be read (the verb then reports why)."""
+    from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
+
+    root = Path(corpus)
+    if not root.is_dir():
+        return None
+    if (root / MANIFEST_NAME).is_file():
+        try:
+            held = set(load_manifest(root).splits)
+        except (ManifestError, OSError, ValueError):
+            return None
+    else:
+        held = {s for s in _split_names() if (root / s).is_dir() and not (root / s).is_symlink()}
+    return tuple(s for s in _split_names() if s in held)
+
+
+def add_split_argument(
+    parser: argparse.ArgumentParser,
+    *,
+    default: str | None,
+    help: str,
+    corpus: str | None = None,
+    expand_all: bool = True,
+) -> None:
+    """Add ``--split`` to ``parser``: sets ``args.splits`` to a list of split names.
+
+    ``--split a,b``, ``--split a --split b`` and ``--split all`` are one grammar; unknown
+    names are a usage error that lists the valid ones. ``--splits``, a former spelling, is
+    still accepted and not listed in the help. ``parser`` must be an :class:`ArgumentParser`.
+
+    Args:
+        parser: the verb's parser.
+        default: a comma list (``"all"`` included), or ``None``.
+        help: what the splits are for.
+        corpus: the ``dest`` of the verb's :func:`add_corpus_argument`: the names given must
+            be splits that corpus holds, and ``all`` stands for those.
+        expand_all: whether ``all`` is replaced by the split names (the corpus's, or every
+            split); when false ``all`` stays in the list for the verb to read.
+    """
+    if not isinstance(parser, ArgumentParser):
+        raise TypeError("--split needs a schemas.cli.ArgumentParser")
+    kwargs: dict[str, Any] = {"dest": "splits", "action": SplitListAction, "default": default}
+    parser.add_argument("--split", help=help, **kwargs)
+    parser.add_argument("--splits", help=argparse.SUPPRESS, **kwargs)
+
+    def check(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+        given = getattr(args, "_splits_given", False)
+        if hasattr(args, "_splits_given"):
+            delattr(args, "_splits_given")
+        names = args.splits
+        if names is None:
+            return
+        held = corpus_splits(getattr(args, corpus)) if corpus else None
+        if given and held is not None:
+            absent = [s for s in names if s != ALL_SPLITS and s not in held]
+            if absent:
+                p.error(
+                    f"argument --split: {getattr(args, corpus)} holds no split "
+                    f"{', '.join(map(repr, absent))} (it holds: "
+                    f"{', '.join([*held, ALL_SPLITS]) if held else 'none'})"
+                )
+        if expand_all and ALL_SPLITS in names:
+            args.splits = list(held if held is not None else _split_names())
+
+    parser.add_check(check)
 
 
 #: The longest message :func:`one_line` prints before it cuts it short.

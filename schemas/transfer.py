@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol
 
-from schemas.cli import add_quiet_argument
+from schemas.cli import ALL_SPLITS, ArgumentParser, add_quiet_argument, add_split_argument
 from schemas.errors import ConfigError, WarehouseSTLError
 from schemas.locks import folder_lock
 from schemas.manifest import (
@@ -58,6 +58,7 @@ from schemas.manifest import (
     save_manifest,
     sha256_file,
 )
+from schemas.splits import SPLIT_NAMES
 
 DEFAULT_SOURCE = "hf://datasets/warehouse-stl/warehouse-stl-v1"
 HF_DEFAULT_ENDPOINT = "https://huggingface.co"
@@ -984,20 +985,21 @@ def default_target(source: str) -> str:
 
 def add_download_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of a download command line: ``[SOURCE] --split --models --to --workers
-    --retries --quiet`` (``datagen download`` and ``python -m loaders.download``)."""
+    --retries --quiet`` (``datagen download`` and ``python -m loaders.download``); ``parser``
+    is a :class:`schemas.cli.ArgumentParser`."""
     parser.add_argument(
         "source",
         nargs="?",
         default=DEFAULT_SOURCE,
+        metavar="SOURCE",
         help="folder, http(s):// or s3:// URL, or hf://",
     )
-    parser.add_argument(
-        "--split",
-        dest="splits",
-        action="extend",
-        nargs="+",
-        metavar="SPLIT",
-        help="split(s) to fetch (default: all, and the reference models)",
+    add_split_argument(
+        parser,
+        default=None,
+        expand_all=False,
+        help="splits to fetch: a comma list, repeatable, or all (default: all, and the "
+        "reference models)",
     )
     parser.add_argument(
         "--models",
@@ -1005,16 +1007,34 @@ def add_download_arguments(parser: argparse.ArgumentParser) -> None:
         help="also fetch the reference models' checkpoints (models/NAME/best.pt); alone, "
         "without --split: only them",
     )
-    parser.add_argument("--to", default=None, help="target folder (default: the source's name)")
+    parser.add_argument(
+        "--to",
+        default=None,
+        metavar="CORPUS",
+        help="corpus folder to download into (default: the source's name)",
+    )
     parser.add_argument("--workers", type=int, default=4, help="parallel transfers")
     parser.add_argument("--retries", type=int, default=3, help="tries per file after the first")
     add_quiet_argument(parser)
+    if isinstance(parser, ArgumentParser):
+        parser.add_check(_source_is_not_a_split)
+
+
+def _source_is_not_a_split(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse ``--split a b``: the second name would be read as the source."""
+    if args.source in (*SPLIT_NAMES, ALL_SPLITS) and not Path(args.source).exists():
+        parser.error(
+            f"SOURCE {args.source!r} is a split name, not a folder or URL; name several "
+            "splits as --split a,b or --split a --split b"
+        )
 
 
 def run_download(args: argparse.Namespace) -> int:
     """Download (or complete) a published corpus from parsed :func:`add_download_arguments`
     and print a summary line; the exit status."""
     splits = args.splits if args.splits is not None or not args.models else []
+    if splits is not None and ALL_SPLITS in splits:
+        splits = None
     report = download(
         args.source,
         args.to or default_target(args.source),
