@@ -315,7 +315,9 @@ def add_split_argument(
                     f"{', '.join([*held, ALL_SPLITS]) if held else 'none'})"
                 )
         if expand_all and ALL_SPLITS in names:
-            args.splits = list(held if held is not None else _split_names())
+            if given and held == ():
+                p.error(f"argument --split: {getattr(args, corpus)} holds no split")
+            args.splits = list(held or _split_names())
 
     parser.add_check(check)
 

@@ -114,10 +114,10 @@ def test_datagen_exits_130_on_ctrl_c(tmp_path, monkeypatch, capsys):
 
 
 def test_smsp_prints_a_project_error_in_one_line(tmp_path, capsys):
-    argv = ["eval", "--data", str(tmp_path / "absent"), "--predictor", "expert", "--quiet"]
+    argv = ["eval", str(tmp_path / "absent"), "--predictor", "expert", "--quiet"]
     assert smsp_cli.main(argv) == EXIT_ERROR
     _one_error_line(capsys.readouterr().err, "smsp eval: error: ")
-    argv = ["train", "--data", str(tmp_path), "--lr", "-1", "--quiet"]
+    argv = ["train", str(tmp_path), "--lr", "-1", "--quiet"]
     assert smsp_cli.main(argv) == EXIT_ERROR
     _one_error_line(capsys.readouterr().err, "smsp train: error: TrainConfig.lr must be positive")
 
@@ -129,7 +129,7 @@ def test_smsp_lets_a_bug_through_with_its_traceback(bug, tmp_path, monkeypatch, 
 
     monkeypatch.setattr("models.evaluate.evaluate", broken)
     with pytest.raises(bug, match="a bug in the library"):
-        smsp_cli.main(["eval", "--data", str(tmp_path), "--predictor", "expert", "--quiet"])
+        smsp_cli.main(["eval", str(tmp_path), "--predictor", "expert", "--quiet"])
     assert capsys.readouterr().err == ""
 
 
@@ -194,8 +194,8 @@ def test_help_shows_each_default_once_and_quiet_not_no_progress(main, capsys):
 def test_no_progress_is_a_hidden_alias_of_quiet(tmp_path):
     parser = smsp_cli.build_parser()
     for flag in ("--quiet", "--no-progress"):
-        assert parser.parse_args(["eval", "--data", str(tmp_path), flag]).quiet
-    assert not parser.parse_args(["eval", "--data", str(tmp_path)]).quiet
+        assert parser.parse_args(["eval", str(tmp_path), flag]).quiet
+    assert not parser.parse_args(["eval", str(tmp_path)]).quiet
     args = datagen_cli.build_parser().parse_args(["verify", str(tmp_path), "--no-progress"])
     assert args.quiet
 

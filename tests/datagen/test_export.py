@@ -193,14 +193,22 @@ def test_a_download_of_a_split_brings_its_shards_and_the_description(exported, t
 def test_cli_exports_in_one_line_and_refuses_bad_input_in_one_line(small, tmp_path, capsys):
     root = tmp_path / "corpus"
     shutil.copytree(small, root)
-    assert main(["export", str(root), "--quiet", "--splits", "test"]) == 0
+    assert main(["export", str(root), "--quiet", "--split", "test"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1 and out[0].startswith("exported 3 episode(s) of test to 1 shard(s)")
     assert main(["export", str(root), "--format", "croissant"]) == 0
     assert capsys.readouterr().out.strip() == f"wrote {root / CROISSANT_NAME}"
     for args, message in [
-        (["--splits", "test,nope"], "unknown split(s) nope"),
-        (["--splits", "val"], "split(s) val have no episodes in the manifest"),
+        (["--split", "test,nope"], "unknown split 'nope' (valid: train, val, test"),
+        (["--split", "val"], "holds no split 'val' (it holds: train, test, all)"),
+    ]:
+        assert main(["export", str(root), "--quiet", *args]) == 2
+        usage, *err = capsys.readouterr().err.strip().splitlines()
+        assert usage.startswith("usage: datagen export ")
+        err = [ln for ln in err if not ln.startswith(" ")]
+        assert len(err) == 1 and err[0].startswith("datagen export: error: argument --split: ")
+        assert message in err[0], err
+    for args, message in [
         (["--shard-size", "0"], "shard size must be a positive number of rows"),
         (["--out", str(root)], "is the corpus root"),
     ]:
@@ -231,7 +239,7 @@ def test_a_second_export_is_refused_and_the_first_ones_shards_stay_listed(small,
     export_parquet(root, shard_rows=2, splits=["test"])
     before = (root / "manifest.json").read_bytes()
     with held(root, "datagen export") as pid:
-        assert main(["export", str(root), "--quiet", "--splits", "train"]) == 2
+        assert main(["export", str(root), "--quiet", "--split", "train"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and f"in use by PID {pid} (datagen export)" in err[0], err
         outside = tmp_path / "shards"

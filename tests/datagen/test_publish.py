@@ -298,9 +298,13 @@ def test_cli_publish_and_download(corpus, tmp_path, capsys):
         e.path.split("/")[1] for e in manifest.files if e.split == "ood1"
     ]
 
-    assert main(["download", str(target), "--split", "nope", "--to", str(back)]) == 2
+    assert main(["download", str(target), "--split", "ood3", "--to", str(back)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "nope" in err and "ood1, train" in err
+    assert err.count("\n") == 1 and "ood3" in err and "ood1, train" in err
+    assert main(["download", str(target), "--split", "nope", "--to", str(back)]) == 2
+    usage, err = capsys.readouterr().err.split("\ndatagen download: error: ")
+    assert usage.startswith("usage: datagen download ") and err.count("\n") == 1
+    assert "unknown split 'nope' (valid: train, val, test, ood0, ood1, ood2, ood3, all)" in err
 
     assert main(["publish", str(tmp_path / "nothing"), "--to", str(target)]) == 2
     assert "no manifest.json" in capsys.readouterr().err

@@ -344,7 +344,7 @@ def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
     parser = build_parser()
     out = tmp_path / "cli"
     args = parser.parse_args(
-        ["eval", "--data", str(corpus), "--predictor", "expert", "--splits", "test,ood1",
+        ["eval", str(corpus), "--predictor", "expert", "--split", "test,ood1",
          "--out", str(out), "--quiet"]
     )  # fmt: skip
     assert args.run(args) == 0
@@ -355,7 +355,7 @@ def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
         assert f"| Expert | {criterion} | " + " | ".join(cells) + " |" in printed
     assert (out / "results.json").is_file()
     bad = parser.parse_args(
-        ["eval", "--data", str(corpus), "--predictor", "expert", "--limit", "0"]
+        ["eval", str(corpus), "--predictor", "expert", "--limit", "0"]
     )
     with pytest.raises(EvalError, match="--limit"):
         bad.run(bad)
@@ -377,7 +377,7 @@ def test_cli_out_is_checked_before_the_evaluation(corpus, tmp_path, capsys, monk
         (out / "results.json").mkdir(parents=True)
     ran = []
     monkeypatch.setattr("models.evaluate.evaluate", lambda *a, **k: ran.append(1))
-    argv = ["eval", "--data", str(corpus), "--predictor", "expert", "--out", str(out)]
+    argv = ["eval", str(corpus), "--predictor", "expert", "--out", str(out)]
     assert cli.main([*argv, "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("smsp eval: error: --out") and "\n" not in err, err
@@ -581,7 +581,7 @@ def test_evaluator_runs_the_retrieval_predictor_end_to_end(with_train, tmp_path,
     (still,) = [s for s in result.scores if s.episode_id == "test_000005"]
     assert still.predicted.success
     args = build_parser().parse_args(
-        ["eval", "--data", str(with_train), "--predictor", "retrieval", "--splits", "test",
+        ["eval", str(with_train), "--predictor", "retrieval", "--split", "test",
          "--out", str(tmp_path / "ret"), "--quiet"]
     )  # fmt: skip
     assert args.run(args) == 0
@@ -592,7 +592,7 @@ def test_evaluator_runs_the_retrieval_predictor_end_to_end(with_train, tmp_path,
 def test_retrieval_needs_a_train_split(corpus):
     with pytest.raises(PredictorError, match="needs episode files"):
         make_predictor("retrieval", data_root=corpus)
-    with pytest.raises(PredictorError, match="--data"):
+    with pytest.raises(PredictorError, match="needs the corpus folder"):
         make_predictor("retrieval")
 
 

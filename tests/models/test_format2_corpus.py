@@ -44,12 +44,12 @@ def test_a_format2_corpus_loads(frames: str) -> None:
 
 def test_a_format2_corpus_trains_and_evaluates(tmp_path: Path) -> None:
     run, out = tmp_path / "run", tmp_path / "eval"
-    common = ["--data", str(FORMAT2), "--quiet"]
+    common = [str(FORMAT2), "--quiet"]
     assert main(["train", "--config", "tiny", "--out", str(run), "--max-steps", "2"]
                 + ["--batch-size", "2", "--num-workers", "0", *common]) == 0  # fmt: skip
     best = run / "checkpoints" / "best.pt"
     assert best.is_file()
-    assert main(["eval", "--checkpoint", str(best), "--splits", "test", "--out", str(out),
+    assert main(["eval", "--checkpoint", str(best), "--split", "test", "--out", str(out),
                  *common]) == 0  # fmt: skip
     scores = json.loads((out / "results.json").read_text())
     assert "test" in json.dumps(scores)

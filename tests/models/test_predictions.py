@@ -69,12 +69,12 @@ def test_scoring_the_exported_file_gives_the_predictors_figures(corpus, tmp_path
 
 def test_the_cli_round_trip_writes_identical_results(corpus, tmp_path, capsys):
     preds = tmp_path / "retrieval.npz"
-    assert main(["predict", "--predictor", "retrieval", "--data", str(corpus), "--splits",
+    assert main(["predict", "--predictor", "retrieval", str(corpus), "--split",
                  "test,ood1", "--out", str(preds), "--quiet"]) == 0  # fmt: skip
     assert capsys.readouterr().out.strip() == (
         f"wrote 5 Retrieval trajectories of test, ood1 to {preds}"
     )
-    common = ["eval", "--data", str(corpus), "--splits", "test,ood1", "--tsp", "--quiet"]
+    common = ["eval", str(corpus), "--split", "test,ood1", "--tsp", "--quiet"]
     assert main([*common, "--predictor", "retrieval", "--out", str(tmp_path / "a")]) == 0
     assert main([*common, "--predictions", str(preds), "--name", "Retrieval",
                  "--out", str(tmp_path / "b")]) == 0  # fmt: skip
@@ -99,7 +99,7 @@ def _expert(corpus: Path, splits=SPLITS) -> dict[str, np.ndarray]:
 
 
 def _eval_error(corpus: Path, path: Path, capsys, *extra: str) -> str:
-    code = main(["eval", "--data", str(corpus), "--splits", "test,ood1", "--predictions",
+    code = main(["eval", str(corpus), "--split", "test,ood1", "--predictions",
                  str(path), "--quiet", *extra])  # fmt: skip
     captured = capsys.readouterr()
     assert code == 2 and captured.out == ""
@@ -121,7 +121,7 @@ def test_missing_extra_and_short_entries_are_named_in_one_line(corpus, tmp_path,
     assert "test_000001 (shape (80, 3), expected (81, 3))" in line
     # Past --limit an episode of an evaluated split may be there: it is not scored.
     full = write_predictions(tmp_path / "full.npz", _expert(corpus, ["test"]))
-    assert main(["eval", "--data", str(corpus), "--splits", "test", "--limit", "1",
+    assert main(["eval", str(corpus), "--split", "test", "--limit", "1",
                  "--predictions", str(full), "--quiet"]) == 0  # fmt: skip
     assert "| full | strict |" in capsys.readouterr().out
 

@@ -25,7 +25,7 @@ def test_a_downloaded_reference_model_evaluates(tmp_path, capsys):
     splits = ("train", "val", "test")
     build(BuildConfig(out=root, splits=splits, episodes=4, seed=3, progress=False, **tiny))
     run = tmp_path / "run"
-    argv = ["train", "--data", str(root), "--out", str(run), "--max-steps", "2"]
+    argv = ["train", str(root), "--out", str(run), "--max-steps", "2"]
     assert smsp([*argv, "--batch-size", "2", "--quiet"]) == 0
     best = run / "checkpoints" / "best.pt"
     # What datagen reads without torch is what torch reads.
@@ -48,7 +48,7 @@ def test_a_downloaded_reference_model_evaluates(tmp_path, capsys):
     assert load_manifest(back).models["smsp"].step == state["step"]
 
     out = tmp_path / "eval"
-    argv = ["eval", "--data", str(back), "--checkpoint", str(shipped), "--splits", "test"]
+    argv = ["eval", str(back), "--checkpoint", str(shipped), "--split", "test"]
     assert smsp([*argv, "--out", str(out), "--quiet"]) == 0
     assert "| S-MSP |" in capsys.readouterr().out
     results = json.loads((out / "results.json").read_text())

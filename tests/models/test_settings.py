@@ -47,6 +47,6 @@ def test_a_bad_setting_is_a_config_error(setting, message):
 
 def test_the_cli_reports_a_bad_setting_in_one_line(tmp_path, capsys):
     (tmp_path / "train").mkdir()
-    assert main(["train", "--data", str(tmp_path), "--set", "model.candidates=two"]) == 2
+    assert main(["train", str(tmp_path), "--set", "model.candidates=two"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "expected an integer" in err[0]

@@ -234,11 +234,11 @@ def test_checkpoints_and_manifests_are_synced_before_the_rename(tmp_path, monkey
 
 
 def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
-    assert main(["train", "--data", str(tmp_path / "missing")]) == 2
+    assert main(["train", str(tmp_path / "missing")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "does not exist" in err
     (tmp_path / "corpus").mkdir()
-    assert main(["train", "--data", str(tmp_path / "corpus")]) == 2
+    assert main(["train", str(tmp_path / "corpus")]) == 2
     assert "no train split" in capsys.readouterr().err
 
 
@@ -260,7 +260,7 @@ def test_a_truncated_training_episode_is_one_line_or_skipped(real_corpus, tmp_pa
     shutil.copytree(real_corpus, root)
     victim = root / "train" / "train_000002.mcap"
     victim.write_bytes(victim.read_bytes()[:20_000])
-    argv = ["train", "--data", str(root), "--out", str(tmp_path / "run"), "--max-steps", "1"]
+    argv = ["train", str(root), "--out", str(tmp_path / "run"), "--max-steps", "1"]
     argv += ["--batch-size", "1", "--quiet"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
@@ -326,7 +326,6 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
             "train",
             "--model",
             "smsp",
-            "--data",
             str(corpus),
             "--out",
             str(run_dir),
@@ -358,7 +357,7 @@ def test_a_folder_holding_a_run_needs_resume_or_overwrite(real_corpus, tmp_path,
     run = tmp_path / "run"
 
     def argv(steps: int, *more: str) -> list[str]:
-        base = ["train", "--data", str(real_corpus), "--out", str(run), "--max-steps"]
+        base = ["train", str(real_corpus), "--out", str(run), "--max-steps"]
         return [*base, str(steps), "--batch-size", "1", "--quiet", *more]
 
     assert main(argv(2)) == 0

@@ -119,5 +119,5 @@ def test_the_multi_tensor_update_gives_the_same_weights() -> None:
 
 def test_the_cli_caches_items_unless_told_not_to() -> None:
     parser = build_parser()
-    assert parser.parse_args(["train", "--data", "x"]).cache_items is True
-    assert parser.parse_args(["train", "--data", "x", "--no-cache-items"]).cache_items is False
+    assert parser.parse_args(["train", "x"]).cache_items is True
+    assert parser.parse_args(["train", "x", "--no-cache-items"]).cache_items is False
