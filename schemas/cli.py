@@ -67,8 +67,7 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
     description's line breaks.
 
     Flags (``store_true``), repeatable options that start empty, and options whose default
-    is ``None`` print no default: their help says what happens without them. A list of
-    splits prints as its comma list.
+    is ``None`` print no default: their help says what happens without them.
     """
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
@@ -189,6 +188,7 @@ def add_corpus_argument(
         parser._corpus_aliases = (*parser._corpus_aliases, *aliases)
         # Reached only without a value: argparse then says "expected one argument".
         parser.add_argument(*aliases, dest=f"_{dest}_alias", help=argparse.SUPPRESS)
+        parser.add_check(lambda _, args: delattr(args, f"_{dest}_alias"))
 
 
 def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
@@ -305,7 +305,8 @@ def add_split_argument(
         names = args.splits
         if names is None:
             return
-        held = corpus_splits(getattr(args, corpus)) if corpus else None
+        wanted = given or (expand_all and ALL_SPLITS in names)
+        held = corpus_splits(getattr(args, corpus)) if corpus and wanted else None
         if given and held is not None:
             absent = [s for s in names if s != ALL_SPLITS and s not in held]
             if absent:
