@@ -148,16 +148,11 @@ def _corpus_alias_as_positional(argv: list[str], aliases: tuple[str, ...]) -> li
 
 
 def package_version() -> str:
-    """The installed version of the ``warehouse-stl`` package, or :data:`schemas.__version__`
-    when it is not installed (run from a source tree)."""
-    from importlib.metadata import PackageNotFoundError, version
+    """The version of the code that runs: :data:`schemas.__version__` (equal to the package's
+    version, which a test checks; an editable install's metadata can lag behind it)."""
+    from schemas import __version__
 
-    try:
-        return version("warehouse-stl")
-    except PackageNotFoundError:
-        from schemas import __version__
-
-        return __version__
+    return __version__
 
 
 def add_version_argument(parser: argparse.ArgumentParser) -> None:
