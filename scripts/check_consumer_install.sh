@@ -46,10 +46,13 @@ done
 "$CONSUMER/python" -c "import datagen, pathlib, sys; sys.exit(str(pathlib.Path('$ROOT')) in datagen.__file__)"
 
 step "datagen download from the published folder"
-"$CONSUMER/datagen" download "$WORK/published" --split test val --to "$WORK/downloaded" --quiet
+"$CONSUMER/datagen" download "$WORK/published" --split test,val --to "$WORK/downloaded" --quiet
 
 step "datagen info"
 "$CONSUMER/datagen" info "$WORK/downloaded"
+# Into a closed pipe: it ends quietly (no traceback on stderr).
+{ "$CONSUMER/datagen" info "$WORK/downloaded" --json 2>"$WORK/pipe.err" || true; } | head -c 1 >/dev/null
+if [ -s "$WORK/pipe.err" ]; then cat "$WORK/pipe.err" >&2; exit 1; fi
 
 step "read an episode in Python"
 "$CONSUMER/python" - "$WORK/downloaded" <<'EOF'

@@ -149,7 +149,8 @@ RELEASE_QUOTES = [
     Quote(
         CARD,
         "`datagen verify` {} min ({} GiB), `datagen export` {} min ({} GiB), `datagen publish` "
-        "to a folder {} min and to S3 {} min, `datagen download --split test` from S3 {} s ({} "
+        "to a folder {} min and to S3 (a local test server) {} min, `datagen download --split "
+        "test` from that S3 {} s ({} "
         "GiB, every SHA-256 checked)",
         "release",
         (
@@ -384,7 +385,7 @@ EXPERT_QUOTES = [
     load_quote(BENCH, "bench_expert"),
     Quote(
         README,
-        "{} tasks | 0.4.0, under load, the preferred {} m clearance on (the default): {} % "
+        "{} tasks | 0.4.0, under load (light: a one-thread training run on the other core), the preferred {} m clearance on (the default): {} % "
         "accepted, planning median {} s; median minimum swept clearance {} m (clearance off: "
         "planning median {} s, clearance {} m)",
         "bench_expert",
@@ -571,7 +572,7 @@ TSP_QUOTES = [
     load_quote(BENCH, "bench_tsp"),
     Quote(
         README,
-        "{} perturbed experts | 0.4.0, under load: repairs {} % at {} ms per episode (M = {}; {} "
+        "{} perturbed experts | 0.4.0, under load (light: a one-thread training run on the other core): repairs {} % at {} ms per episode (M = {}; {} "
         "CPU ms)",
         "bench_tsp",
         (
