@@ -275,7 +275,8 @@ def evaluate(
         # since (a resumed run): results committed with an older corpus are not reused.
         inputs = [corpus / "manifest.json"] + ([checkpoint] if checkpoint is not None else [])
         stale = any(results.stat().st_mtime < p.stat().st_mtime for p in inputs)
-        if done["splits"] == splits.split(",") and not stale:
+        same = done["splits"] == splits.split(",") and bool(done.get("tsp")) == tsp
+        if same and not stale:
             return done
     except EvalError:  # not there yet, or written in an older format: (re)run it
         pass
@@ -412,7 +413,8 @@ def main(argv: list[str] | None = None) -> int:
                 None,
                 eval_splits,
                 args.device,
-                tsp=False,
+                # The floor with the safety filter too, so each "+ TSP" row has its like.
+                tsp=predictor == "retrieval",
             )
         )
     # The learning ladder: the image models, then S-MSP given the map as tokens (privileged:

@@ -71,6 +71,11 @@ def test_an_evaluation_is_reused_only_while_newer_than_its_corpus_and_checkpoint
     os.utime(manifest, (results.stat().st_mtime + 10,) * 2)
     evaluate()  # the corpus was rebuilt after the evaluation: evaluated again
     assert len(ran) == 1 and "retrieval" in ran[0]
+    os.utime(manifest, (1_000, 1_000))
+    reproduce.evaluate(
+        profile, corpus, out, tmp_path / "log", "retrieval", None, "test,val", "cpu", True
+    )
+    assert len(ran) == 2 and "--tsp" in ran[1]  # asked with TSP, found without: evaluated again
 
 
 @pytest.mark.slow
