@@ -468,7 +468,17 @@ def _umask() -> int:
 
 
 def save_manifest(root: str | os.PathLike[str], manifest: Manifest) -> Path:
-    """Write ``<root>/manifest.json`` atomically and return its path."""
+    """Write ``<root>/manifest.json`` atomically and return its path.
+
+    A manifest file that already holds these bytes is left as it is, so its modification time
+    says when the corpus last changed (a resumed build that adds nothing does not touch it).
+    """
     path = Path(root) / MANIFEST_NAME
-    write_atomic(path, dumps_manifest(manifest).encode())
+    data = dumps_manifest(manifest).encode()
+    try:
+        if path.stat().st_size == len(data) and path.read_bytes() == data:
+            return path
+    except OSError:
+        pass  # not there yet, or unreadable: write it
+    write_atomic(path, data)
     return path

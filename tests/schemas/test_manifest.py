@@ -226,3 +226,16 @@ def test_a_manifest_nested_deeper_than_the_bound_is_refused_as_such():
     """100 levels: within Python's recursion limit, beyond any manifest's nesting."""
     with pytest.raises(ManifestError, match="nests too deeply: JSON nested 101 deep"):
         loads_manifest(b'{"files": ' + b"[" * 100 + b"]" * 100 + b"}")
+
+
+def test_saving_the_same_manifest_leaves_the_file_and_its_time_alone(tmp_path):
+    files = [FileEntry("train/train_000000.mcap", 12, SHA, "train", "only-OR")]
+    m = Manifest(generator_version="0.1.0", config={"seed": 0}, files=files)
+    path = save_manifest(tmp_path, m)
+    os.utime(path, (1_000, 1_000))
+    save_manifest(tmp_path, m)
+    assert path.stat().st_mtime == 1_000  # unchanged: not rewritten
+    more = [*files, FileEntry("val/val_000000.mcap", 5, SHA, "val", "single-F")]
+    save_manifest(tmp_path, Manifest(generator_version="0.1.0", config={"seed": 0}, files=more))
+    assert path.stat().st_mtime > 1_000
+    assert {e.path for e in load_manifest(tmp_path).files} == {e.path for e in more}
