@@ -703,7 +703,7 @@ NOT_YET_BACKED: tuple[str, ...] = (
 #: stays honest: the cpu protocol's wall time, and the clearance of the 300-task planner run
 #: (``bench_expert.py`` without ``--quick``; the file holds a 100-task run).
 NOT_YET_BACKED_TEXT: tuple[tuple[str, str], ...] = (
-    (TRAINING, "1 h 49 min"),
+    (TRAINING, "83 min for the whole run"),
     (CARD, "the median minimum swept clearance is 0.48 m (p10 0.31 m, p90 0.77 m)"),
     (CORPUS, "the median minimum swept clearance is 0.48 m"),
 )
