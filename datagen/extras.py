@@ -7,7 +7,8 @@ extra instead of a traceback from deep inside the generator or one of its worker
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
+import sys
 from collections.abc import Sequence
 
 from schemas.errors import WarehouseSTLError
@@ -24,21 +25,29 @@ class MissingExtraError(WarehouseSTLError, ImportError):
 
 
 def require_extra(extra: str, modules: Sequence[str], purpose: str, instead: str = "") -> None:
-    """Raise :class:`MissingExtraError` naming ``extra`` when one of ``modules`` cannot be
-    imported.
+    """Raise :class:`MissingExtraError` naming ``extra`` when one of ``modules`` is not installed.
 
     Args:
         extra: the ``warehouse-stl[...]`` extra that installs the modules.
-        modules: top-level module names to import.
+        modules: top-level module names that must be installed.
         purpose: what needs them, e.g. ``"building a corpus"``.
         instead: what works without them, appended as ``", or ..."`` when given.
     """
     for name in modules:
-        try:
-            importlib.import_module(name)
-        except ImportError:
+        if not _installed(name):
             alternative = f", or {instead}" if instead else ""
             raise MissingExtraError(
                 f"{purpose} needs the [{extra}] extra ({name} is not installed): "
                 f"pip install 'warehouse-stl[{extra}]'{alternative}"
             ) from None
+
+
+def _installed(name: str) -> bool:
+    """Whether top-level module ``name`` can be found, without importing it: importing pybullet
+    prints a banner, and the heavy modules would slow every verb's start."""
+    if name in sys.modules:
+        return sys.modules[name] is not None  # None: blocked on purpose
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False

@@ -39,7 +39,10 @@ def test_unknown_family_is_one_line_error(tmp_path) -> None:
     )
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and "ood7" in lines[0] and "Traceback" not in proc.stderr
+    assert lines[0].startswith("usage: datagen layout")  # an argument error: usage, then one line
+    errors = [ln for ln in lines if ln.startswith("datagen layout: error:")]
+    assert len(errors) == 1 and "ood7" in errors[0] and lines[-1] == errors[0]
+    assert "Traceback" not in proc.stderr
 
 
 def test_unwritable_path_is_one_line_error(tmp_path, capsys) -> None:

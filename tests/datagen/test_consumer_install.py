@@ -106,9 +106,15 @@ def test_the_gen_extra_is_what_installs_the_modules() -> None:
 
 
 def test_a_geometry_only_build_does_not_ask_for_pybullet(tmp_path: Path) -> None:
-    argv = ["build", "--no-render", "--out", str(tmp_path / "c"), "--split", "nope"]
+    # Past the extras check to the build's own validation: the error is that one, not pybullet.
+    argv = ["build", "--no-render", "--out", str(tmp_path / "c"), "--train-layouts", "0"]
     done = _datagen(argv, ("pybullet",))
-    assert "pybullet" not in done.stderr and "invalid choice: 'nope'" in done.stderr
+    assert done.returncode == 2 and "extra" not in done.stderr, done.stderr
+    assert "--train-layouts must be at least 1" in done.stderr
+    rendered = _datagen(
+        ["build", "--out", str(tmp_path / "c"), "--train-layouts", "0"], ("pybullet",)
+    )
+    assert rendered.returncode == 2 and "[gen] extra" in rendered.stderr  # rendering needs it
 
 
 def test_verify_and_publish_files_only_need_no_generator_extras(tmp_path: Path) -> None:
