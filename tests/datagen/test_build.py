@@ -78,7 +78,11 @@ def test_same_seed_same_bytes_with_one_worker(kit, corpus: Path, tmp_path: Path)
 def test_same_seed_same_bytes_on_ray(kit, corpus: Path, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     splits = ("val", "ood3")
-    config = kit.config(tmp_path / "ray", splits=splits, workers=2, executor=Executor.RAY)
+    # Without train, the training layouts follow the train split of the corpus the splits join
+    # (here the session corpus's): as if added to it.
+    config = kit.config(
+        tmp_path / "ray", splits=splits, workers=2, executor=Executor.RAY, corpus_train=kit.episodes
+    )
     report = build(config)
     assert report.built == kit.episodes * len(splits)
     assert kit.hashes(tmp_path / "ray", splits) == kit.hashes(corpus, splits)
