@@ -385,7 +385,8 @@ EXPERT_QUOTES = [
     load_quote(BENCH, "bench_expert"),
     Quote(
         README,
-        "{} tasks | 0.4.0, under load (light: a one-thread training run on the other core), the preferred {} m clearance on (the default): {} % "
+        "{} tasks | 0.4.0, under load (light: a one-thread training run on the other core), "
+        "the preferred {} m clearance on (the default): {} % "
         "accepted, planning median {} s; median minimum swept clearance {} m (clearance off: "
         "planning median {} s, clearance {} m)",
         "bench_expert",
@@ -572,7 +573,8 @@ TSP_QUOTES = [
     load_quote(BENCH, "bench_tsp"),
     Quote(
         README,
-        "{} perturbed experts | 0.4.0, under load (light: a one-thread training run on the other core): repairs {} % at {} ms per episode (M = {}; {} "
+        "{} perturbed experts | 0.4.0, under load (light: a one-thread training run on the "
+        "other core): repairs {} % at {} ms per episode (M = {}; {} "
         "CPU ms)",
         "bench_tsp",
         (

@@ -146,8 +146,8 @@ def _bad_inputs(tmp: Path, corpus: Path) -> dict[str, tuple[list[str], str]]:
         "more train layouts than train episodes fill": (
             ["build", "--episodes", "6", "--episodes-per-layout", "4", "--train-layouts", "3"]
             + ["--out", out],
-            "--train-layouts 3 is more than the 6 train episode(s) of this build fill at 4 per layout "
-            "(at most 2)",
+            "--train-layouts 3 is more than the 6 train episode(s) of this build fill at 4 per "
+            "layout (at most 2)",
         ),
         "verify missing dir": (["verify", str(tmp / "absent")], "no corpus folder"),
         "info missing dir": (["info", str(tmp / "absent")], "no manifest.json"),
