@@ -35,7 +35,7 @@ def _import_hub() -> Any:
     try:
         import huggingface_hub
     except ImportError:
-        from schemas.transfer import DownloadError
+        from schemas.transfer.downloader import DownloadError
 
         raise DownloadError(
             "hf:// sources need huggingface_hub: pip install 'warehouse-stl[hub]'"
@@ -52,7 +52,7 @@ class HubSource:
     source)."""
 
     def __init__(self, repo_id: str, revision: str | None, source: str) -> None:
-        from schemas.transfer import DownloadError
+        from schemas.transfer.downloader import DownloadError
 
         hub = _import_hub()
         from huggingface_hub import constants
@@ -103,7 +103,7 @@ class HubSource:
     # ----------------------------------------------------------------- fetching
 
     def _check_size(self, path: str, expected: int | None) -> None:
-        from schemas.transfer import MAX_MANIFEST_BYTES, _PermanentError
+        from schemas.transfer.downloader import MAX_MANIFEST_BYTES, _PermanentError
 
         if self._sizes is None:
             return
@@ -128,7 +128,7 @@ class HubSource:
             RepositoryNotFoundError,
         )
 
-        from schemas.transfer import _TRANSIENT_STATUS, _PermanentError, _TransientError
+        from schemas.transfer.downloader import _TRANSIENT_STATUS, _PermanentError, _TransientError
 
         hit = try_to_load_from_cache(self.repo_id, path, revision=self.commit, repo_type="dataset")
         try:
@@ -164,7 +164,7 @@ class HubSource:
 
     def read_manifest(self) -> bytes:
         """The manifest at the pinned commit (refused unread when it is too large)."""
-        from schemas.transfer import MAX_MANIFEST_BYTES
+        from schemas.transfer.downloader import MAX_MANIFEST_BYTES
 
         self._check_size(MANIFEST_NAME, None)
         local, _ = self._cached(MANIFEST_NAME)
@@ -176,7 +176,7 @@ class HubSource:
         """Put the verified file of ``entry`` at ``target`` as a hard link to the cache:
         (identity of the file, bytes fetched from the Hub), or None where no link can be made
         (the caller then copies through :meth:`open`)."""
-        from schemas.transfer import _identity, _PermanentError, part_path
+        from schemas.transfer.downloader import _identity, _PermanentError, part_path
 
         self._check_size(entry.path, entry.bytes)
         local, was_cached = self._cached(entry.path)
@@ -204,7 +204,7 @@ class HubSource:
     @contextmanager
     def open(self, path: str, offset: int) -> Iterator[Any]:
         """The cached file at the pinned commit, from ``offset`` on."""
-        from schemas.transfer import _FileFetch
+        from schemas.transfer.downloader import _FileFetch
 
         local, _ = self._cached(path)
         with open(local, "rb") as fh:

@@ -4,7 +4,7 @@ A source is an HTTP(S) base URL (``<url>/manifest.json``, ``<url>/<path>``), a l
 (or ``file://`` URL), an fsspec URL such as ``s3://bucket/prefix`` (fsspec and the protocol's
 package, e.g. s3fs, installed; credentials and endpoint from the usual environment, e.g.
 ``AWS_ENDPOINT_URL``), or a Hugging Face dataset repo ``hf://datasets/ORG/NAME[@revision]``,
-read through ``huggingface_hub`` at one resolved commit (:mod:`schemas.hub_source`).
+read through ``huggingface_hub`` at one resolved commit (:mod:`schemas.transfer.hub_source`).
 
 Everything the source says is untrusted: the manifest is validated before any file moves,
 every path must stay inside the target folder (no links, no ``..``, no absolute paths), no
@@ -511,7 +511,7 @@ def _known_fsspec_protocol(protocol: str) -> bool:
 def _open_source(source: str, pace: _Pace | None = None) -> _Source:
     base, _ = resolve_source(source)
     if source.startswith("hf://"):
-        from schemas.hub_source import HubSource
+        from schemas.transfer.hub_source import HubSource
 
         return HubSource(*_parse_hf_source(source), source)
     if base.startswith(("http://", "https://")):
