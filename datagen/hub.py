@@ -33,7 +33,7 @@ from schemas.manifest import (
     safe_relative_path,
     sha256_file,
 )
-from schemas.transfer import match_hf_url
+from schemas.transfer import parse_hf_url
 
 HF_CARD_NAME = "README.md"
 #: The Hub recommends commits of under 100 files.
@@ -82,12 +82,7 @@ class HubResult:
 
 def parse_hf_target(target: str) -> tuple[str, str | None]:
     """``hf://datasets/ORG/NAME[@revision]`` -> (``ORG/NAME``, revision or None)."""
-    parsed = match_hf_url(target)
-    if parsed is None:
-        raise HubPublishError(
-            f"bad Hugging Face target {target!r} (expected hf://datasets/ORG/NAME[@revision])"
-        )
-    return parsed
+    return parse_hf_url(target, "target", HubPublishError)
 
 
 def default_card() -> Path:

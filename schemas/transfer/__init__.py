@@ -1,8 +1,88 @@
 """Download a published corpus: verified, resumable, parallel, and safe against its source.
 
-The public API of :mod:`schemas.transfer.downloader`, re-exported.
+A source is an HTTP(S) base URL (``<url>/manifest.json``, ``<url>/<path>``), a local folder
+(or ``file://`` URL), an fsspec URL such as ``s3://bucket/prefix`` (fsspec and the protocol's
+package, e.g. s3fs, installed; credentials and endpoint from the usual environment, e.g.
+``AWS_ENDPOINT_URL``), or a Hugging Face dataset repo ``hf://datasets/ORG/NAME[@revision]``,
+read through ``huggingface_hub`` at one resolved commit.
+
+Everything the source says is untrusted: the manifest is validated before any file moves,
+every path stays inside the target folder, no file may grow past the size the manifest gives
+it, and every file is checked against its SHA-256 before it takes its final name; an
+interrupted download resumes from its ``.part`` files, and the local ``manifest.json`` is
+written last (:mod:`schemas.transfer.downloader`).
+
+The modules build on one another in one direction: :mod:`~schemas.transfer.errors` (what
+another try may fix, what it cannot) <- :mod:`~schemas.transfer.base` (what every source
+shares) <- one module per source kind (:mod:`~schemas.transfer.folder_source`,
+:mod:`~schemas.transfer.http_source`, :mod:`~schemas.transfer.fsspec_source`,
+:mod:`~schemas.transfer.hub_source`) <- :mod:`~schemas.transfer.sources` (what a source string
+names, the ``hf://`` form included) <- :mod:`~schemas.transfer.downloader` (the download and
+its command line).
+
+HTTP(S) and folder sources use only the standard library and :mod:`schemas.manifest` (tqdm for
+a progress bar when it is installed); ``hf://`` needs ``huggingface_hub`` and other URLs
+``fsspec``, imported only when such a source is opened.
 """
 
-from schemas.transfer.downloader import *  # noqa: F403
-from schemas.transfer.downloader import __all__  # noqa: F401
-from schemas.transfer.downloader import match_hf_url  # noqa: F401
+from schemas.transfer.base import (
+    MAX_MANIFEST_BYTES,
+    MIN_RATE,
+    PART_SUFFIX,
+    RATE_WINDOW_S,
+    STALL_TIMEOUT_S,
+    part_path,
+)
+from schemas.transfer.downloader import (
+    DEFAULT_SOURCE,
+    DEFAULT_SOURCE_HINT,
+    STALL_BUDGET_S,
+    add_download_arguments,
+    byte_bar,
+    default_target,
+    download,
+    run_download,
+)
+from schemas.transfer.errors import (
+    TRANSIENT_STATUS,
+    DownloadError,
+    DownloadReport,
+    PermanentError,
+    TransientError,
+)
+from schemas.transfer.sources import (
+    HF_DEFAULT_ENDPOINT,
+    HF_URL_FORM,
+    match_hf_url,
+    open_source,
+    parse_hf_url,
+    resolve_source,
+)
+
+__all__ = [
+    "DEFAULT_SOURCE",
+    "DEFAULT_SOURCE_HINT",
+    "HF_DEFAULT_ENDPOINT",
+    "HF_URL_FORM",
+    "MAX_MANIFEST_BYTES",
+    "MIN_RATE",
+    "PART_SUFFIX",
+    "RATE_WINDOW_S",
+    "STALL_BUDGET_S",
+    "STALL_TIMEOUT_S",
+    "TRANSIENT_STATUS",
+    "DownloadError",
+    "DownloadReport",
+    "PermanentError",
+    "TransientError",
+    "add_download_arguments",
+    "byte_bar",
+    "default_target",
+    "download",
+    "match_hf_url",
+    "open_source",
+    "parse_hf_url",
+    "part_path",
+    "resolve_source",
+    "run_download",
+]

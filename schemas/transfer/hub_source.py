@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from schemas.manifest import MANIFEST_NAME, FileEntry, ManifestError, sha256_file
+from schemas.transfer.base import MAX_MANIFEST_BYTES, FileFetch, Identity, identity, part_path
+from schemas.transfer.errors import TRANSIENT_STATUS, DownloadError, PermanentError, TransientError
 
 _LINK_FALLBACK = frozenset({errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EACCES})
 _LOGIN_HINT = "not logged in: run `hf auth login` or set HF_TOKEN"
@@ -35,8 +37,6 @@ def _import_hub() -> Any:
     try:
         import huggingface_hub
     except ImportError:
-        from schemas.transfer.downloader import DownloadError
-
         raise DownloadError(
             "hf:// sources need huggingface_hub: pip install 'warehouse-stl[hub]'"
         ) from None
@@ -48,12 +48,10 @@ def _one_line(exc: BaseException) -> str:
 
 
 class HubSource:
-    """A Hugging Face dataset repository pinned at one commit (a :class:`schemas.transfer`
+    """A Hugging Face dataset repository pinned at one commit (a :mod:`schemas.transfer`
     source)."""
 
     def __init__(self, repo_id: str, revision: str | None, source: str) -> None:
-        from schemas.transfer.downloader import DownloadError
-
         hub = _import_hub()
         from huggingface_hub import constants
         from huggingface_hub.errors import (
@@ -103,17 +101,15 @@ class HubSource:
     # ----------------------------------------------------------------- fetching
 
     def _check_size(self, path: str, expected: int | None) -> None:
-        from schemas.transfer.downloader import MAX_MANIFEST_BYTES, _PermanentError
-
         if self._sizes is None:
             return
         size = self._sizes.get(path)
         if size is None:
-            raise _PermanentError(f"{path} is not in {self.description}")
+            raise PermanentError(f"{path} is not in {self.description}")
         if expected is None and size > MAX_MANIFEST_BYTES:
             raise ManifestError(f"remote manifest is larger than {MAX_MANIFEST_BYTES} bytes")
         if expected is not None and size != expected:
-            raise _PermanentError(
+            raise PermanentError(
                 f"{path}: {size} bytes in {self.description}, the manifest says {expected}"
             )
 
@@ -128,8 +124,6 @@ class HubSource:
             RepositoryNotFoundError,
         )
 
-        from schemas.transfer.downloader import _TRANSIENT_STATUS, _PermanentError, _TransientError
-
         hit = try_to_load_from_cache(self.repo_id, path, revision=self.commit, repo_type="dataset")
         try:
             local = self._hub.hf_hub_download(
@@ -142,47 +136,43 @@ class HubSource:
             )
         except LocalEntryNotFoundError:
             why = "HF_HUB_OFFLINE is set" if self.offline else "the Hub cannot be reached"
-            raise (_PermanentError if self.offline else _TransientError)(
+            raise (PermanentError if self.offline else TransientError)(
                 f"{path}: {why} and it is not in the Hugging Face cache"
             ) from None
         except RepositoryNotFoundError:
             hint = f" ({_LOGIN_HINT})" if not self.token else ""
-            raise _PermanentError(f"{path}: repository not readable{hint}") from None
+            raise PermanentError(f"{path}: repository not readable{hint}") from None
         except EntryNotFoundError:
-            raise _PermanentError(f"{path} is not in {self.description}") from None
+            raise PermanentError(f"{path} is not in {self.description}") from None
         except HfHubHTTPError as exc:
             status = exc.response.status_code if exc.response is not None else 0
-            kind = _TransientError if status in _TRANSIENT_STATUS else _PermanentError
+            kind = TransientError if status in TRANSIENT_STATUS else PermanentError
             raise kind(f"{path}: {_one_line(exc)}") from None
         except OSError as exc:
-            raise _TransientError(f"{path}: {_one_line(exc)}") from None
+            raise TransientError(f"{path}: {_one_line(exc)}") from None
         except Exception as exc:  # the client's transport errors (httpx) are not OSErrors
             if type(exc).__module__.split(".")[0] in ("httpx", "httpx2", "httpcore"):
-                raise _TransientError(f"{path}: {_one_line(exc)}") from None
+                raise TransientError(f"{path}: {_one_line(exc)}") from None
             raise
         return Path(os.path.realpath(local)), isinstance(hit, str)
 
     def read_manifest(self) -> bytes:
         """The manifest at the pinned commit (refused unread when it is too large)."""
-        from schemas.transfer.downloader import MAX_MANIFEST_BYTES
-
         self._check_size(MANIFEST_NAME, None)
         local, _ = self._cached(MANIFEST_NAME)
         if local.stat().st_size > MAX_MANIFEST_BYTES:
             raise ManifestError(f"remote manifest is larger than {MAX_MANIFEST_BYTES} bytes")
         return local.read_bytes()
 
-    def place(self, entry: FileEntry, target: Path) -> tuple[Any, int] | None:
+    def place(self, entry: FileEntry, target: Path) -> tuple[Identity, int] | None:
         """Put the verified file of ``entry`` at ``target`` as a hard link to the cache:
         (identity of the file, bytes fetched from the Hub), or None where no link can be made
         (the caller then copies through :meth:`open`)."""
-        from schemas.transfer.downloader import _identity, _PermanentError, part_path
-
         self._check_size(entry.path, entry.bytes)
         local, was_cached = self._cached(entry.path)
         tmp = part_path(target)
         if tmp.is_symlink():
-            raise _PermanentError(f"refusing to write through a link: {tmp}")
+            raise PermanentError(f"refusing to write through a link: {tmp}")
         tmp.unlink(missing_ok=True)
         try:
             os.link(local, tmp)
@@ -193,25 +183,23 @@ class HubSource:
         # Checked through the link: what is checked is what stays.
         if tmp.stat().st_size != entry.bytes or sha256_file(tmp) != entry.sha256:
             tmp.unlink(missing_ok=True)
-            raise _PermanentError(
+            raise PermanentError(
                 f"{entry.path}: the file of {self.description} (in the Hugging Face cache at "
                 f"{local}) does not match the manifest's size and SHA-256"
             )
-        ident = _identity(tmp)
+        ident = identity(tmp)
         os.replace(tmp, target)
         return ident, 0 if was_cached else entry.bytes
 
     @contextmanager
-    def open(self, path: str, offset: int) -> Iterator[Any]:
+    def open(self, path: str, offset: int) -> Iterator[FileFetch]:
         """The cached file at the pinned commit, from ``offset`` on."""
-        from schemas.transfer.downloader import _FileFetch
-
         local, _ = self._cached(path)
         with open(local, "rb") as fh:
             size = os.fstat(fh.fileno()).st_size
             start = min(offset, size)
             fh.seek(start)
-            yield _FileFetch(fh, start, size)
+            yield FileFetch(fh, start, size)
 
 
 @functools.cache

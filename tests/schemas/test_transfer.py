@@ -21,6 +21,7 @@ from lock_holder import held
 
 import loaders.download as consumer
 import schemas.transfer as core
+import schemas.transfer.downloader as downloader
 from schemas.locks import LOCK_NAME, FolderInUseError
 from schemas.manifest import (
     MANIFEST_NAME,
@@ -720,16 +721,18 @@ def test_free_space_counts_the_bytes_already_received(serve, corpus, tmp_path, m
     part.parent.mkdir(parents=True)
     part.write_bytes((root / entry.path).read_bytes()[: entry.bytes - 100])
     server = serve(root)
-    real = core.shutil.disk_usage
+    real = downloader.shutil.disk_usage
 
     def nearly_full(path):  # type: ignore[no-untyped-def]
         return real(path)._replace(free=rest + 100)
 
-    monkeypatch.setattr(core.shutil, "disk_usage", nearly_full)
+    monkeypatch.setattr(downloader.shutil, "disk_usage", nearly_full)
     report = _quick(server.url, to, splits=["ood2"])
     assert report.resumed == 1
     # The others are present now: only this file is needed, one byte more than is free.
-    monkeypatch.setattr(core.shutil, "disk_usage", lambda p: real(p)._replace(free=entry.bytes - 1))
+    monkeypatch.setattr(
+        downloader.shutil, "disk_usage", lambda p: real(p)._replace(free=entry.bytes - 1)
+    )
     (to / entry.path).unlink()
     with pytest.raises(DownloadError, match="not enough free space"):
         _quick(server.url, to, splits=["ood2"])
