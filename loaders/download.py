@@ -13,7 +13,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from schemas.cli import ArgumentParser, add_version_argument, run_command
+from schemas.cli import EXIT_ERROR, ArgumentParser, add_version_argument, run_command
 from schemas.manifest import ManifestError, entry_problem, load_manifest, sha256_file
 from schemas.transfer import (
     DEFAULT_SOURCE,
@@ -85,7 +85,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     add_version_argument(parser)
     add_download_arguments(parser)
-    return run_command("download", run_download, parser.parse_args(argv))
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a usage error already printed
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_ERROR
+    return run_command("download", run_download, args)
 
 
 if __name__ == "__main__":
