@@ -49,13 +49,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from _repo import ROOT  # also puts the repository root on sys.path, for tests.helpers
 
 from schemas.cli import HelpFormatter
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
-
-import fuzz_kit  # noqa: E402
+from tests.helpers import fuzz_kit
 
 TINY = (
     *("--views", "4", "--height", "96", "--width", "144"),

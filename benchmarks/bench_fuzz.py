@@ -1,6 +1,6 @@
 """Robustness against hostile inputs: how many were tried, and how each ended.
 
-Runs the fuzz campaigns of the test suite (``tests/fuzz_campaigns.py``) at a larger scale:
+Runs the fuzz campaigns of the test suite (``tests/helpers/fuzz_campaigns.py``) at a larger scale:
 
 - byte mutations of real episodes (flips, truncations, zeroed runs, splices, insertions,
   deletions) and integer fields of the summary and record headers forged to hostile values,
@@ -34,14 +34,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import _repo  # noqa: F401  (the repository root on sys.path, for tests.helpers)
 import numpy as np
 from figures_file import FiguresFile, settings_of
 
 from schemas.cli import HelpFormatter
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-import fuzz_campaigns as fc  # noqa: E402
+from tests.helpers import fuzz_campaigns as fc
 
 # Inputs per campaign at --scale 1.
 SIZES = {

@@ -14,7 +14,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-import small_disk
 
 from datagen.build import BuildConfig, BuildError, BuildReport, Executor, build, build_lock
 from datagen.verify import verify_corpus
@@ -24,6 +23,7 @@ from schemas.episode import read_episode, read_metadata
 from schemas.locks import LOCK_NAMES
 from schemas.manifest import MANIFEST_NAME, load_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS, SPLIT_NAMES, in_val_share, split_spec
+from tests.helpers import small_disk
 
 STAGES = ("layout", "render", "plan", "stream", "encode", "write")
 DOCS = Path(__file__).resolve().parents[2] / "docs"

@@ -10,8 +10,6 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from fake_checkpoint import fake_checkpoint
-from lock_holder import held
 
 from datagen.build import write_manifest
 from datagen.checkpoints import (
@@ -33,6 +31,8 @@ from schemas.manifest import (
     save_manifest,
     sha256_file,
 )
+from tests.helpers.fake_checkpoint import fake_checkpoint
+from tests.helpers.lock_holder import held
 
 
 @pytest.fixture()

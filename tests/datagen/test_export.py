@@ -13,7 +13,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from lock_holder import held
 
 from datagen.build import build
 from datagen.cli import main
@@ -25,6 +24,7 @@ from schemas.episode import read_episode
 from schemas.locks import FolderInUseError
 from schemas.manifest import load_manifest, save_manifest, sha256_file
 from schemas.transfer import download
+from tests.helpers.lock_holder import held
 
 datasets = pytest.importorskip("datasets")
 PIL = pytest.importorskip("PIL.Image")

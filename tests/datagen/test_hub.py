@@ -1,8 +1,8 @@
 """``datagen publish --to hf://`` and ``datagen download hf://`` end to end, over real HTTP.
 
-The Hub is :class:`hub_server.HubServer` on 127.0.0.1 (``HF_ENDPOINT``); the CLI runs in a fresh
-interpreter with its own ``HF_HOME``, as a user would run it, through the real
-``huggingface_hub`` client. Xet storage cannot be served here, so ``HF_HUB_DISABLE_XET=1``
+The Hub is :class:`tests.helpers.hub_server.HubServer` on 127.0.0.1 (``HF_ENDPOINT``); the
+CLI runs in a fresh interpreter with its own ``HF_HOME``, as a user would run it, through the
+real ``huggingface_hub`` client. Xet storage cannot be served here, so ``HF_HUB_DISABLE_XET=1``
 makes the client use the Hub's LFS protocol.
 """
 
@@ -22,8 +22,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from fake_checkpoint import fake_checkpoint
-from hub_server import HubServer
 
 from datagen.card import episode_count
 from datagen.checkpoints import add_models
@@ -36,6 +34,8 @@ from schemas.manifest import (
     save_manifest,
     sha256_file,
 )
+from tests.helpers.fake_checkpoint import fake_checkpoint
+from tests.helpers.hub_server import HubServer
 
 REPO = "org/wstl"
 TOKEN = "hf_test_token"

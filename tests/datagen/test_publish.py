@@ -11,9 +11,7 @@ from pathlib import Path
 import fsspec
 import numpy as np
 import pytest
-from fake_checkpoint import fake_checkpoint
 from fsspec.implementations.memory import MemoryFileSystem
-from lock_holder import held
 
 from datagen.checkpoints import add_models
 from datagen.cli import build_parser, main
@@ -35,6 +33,8 @@ from schemas.manifest import (
     sha256_file,
 )
 from schemas.transfer import download
+from tests.helpers.fake_checkpoint import fake_checkpoint
+from tests.helpers.lock_holder import held
 
 CARD = "---\nlicense: cc-by-4.0\npretty_name: WarehouseSTL\n---\n# WarehouseSTL\n"
 

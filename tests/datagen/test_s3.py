@@ -16,7 +16,6 @@ from pathlib import Path
 import boto3
 import numpy as np
 import pytest
-from fake_checkpoint import fake_checkpoint
 from moto.moto_server.threaded_moto_server import ThreadedMotoServer
 from moto.moto_server.werkzeug_app import (
     DomainDispatcherApplication,
@@ -38,6 +37,7 @@ from schemas.manifest import (
     sha256_file,
 )
 from schemas.transfer import DownloadError, download, part_path
+from tests.helpers.fake_checkpoint import fake_checkpoint
 
 BUCKET = "corpora"
 ENV = {

@@ -10,10 +10,8 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
-import fuzz_kit
 import numpy as np
 import pytest
-from lock_holder import held
 
 from datagen.croissant import CROISSANT_NAME
 from datagen.publish import PublishError, publish
@@ -28,6 +26,8 @@ from schemas.manifest import (
     sha256_file,
 )
 from schemas.splits import SPLIT_NAMES
+from tests.helpers import fuzz_kit
+from tests.helpers.lock_holder import held
 
 TARGET = "train/train_000003.mcap"
 

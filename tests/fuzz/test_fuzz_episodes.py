@@ -11,10 +11,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import fuzz_campaigns as fc
-import fuzz_kit as fk
 import numpy as np
 import pytest
+
+from tests.helpers import fuzz_campaigns as fc
+from tests.helpers import fuzz_kit as fk
 
 
 def _check(report: fc.Report, *, expect_ok: bool = True) -> None:

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import fuzz_campaigns as fc
 import numpy as np
 import pytest
+
+from tests.helpers import fuzz_campaigns as fc
 
 
 def _check(report: fc.Report) -> None:

@@ -12,7 +12,6 @@ import warnings
 from pathlib import Path
 
 import cv2
-import fuzz_kit
 import numpy as np
 import pytest
 import torch
@@ -31,6 +30,7 @@ from loaders.dataset import jpeg_size, reduction_factor
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, read_episode, write_episode
 from schemas.manifest import load_manifest
+from tests.helpers import fuzz_kit
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -12,7 +12,6 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from lock_holder import held
 
 from models.cli import build_parser
 from models.evaluate import (
@@ -52,6 +51,7 @@ from schemas.geometry import Arena, Obstacle, ObstacleField, Region, wrap_angle
 from schemas.locks import FolderInUseError
 from schemas.manifest import MANIFEST_NAME, FileEntry, Manifest, save_manifest, sha256_file
 from schemas.splits import EVAL_SPLITS
+from tests.helpers.lock_holder import held
 
 ARENA = Arena()
 RACK = Obstacle.box("rack", (0.0, 0.0), (2.0, 1.0), 2.0)  # x in [-1, 1], y in [-0.5, 0.5]

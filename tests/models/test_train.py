@@ -9,9 +9,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-import small_disk
 import torch
-from lock_holder import held
 from test_model import make_batch, make_items, small_config
 
 from models.checkpoint import (
@@ -28,6 +26,8 @@ from models.losses import composite_loss
 from models.smsp import build_model
 from models.train import Trainer, TrainingError, make_optimizer, train_step
 from schemas.locks import FolderInUseError
+from tests.helpers import small_disk
+from tests.helpers.lock_holder import held
 
 torch.set_num_threads(1)
 
@@ -400,7 +400,7 @@ def test_a_bit_flipped_checkpoint_is_refused(tmp_path):
 
 _FULL_DISK_RUN = """
 import json, sys, torch
-sys.path.insert(0, {tests!r}); sys.path.insert(0, {models!r})
+sys.path.insert(0, {models!r})
 from pathlib import Path
 from test_model import make_items
 from test_train import _config
@@ -427,9 +427,7 @@ def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
     """On a full disk, torch's 'unexpected pos' traceback ended the run with no last.pt."""
     small_disk.require()
     here = Path(__file__).resolve().parent
-    script = _FULL_DISK_RUN.format(
-        tests=str(here.parent), models=str(here), mount=str(tmp_path / "disk")
-    )
+    script = _FULL_DISK_RUN.format(models=str(here), mount=str(tmp_path / "disk"))
     result = small_disk.run(tmp_path / "disk", "24m", script)
     assert result.returncode == 0, result.stderr[-2000:]
     outcome = json.loads(result.stdout.strip().splitlines()[-1])

@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 
 import cv2
-import fuzz_kit
 import numpy as np
 import pytest
 from google.protobuf import descriptor_pool, message_factory
@@ -37,6 +36,7 @@ from schemas.episode import (
     write_episode,
 )
 from schemas.geometry import Arena, Obstacle, Region
+from tests.helpers import fuzz_kit
 
 HORIZON = 12
 STRIDE = 4

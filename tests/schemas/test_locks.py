@@ -6,9 +6,9 @@ import os
 from pathlib import Path
 
 import pytest
-from lock_holder import held
 
 from schemas.locks import LOCK_NAME, FolderInUseError, LockError, folder_lock
+from tests.helpers.lock_holder import held
 
 
 def _take(root: Path, what: str, *, shared: bool = False) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import struct
 from pathlib import Path
 
-import fuzz_kit
 import pytest
 from mcap.reader import SeekingReader
 from zstandard import ZstdError
@@ -18,6 +17,7 @@ from schemas.episode import (
     read_metadata,
     write_episode,
 )
+from tests.helpers import fuzz_kit
 
 FORMAT2 = Path(__file__).resolve().parents[1] / "data" / "format2"
 

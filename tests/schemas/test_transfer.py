@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from lock_holder import held
 
 import loaders.download as consumer
 import schemas.transfer as core
@@ -40,6 +39,7 @@ from schemas.transfer import (
     part_path,
     resolve_source,
 )
+from tests.helpers.lock_holder import held
 
 SUBSETS = ("single-F", "single-G", "only-AND", "only-OR", "and-or")
 

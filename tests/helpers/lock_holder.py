@@ -26,7 +26,7 @@ def held(
     root: str | os.PathLike[str], what: str = "datagen export", *, shared: bool = False
 ) -> Iterator[int]:
     """Hold the lock of ``root`` in a child process for the ``with`` block; yields its PID."""
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     mode = "shared" if shared else "exclusive"
     proc = subprocess.Popen(
         [sys.executable, "-c", _HOLD, str(root), what, mode],

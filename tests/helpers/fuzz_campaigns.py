@@ -33,7 +33,6 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
-import fuzz_kit as fk
 import numpy as np
 
 from schemas import stl
@@ -46,6 +45,7 @@ from schemas.manifest import (
     save_manifest,
 )
 from schemas.transfer import DownloadError, download
+from tests.helpers import fuzz_kit as fk
 
 #: What a hostile input may end in besides a correct result.
 PROJECT_ERRORS: tuple[type[BaseException], ...] = (

@@ -37,7 +37,7 @@ def run(mount: Path, size: str, script: str, timeout: float = 300) -> subprocess
     folder ``mount`` (made if missing); what the script leaves there is gone afterwards, so
     it checks the results itself (and prints them)."""
     mount.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     shell = f'mount -t tmpfs -o size={size} tmpfs "$1" && exec "$2" -c "$3"'
     return subprocess.run(
         ["unshare", "-rm", "sh", "-c", shell, "sh", str(mount), sys.executable, script],
