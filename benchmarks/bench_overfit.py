@@ -26,6 +26,7 @@ from pathlib import Path
 
 from figures_file import FiguresFile, settings_of
 
+from datagen.build import tiny_build_args
 from schemas.cli import HelpFormatter
 
 EPISODES = 8
@@ -44,14 +45,7 @@ def build_corpus(out: Path, seed: int) -> None:
         "train",
         "--episodes",
         str(EPISODES),
-        "--episodes-per-layout",
-        str(EPISODES),
-        "--height",
-        "96",
-        "--width",
-        "144",
-        "--frame-stride",
-        "40",
+        *tiny_build_args(episodes_per_layout=EPISODES),
         "--seed",
         str(seed),
         "--out",

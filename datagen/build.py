@@ -71,6 +71,18 @@ PRESETS: dict[str, dict[str, int]] = {
 #: see every layout many times; ``mini`` spreads its 7 train blocks over 3 layouts.
 PRESET_TRAIN_LAYOUTS: dict[str, int] = {"v1": 100, "mini": 3, "cpu": 20}
 
+#: The content settings of a very small corpus, for tests, smoke runs and quick benchmarks:
+#: four ceiling views of 96×144 (the ``tiny`` models' image size), the stream with the robot
+#: every 40 steps, four episodes per layout. :func:`tiny_build_args` gives them as
+#: ``datagen build`` options; ``BuildConfig(**TINY_CONTENT, ...)`` in Python.
+TINY_CONTENT: dict[str, int] = {
+    "views": 4,
+    "height": 96,
+    "width": 144,
+    "frame_stride": 40,
+    "episodes_per_layout": 4,
+}
+
 
 class BuildError(WarehouseSTLError, RuntimeError):
     """A build cannot start or cannot finish."""
@@ -587,6 +599,25 @@ def _as_option(name: str, value: Any) -> str:
     return f"{flag} {value}"
 
 
+def tiny_build_args(**overrides: int) -> list[str]:
+    """:data:`TINY_CONTENT` as ``datagen build`` options, e.g. ``["--views", "4", ...]``.
+
+    Args:
+        overrides: settings that replace the tiny ones, by field name
+            (``episodes_per_layout=8``).
+
+    Raises:
+        ValueError: ``overrides`` names a field that is not one of :data:`TINY_CONTENT`.
+    """
+    unknown = sorted(set(overrides) - set(TINY_CONTENT))
+    if unknown:
+        raise ValueError(f"not a tiny corpus setting: {', '.join(unknown)}")
+    args: list[str] = []
+    for name, value in {**TINY_CONTENT, **overrides}.items():
+        args += [f"--{name.replace('_', '-')}", str(value)]  # the flags of CONTENT_FLAGS
+    return args
+
+
 def config_differences(recorded: dict[str, Any], config: BuildConfig) -> list[str]:
     """What differs between the content config ``recorded`` (a manifest's ``config``, plus
     ``generator_version`` when known) and ``config``, one phrase per field: the field, both
@@ -927,6 +958,7 @@ __all__ = [
     "CONTENT_FLAGS",
     "PRESETS",
     "PRESET_TRAIN_LAYOUTS",
+    "TINY_CONTENT",
     "BuildConfig",
     "BuildError",
     "BuildEstimate",
@@ -940,5 +972,6 @@ __all__ = [
     "episode_id",
     "estimate",
     "episode_path",
+    "tiny_build_args",
     "worker_pool",
 ]

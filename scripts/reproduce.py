@@ -32,6 +32,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from datagen.build import tiny_build_args
 from schemas.cli import HelpFormatter
 
 
@@ -74,20 +75,7 @@ class Profile:
 
 PROFILES: dict[str, Profile] = {
     "smoke": Profile(
-        corpus=[
-            "--episodes",
-            "5",
-            "--views",
-            "4",
-            "--height",
-            "96",
-            "--width",
-            "144",
-            "--frame-stride",
-            "40",
-            "--episodes-per-layout",
-            "5",
-        ],
+        corpus=["--episodes", "5", *tiny_build_args(episodes_per_layout=5)],
         model_config="tiny",
         epochs=1,
         batch_size=2,

@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from datagen.build import BuildConfig, BuildReport, build
+from datagen.build import TINY_CONTENT, BuildConfig, BuildReport, build, tiny_build_args
 from schemas.manifest import FileEntry, load_manifest, save_manifest, sha256_file
 
 
@@ -25,25 +25,8 @@ class CorpusKit:
 
     seed = 3  # build seed of the session corpus
     episodes = 6  # episodes per split of the session corpus
-    tiny: dict[str, Any] = {  # the tiny content settings of every test build
-        "views": 4,
-        "height": 96,
-        "width": 144,
-        "frame_stride": 40,
-        "episodes_per_layout": 4,
-    }
-    tiny_args: tuple[str, ...] = (  # the same settings as CLI options
-        "--views",
-        "4",
-        "--height",
-        "96",
-        "--width",
-        "144",
-        "--frame-stride",
-        "40",
-        "--episodes-per-layout",
-        "4",
-    )
+    tiny: dict[str, Any] = dict(TINY_CONTENT)  # the tiny content settings of every test build
+    tiny_args: tuple[str, ...] = tuple(tiny_build_args())  # the same settings as CLI options
 
     def config(self, out: Path, **overrides: Any) -> BuildConfig:
         """A quiet build config with the tiny settings and the session seed."""

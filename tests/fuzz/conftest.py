@@ -6,9 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from datagen.build import BuildConfig, build
-
-TINY = {"views": 4, "height": 96, "width": 144, "frame_stride": 40, "episodes_per_layout": 4}
+from datagen.build import TINY_CONTENT, BuildConfig, build
 
 
 @pytest.fixture(scope="session")
@@ -16,5 +14,5 @@ def real_corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """train and ood2, 5 episodes each, built by ``datagen.build`` (a few seconds)."""
     root = tmp_path_factory.mktemp("fuzz") / "corpus"
     splits = ("train", "ood2")
-    build(BuildConfig(out=root, splits=splits, episodes=5, seed=11, progress=False, **TINY))
+    build(BuildConfig(out=root, splits=splits, episodes=5, seed=11, progress=False, **TINY_CONTENT))
     return root

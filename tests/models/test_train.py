@@ -245,10 +245,10 @@ def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def real_corpus(tmp_path_factory) -> Path:
     """Four real train episodes (tiny rendering), built once for this module."""
-    from datagen.build import BuildConfig, build
+    from datagen.build import TINY_CONTENT, BuildConfig, build
 
     root = tmp_path_factory.mktemp("real") / "corpus"
-    tiny = dict(views=4, height=96, width=144, frame_stride=40, episodes_per_layout=4)
+    tiny = TINY_CONTENT
     build(BuildConfig(out=root, splits=("train",), episodes=4, seed=3, progress=False, **tiny))
     return root
 
@@ -286,6 +286,8 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
     import subprocess
     import sys
 
+    from datagen.build import tiny_build_args
+
     corpus = tmp_path / "corpus"
     build = [
         sys.executable,
@@ -297,16 +299,7 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
         "--quiet",
         "--episodes",
         "4",
-        "--views",
-        "4",
-        "--height",
-        "96",
-        "--width",
-        "144",
-        "--frame-stride",
-        "40",
-        "--episodes-per-layout",
-        "4",
+        *tiny_build_args(),
         "--workers",
         "1",
     ]
