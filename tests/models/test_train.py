@@ -9,9 +9,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-import small_disk
 import torch
-from lock_holder import held
 from test_model import make_batch, make_items, small_config
 
 from models.checkpoint import (
@@ -28,6 +26,8 @@ from models.losses import composite_loss
 from models.smsp import build_model
 from models.train import Trainer, TrainingError, make_optimizer, train_step
 from schemas.locks import FolderInUseError
+from tests.helpers import small_disk
+from tests.helpers.lock_holder import held
 
 torch.set_num_threads(1)
 
@@ -245,10 +245,10 @@ def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def real_corpus(tmp_path_factory) -> Path:
     """Four real train episodes (tiny rendering), built once for this module."""
-    from datagen.build import BuildConfig, build
+    from datagen.build import TINY_CONTENT, BuildConfig, build
 
     root = tmp_path_factory.mktemp("real") / "corpus"
-    tiny = dict(views=4, height=96, width=144, frame_stride=40, episodes_per_layout=4)
+    tiny = TINY_CONTENT
     build(BuildConfig(out=root, splits=("train",), episodes=4, seed=3, progress=False, **tiny))
     return root
 
@@ -286,6 +286,8 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
     import subprocess
     import sys
 
+    from datagen.build import tiny_build_args
+
     corpus = tmp_path / "corpus"
     build = [
         sys.executable,
@@ -297,16 +299,7 @@ def test_torchrun_ddp_on_two_cpu_processes_agrees_on_validation(tmp_path):
         "--quiet",
         "--episodes",
         "4",
-        "--views",
-        "4",
-        "--height",
-        "96",
-        "--width",
-        "144",
-        "--frame-stride",
-        "40",
-        "--episodes-per-layout",
-        "4",
+        *tiny_build_args(),
         "--workers",
         "1",
     ]
@@ -400,7 +393,7 @@ def test_a_bit_flipped_checkpoint_is_refused(tmp_path):
 
 _FULL_DISK_RUN = """
 import json, sys, torch
-sys.path.insert(0, {tests!r}); sys.path.insert(0, {models!r})
+sys.path.insert(0, {models!r})
 from pathlib import Path
 from test_model import make_items
 from test_train import _config
@@ -427,9 +420,7 @@ def test_a_full_disk_is_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
     """On a full disk, torch's 'unexpected pos' traceback ended the run with no last.pt."""
     small_disk.require()
     here = Path(__file__).resolve().parent
-    script = _FULL_DISK_RUN.format(
-        tests=str(here.parent), models=str(here), mount=str(tmp_path / "disk")
-    )
+    script = _FULL_DISK_RUN.format(models=str(here), mount=str(tmp_path / "disk"))
     result = small_disk.run(tmp_path / "disk", "24m", script)
     assert result.returncode == 0, result.stderr[-2000:]
     outcome = json.loads(result.stdout.strip().splitlines()[-1])
