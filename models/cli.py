@@ -223,7 +223,7 @@ def run_train(args: argparse.Namespace) -> int:
 def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``smsp --help``."""
     from models.evaluate import add_eval_parser
-    from models.predictions import add_predict_parser
+    from models.prediction_files import add_predict_parser
     from models.rollout import add_rollout_parser
 
     return [add_train_parser, add_eval_parser, add_predict_parser, add_rollout_parser]

@@ -707,7 +707,7 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=None,
         metavar="FILE",
         help="score the trajectories of a predictions file (.npz or .parquet, see "
-        "models.predictions) instead of a predictor",
+        "models.prediction_files) instead of a predictor",
     )
     p.add_argument(
         "--name", default=None, help="method name in the tables (default: the predictor's)"
@@ -750,7 +750,7 @@ def _predictor(args: argparse.Namespace) -> Predictor:
     if predictions is not None:
         if args.predictor is not None or args.checkpoint is not None:
             raise EvalError("--predictions scores a file: give no --predictor or --checkpoint")
-        from models.predictions import PredictionsPredictor
+        from models.prediction_files import PredictionsPredictor
 
         return PredictionsPredictor(predictions, name=name)
     predictor = make_predictor(
