@@ -14,15 +14,18 @@ from typing import Any
 
 from loaders.item_cache import DEFAULT_MAX_BYTES
 from models.config import DECODINGS, ENCODERS, PRESETS, get_config, parse_settings
+from models.predictors import PREDICTORS, Predictor, make_predictor
 from models.smsp import MODEL_NAMES
 from schemas.cli import (
     EXIT_ERROR,
     ArgumentParser,
     add_corpus_argument,
     add_quiet_argument,
+    add_split_argument,
     add_version_argument,
     run_command,
 )
+from schemas.splits import EVAL_SPLITS
 
 
 def _preset_default(section: str, name: str) -> str:
@@ -220,9 +223,103 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``smsp eval``."""
+    p = subparsers.add_parser(
+        "eval", help="success rates per split and subset (the paper's Table I)"
+    )
+    p.add_argument("--checkpoint", default=None, help="checkpoint of the model predictor")
+    add_corpus_argument(
+        p, dest="data", aliases=("--data",), help="corpus folder (CORPUS/<split>/*.mcap)"
+    )
+    add_split_argument(
+        p,
+        default=",".join(EVAL_SPLITS),
+        corpus="data",
+        help="splits to evaluate: a comma list, repeatable, or all (the corpus's)",
+    )
+    p.add_argument("--tsp", action="store_true", help="also score TSP-repaired trajectories")
+    p.add_argument(
+        "--out", default=None, help="folder for results.md/.csv/.json (default: print only)"
+    )
+    p.add_argument(
+        "--predictor",
+        choices=PREDICTORS,
+        default=None,
+        help="what to score: a checkpoint (the default), the expert, standing still, or "
+        "retrieval of the nearest training expert (CORPUS/train)",
+    )
+    p.add_argument(
+        "--predictions",
+        default=None,
+        metavar="FILE",
+        help="score the trajectories of a predictions file (.npz or .parquet, see "
+        "models.prediction_files) instead of a predictor",
+    )
+    p.add_argument(
+        "--name", default=None, help="method name in the tables (default: the predictor's)"
+    )
+    p.add_argument(
+        "--limit", type=int, default=None, help="first N episodes of each split (default: all)"
+    )
+    p.add_argument("--device", default="cpu", help="model predictor device: cpu, cuda, cuda:N")
+    p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
+    p.add_argument("--seed", type=int, default=0, help="seed of the TSP samplers")
+    add_quiet_argument(p)
+    p.set_defaults(run=run_eval)
+    return p
+
+
+def _eval_predictor(args: argparse.Namespace) -> Predictor:
+    """The predictor ``smsp eval`` scores: a predictions file, or one made by name."""
+    from models.evaluate import EvalError
+
+    predictions = getattr(args, "predictions", None)
+    name = getattr(args, "name", None)
+    if predictions is not None:
+        if args.predictor is not None or args.checkpoint is not None:
+            raise EvalError("--predictions scores a file: give no --predictor or --checkpoint")
+        from models.prediction_files import PredictionsPredictor
+
+        return PredictionsPredictor(predictions, name=name)
+    predictor = make_predictor(
+        args.predictor or "model", args.checkpoint, args.device, data_root=args.data
+    )
+    if name:
+        predictor.name = name
+    return predictor
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """Score a predictor on the evaluation splits (the paper's Table I)."""
+    from models.evaluate import EvalError, evaluate
+    from models.report import check_out_folder, results_markdown, write_results
+    from models.tsp import TspConfig
+
+    if args.limit is not None and args.limit < 1:
+        raise EvalError(f"--limit must be a positive integer, got {args.limit}")
+    if args.out is not None:
+        check_out_folder(args.out)
+    predictor = _eval_predictor(args)
+    result = evaluate(
+        predictor,
+        args.data,
+        splits=args.splits,
+        tsp=TspConfig() if args.tsp else None,
+        limit=args.limit,
+        progress=not args.quiet,
+        batch_size=args.batch_size,
+        seed=args.seed,
+    )
+    print(results_markdown(result), end="")
+    if args.out is not None:
+        written = write_results(result, args.out)
+        print(f"wrote {', '.join(str(p) for p in written.values())}")
+    return 0
+
+
 def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``smsp --help``."""
-    from models.evaluate import add_eval_parser
     from models.prediction_files import add_predict_parser
     from models.rollout import add_rollout_parser
 

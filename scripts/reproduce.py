@@ -266,7 +266,8 @@ def evaluate(
 ) -> dict:
     """``smsp eval`` of one predictor into ``out``, reused when it is there already for the
     same splits in the current results format and newer than the corpus and the checkpoint."""
-    from models.evaluate import EvalError, load_results
+    from models.evaluate import EvalError
+    from models.report import load_results
 
     results = out / "results.json"
     try:
@@ -479,7 +480,7 @@ def main(argv: list[str] | None = None) -> int:
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         evals += list(pool.map(lambda r: rung(*r), ladder))
 
-    from models.evaluate import markdown_table, plot_comparison  # the project's own tables
+    from models.report import markdown_table, plot_comparison  # the project's own tables
 
     table1 = markdown_table(evals)
     (out / "table1.md").write_text(table1)

@@ -20,14 +20,9 @@ from models.evaluate import (
     CRITERIA,
     RATES,
     RESULTS_FORMAT,
-    TSP_LEGEND,
     EvalError,
     EvalResult,
     evaluate,
-    load_results,
-    markdown_table,
-    plot_comparison,
-    split_label,
 )
 from models.predictors import (
     RELOCATE_STEP,
@@ -42,6 +37,16 @@ from models.predictors import (
     make_predictor,
     relocate,
     split_episode_files,
+)
+from models.report import (
+    TSP_LEGEND,
+    load_results,
+    markdown_table,
+    plot_comparison,
+    results_csv,
+    results_markdown,
+    split_label,
+    write_results,
 )
 from models.stl_torch import smooth_max
 from models.tsp import TspConfig
@@ -235,7 +240,7 @@ def test_results_files_structure_and_plot(corpus, tmp_path):
         StandStillPredictor(), corpus, splits=["test", "ood1"], tsp=TspConfig(M=16),
         progress=False, limit=3,
     )  # fmt: skip
-    paths = result.write(tmp_path / "out")
+    paths = write_results(result, tmp_path / "out")
     data = json.loads(paths["json"].read_text())
     assert data == load_results(tmp_path / "out")
     assert data["predictor"] == "Stand-still" and data["checkpoint"] == ""
@@ -276,6 +281,8 @@ def test_results_files_structure_and_plot(corpus, tmp_path):
     for row in ("| Stand-still + TSP | strict |", "| Stand-still + TSP | authors' |"):
         assert row in md
     assert "OOD-1 (All)" in md and "Success (authors')" in md
+    assert results_markdown(data) == md  # a results.json reads back as the same tables
+    assert results_csv(data) == paths["csv"].read_text()
     rows = paths["csv"].read_text().splitlines()
     assert rows[0].startswith("method,split,subset,n,success,stl_ok,collision_free,feasible,")
     assert "success_authors,collision_free_authors,feasible_authors" in rows[0]
@@ -288,7 +295,7 @@ def test_results_files_structure_and_plot(corpus, tmp_path):
 
 def test_table_columns_follow_the_eval_splits(corpus):
     result = evaluate(ExpertPredictor(), corpus, splits=["test", "ood1"], progress=False)
-    header = result.to_markdown().splitlines()[0]
+    header = results_markdown(result).splitlines()[0]
     cells = [c.strip() for c in header.strip("|").split("|")]
     assert cells[:2] == ["Method", "Criterion"]
     assert cells[2:7] == list(stl.SUBSETS)
@@ -314,7 +321,7 @@ def test_tsp_never_lowers_success(corpus):
     )
     assert all(s.repaired.success and s.tsp_triggered == 0 for s in result.scores)
     assert all(s.repaired.success_authors for s in result.scores)
-    md = result.to_markdown()  # what the TSP columns count is said under the table
+    md = results_markdown(result)  # what the TSP columns count is said under the table
     assert "| TSP triggered | TSP changed path |" in md and "TSP repaired" not in md
     assert md.rstrip().endswith(TSP_LEGEND) and "not a success" in TSP_LEGEND
     assert result.rate("success", repaired=True)["test"][ALL] == 100.0
