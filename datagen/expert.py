@@ -12,8 +12,9 @@
 3. *Schedules.* For every order of an alternative's visits the earliest feasible times are
    computed from the exact step counts of the OMPL legs between targets (a leg is driven at
    ``speed_fraction · d_max`` per step, turning in place by at most ``turn_fraction · δ_max``
-   per step); F visits happen at ``max(a, arrival)``, G visits dwell through ``[a, b]``. The
-   schedule kept is the one with the largest minimum slack before a deadline.
+   per step: :mod:`datagen.motion`); F visits happen at ``max(a, arrival)``, G visits dwell
+   through ``[a, b]``. The schedule kept is the one with the largest minimum slack before a
+   deadline.
 4. *Trajectory.* The chosen schedule is time-parameterised at dt = 1 s, certified with
    :func:`schemas.certify.certify` and accepted only if ``certificate.expert_ok()``.
 
@@ -47,6 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from datagen.motion import LegMotion, drive, leg_motion, travel_steps
 from datagen.roadmap import (
     PLANNER_NAME,
     ClearanceGrid,
@@ -331,15 +333,6 @@ class _StartLegs:
 _RETRY = ("unreachable", "certificate")
 
 
-@dataclass(frozen=True)
-class _Motion:
-    """Step counts of driving one leg; used both to schedule and to build poses."""
-
-    headings: FloatArray  # [K-1] heading of each segment
-    move_steps: tuple[int, ...]  # steps per segment
-    points: FloatArray  # [K, 2] waypoints
-
-
 class ExpertPlanner:
     """The expert planner of one layout, holding its clearance grid, targets and legs."""
 
@@ -516,49 +509,6 @@ class ExpertPlanner:
             counters["legs_below_preferred"] += int(self._target_legs[key][1] > 0)
         return leg
 
-    # -- motion ----------------------------------------------------------------------------
-
-    def _motion(self, leg: Leg, d_max: float) -> _Motion:
-        pts = leg.waypoints
-        delta = np.diff(pts, axis=0)
-        lengths = np.hypot(delta[:, 0], delta[:, 1])
-        keep = lengths > 1e-9
-        headings = np.arctan2(delta[keep, 1], delta[keep, 0])
-        v = self.config.speed_fraction * d_max
-        steps = tuple(int(math.ceil(L / v - 1e-9)) for L in lengths[keep])
-        pts = np.concatenate([pts[:1], pts[1:][keep]])
-        return _Motion(headings, steps, pts)
-
-    def _turn_steps(self, dyaw: float, dpsi_max: float) -> int:
-        """Steps to turn by ``dyaw``, the last of which moves along the new heading."""
-        w = self.config.turn_fraction * dpsi_max
-        return int(math.ceil(abs(dyaw) / w - 1e-9))
-
-    def _travel_steps(self, motion: _Motion, yaw: float, dpsi_max: float) -> tuple[int, float]:
-        """(steps, final yaw) of driving ``motion`` starting with heading ``yaw``."""
-        total = 0
-        for heading, n in zip(motion.headings, motion.move_steps, strict=True):
-            turn = self._turn_steps(float(wrap_angle(heading - yaw)), dpsi_max)
-            total += max(turn - 1, 0) + n
-            yaw = float(heading)
-        return total, yaw
-
-    def _drive(self, motion: _Motion, pose: FloatArray, dpsi_max: float) -> list[FloatArray]:
-        """Poses after ``pose`` along ``motion``: turn in place where needed, then move."""
-        out: list[FloatArray] = []
-        yaw = float(pose[2])
-        for k, (heading, n) in enumerate(zip(motion.headings, motion.move_steps, strict=True)):
-            dyaw = float(wrap_angle(heading - yaw))
-            turns = self._turn_steps(dyaw, dpsi_max)
-            p0, p1 = motion.points[k], motion.points[k + 1]
-            for m in range(1, turns):
-                out.append(np.array([p0[0], p0[1], yaw + dyaw * m / turns]))
-            for m in range(1, n + 1):
-                p = p0 + (p1 - p0) * (m / n)
-                out.append(np.array([p[0], p[1], heading]))
-            yaw = float(heading)
-        return out
-
     # -- scheduling ------------------------------------------------------------------------
 
     def plan(self, task: TaskSpec, seed: int) -> ExpertResult:
@@ -721,9 +671,9 @@ class ExpertPlanner:
         if not reqs:
             return float(task.horizon), 0.0, []
 
-        motions: dict[tuple[str, str], _Motion] = {}
+        motions: dict[tuple[str, str], LegMotion] = {}
 
-        def motion(src: Target | None, dst: Target) -> _Motion:
+        def motion(src: Target | None, dst: Target) -> LegMotion:
             key = (src.label if src else _START, dst.label)
             if key not in motions:
                 leg = (
@@ -736,7 +686,7 @@ class ExpertPlanner:
                     raise _Infeasible(
                         f"planner: no path found from {where} to zone {dst.label}", _SCORE_PLANNER
                     )
-                motions[key] = self._motion(leg, task.d_max)
+                motions[key] = leg_motion(leg, self.config.speed_fraction * task.d_max)
             return motions[key]
 
         best: tuple[float, float, list[Visit]] | None = None
@@ -781,7 +731,7 @@ class ExpertPlanner:
                 arrive = dwell_from
             else:
                 m = motion(here, tgt)
-                steps, yaw = self._travel_steps(m, yaw, task.dpsi_max)
+                steps, yaw = travel_steps(m, yaw, self.config.turn_fraction * task.dpsi_max)
                 length += float(np.hypot(*np.diff(m.points, axis=0).T).sum())
                 arrive = t_now + steps
                 dwell_from = arrive
@@ -818,7 +768,9 @@ class ExpertPlanner:
                     else self.target_leg(here, tgt, start_legs.first)
                 )
                 assert leg is not None
-                poses.extend(self._drive(self._motion(leg, task.d_max), poses[-1], task.dpsi_max))
+                motion = leg_motion(leg, self.config.speed_fraction * task.d_max)
+                turn_step = self.config.turn_fraction * task.dpsi_max
+                poses.extend(drive(motion, poses[-1], turn_step))
                 here = tgt
             while len(poses) <= visit.leave:
                 poses.append(poses[-1].copy())
