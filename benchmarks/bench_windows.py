@@ -18,7 +18,7 @@ from pathlib import Path
 from figures_file import FiguresFile, settings_of
 
 from datagen.build import PRESETS
-from datagen.episodes import subset_of
+from datagen.group_build import subset_of
 from datagen.seeding import Purpose, derive_rng
 from datagen.templates import sample_task, training_length_range, window_lengths
 from schemas import stl

@@ -11,17 +11,14 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 import trimesh
 
+from datagen.layout_types import Layout, Style, box_frame
 from schemas.geometry import Arena, Obstacle, Region, Shape
 from schemas.manifest import write_atomic
-
-if TYPE_CHECKING:
-    from datagen.layout_types import Layout, Style
 
 RGBA = tuple[float, float, float, float]
 
@@ -68,8 +65,6 @@ def _placed(
 
 
 def _frame(ob: Obstacle) -> tuple[tuple[float, float], float, float, float]:
-    from datagen.layout_types import box_frame
-
     f = box_frame(ob)
     return f.center, f.length, f.depth, f.yaw
 

@@ -28,11 +28,33 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from datagen.episodes import GroupJob, GroupResult, episode_id, episode_path, run_group
+from datagen.group_build import (
+    GroupJob,
+    GroupResult,
+    episode_id,
+    episode_path,
+    run_group,
+    set_episode_hook,
+)
+from datagen.viewer_files import VIEWER_FILES, write_viewer_files
 from schemas import __version__ as GENERATOR_VERSION
+from schemas.episode import CorruptEpisodeError, read_metadata
+from schemas.episode_names import EpisodeNameError, parse_episode_name
 from schemas.errors import ConfigError, WarehouseSTLError
-from schemas.manifest import FileEntry, Manifest, ModelEntry, save_manifest, sha256_file
+from schemas.locks import FolderInUseError, folder_lock
+from schemas.manifest import (
+    MANIFEST_NAME,
+    FileEntry,
+    Manifest,
+    ManifestError,
+    ModelEntry,
+    entry_problem,
+    load_manifest,
+    save_manifest,
+    sha256_file,
+)
 from schemas.splits import SPLIT_NAMES, split_spec
+from schemas.stl import DEFAULT_HORIZON
 
 #: Episode counts per split of the published presets (all five subsets balanced).
 PRESETS: dict[str, dict[str, int]] = {
@@ -269,7 +291,6 @@ class BuildReport:
 def build_lock(root: Path) -> Iterator[None]:
     """Hold the corpus folder's lock (:func:`schemas.locks.folder_lock`) for a build;
     refuse, with the holder's PID, while another command writes into it."""
-    from schemas.locks import FolderInUseError, folder_lock
 
     try:
         with folder_lock(root, "datagen build"):
@@ -279,7 +300,6 @@ def build_lock(root: Path) -> Iterator[None]:
 
 
 def _remove_stale_temp_files(root: Path, splits: Sequence[str]) -> int:
-    from schemas.manifest import MANIFEST_NAME
 
     removed = 0
     stale = [root.glob(f".{MANIFEST_NAME}.*.tmp")]
@@ -293,7 +313,6 @@ def _remove_stale_temp_files(root: Path, splits: Sequence[str]) -> int:
 
 def _is_complete(path: Path, config_hash: str) -> bool:
     """Whether a complete episode built with ``config_hash`` is on disk at ``path``."""
-    from schemas.episode import CorruptEpisodeError, read_metadata
 
     if not path.is_file():
         return False
@@ -389,8 +408,6 @@ def _init_worker(parent_alive: Any, events: Any, render: bool) -> None:
     import sys
     import threading
 
-    from datagen import episodes
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the builder stops the pool on Ctrl-C
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
@@ -404,7 +421,7 @@ def _init_worker(parent_alive: Any, events: Any, render: bool) -> None:
 
     threading.Thread(target=watch, name="datagen-parent-watch", daemon=True).start()
     if events is not None:
-        episodes.set_episode_hook(lambda split, index, ok: events.put((split, index, ok)))
+        set_episode_hook(lambda split, index, ok: events.put((split, index, ok)))
     _import_quietly(render)
 
 
@@ -436,16 +453,15 @@ def worker_pool(workers: int, events: Any = None, render: bool = True) -> Iterat
 def _run_local(
     jobs: Sequence[GroupJob], workers: int, render: bool, on_episode: EpisodeHook
 ) -> Iterator[GroupResult]:
-    from datagen import episodes
 
     if workers == 1:
         _import_quietly(render)
-        episodes.set_episode_hook(on_episode)
+        set_episode_hook(on_episode)
         try:
             for job in jobs:
                 yield run_group(job)
         finally:
-            episodes.set_episode_hook(None)
+            set_episode_hook(None)
         return
     import multiprocessing as mp
 
@@ -500,13 +516,10 @@ def _run_ray(jobs: Sequence[GroupJob], workers: int, address: str | None) -> Ite
 
 def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> Path:
     """Write ``manifest.json`` listing every episode of every split folder in the corpus and
-    the viewer files in its root (:mod:`datagen.viewers`, files of no split).
+    the viewer files in its root (:mod:`datagen.viewer_files`, files of no split).
 
     ``hashes`` holds the digests already known from this run; other files are hashed here.
     """
-    from datagen.viewers import VIEWER_FILES
-    from schemas.episode import read_metadata
-    from schemas.episode_names import EpisodeNameError, parse_episode_name
 
     entries: list[FileEntry] = []
     for split in SPLIT_NAMES:
@@ -553,8 +566,6 @@ def _exported_entries(root: Path, taken: set[str]) -> tuple[list[FileEntry], dic
     :mod:`datagen.checkpoints`) whose files are still there at their listed size, and the
     models whose checkpoint is one of them. They are kept as they are: ``datagen verify``
     tells whether they still match the episodes."""
-    from datagen.viewers import VIEWER_FILES
-    from schemas.manifest import MANIFEST_NAME, ManifestError, entry_problem, load_manifest
 
     if not (root / MANIFEST_NAME).is_file():
         return [], {}
@@ -666,7 +677,6 @@ def _mismatch(where: str, recorded: dict[str, Any], config: BuildConfig) -> Buil
 def check_compatible(config: BuildConfig) -> None:
     """Refuse to add to a corpus folder that was built with another content config; the
     error names each field that differs, both values and the option that would match."""
-    from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
 
     if not (config.out / MANIFEST_NAME).exists():
         _check_episodes_compatible(config)
@@ -684,7 +694,6 @@ def check_compatible(config: BuildConfig) -> None:
 def _check_episodes_compatible(config: BuildConfig) -> None:
     """Without a manifest (an interrupted build), the episodes on disk decide the config;
     they record only some of its fields (the generator version and the frame stride)."""
-    from schemas.episode import CorruptEpisodeError, read_metadata
 
     for split in SPLIT_NAMES:
         folder = config.out / split
@@ -707,8 +716,6 @@ def _corpus_train_count(config: BuildConfig) -> BuildConfig:
     """``config`` with :attr:`BuildConfig.corpus_train` read from the manifest at its
     ``out`` when it leaves ``train`` out and the corpus there lists train episodes."""
     from dataclasses import replace
-
-    from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
 
     if "train" in config.splits or config.corpus_train is not None:
         return config
@@ -760,8 +767,6 @@ def estimate(config: BuildConfig, episodes: int) -> BuildEstimate:
     """
     seconds, size = _GEOMETRY_SECONDS, _GEOMETRY_BYTES
     if config.render:
-        from schemas.stl import DEFAULT_HORIZON
-
         images = config.views * (1 + DEFAULT_HORIZON // config.frame_stride)
         load = images / _REFERENCE_IMAGES * (config.height * config.width) / _REFERENCE_PIXELS
         seconds += _IMAGE_SECONDS * load
@@ -845,7 +850,6 @@ def build(
     stops the workers and raises a :class:`KeyboardInterrupt` whose message counts the
     episodes kept on disk (a rerun of the same build resumes from them).
     """
-    from datagen.viewers import write_viewer_files
 
     report = BuildReport()
     start = time.perf_counter()

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from datagen.info import CorpusInfo, corpus_info
-from datagen.viewers import VIEWER_FILES
+from datagen.viewer_files import VIEWER_FILES
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import Manifest, load_manifest, write_atomic
 from schemas.splits import SPLIT_NAMES

@@ -7,6 +7,8 @@ the verb and prints a project error as one line.
 
 from __future__ import annotations
 
+# The verbs import their modules inside add_*_parser and run_*, not here: ``datagen --help``
+# stays fast, and an install without the [gen] extra still lists and runs the verbs it can.
 import argparse
 import os
 import sys
@@ -302,7 +304,7 @@ def add_view_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run_view(args: argparse.Namespace) -> int:
     """Show an episode in Rerun, or save its recording."""
-    from datagen.view import view_episode
+    from datagen.rerun_view import view_episode
 
     if not Path(args.episode).is_file():
         raise CliError(f"no such episode file: {args.episode}")

@@ -32,7 +32,14 @@ from datagen.parquet_columns import (
 )
 from schemas import __version__
 from schemas.errors import WarehouseSTLError
-from schemas.manifest import FileEntry, Manifest, write_atomic
+from schemas.manifest import (
+    FileEntry,
+    Manifest,
+    load_manifest,
+    save_manifest,
+    sha256_file,
+    write_atomic,
+)
 from schemas.splits import SPLIT_NAMES, SPLITS
 
 CROISSANT_NAME = "croissant.json"
@@ -347,8 +354,6 @@ def update_croissant(root: str | os.PathLike[str]) -> Path:
     """Rewrite ``<root>/croissant.json`` for the shards listed in the corpus manifest and list
     it there (as ``datagen export`` does after writing them)."""
     from dataclasses import replace
-
-    from schemas.manifest import load_manifest, save_manifest, sha256_file
 
     base = Path(root)
     manifest = load_manifest(base)

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from datagen.croissant import CROISSANT_NAME, update_croissant, write_croissant
 from datagen.parquet_columns import (
     COLUMNS,
     Column,
@@ -398,8 +399,6 @@ def _export_locked(
     if rel is not None:
         manifest = _register(manifest, rel, chosen, report.shards)
     if croissant:
-        from datagen.croissant import CROISSANT_NAME, write_croissant
-
         if rel is not None:
             report.croissant = write_croissant(root, manifest)
             manifest = _with_entry(manifest, _entry(root, CROISSANT_NAME, ""))
@@ -526,8 +525,6 @@ def run_export(args: argparse.Namespace) -> int:
             "datagen export needs pyarrow: pip install 'warehouse-stl[export]'"
         ) from None
     if args.format == "croissant":
-        from datagen.croissant import update_croissant
-
         print(f"wrote {update_croissant(args.dir)}")
         return 0
     report = export_parquet(

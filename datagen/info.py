@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from schemas.episode import read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import entry_problem, load_manifest
 from schemas.splits import SPLIT_NAMES
@@ -139,8 +140,6 @@ def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
         CorpusInfoError: an episode is missing, a link or of another size than listed.
         schemas.episode.CorruptEpisodeError: an episode is unreadable.
     """
-    from schemas.episode import read_episode
-
     root = Path(root)
     manifest = load_manifest(root)
     splits: dict[str, SplitStats] = defaultdict(SplitStats)

@@ -20,7 +20,7 @@ from datagen.layout_types import (
     LayoutConfig,
     box_frame,
 )
-from schemas.geometry import Arena, Obstacle, Region
+from schemas.geometry import Arena, Obstacle, ObstacleField, Region
 
 
 def along_x(frame: BoxFrame, tol_deg: float = 10.0) -> bool:
@@ -132,8 +132,6 @@ def _segments_hit_box(p0: np.ndarray, p1: np.ndarray, ob: Obstacle) -> np.ndarra
     try:
         f = box_frame(ob)
     except ValueError:
-        from schemas.geometry import ObstacleField
-
         return ObstacleField([ob]).segment_clearance(p0, p1) <= 0.0
     c, s = math.cos(f.yaw), math.sin(f.yaw)
     rot = np.array([[c, s], [-s, c]])
@@ -287,6 +285,7 @@ def layout_problems(layout: Layout, config: LayoutConfig | None = None) -> list[
         return problems
     cov = free_grid(layout.arena, layout.obstacles, cfg.robot_radius, cfg.coverage_cell).points()
     if cfg.coverage == "rendered":
+        # trimesh and pybullet: checking layouts (``datagen verify``) needs cv2 alone
         from datagen.render import rendered_coverage
 
         seen = rendered_coverage(layout, cov)

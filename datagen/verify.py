@@ -1,7 +1,7 @@
 """``datagen verify``: check a corpus folder from scratch.
 
 Every file against the manifest (size, SHA-256, nothing missing or extra; the viewer files of
-:mod:`datagen.viewers` included), every episode decoded and its indexes (chunk index, message
+:mod:`datagen.viewer_files` included), every episode decoded and its indexes (chunk index, message
 indexes, statistics) checked against its chunks and messages, every certificate recomputed with
 the exact STL monitor and the swept collision check, every layout recognised by its family
 predicate, the split rules held and every split complete (contiguous indices, balanced
@@ -38,7 +38,11 @@ import numpy as np
 
 from datagen.croissant import CROISSANT_NAME
 from datagen.export import episodes_digest, is_episode, read_source
+from datagen.layout_types import Layout
 from datagen.parquet_columns import parse_shard_name, shard_entries
+from datagen.templates import drawn_problems
+from schemas import stl
+from schemas.episode import CorruptEpisodeError, check_index, read_episode
 from schemas.episode_names import EpisodeNameError, parse_episode_path
 from schemas.json_limits import JsonDepthError, loads_bounded
 from schemas.locks import LOCK_NAMES, folder_lock
@@ -183,11 +187,8 @@ def _version(text: str) -> tuple[int, ...]:
 
 def _check_episode(root: str, rel_path: str) -> EpisodeSummary:
     """Decode one episode and recompute everything that can be checked locally."""
+    # cv2 (the [gen] extra): ``datagen publish`` imports this module before it checks for it
     from datagen.layout_checks import layout_family_of
-    from datagen.layout_types import Layout
-    from datagen.templates import drawn_problems
-    from schemas import stl
-    from schemas.episode import CorruptEpisodeError, check_index, read_episode
 
     summary = EpisodeSummary(path=rel_path)
     problems = summary.problems

@@ -14,7 +14,7 @@ does, and on top of it, on the ``t`` time line:
   weight of every expert of every MoE block, ``moe/layer<k>/expert<e>`` (``k`` the decoder
   layer, ``e`` the global expert index ``bucket·E' + slot``; 0 while it is not selected).
 
-All Rerun logging of the episode itself goes through :mod:`schemas.viz`.
+All Rerun logging of the episode itself goes through :mod:`schemas.rerun_logging`.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from schemas import stl
 from schemas.certify import Certificate
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.errors import WarehouseSTLError
-from schemas.viz import (
+from schemas.rerun_logging import (
     TIMELINE,
     camera_grid,
     check_viewer,

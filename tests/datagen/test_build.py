@@ -17,7 +17,7 @@ import pytest
 
 from datagen.build import BuildConfig, BuildError, BuildReport, Executor, build, build_lock
 from datagen.verify import verify_corpus
-from datagen.viewers import VIEWER_FILES
+from datagen.viewer_files import VIEWER_FILES
 from schemas import stl
 from schemas.episode import read_episode, read_metadata
 from schemas.locks import LOCK_NAMES

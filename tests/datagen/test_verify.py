@@ -16,7 +16,7 @@ import pytest
 from datagen.croissant import CROISSANT_NAME
 from datagen.publish import PublishError, publish
 from datagen.verify import verify_corpus
-from datagen.viewers import VIEWER_FILES
+from datagen.viewer_files import VIEWER_FILES
 from schemas.episode import read_episode, write_episode
 from schemas.manifest import (
     MANIFEST_NAME,

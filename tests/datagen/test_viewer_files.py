@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from datagen import viewers
-from datagen.viewers import (
+from datagen import viewer_files
+from datagen.viewer_files import (
     FOXGLOVE_LAYOUT,
     RERUN_BLUEPRINT,
     camera_names,
@@ -20,13 +20,13 @@ from datagen.viewers import (
     write_viewer_files,
 )
 from schemas.episode import read_summary
-from schemas.viz import MCAP_APPLICATION_ID
+from schemas.rerun_logging import MCAP_APPLICATION_ID
 
 DOCS = Path(__file__).resolve().parents[2] / "docs"
 
 
 def test_docs_hold_the_shipped_files() -> None:
-    shipped = Path(viewers.__file__).with_name(RERUN_BLUEPRINT)
+    shipped = Path(viewer_files.__file__).with_name(RERUN_BLUEPRINT)
     assert (DOCS / RERUN_BLUEPRINT).read_bytes() == shipped.read_bytes()
     assert (DOCS / FOXGLOVE_LAYOUT).read_text() == foxglove_layout_text(camera_names(4))
 
@@ -97,7 +97,7 @@ def test_other_camera_counts_get_their_own_files(
     def no_rerun(cameras):  # as without rerun-sdk
         raise ImportError("rerun")
 
-    monkeypatch.setattr(viewers, "make_blueprint", no_rerun)
+    monkeypatch.setattr(viewer_files, "make_blueprint", no_rerun)
     bare = tmp_path / "bare"
     bare.mkdir()
     assert write_viewer_files(bare, 3) == [FOXGLOVE_LAYOUT]

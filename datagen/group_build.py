@@ -16,7 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from datagen.cameras import CameraRigConfig
+from datagen.expert import planner_for
 from datagen.seeding import Purpose, derive_int, derive_rng
+from datagen.templates import DEFAULT_ROBOT_RADIUS, sample_task
 from schemas import __version__ as GENERATOR_VERSION
 from schemas.episode import Camera, EncodedImage, Episode, StreamFrame, write_episode
 from schemas.geometry import wrap_angle
@@ -84,7 +87,7 @@ def subset_of(index: int) -> str:
 
 def encode_image(rgb: np.ndarray, image_format: str, jpeg_quality: int) -> bytes:
     """JPEG or PNG bytes of an RGB uint8 image (deterministic for the same pixels)."""
-    import cv2
+    import cv2  # the [gen] extra
 
     bgr = np.ascontiguousarray(rgb[..., ::-1])
     if image_format == "jpeg":
@@ -107,7 +110,7 @@ def velocities(trajectory: np.ndarray, dt: float = DT) -> tuple[np.ndarray, np.n
 
 
 def _layout_config(content: dict[str, Any]) -> Any:
-    from datagen.cameras import CameraRigConfig
+    # datagen.layouts needs the [gen] extra (cv2), and ``datagen --help`` loads this module.
     from datagen.layouts import LayoutConfig
 
     rig = CameraRigConfig(
@@ -140,9 +143,7 @@ def run_group(job: GroupJob) -> GroupResult:
     layout, camera calibrations, tasks and experts (no random choice depends on rendering),
     no static views and no stream.
     """
-    from datagen.expert import planner_for
-    from datagen.layouts import generate_layout
-    from datagen.templates import DEFAULT_ROBOT_RADIUS, sample_task
+    from datagen.layouts import generate_layout  # the [gen] extra (cv2), as above
 
     content = job.content
     spec = split_spec(job.split)
@@ -164,7 +165,7 @@ def run_group(job: GroupJob) -> GroupResult:
         static: Any = None
         images: dict[str, EncodedImage] = {}
         if render:  # a geometry-only build never starts pybullet
-            from datagen.render import SceneRenderer
+            from datagen.render import SceneRenderer  # the [gen] extra (pybullet, trimesh)
 
             renderer = stack.enter_context(SceneRenderer(layout))
             t0 = time.perf_counter()

@@ -17,7 +17,7 @@ Both are pure functions of the camera names, so a corpus of the default 4 views 
 shipped with this package (copies in ``docs/``), byte for byte. A blueprint for another number
 of views is made with rerun-sdk when it is installed (its bytes then differ from build to
 build; it is written once and kept); without rerun-sdk such a corpus has no blueprint.
-``python -m datagen.viewers`` rewrites the shipped files and their copies in ``docs/``.
+``python -m datagen.viewer_files`` rewrites the shipped files and their copies in ``docs/``.
 """
 
 from __future__ import annotations
@@ -43,6 +43,7 @@ from schemas.episode import (
     camera_image_topic,
 )
 from schemas.manifest import write_atomic
+from schemas.rerun_logging import MCAP_APPLICATION_ID, mcap_blueprint
 
 FOXGLOVE_LAYOUT = "foxglove_layout.json"
 RERUN_BLUEPRINT = "rerun_blueprint.rbl"
@@ -177,10 +178,8 @@ def foxglove_layout_text(cameras: Sequence[str]) -> str:
 
 
 def make_blueprint(cameras: Sequence[str]) -> bytes:
-    """A fresh ``.rbl`` of :func:`schemas.viz.mcap_blueprint` (needs rerun-sdk; the bytes
+    """A fresh ``.rbl`` of :func:`schemas.rerun_logging.mcap_blueprint` (needs rerun-sdk; the bytes
     differ from call to call)."""
-    from schemas.viz import MCAP_APPLICATION_ID, mcap_blueprint
-
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / RERUN_BLUEPRINT
         mcap_blueprint(cameras).save(MCAP_APPLICATION_ID, str(path))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from schemas.viz import (
+from schemas.rerun_logging import (
     ViewerUnavailableError,
     display_problem,
     relay_url,

@@ -1,11 +1,11 @@
-"""``datagen view``: an episode in Rerun, logged natively (see :mod:`schemas.viz`)."""
+"""``datagen view``: an episode in Rerun, logged natively (see :mod:`schemas.rerun_logging`)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from schemas.episode import read_episode
-from schemas.viz import log_episode, open_viewer, rerun_module
+from schemas.rerun_logging import log_episode, open_viewer, rerun_module
 
 #: What ``datagen view`` suggests when no viewer can open.
 HEADLESS_HINT = (
