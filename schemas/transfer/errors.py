@@ -17,11 +17,11 @@ from schemas.errors import WarehouseSTLError
 TRANSIENT_STATUS = frozenset({408, 425, 429, 500, 502, 503, 504})
 
 
-class PermanentError(Exception):
+class PermanentError(WarehouseSTLError):
     """A failure another try cannot fix (404, oversize, refused path)."""
 
 
-class TransientError(Exception):
+class TransientError(WarehouseSTLError):
     """A failure worth another try (cut connection, 5xx, checksum mismatch)."""
 
 
@@ -30,7 +30,7 @@ class SlowTransfer(TransientError):
     stall budget)."""
 
 
-class RangeNotSatisfiable(Exception):
+class RangeNotSatisfiable(WarehouseSTLError):
     """The server refused the resume offset (HTTP 416): start the file again."""
 
 
