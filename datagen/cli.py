@@ -20,6 +20,7 @@ from datagen.extras import GEN_MODULES, VERIFY_MODULES, require_extra
 from schemas.cli import (
     EXIT_ERROR,
     ArgumentParser,
+    add_connect_argument,
     add_corpus_argument,
     add_quiet_argument,
     add_split_argument,
@@ -291,13 +292,7 @@ def add_view_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("view", help="show an episode in Rerun")
     p.add_argument("episode", help="episode .mcap file")
     p.add_argument("--save", default=None, help="write an .rrd recording instead of viewing")
-    p.add_argument(
-        "--connect",
-        default=None,
-        metavar="URL",
-        help="send the recording to a running viewer or relay (e.g. one of `rerun --serve-web`): "
-        "a port or rerun+http://HOST:PORT/relay; default: spawn a viewer (needs a display)",
-    )
+    add_connect_argument(p)
     p.set_defaults(run=run_view)
     return p
 

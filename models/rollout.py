@@ -38,6 +38,7 @@ from models.predictors import PredictorError, RetrievalPredictor
 from models.residual import attach_retrieved
 from schemas import stl
 from schemas.certify import Certificate
+from schemas.cli import add_connect_argument
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.rerun_logging import (
@@ -525,13 +526,7 @@ def add_rollout_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--tsp", action="store_true", help="also show the TSP-repaired trajectory")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--seed", type=int, default=0, help="seed of the TSP repair")
-    p.add_argument(
-        "--connect",
-        default=None,
-        metavar="URL",
-        help="send the recording to a running viewer or relay (e.g. one of `rerun --serve-web`): "
-        "a port or rerun+http://HOST:PORT/relay; default: spawn a viewer (needs a display)",
-    )
+    add_connect_argument(p)
     p.set_defaults(run=run_rollout)
     return p
 

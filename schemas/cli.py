@@ -33,6 +33,7 @@ __all__ = [
     "ArgumentParser",
     "HelpFormatter",
     "SplitListAction",
+    "add_connect_argument",
     "add_corpus_argument",
     "add_quiet_argument",
     "add_split_argument",
@@ -162,6 +163,18 @@ def add_version_argument(parser: argparse.ArgumentParser) -> None:
         action="version",
         version=f"%(prog)s {package_version()}",
         help="print the version and exit",
+    )
+
+
+def add_connect_argument(parser: argparse.ArgumentParser) -> None:
+    """Add ``--connect URL`` (a running Rerun viewer or relay to send a recording to) to
+    ``parser``, for the verbs that show a recording."""
+    parser.add_argument(
+        "--connect",
+        default=None,
+        metavar="URL",
+        help="send the recording to a running viewer or relay (e.g. one of `rerun --serve-web`): "
+        "a port or rerun+http://HOST:PORT/relay; default: spawn a viewer (needs a display)",
     )
 
 
