@@ -19,7 +19,7 @@ from pathlib import Path
 from figures_file import FiguresFile, settings_of
 
 from datagen.build import BuildConfig, build
-from datagen.export import export_parquet
+from datagen.release.export import export_parquet
 from schemas.cli import HelpFormatter
 from schemas.manifest import load_manifest
 

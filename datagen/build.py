@@ -562,8 +562,8 @@ def write_manifest(config: BuildConfig, hashes: dict[tuple[str, int], str]) -> P
 
 def _exported_entries(root: Path, taken: set[str]) -> tuple[list[FileEntry], dict[str, ModelEntry]]:
     """Entries of the existing manifest that are neither episodes nor viewer files (a Parquet
-    export and its Croissant description, :mod:`datagen.export`; the reference models of
-    :mod:`datagen.checkpoints`) whose files are still there at their listed size, and the
+    export and its Croissant description, :mod:`datagen.release.export`; the reference models of
+    :mod:`datagen.release.checkpoints`) whose files are still there at their listed size, and the
     models whose checkpoint is one of them. They are kept as they are: ``datagen verify``
     tells whether they still match the episodes."""
 

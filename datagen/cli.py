@@ -250,7 +250,7 @@ def add_verify_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def run_verify(args: argparse.Namespace) -> int:
     """Print the verification report; exit 1 when the corpus has a problem."""
-    from datagen.verify import verify_corpus
+    from datagen.release.verify import verify_corpus
 
     if not args.files_only:
         require_extra(
@@ -280,7 +280,7 @@ def run_info(args: argparse.Namespace) -> int:
     """Print the corpus statistics."""
     import json
 
-    from datagen.info import corpus_info
+    from datagen.release.info import corpus_info
 
     info = corpus_info(args.dir)
     print(json.dumps(info.to_json(), indent=2) if args.json else info.to_markdown())
@@ -327,7 +327,7 @@ def add_card_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run_card(args: argparse.Namespace) -> int:
     """Fill the dataset card from a corpus."""
-    from datagen.card import fill_card
+    from datagen.release.card import fill_card
 
     path = fill_card(args.dir, args.card, args.recipe, set_size=args.set_size)
     print(f"updated {path}")
@@ -336,10 +336,10 @@ def run_card(args: argparse.Namespace) -> int:
 
 def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``datagen --help``."""
-    from datagen.checkpoints import add_models_parser
     from datagen.episode_figure import add_render_parser
-    from datagen.export import add_export_parser
-    from datagen.publish import add_download_parser, add_publish_parser
+    from datagen.release.checkpoints import add_models_parser
+    from datagen.release.export import add_export_parser
+    from datagen.release.publish import add_download_parser, add_publish_parser
 
     return [
         add_layout_parser,

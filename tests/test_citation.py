@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from datagen.croissant import HUB_URL, RELEASE_STATUS, TITLE, V1_BUILT, V1_GENERATOR, bibtex
+from datagen.release.croissant import HUB_URL, RELEASE_STATUS, TITLE, V1_BUILT, V1_GENERATOR, bibtex
 from schemas import __version__
 from schemas.transfer import DEFAULT_SOURCE, HF_DEFAULT_ENDPOINT
 

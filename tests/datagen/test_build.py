@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from datagen.build import BuildConfig, BuildError, BuildReport, Executor, build, build_lock
-from datagen.verify import verify_corpus
+from datagen.release.verify import verify_corpus
 from datagen.viewer_files import VIEWER_FILES
 from schemas import stl
 from schemas.episode import read_episode, read_metadata
@@ -125,7 +125,7 @@ def test_a_geometry_only_build_is_the_rendered_build_without_images(
     report = verify_corpus(out)
     assert report.ok and report.episodes_decoded == kit.episodes * len(splits), report.format()
     pq = pytest.importorskip("pyarrow.parquet")
-    from datagen.export import export_parquet
+    from datagen.release.export import export_parquet
 
     export_parquet(out, splits=["train"])
     shard = next((out / "data").glob("train-*.parquet"))

@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import yaml
 
-from datagen.card import (
+from datagen.release.card import (
     card_for_corpus,
     episode_count,
     fill_card,

@@ -12,15 +12,15 @@ from pathlib import Path
 import pytest
 
 from datagen.build import write_manifest
-from datagen.checkpoints import (
+from datagen.cli import main
+from datagen.release.checkpoints import (
     CheckpointInfoError,
     add_models,
     model_lines,
     parse_model_args,
     read_checkpoint_info,
 )
-from datagen.cli import main
-from datagen.verify import verify_corpus
+from datagen.release.verify import verify_corpus
 from schemas.locks import FolderInUseError
 from schemas.manifest import (
     MANIFEST_NAME,

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from datagen.card import END, START, CardError, fill_card
 from datagen.cli import main
-from datagen.info import corpus_info
+from datagen.release.card import END, START, CardError, fill_card
+from datagen.release.info import corpus_info
 from schemas.manifest import MANIFEST_NAME, load_manifest
 from schemas.splits import SPLIT_NAMES
 from schemas.stl import SUBSETS

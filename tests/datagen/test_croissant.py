@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from datagen.build import build
-from datagen.croissant import (
+from datagen.release.croissant import (
     CONFORMS_TO,
     CROISSANT_NAME,
     HUB_URL,
@@ -18,8 +18,8 @@ from datagen.croissant import (
     RAI,
     update_croissant,
 )
-from datagen.export import export_parquet
-from datagen.parquet_columns import COLUMNS
+from datagen.release.export import export_parquet
+from datagen.release.parquet_columns import COLUMNS
 from schemas import __version__
 from schemas.episode import read_episode
 from schemas.manifest import load_manifest, sha256_file

@@ -16,10 +16,10 @@ import pytest
 
 from datagen.build import build
 from datagen.cli import main
-from datagen.croissant import CROISSANT_NAME
-from datagen.export import SOURCE_KEY, ExportError, export_parquet
-from datagen.parquet_columns import parse_shard_name, shard_name
-from datagen.verify import verify_corpus
+from datagen.release.croissant import CROISSANT_NAME
+from datagen.release.export import SOURCE_KEY, ExportError, export_parquet
+from datagen.release.parquet_columns import parse_shard_name, shard_name
+from datagen.release.verify import verify_corpus
 from schemas.episode import read_episode
 from schemas.locks import FolderInUseError
 from schemas.manifest import load_manifest, save_manifest, sha256_file
@@ -312,7 +312,7 @@ def test_shards_carry_page_checksums_and_a_flipped_bit_is_found(exported):
 
 @pytest.mark.parametrize("depth", [100, 200_000])
 def test_a_shard_metadata_record_nested_deep_is_an_export_error(tmp_path, depth):
-    from datagen.export import read_source
+    from datagen.release.export import read_source
 
     path = tmp_path / "train-00000-of-00001.parquet"
     table = pa.table({"x": [1]}).replace_schema_metadata({SOURCE_KEY: "[" * depth + "]" * depth})
@@ -324,8 +324,8 @@ def test_a_shard_metadata_record_nested_deep_is_an_export_error(tmp_path, depth)
 def test_a_row_holds_each_field_of_the_episode_model_that_names_a_column():
     import dataclasses
 
-    from datagen.export import episode_row
-    from datagen.parquet_columns import COLUMNS, columns_for
+    from datagen.release.export import episode_row
+    from datagen.release.parquet_columns import COLUMNS, columns_for
     from loaders.testing import make_episode
     from schemas.episode import METADATA_KEYS, Episode
 

@@ -23,9 +23,9 @@ import pyarrow.parquet as pq
 import pytest
 import yaml
 
-from datagen.card import episode_count
-from datagen.checkpoints import add_models
-from datagen.hub import COMMIT_FILES, NO_PARQUET_NOTE
+from datagen.release.card import episode_count
+from datagen.release.checkpoints import add_models
+from datagen.release.hub_publish import COMMIT_FILES, NO_PARQUET_NOTE
 from schemas.manifest import (
     MANIFEST_NAME,
     FileEntry,

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from fsspec.implementations.memory import MemoryFileSystem
 
-from datagen.checkpoints import add_models
 from datagen.cli import build_parser, main
-from datagen.publish import (
+from datagen.release.checkpoints import add_models
+from datagen.release.publish import (
     CARD_NAME,
     PublishError,
     check_corpus_files,
@@ -322,7 +322,7 @@ def test_a_real_corpus_published_then_downloaded_over_http_verifies(built, tmp_p
     import threading
     from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 
-    from datagen.verify import verify_corpus
+    from datagen.release.verify import verify_corpus
 
     root, _ = built
     site = tmp_path / "site"

@@ -25,9 +25,9 @@ from moto.moto_server.werkzeug_app import (
 from s3fs import S3FileSystem
 from werkzeug.serving import make_server
 
-from datagen.checkpoints import add_models
 from datagen.cli import main
-from datagen.publish import publish
+from datagen.release.checkpoints import add_models
+from datagen.release.publish import publish
 from schemas.manifest import (
     MANIFEST_NAME,
     FileEntry,

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datagen.croissant import CROISSANT_NAME
-from datagen.publish import PublishError, publish
-from datagen.verify import verify_corpus
+from datagen.release.croissant import CROISSANT_NAME
+from datagen.release.publish import PublishError, publish
+from datagen.release.verify import verify_corpus
 from datagen.viewer_files import VIEWER_FILES
 from schemas.episode import read_episode, write_episode
 from schemas.manifest import (
@@ -115,16 +115,16 @@ def test_forged_indexes_with_valid_checksums_are_found(kit, corpus_copy: Path) -
 def test_a_formula_the_parser_refuses_is_a_problem_not_a_crash(
     kit, corpus_copy: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import datagen.verify
+    import datagen.release.verify
 
-    real = datagen.verify.read_episode
+    real = datagen.release.verify.read_episode
     deep = "(" * 330 + "agent in A" + ")" * 330  # once a RecursionError that stopped verify
 
     def read(path, **kw):  # type: ignore[no-untyped-def]
         ep = real(path, **kw)
         return replace(ep, formula=deep) if str(path).endswith(TARGET) else ep
 
-    monkeypatch.setattr(datagen.verify, "read_episode", read)
+    monkeypatch.setattr(datagen.release.verify, "read_episode", read)
     report = verify_corpus(corpus_copy)
     found = _problems_naming(report, TARGET)
     assert any("formula does not parse" in p and "nests deeper" in p for p in found), found

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from datagen.build import BuildConfig, BuildError, check_compatible
-from datagen.verify import verify_corpus
+from datagen.release.verify import verify_corpus
 from loaders import EpisodeDataset
 from models.cli import main
 from schemas.episode import read_episode

@@ -8,10 +8,10 @@ from pathlib import Path
 import torch
 
 from datagen.build import BuildConfig, build
-from datagen.checkpoints import read_checkpoint_info
 from datagen.cli import main as datagen
-from datagen.publish import publish
-from datagen.verify import verify_corpus
+from datagen.release.checkpoints import read_checkpoint_info
+from datagen.release.publish import publish
+from datagen.release.verify import verify_corpus
 from models.checkpoint import load_checkpoint
 from models.cli import main as smsp
 from schemas.manifest import load_manifest, sha256_file

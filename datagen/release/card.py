@@ -12,7 +12,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from datagen.info import CorpusInfo, corpus_info
+from datagen.release.info import CorpusInfo, corpus_info
 from datagen.viewer_files import VIEWER_FILES
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import Manifest, load_manifest, write_atomic

@@ -1,5 +1,5 @@
 """Publish a built corpus to a folder, an fsspec URL (``s3://``, ``gs://``, …) or a Hugging
-Face dataset repo (:mod:`datagen.hub`).
+Face dataset repo (:mod:`datagen.release.hub_publish`).
 
 Publishing starts by checking the corpus against its manifest and refuses a corpus with
 problems. Files go up one by one under a temporary name and take their final name only when
@@ -27,7 +27,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from datagen.hub import HF_CARD_NAME, HubPublishError, parse_hf_target, publish_to_hub
+from datagen.release.hub_publish import (
+    HF_CARD_NAME,
+    HubPublishError,
+    parse_hf_target,
+    publish_to_hub,
+)
 from schemas.cli import add_corpus_argument, add_quiet_argument
 from schemas.errors import WarehouseSTLError
 from schemas.locks import LOCK_NAMES, folder_lock
@@ -113,7 +118,7 @@ def check_corpus_files(root: str | os.PathLike[str], *, hashes: bool = True) -> 
 def _checked_manifest(root: Path, verify: bool, deep: bool) -> Manifest:
     if verify and deep:
         from datagen.extras import VERIFY_MODULES, require_extra
-        from datagen.verify import verify_corpus
+        from datagen.release.verify import verify_corpus
 
         load_manifest(root)  # a missing or unsafe manifest is reported as such
         require_extra(
@@ -377,10 +382,10 @@ def publish(
     ``verify`` checks every file's SHA-256 first (sizes are always checked); with ``deep`` it
     runs the whole of ``datagen verify`` (episodes decoded, certificates and splits re-checked)
     — use ``deep=False`` for a folder of files that are not episodes. For ``hf://`` targets
-    (see :mod:`datagen.hub`): ``token`` is the Hugging Face token (default: ``HF_TOKEN``, else
-    the one of ``hf auth login``), ``card`` the dataset card that becomes ``README.md``
-    (default: the project's ``DATASET_CARD.md``), ``tag`` the release tag (default:
-    ``v<generator_version>``). Re-running finishes an interrupted publish.
+    (see :mod:`datagen.release.hub_publish`): ``token`` is the Hugging Face token (default:
+    ``HF_TOKEN``, else the one of ``hf auth login``), ``card`` the dataset card that becomes
+    ``README.md`` (default: the project's ``DATASET_CARD.md``), ``tag`` the release tag
+    (default: ``v<generator_version>``). Re-running finishes an interrupted publish.
 
     A folder or Hub revision that holds an earlier publish ends up holding exactly the new
     manifest's files (and the card): what it no longer lists is deleted, unless

@@ -1,14 +1,14 @@
 """Publish a corpus as a Hugging Face dataset repository: files, card, figures, manifest, tag.
 
 The repository's ``README.md`` is the dataset card made to describe this corpus
-(:func:`datagen.card.card_for_corpus`: statistics, ``size_categories`` and the ``configs`` of
-its Parquet shards), and every local file the card links (figures, documents) goes up with it,
-its link rewritten where its path would not resolve in the repository. Before anything is sent
-the repository's file list is read at the target revision: a file whose remote SHA-256 (LFS) or
-git blob id (small files) equals ours is skipped, so the report says what was really sent.
-Corpus files go up in commits of at most :data:`COMMIT_FILES` files, then the card and its
-files, then ``manifest.json`` alone: a revision that holds the manifest holds the whole corpus,
-and an interrupted publish resumes from the last commit. The release is tagged last.
+(:func:`datagen.release.card.card_for_corpus`: statistics, ``size_categories`` and the ``configs``
+of its Parquet shards), and every local file the card links (figures, documents) goes up with it,
+its link rewritten where its path would not resolve in the repository. Before anything is sent the
+repository's file list is read at the target revision: a file whose remote SHA-256 (LFS) or git blob
+id (small files) equals ours is skipped, so the report says what was really sent. Corpus files go up
+in commits of at most :data:`COMMIT_FILES` files, then the card and its files, then
+``manifest.json`` alone: a revision that holds the manifest holds the whole corpus, and an
+interrupted publish resumes from the last commit. The release is tagged last.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from datagen.card import card_for_corpus, hub_configs
+from datagen.release.card import card_for_corpus, hub_configs
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import (
     MANIFEST_NAME,
@@ -50,7 +50,7 @@ _LINK = re.compile(
     r"(?P<lead>!?\[[^\]\n]*\]\(\s*)(?P<target><[^>\n]+>|[^)\s]+)(?P<tail>(?:\s+\"[^\"\n]*\")?\s*\))"
 )
 _SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
-_TEMPLATE = Path(__file__).resolve().parent.parent / "DATASET_CARD.md"
+_TEMPLATE = Path(__file__).resolve().parents[2] / "DATASET_CARD.md"
 
 
 class HubPublishError(WarehouseSTLError, RuntimeError):

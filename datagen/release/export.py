@@ -16,7 +16,7 @@ was made from, which ``datagen verify`` compares with the manifest.
 
 When the output folder is inside the corpus, the shards are listed in ``manifest.json`` as
 files of their split (so a download of a split brings them) and ``croissant.json``
-(:mod:`datagen.croissant`) as a file of no split.
+(:mod:`datagen.release.croissant`) as a file of no split.
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from datagen.croissant import CROISSANT_NAME, update_croissant, write_croissant
-from datagen.parquet_columns import (
+from datagen.release.croissant import CROISSANT_NAME, update_croissant, write_croissant
+from datagen.release.parquet_columns import (
     COLUMNS,
     Column,
     columns_for,

@@ -1,6 +1,7 @@
 """What the Parquet export holds: its columns (type, shape, meaning) and its shard names.
 
-:mod:`datagen.export` writes shards of these columns; :mod:`datagen.croissant` describes them.
+:mod:`datagen.release.export` writes shards of these columns; :mod:`datagen.release.croissant`
+describes them.
 """
 
 from __future__ import annotations

@@ -3,10 +3,10 @@
 The description holds the dataset's metadata (licence, citation, version, creator), the
 Responsible-AI fields that apply to a synthetic corpus (``rai:``), one ``FileObject`` per
 Parquet shard with its size and SHA-256, one ``FileSet`` per split gathering its shards, and
-one ``RecordSet`` per split whose fields are the Parquet columns (:data:`datagen.export.COLUMNS`
-and one image field per camera). Paths are relative to the folder of ``croissant.json``: the
-corpus root, where ``datagen export`` writes it beside ``manifest.json`` (which lists it as a
-file of no split, so every download brings it).
+one ``RecordSet`` per split whose fields are the Parquet columns
+(:data:`datagen.release.export.COLUMNS` and one image field per camera). Paths are relative to
+the folder of ``croissant.json``: the corpus root, where ``datagen export`` writes it beside
+``manifest.json`` (which lists it as a file of no split, so every download brings it).
 
 Read it with ``mlcroissant``::
 
@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from datagen.parquet_columns import (
+from datagen.release.parquet_columns import (
     Column,
     columns_for,
     parse_shard_name,
@@ -257,7 +257,7 @@ def croissant(manifest: Manifest, cameras: Sequence[str]) -> dict[str, Any]:
     """The Croissant description of the Parquet shards listed in ``manifest``.
 
     Args:
-        manifest: a manifest whose shard entries (see :func:`datagen.export.shard_entries`)
+        manifest: a manifest whose shard entries (see :func:`datagen.release.export.shard_entries`)
             are the files to describe, their paths relative to the folder of the description.
         cameras: the camera names of the corpus (one image column each).
     """

@@ -36,10 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.croissant import CROISSANT_NAME
-from datagen.export import episodes_digest, is_episode, read_source
 from datagen.layout_types import Layout
-from datagen.parquet_columns import parse_shard_name, shard_entries
+from datagen.release.croissant import CROISSANT_NAME
+from datagen.release.export import episodes_digest, is_episode, read_source
+from datagen.release.parquet_columns import parse_shard_name, shard_entries
 from datagen.templates import drawn_problems
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, check_index, read_episode
@@ -360,7 +360,7 @@ def _files_problems(root: Path, workers: int, notes: list[str]) -> tuple[list[st
 def _export_problems(
     root: Path, manifest: Manifest, present: set[str], notes: list[str]
 ) -> list[str]:
-    """Whether the listed Parquet shards (:mod:`datagen.export`) are complete and were made
+    """Whether the listed Parquet shards (:mod:`datagen.release.export`) are complete and were made
     from the episodes the manifest lists, and ``croissant.json`` describes exactly them."""
     shards = shard_entries(manifest)
     problems: list[str] = []
