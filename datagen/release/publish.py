@@ -27,12 +27,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from datagen.extras import VERIFY_MODULES, require_extra
 from datagen.release.hub_publish import (
     HF_CARD_NAME,
     HubPublishError,
     parse_hf_target,
     publish_to_hub,
 )
+from datagen.release.verify import verify_corpus
 from schemas.cli import add_corpus_argument, add_quiet_argument
 from schemas.errors import WarehouseSTLError
 from schemas.locks import LOCK_NAMES, folder_lock
@@ -117,9 +119,6 @@ def check_corpus_files(root: str | os.PathLike[str], *, hashes: bool = True) -> 
 
 def _checked_manifest(root: Path, verify: bool, deep: bool) -> Manifest:
     if verify and deep:
-        from datagen.extras import VERIFY_MODULES, require_extra
-        from datagen.release.verify import verify_corpus
-
         load_manifest(root)  # a missing or unsafe manifest is reported as such
         require_extra(
             "gen",
