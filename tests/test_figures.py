@@ -479,7 +479,7 @@ BUILD_QUOTES = [
     load_quote(BENCH, "bench_build"),
     Quote(
         README,
-        "{} episodes | generator 0.4.0, under load: {} episodes/s with 2 workers ({}× one worker)",
+        "{} episodes | generator 0.4.0, idle: {} episodes/s with 2 workers ({}× one worker",
         "bench_build",
         (
             V(lambda f: f["runs"]["2"]["episodes"], "d"),
@@ -627,7 +627,7 @@ EXPORT_QUOTES = [
     ),
     Quote(
         BENCH,
-        "({} ms per episode, waiting for a core). A row takes {} KiB against {} KiB",
+        "({} ms per episode, not waiting for a core). A row takes {} KiB against {} KiB",
         "bench_export",
         (
             V(lambda f: f["wall_ms_per_episode_later_rounds"], ",.0f"),
