@@ -17,7 +17,6 @@ import argparse
 import io
 import math
 import os
-import zipfile
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from schemas.episode_model import Episode
 from schemas.episode_reader import read_episode
 from schemas.errors import WarehouseSTLError
 from schemas.manifest import write_atomic
+from schemas.predictions_file import PredictionsError, load_predictions
 
 if TYPE_CHECKING:
     from PIL import Image as PILImage
@@ -47,8 +47,6 @@ TILE_WIDTH = 300
 GAP = 16
 #: Milliseconds per step of an animation.
 FRAME_MS = 100
-#: Most bytes one predicted trajectory may take in a predictions file.
-MAX_PREDICTION_BYTES = 100_000 * 3 * 8 + 4096
 
 _SUPERSAMPLE = 2  # the map is drawn this much larger, then scaled down (smooth edges)
 _BACKGROUND = (255, 255, 255)
@@ -109,6 +107,8 @@ def check_out(path: str | os.PathLike[str]) -> Path:
 
 
 def _poses(raw: Any, episode: Episode, where: str) -> FloatArray:
+    """``raw`` as float64 poses of t = 0..T: a trajectory of t = 1..T gets the start pose in
+    front."""
     traj = np.asarray(raw)
     if traj.dtype not in (np.float32, np.float64):
         raise FigureError(f"{where}: poses must be float32 or float64, got {traj.dtype}")
@@ -127,56 +127,20 @@ def _poses(raw: Any, episode: Episode, where: str) -> FloatArray:
 def load_prediction(path: str | os.PathLike[str], episode: Episode) -> FloatArray:
     """The predicted poses ``[T+1, 3]`` of ``episode`` from a predictions file.
 
-    A predictions file (``.npz`` or ``.parquet``, as ``smsp predict`` writes them) maps
-    episode ids to poses ``(T+1, 3)``; pose 0 is the start pose.
+    A predictions file (``.npz`` or ``.parquet``, as ``smsp predict`` writes them, read by
+    :func:`schemas.predictions_file.load_predictions`) maps episode ids to poses ``(T+1, 3)``;
+    pose 0 is the start pose. Poses ``(T, 3)`` of t = 1..T get the start pose put in front.
 
     Raises:
         FigureError: the file is missing, unreadable, or has no valid entry for the episode.
     """
-    file = Path(path)
-    if not file.is_file():
-        raise FigureError(f"no predictions file at {file}")
-    where = f"{file}: {episode.episode_id}"
-    suffix = file.suffix.lower()
-    if suffix == ".npz":
-        return _poses(_npz_member(file, f"{episode.episode_id}.npy"), episode, where)
-    if suffix == ".parquet":
-        try:
-            import pyarrow.compute as pc
-            import pyarrow.parquet as pq
-        except ImportError:
-            raise FigureError(
-                f"{file}: reading .parquet needs pyarrow: pip install 'warehouse-stl[export]'"
-            ) from None
-        try:
-            table = pq.read_table(file, columns=["episode_id", "poses"])
-            rows = table.filter(pc.equal(table["episode_id"], episode.episode_id))
-        except Exception as exc:  # noqa: BLE001 - pyarrow raises many kinds for a bad file
-            raise FigureError(f"{file}: not a readable .parquet predictions file ({exc})") from None
-        if rows.num_rows != 1:
-            count = "no" if rows.num_rows == 0 else f"{rows.num_rows}"
-            raise FigureError(f"{file} holds {count} prediction(s) for {episode.episode_id}")
-        try:
-            raw = np.asarray(rows["poses"][0].as_py(), dtype=np.float64)
-        except (TypeError, ValueError):
-            raise FigureError(f"{where}: poses are not a list of (x, y, yaw)") from None
-        return _poses(raw, episode, where)
-    raise FigureError(f"--predictions must be a .npz or .parquet predictions file, got {file}")
-
-
-def _npz_member(file: Path, member: str) -> np.ndarray:
-    """One array of an ``.npz``, its size checked from the archive's directory first."""
     try:
-        with zipfile.ZipFile(file) as archive:
-            names = set(archive.namelist())
-            info = archive.getinfo(member) if member in names else None
-            if info is not None and info.file_size <= MAX_PREDICTION_BYTES:
-                return np.load(io.BytesIO(archive.read(info)), allow_pickle=False)
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise FigureError(f"{file}: not a readable .npz predictions file ({exc})") from None
-    if info is None:
-        raise FigureError(f"{file} holds no prediction for {member.removesuffix('.npy')}")
-    raise FigureError(f"{file}: {member} takes {info.file_size} bytes, more than poses do")
+        poses = load_predictions(path, [episode.episode_id])
+    except PredictionsError as exc:
+        raise FigureError(str(exc)) from None
+    if episode.episode_id not in poses:
+        raise FigureError(f"{path} holds no prediction for {episode.episode_id}")
+    return _poses(poses[episode.episode_id], episode, f"{path}: {episode.episode_id}")
 
 
 def _read(path: str | os.PathLike[str]) -> Episode:

@@ -163,7 +163,8 @@ def test_malformed_and_duplicated_entries_are_named(corpus, tmp_path, capsys):
 
 def test_unreadable_files_and_options_are_one_line_errors(corpus, tmp_path, capsys):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    assert "not a readable .npz file" in _eval_error(corpus, tmp_path / "junk.npz", capsys)
+    junk = _eval_error(corpus, tmp_path / "junk.npz", capsys)
+    assert "not a readable .npz predictions file" in junk
     assert "no predictions file at" in _eval_error(corpus, tmp_path / "none.npz", capsys)
     (tmp_path / "p.csv").write_text("x")
     assert "must be a .npz or .parquet file" in _eval_error(corpus, tmp_path / "p.csv", capsys)
