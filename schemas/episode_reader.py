@@ -27,6 +27,7 @@ from google.protobuf.message import Message as ProtoMessage
 from mcap.exceptions import McapError
 from mcap.records import ChunkIndex
 
+from schemas import episode_model as model
 from schemas import mcap_index
 from schemas.certify import Certificate
 from schemas.episode_messages import _point_list, region_from_message
@@ -39,14 +40,6 @@ from schemas.episode_model import (
     METADATA_KEYS,
     METADATA_NAME,
     READ_FORMAT_VERSIONS,
-    TOPIC_CERTIFICATE,
-    TOPIC_MAP,
-    TOPIC_SCENE,
-    TOPIC_STATE,
-    TOPIC_TASK,
-    TOPIC_TF,
-    TOPIC_TF_STATIC,
-    TOPIC_TRAJECTORY,
     VIEWER_TOPICS,
     WORLD_FRAME,
     Camera,
@@ -282,14 +275,14 @@ class _Messages:
 
 
 _STATIC_TYPES: dict[str, type[ProtoMessage]] = {
-    TOPIC_TASK: pb.Task,
-    TOPIC_MAP: pb.Layout,
-    TOPIC_SCENE: SceneUpdate,
-    TOPIC_TF_STATIC: FrameTransforms,
-    TOPIC_TRAJECTORY: PosesInFrame,
-    TOPIC_STATE: pb.EgoState,
-    TOPIC_TF: FrameTransform,
-    TOPIC_CERTIFICATE: pb.Certificate,
+    model.TOPIC_TASK: pb.Task,
+    model.TOPIC_MAP: pb.Layout,
+    model.TOPIC_SCENE: SceneUpdate,
+    model.TOPIC_TF_STATIC: FrameTransforms,
+    model.TOPIC_TRAJECTORY: PosesInFrame,
+    model.TOPIC_STATE: pb.EgoState,
+    model.TOPIC_TF: FrameTransform,
+    model.TOPIC_CERTIFICATE: pb.Certificate,
 }
 _CAMERA_TOPIC = re.compile(r"^/cameras/([A-Za-z][A-Za-z0-9_]*)/(image|calibration)$")
 
@@ -327,12 +320,12 @@ def _decode(
 
 
 def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
-    task: pb.Task = msgs.once(TOPIC_TASK)  # type: ignore[assignment]
-    layout: pb.Layout = msgs.once(TOPIC_MAP)  # type: ignore[assignment]
-    msgs.once(TOPIC_SCENE)
-    msgs.once(TOPIC_TRAJECTORY)
-    tf_static: FrameTransforms = msgs.once(TOPIC_TF_STATIC)  # type: ignore[assignment]
-    cert_msg: pb.Certificate = msgs.once(TOPIC_CERTIFICATE)  # type: ignore[assignment]
+    task: pb.Task = msgs.once(model.TOPIC_TASK)  # type: ignore[assignment]
+    layout: pb.Layout = msgs.once(model.TOPIC_MAP)  # type: ignore[assignment]
+    msgs.once(model.TOPIC_SCENE)
+    msgs.once(model.TOPIC_TRAJECTORY)
+    tf_static: FrameTransforms = msgs.once(model.TOPIC_TF_STATIC)  # type: ignore[assignment]
+    cert_msg: pb.Certificate = msgs.once(model.TOPIC_CERTIFICATE)  # type: ignore[assignment]
     horizon, dt = int(meta["horizon"]), float(meta["dt"])
     check_metadata_values(meta, task, layout)
 
@@ -374,11 +367,11 @@ def _build(msgs: _Messages, meta: dict[str, str], stream: bool) -> Episode:
         for topic in image_topics:  # every camera has images, or none (geometry-only, format 4)
             msgs.all(topic)
 
-    states = msgs.all(TOPIC_STATE)
+    states = msgs.all(model.TOPIC_STATE)
     if len(states) != horizon + 1 or any(s.t != t for t, (_, s) in enumerate(states)):  # type: ignore[attr-defined]
         raise ValueError(f"/expert/state must hold t = 0..{horizon} once each, in order")
     rows = np.array([[s.x, s.y, s.yaw, s.v, s.w] for _, s in states], dtype=np.float64)  # type: ignore[attr-defined]
-    if len(msgs.all(TOPIC_TF)) != horizon + 1:
+    if len(msgs.all(model.TOPIC_TF)) != horizon + 1:
         raise ValueError(f"/tf must hold {horizon + 1} transforms")
 
     sp = task.start_pose

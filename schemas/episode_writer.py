@@ -24,6 +24,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from schemas import __version__, clouds
+from schemas import episode_model as model
 from schemas.episode_messages import (
     _calibration_message,
     _camera_transform,
@@ -40,18 +41,6 @@ from schemas.episode_model import (
     CHUNK_SIZE,
     METADATA_NAME,
     ROBOT_FRAME,
-    TOPIC_CERTIFICATE,
-    TOPIC_FOOTPRINT,
-    TOPIC_MAP,
-    TOPIC_MAP_OBSTACLES,
-    TOPIC_MAP_ZONES,
-    TOPIC_PATH,
-    TOPIC_SCENE,
-    TOPIC_STATE,
-    TOPIC_TASK,
-    TOPIC_TF,
-    TOPIC_TF_STATIC,
-    TOPIC_TRAJECTORY,
     WORLD_FRAME,
     Episode,
     StreamFrame,
@@ -108,11 +97,13 @@ class _TopicWriter:
 def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
     out = _TopicWriter(stream)
     out.mcap.add_metadata(METADATA_NAME, _metadata(ep))
-    out.write(TOPIC_TASK, task, 0)
-    out.write(TOPIC_MAP, _layout_message(ep), 0)
-    out.write(TOPIC_SCENE, _scene_message(ep), 0)
+    out.write(model.TOPIC_TASK, task, 0)
+    out.write(model.TOPIC_MAP, _layout_message(ep), 0)
+    out.write(model.TOPIC_SCENE, _scene_message(ep), 0)
     out.write(
-        TOPIC_TF_STATIC, FrameTransforms(transforms=[_camera_transform(c) for c in ep.cameras]), 0
+        model.TOPIC_TF_STATIC,
+        FrameTransforms(transforms=[_camera_transform(c) for c in ep.cameras]),
+        0,
     )
     for cam in ep.cameras:
         out.write(camera_calibration_topic(cam.name), _calibration_message(cam), 0)
@@ -124,16 +115,16 @@ def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
         out.write(camera_image_topic(cam.name), msg, 0)
     poses = [_pose(x, y, yaw) for x, y, yaw in ep.trajectory.tolist()]
     out.write(
-        TOPIC_TRAJECTORY,
+        model.TOPIC_TRAJECTORY,
         PosesInFrame(timestamp=_timestamp(0), frame_id=WORLD_FRAME, poses=poses),
         0,
     )
-    out.write(TOPIC_CERTIFICATE, _certificate_message(ep.certificate), 0)
+    out.write(model.TOPIC_CERTIFICATE, _certificate_message(ep.certificate), 0)
     # The viewers' clouds get a chunk of their own, so readers that skip them never read it.
     out.mcap.flush()
-    out.write(TOPIC_MAP_OBSTACLES, clouds.obstacles_cloud(ep.arena, ep.obstacles), 0)
-    out.write(TOPIC_MAP_ZONES, clouds.zones_cloud(ep.regions), 0)
-    out.write(TOPIC_PATH, clouds.path_cloud(ep.trajectory), 0)
+    out.write(model.TOPIC_MAP_OBSTACLES, clouds.obstacles_cloud(ep.arena, ep.obstacles), 0)
+    out.write(model.TOPIC_MAP_ZONES, clouds.zones_cloud(ep.regions), 0)
+    out.write(model.TOPIC_PATH, clouds.path_cloud(ep.trajectory), 0)
     out.mcap.flush()
     footprint = clouds.footprint_cloud(ep.robot_radius, 0, ROBOT_FRAME)
 
@@ -144,7 +135,7 @@ def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
     for t in range(ep.horizon + 1):
         ns = log_time_ns(t, ep.dt)
         x, y, yaw = traj[t]
-        out.write(TOPIC_STATE, pb.EgoState(t=t, x=x, y=y, yaw=yaw, v=v[t], w=w[t]), ns, t)
+        out.write(model.TOPIC_STATE, pb.EgoState(t=t, x=x, y=y, yaw=yaw, v=v[t], w=w[t]), ns, t)
         tf = FrameTransform(
             timestamp=_timestamp(ns),
             parent_frame_id=WORLD_FRAME,
@@ -152,9 +143,9 @@ def _write_mcap(stream: IO[bytes], ep: Episode, task: pb.Task) -> None:
             translation=Vector3(x=x, y=y, z=0.0),
             rotation=_yaw_quaternion(yaw),
         )
-        out.write(TOPIC_TF, tf, ns, t)
+        out.write(model.TOPIC_TF, tf, ns, t)
         footprint.timestamp.CopyFrom(_timestamp(ns))
-        out.write(TOPIC_FOOTPRINT, footprint, ns, t)
+        out.write(model.TOPIC_FOOTPRINT, footprint, ns, t)
         if t in frames:
             # Stream images get chunks of their own, so readers can skip them cheaply.
             out.mcap.flush()
