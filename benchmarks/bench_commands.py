@@ -51,13 +51,11 @@ from pathlib import Path
 import numpy as np
 from _repo import ROOT  # also puts the repository root on sys.path, for tests.helpers
 
+from datagen.build import tiny_build_args
 from schemas.cli import HelpFormatter
 from tests.helpers import fuzz_kit
 
-TINY = (
-    *("--views", "4", "--height", "96", "--width", "144"),
-    *("--frame-stride", "40", "--episodes-per-layout", "2", "--quiet"),
-)
+TINY = (*tiny_build_args(episodes_per_layout=2), "--quiet")
 KINDS = ("correct", "error", "anything else")
 
 

@@ -56,10 +56,11 @@ SIZES = {
 
 def tiny_corpus(out: Path) -> Path:
     """A corpus of 8 real train episodes at 96x144, built with the project's builder."""
-    from datagen.build import BuildConfig, build
+    from datagen.build import TINY_CONTENT, BuildConfig, build
 
-    tiny = {"views": 4, "height": 96, "width": 144, "frame_stride": 40, "episodes_per_layout": 4}
-    build(BuildConfig(out=out, splits=("train",), episodes=8, seed=5, progress=False, **tiny))
+    build(
+        BuildConfig(out=out, splits=("train",), episodes=8, seed=5, progress=False, **TINY_CONTENT)
+    )
     return out
 
 

@@ -24,8 +24,9 @@ WHEEL=$(ls "$DIST"/warehouse_stl-*.whl)
 ls "$DIST"
 
 step "build and publish a small corpus to a folder (developer environment)"
-datagen build --preset mini --episodes 2 --views 4 --height 96 --width 144 --frame-stride 40 \
-  --episodes-per-layout 2 --workers 2 --out "$WORK/corpus" --quiet
+TINY=$(python -c "from datagen.build import tiny_build_args; print(*tiny_build_args(episodes_per_layout=2))")
+# shellcheck disable=SC2086 # TINY is a list of options
+datagen build --preset mini --episodes 2 $TINY --workers 2 --out "$WORK/corpus" --quiet
 datagen publish "$WORK/corpus" --to "$WORK/published" --quiet
 
 step "consumer install: $(basename "$WHEEL")[hub] in a clean virtual environment"

@@ -24,6 +24,7 @@ from datagen.build import (
     Executor,
     build,
     estimate,
+    tiny_build_args,
 )
 from datagen.cli import _build_announcer
 from datagen.cli import main as datagen
@@ -195,7 +196,7 @@ def test_a_bare_build_on_a_terminal_waits_for_yes(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------- bar and Ctrl-C
 
-TINY = ["--views", "4", "--height", "96", "--width", "144", "--frame-stride", "40"]
+TINY = tiny_build_args(episodes_per_layout=8)  # a test's own --episodes-per-layout comes first
 
 
 def _start(root: Path, *extra: str) -> subprocess.Popen[str]:

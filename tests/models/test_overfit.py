@@ -15,6 +15,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from datagen.build import tiny_build_args
 from loaders.collate import collate_episodes
 from models.checkpoint import load_model
 from models.config import get_config
@@ -35,8 +36,8 @@ AUTOREGRESSIVE = {
 def test_tiny_smsp_overfits_eight_episodes_of_one_layout(tmp_path):
     corpus = tmp_path / "corpus"
     build = [sys.executable, "-m", "datagen.cli", "build", "--split", "train", "--out", str(corpus)]
-    build += ["--episodes", "8", "--episodes-per-layout", "8", "--height", "96", "--width", "144"]
-    subprocess.run([*build, "--frame-stride", "40", "--quiet"], check=True, timeout=600)
+    build += ["--episodes", "8", *tiny_build_args(episodes_per_layout=8)]
+    subprocess.run([*build, "--quiet"], check=True, timeout=600)
     torch.set_num_threads(1)  # the benchmark's setting: same figures
     cfg = get_config("tiny").replace(train={"max_steps": 400, "seed": 0}, **AUTOREGRESSIVE)
     data = open_split(corpus, "train", cfg)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from datagen.build import BuildConfig, build
+from datagen.build import TINY_CONTENT, BuildConfig, build
 from datagen.checkpoints import read_checkpoint_info
 from datagen.cli import main as datagen
 from datagen.publish import publish
@@ -21,9 +21,8 @@ torch.set_num_threads(1)
 
 def test_a_downloaded_reference_model_evaluates(tmp_path, capsys):
     root = tmp_path / "corpus"
-    tiny = dict(views=4, height=96, width=144, frame_stride=40, episodes_per_layout=4)
     splits = ("train", "val", "test")
-    build(BuildConfig(out=root, splits=splits, episodes=4, seed=3, progress=False, **tiny))
+    build(BuildConfig(out=root, splits=splits, episodes=4, seed=3, progress=False, **TINY_CONTENT))
     run = tmp_path / "run"
     argv = ["train", str(root), "--out", str(run), "--max-steps", "2"]
     assert smsp([*argv, "--batch-size", "2", "--quiet"]) == 0

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from datagen.build import tiny_build_args
 from loaders.collate import collate_episodes
 from models.checkpoint import CHECKPOINT_FORMAT, load_model, save_checkpoint
 from models.cli import main
@@ -53,8 +54,8 @@ def corpus(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from datagen.cli import main as datagen
 
     root = tmp_path_factory.mktemp("corpus")
-    args = "build --episodes 5 --views 4 --height 96 --width 144 --frame-stride 40"
-    rc = datagen([*args.split(), "--split", "val", "--out", str(root), "--workers", "1", "--quiet"])
+    args = ["build", "--episodes", "5", *tiny_build_args(episodes_per_layout=8)]
+    rc = datagen([*args, "--split", "val", "--out", str(root), "--workers", "1", "--quiet"])
     assert rc == 0
     return root
 
