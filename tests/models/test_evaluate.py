@@ -365,9 +365,7 @@ def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
     for criterion in ("strict", "authors'"):
         assert f"| Expert | {criterion} | " + " | ".join(cells) + " |" in printed
     assert (out / "results.json").is_file()
-    bad = parser.parse_args(
-        ["eval", str(corpus), "--predictor", "expert", "--limit", "0"]
-    )
+    bad = parser.parse_args(["eval", str(corpus), "--predictor", "expert", "--limit", "0"])
     with pytest.raises(EvalError, match="--limit"):
         bad.run(bad)
 
