@@ -254,7 +254,7 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         default=None,
         metavar="FILE",
         help="score the trajectories of a predictions file (.npz or .parquet, see "
-        "models.prediction_files) instead of a predictor",
+        "docs/format.md#predictions-files) instead of a predictor",
     )
     p.add_argument(
         "--name", default=None, help="method name in the tables (default: the predictor's)"
@@ -279,7 +279,7 @@ def _eval_predictor(args: argparse.Namespace) -> Predictor:
     if predictions is not None:
         if args.predictor is not None or args.checkpoint is not None:
             raise EvalError("--predictions scores a file: give no --predictor or --checkpoint")
-        from models.prediction_files import PredictionsPredictor
+        from models.predict import PredictionsPredictor
 
         return PredictionsPredictor(predictions, name=name)
     predictor = make_predictor(
@@ -320,7 +320,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``smsp --help``."""
-    from models.prediction_files import add_predict_parser
+    from models.predict import add_predict_parser
     from models.rollout import add_rollout_parser
 
     return [add_train_parser, add_eval_parser, add_predict_parser, add_rollout_parser]

@@ -13,7 +13,7 @@ A predictions file maps every episode to its predicted trajectory:
 Values are float64 or float32 (widened to float64) and finite. :func:`load_predictions` checks
 every entry from what the file declares before decoding it (see ``docs/format.md``) and
 :func:`write_predictions` writes either format, the same predictions as the same bytes.
-``smsp eval --predictions`` (:mod:`models.prediction_files`) and ``datagen render
+``smsp eval --predictions`` (:mod:`models.predict`) and ``datagen render
 --predictions`` read through here. Parquet needs pyarrow (the ``[export]`` extra).
 """
 

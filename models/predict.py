@@ -1,4 +1,4 @@
-"""Predictions files: trajectories made by any planner, scored by ``smsp eval --predictions``
+"""``smsp predict`` and predictions files as predictors: trajectories made by any planner, scored
 with exactly the criteria and tables of the built-in predictors.
 
 The format, its reader and writer are in :mod:`schemas.predictions_file`.

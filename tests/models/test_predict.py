@@ -14,7 +14,7 @@ import pytest
 from datagen.build import BuildConfig, build
 from models.cli import main
 from models.evaluate import EvalError, evaluate
-from models.prediction_files import (
+from models.predict import (
     PredictionsError,
     PredictionsPredictor,
     load_predictions,
