@@ -1,7 +1,7 @@
-"""Predictions files: trajectories made by any planner, scored by ``smsp eval --predictions``
-with exactly the criteria and tables of the built-in predictors.
+"""Predictions files: trajectories made by any planner, in a format the evaluator and the
+renderer read.
 
-A predictions file maps every evaluated episode to its predicted trajectory:
+A predictions file maps every episode to its predicted trajectory:
 
 - ``.npz`` (``numpy.savez``): one array per episode, named by its ``episode_id``
   (``test_000012``), of shape ``(T + 1, 3)`` = ``(81, 3)``: the poses ``(x, y, yaw)`` at
@@ -10,43 +10,45 @@ A predictions file maps every evaluated episode to its predicted trajectory:
 - ``.parquet``: one row per episode, columns ``episode_id`` (string) and ``poses`` (a list of
   T + 1 lists of 3 floats, the same poses).
 
-Values are float64 or float32 (widened to float64) and finite. The file must hold one entry
-for every episode evaluated (every episode of ``--split``, or the first ``--limit`` of each)
-and none for an episode outside those splits; :class:`PredictionsError` names what is missing,
-extra, duplicated or malformed. :func:`write_predictions` writes either format and
-``smsp predict`` writes the predictions of any built-in predictor, so that the round trip
-``smsp predict --predictor retrieval --out p.npz`` then ``smsp eval --predictions p.npz``
-reproduces ``smsp eval --predictor retrieval`` figure for figure.
+Values are float64 or float32 (widened to float64) and finite. :func:`load_predictions` checks
+every entry from what the file declares before decoding it (see ``docs/format.md``) and
+:func:`write_predictions` writes either format, the same predictions as the same bytes.
+``smsp eval --predictions`` (:mod:`models.predict`) and ``datagen render
+--predictions`` read through here. Parquet needs pyarrow (the ``[export]`` extra).
 """
 
 from __future__ import annotations
 
-import argparse
 import io
 import math
 import os
-import sys
 import zipfile
 import zlib
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.predictors import (
-    PREDICTORS,
-    Predictor,
-    PredictorError,
-    make_predictor,
-    split_episode_files,
-)
-from schemas.cli import add_corpus_argument, add_quiet_argument, add_split_argument
-from schemas.episode import CorruptEpisodeError, Episode, read_episode, read_metadata
+from schemas.errors import WarehouseSTLError
 from schemas.manifest import write_atomic_with
-from schemas.splits import EVAL_SPLITS, split_spec
+
+__all__ = [
+    "FORMATS",
+    "MAX_MEMBERS",
+    "MAX_MEMBER_BYTES",
+    "MAX_POSES",
+    "NAMED",
+    "POSE_SIZE",
+    "PredictionsError",
+    "load_predictions",
+    "name_some",
+    "predictions_format",
+    "predictions_names",
+    "write_predictions",
+]
 
 FloatArray = NDArray[np.float64]
 #: File name suffixes of the two formats.
@@ -65,17 +67,19 @@ _DTYPES = (np.float32, np.float64)
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)  # fixed member times: the same predictions, the same bytes
 
 
-class PredictionsError(PredictorError):
+class PredictionsError(WarehouseSTLError, ValueError):
     """A predictions file that cannot be scored (unreadable, incomplete or malformed)."""
 
 
-def _names(items: Iterable[str]) -> str:
+def name_some(items: Iterable[str]) -> str:
+    """Up to :data:`NAMED` of ``items``, sorted, and how many more there are."""
     items = sorted(items)
     shown = ", ".join(items[:NAMED])
     return shown + (f", … ({len(items) - NAMED} more)" if len(items) > NAMED else "")
 
 
-def _format_of(path: Path) -> str:
+def predictions_format(path: Path) -> str:
+    """The format of ``path`` by its suffix, ``.npz`` or ``.parquet``; any other refused."""
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
         raise PredictionsError(
@@ -104,7 +108,7 @@ def _npz_members(path: Path) -> list[zipfile.ZipInfo]:
         with zipfile.ZipFile(path) as archive:
             infos = archive.infolist()
     except (zipfile.BadZipFile, OSError, UnicodeDecodeError, ValueError) as exc:
-        raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
+        raise PredictionsError(f"{path}: not a readable .npz predictions file ({exc})") from None
     if len(infos) > MAX_MEMBERS:
         raise PredictionsError(
             f"{path}: {len(infos)} members, more than the {MAX_MEMBERS} a predictions file may hold"
@@ -175,7 +179,7 @@ def _read_npz(
                     text = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
                     bad.append(f"{name} ({text})")
     except (zipfile.BadZipFile, OSError, UnicodeDecodeError) as exc:
-        raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
+        raise PredictionsError(f"{path}: not a readable .npz predictions file ({exc})") from None
     return names, arrays, bad
 
 
@@ -269,7 +273,7 @@ def load_predictions(
             each named).
     """
     file = Path(path)
-    kind = _format_of(file)
+    kind = predictions_format(file)
     if not file.is_file():
         raise PredictionsError(f"no predictions file at {file}")
     wanted = None if episodes is None else set(episodes)
@@ -278,9 +282,9 @@ def load_predictions(
     bad += [p for n, a in arrays.items() if (p := _check_array(a, n))]
     problems = []
     if duplicated:
-        problems.append(f"{len(duplicated)} duplicated: {_names(duplicated)}")
+        problems.append(f"{len(duplicated)} duplicated: {name_some(duplicated)}")
     if bad:
-        problems.append(f"{len(bad)} malformed: {_names(bad)}")
+        problems.append(f"{len(bad)} malformed: {name_some(bad)}")
     if problems:
         raise PredictionsError(f"{file}: {'; '.join(problems)}")
     return {n: np.asarray(a, dtype=np.float64) for n, a in arrays.items()}
@@ -289,7 +293,7 @@ def load_predictions(
 def predictions_names(path: str | os.PathLike[str]) -> list[str]:
     """The episode ids a predictions file names, in file order, none of its arrays read."""
     file = Path(path)
-    kind = _format_of(file)
+    kind = predictions_format(file)
     if not file.is_file():
         raise PredictionsError(f"no predictions file at {file}")
     if kind == ".npz":
@@ -310,11 +314,11 @@ def write_predictions(path: str | os.PathLike[str], predictions: Mapping[str, Ar
     The same predictions give the same bytes. Returns the path written.
     """
     target = Path(path)
-    kind = _format_of(target)
+    kind = predictions_format(target)
     arrays = {k: np.asarray(predictions[k], dtype=np.float64) for k in sorted(predictions)}
     bad = [p for n, a in arrays.items() if (p := _check_array(a, n))]
     if bad:
-        raise PredictionsError(f"cannot write {target}: {len(bad)} malformed: {_names(bad)}")
+        raise PredictionsError(f"cannot write {target}: {len(bad)} malformed: {name_some(bad)}")
 
     def write_npz(tmp: str) -> None:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as archive:
@@ -342,188 +346,3 @@ def write_predictions(path: str | os.PathLike[str], predictions: Mapping[str, Ar
 
     _atomic(target, write_npz if kind == ".npz" else write_parquet)
     return target
-
-
-class PredictionsPredictor:
-    """The trajectories of a predictions file, as a :class:`models.predictors.Predictor`.
-
-    :func:`models.evaluate.evaluate` calls :meth:`check_coverage` with the episodes it is about
-    to score before the first prediction, so an incomplete file fails at once.
-    """
-
-    def __init__(self, path: str | os.PathLike[str], name: str | None = None) -> None:
-        self.checkpoint = str(path)  # where the trajectories came from
-        self.name = name or Path(path).stem
-        self.names = set(predictions_names(path))  # what the file holds, nothing decoded
-        self.predictions: dict[str, FloatArray] = {}  # read by check_coverage: scored only
-
-    def check_coverage(
-        self, evaluated: Mapping[str, Sequence[Path]], in_splits: Iterable[str]
-    ) -> None:
-        """Refuse a file that lacks an evaluated episode, names an episode outside the
-        evaluated splits or has a trajectory of another length than its episode's horizon.
-
-        Args:
-            evaluated: split → episode files to score.
-            in_splits: ids of every episode of the evaluated splits (with ``--limit``, the
-                episodes past it may be in the file; they are not scored).
-        """
-        wanted = {p.stem: p for paths in evaluated.values() for p in paths}
-        missing = [i for i in wanted if i not in self.names]
-        extra = [i for i in self.names if i not in set(in_splits)]
-        # Only the scored episodes are decoded (and checked): an entry outside them,
-        # whatever it declares, costs nothing.
-        self.predictions = load_predictions(self.checkpoint, set(wanted) & self.names)
-        wrong = []
-        for episode_id, path in wanted.items():
-            poses = self.predictions.get(episode_id)
-            if poses is None:
-                continue
-            try:
-                steps = int(read_metadata(path)["horizon"]) + 1
-            except (CorruptEpisodeError, KeyError, ValueError) as exc:
-                raise PredictionsError(str(exc)) from None
-            if poses.shape[0] != steps:
-                wrong.append(f"{episode_id} (shape {poses.shape}, expected ({steps}, 3))")
-        problems = []
-        if missing:
-            problems.append(f"{len(missing)} missing: {_names(missing)}")
-        if extra:
-            problems.append(
-                f"{len(extra)} not in the evaluated splits {', '.join(evaluated)}: {_names(extra)}"
-            )
-        if wrong:
-            problems.append(f"{len(wrong)} malformed: {_names(wrong)}")
-        if problems:
-            raise PredictionsError(f"{self.checkpoint}: {'; '.join(problems)}")
-
-    def predict(self, episodes: Sequence[Episode], paths: Sequence[Path]) -> FloatArray:
-        """The file's poses of ``episodes``, ``[B, T+1, 3]``."""
-        needed = {ep.episode_id for ep in episodes} - set(self.predictions)
-        if needed:
-            self.predictions.update(load_predictions(self.checkpoint, needed & self.names))
-        try:
-            return np.stack([self.predictions[ep.episode_id] for ep in episodes])
-        except KeyError as exc:
-            raise PredictionsError(f"{self.checkpoint}: no prediction for {exc}") from None
-
-
-def episode_files(
-    data_root: str | os.PathLike[str], splits: Sequence[str], limit: int | None = None
-) -> dict[str, list[Path]]:
-    """The episode files :func:`models.evaluate.evaluate` scores: per split, sorted by name,
-    the first ``limit`` of each."""
-    root = Path(data_root)
-    if not root.is_dir():
-        raise PredictionsError(f"corpus folder does not exist: {root}")
-    files = {}
-    for split in dict.fromkeys(splits):
-        try:
-            split_spec(split)
-        except ValueError as exc:
-            raise PredictionsError(str(exc)) from None
-        files[split] = split_episode_files(root, split)[:limit]
-        if not files[split]:
-            raise PredictionsError(f"no episode files (*.mcap) in {root / split}")
-    return files
-
-
-def predict_to_file(
-    predictor: Predictor,
-    data_root: str | os.PathLike[str],
-    out: str | os.PathLike[str],
-    splits: Sequence[str] = EVAL_SPLITS,
-    *,
-    limit: int | None = None,
-    batch_size: int = 8,
-    progress: bool = False,
-) -> Path:
-    """Write ``predictor``'s trajectories for the episodes that :func:`models.evaluate.evaluate`
-    would score (the same splits and ``limit``) as a predictions file at ``out``."""
-    files = episode_files(data_root, splits, limit)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=sum(map(len, files.values())), desc="predict", unit="ep", file=sys.stderr)
-    predictions: dict[str, FloatArray] = {}
-    try:
-        for paths in files.values():
-            for start in range(0, len(paths), batch_size):
-                chunk = paths[start : start + batch_size]
-                episodes = [read_episode(p, stream=False) for p in chunk]
-                # Episodes of one call share a horizon, as the evaluator's batches do.
-                i = 0
-                while i < len(episodes):
-                    j = i + 1
-                    while j < len(episodes) and episodes[j].horizon == episodes[i].horizon:
-                        j += 1
-                    preds = np.asarray(predictor.predict(episodes[i:j], chunk[i:j]), np.float64)
-                    for ep, poses in zip(episodes[i:j], preds, strict=True):
-                        predictions[ep.episode_id] = poses
-                    i = j
-                if bar is not None:
-                    bar.update(len(chunk))
-    finally:
-        if bar is not None:
-            bar.close()
-    return write_predictions(out, predictions)
-
-
-# -- command line ------------------------------------------------------------------------------
-
-
-def add_predict_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``smsp predict``."""
-    p = subparsers.add_parser(
-        "predict", help="write a predictor's trajectories as a predictions file for smsp eval"
-    )
-    add_corpus_argument(
-        p, dest="data", aliases=("--data",), help="corpus folder (CORPUS/<split>/*.mcap)"
-    )
-    p.add_argument("--out", required=True, help="predictions file to write (.npz or .parquet)")
-    p.add_argument(
-        "--predictor",
-        choices=PREDICTORS,
-        default="model",
-        help="a checkpoint, the expert, standing still, or retrieval (CORPUS/train)",
-    )
-    p.add_argument("--checkpoint", default=None, help="checkpoint of the model predictor")
-    add_split_argument(
-        p,
-        default=",".join(EVAL_SPLITS),
-        corpus="data",
-        help="splits to predict: a comma list, repeatable, or all (the corpus's)",
-    )
-    p.add_argument(
-        "--limit", type=int, default=None, help="first N episodes of each split (default: all)"
-    )
-    p.add_argument("--device", default="cpu", help="model predictor device: cpu, cuda, cuda:N")
-    p.add_argument("--batch-size", type=int, default=8, help="episodes per prediction batch")
-    add_quiet_argument(p)
-    p.set_defaults(run=run_predict)
-    return p
-
-
-def run_predict(args: argparse.Namespace) -> int:
-    """Write a predictor's trajectories as a predictions file for ``smsp eval``."""
-    out = Path(args.out)
-    _format_of(out)
-    if args.limit is not None and args.limit < 1:
-        raise PredictionsError(f"--limit must be a positive integer, got {args.limit}")
-    if args.batch_size < 1:
-        raise PredictionsError(f"--batch-size must be a positive integer, got {args.batch_size}")
-    predictor = make_predictor(args.predictor, args.checkpoint, args.device, data_root=args.data)
-    splits = args.splits
-    path = predict_to_file(
-        predictor,
-        args.data,
-        out,
-        splits,
-        limit=args.limit,
-        batch_size=args.batch_size,
-        progress=not args.quiet,
-    )
-    count = len(load_predictions(path))
-    print(f"wrote {count} {predictor.name} trajectories of {', '.join(splits)} to {path}")
-    return 0
