@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from schemas import stl
 from schemas.geometry import (
     Arena,
     Obstacle,
@@ -99,8 +100,6 @@ def _robustness(
     traj: np.ndarray, formula: object, regions: Mapping[str, Region] | Iterable[Region]
 ) -> float:
     """Exact robustness of ``formula`` (a Formula or its text) over a checked trajectory."""
-    from schemas import stl
-
     phi = stl.parse(formula, regions=None) if isinstance(formula, str) else formula
     _check_horizon(phi, traj)
     return float(stl.robustness(phi, stl.predicate_signals(traj, regions)))

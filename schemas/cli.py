@@ -15,13 +15,17 @@ the verb's usage and one line ``PROG: error: ...``, and exits with :data:`EXIT_E
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from schemas import __version__
 from schemas.errors import DiskFullError, WarehouseSTLError, is_disk_full
+from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
+from schemas.splits import SPLIT_NAMES
 
 __all__ = [
     "ALL_SPLITS",
@@ -151,8 +155,6 @@ def _corpus_alias_as_positional(argv: list[str], aliases: tuple[str, ...]) -> li
 def package_version() -> str:
     """The version of the code that runs: :data:`schemas.__version__` (equal to the package's
     version, which a test checks; an editable install's metadata can lag behind it)."""
-    from schemas import __version__
-
     return __version__
 
 
@@ -216,8 +218,6 @@ ALL_SPLITS = "all"
 
 
 def _split_names() -> tuple[str, ...]:
-    from schemas.splits import SPLIT_NAMES
-
     return SPLIT_NAMES
 
 
@@ -265,8 +265,6 @@ def corpus_splits(corpus: str | Path) -> tuple[str, ...] | None:
     """The splits a corpus folder holds, in table order: those its ``manifest.json`` lists
     episodes of, or without a manifest its split sub-folders; ``None`` when the folder or
     its manifest cannot be read (the verb then reports why)."""
-    from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
-
     root = Path(corpus)
     if not root.is_dir():
         return None
@@ -376,8 +374,6 @@ def _disk_full_message(exc: BaseException) -> str:
 def _silence_stdout() -> None:
     """Point stdout at /dev/null, so that the flush at exit finds no closed pipe to complain
     about."""
-    import os
-
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())

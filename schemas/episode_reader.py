@@ -26,6 +26,7 @@ from google.protobuf.message import DecodeError
 from google.protobuf.message import Message as ProtoMessage
 from mcap.exceptions import McapError
 from mcap.records import ChunkIndex
+from zstandard import ZstdError
 
 from schemas import mcap_index
 from schemas.certify import Certificate
@@ -61,11 +62,6 @@ from schemas.episode_model import (
 )
 from schemas.geometry import Arena, Obstacle
 from schemas.proto import warehouse_stl_pb2 as pb
-
-try:  # zstandard is what mcap decompresses zstd chunks with
-    from zstandard import ZstdError
-except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without it
-    ZstdError = McapError  # type: ignore[assignment,misc]
 
 #: Exceptions that reading a damaged episode file can raise from the mcap/protobuf layers.
 PARSE_ERRORS = (

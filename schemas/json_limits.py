@@ -10,6 +10,7 @@ brackets outside strings only, without recursion, and refuses a text nested deep
 
 from __future__ import annotations
 
+import json
 import re
 from typing import Any
 
@@ -57,8 +58,6 @@ def loads_bounded(text: str | bytes | bytearray, max_depth: int = MAX_JSON_DEPTH
         json.JSONDecodeError, UnicodeDecodeError: As ``json.loads`` for a text that is not
             JSON.
     """
-    import json
-
     depth = json_depth(text)
     if depth > max_depth:
         raise JsonDepthError(f"JSON nested {depth} deep (at most {max_depth})")

@@ -22,12 +22,16 @@ from collections.abc import Callable, Container, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import IO, Any
 
+import lz4.frame
 import numpy as np
+import zstandard
 from mcap.opcode import Opcode
 from mcap.records import ChunkIndex
 from mcap.writer import MCAP0_MAGIC
 
-try:  # ISA-L's CRC-32 (the zlib polynomial) is an order of magnitude faster than zlib's
+# ISA-L's CRC-32 (the zlib polynomial) is an order of magnitude faster than zlib's; isal comes
+# with the [torch] extra, not with schemas, hence zlib's as the fallback.
+try:
     from isal.isal_zlib import crc32
 except ImportError:  # pragma: no cover - exercised only without isal
     from zlib import crc32
@@ -476,11 +480,7 @@ def check_zstd_size(frame: bytes, size: int, where: str) -> None:
     """A zstd frame whose header gives a content size must give ``size``: a decompressor
     allocates what the frame header says."""
     try:
-        import zstandard
-
         declared = zstandard.get_frame_parameters(frame).content_size
-    except ImportError:  # pragma: no cover - mcap cannot read zstd chunks without it
-        return
     except zstandard.ZstdError as exc:
         raise ValueError(f"{where}: not a zstd frame ({exc})") from None
     if declared not in (size, zstandard.CONTENTSIZE_UNKNOWN):
@@ -491,8 +491,6 @@ def _zstd() -> Any:
     """This thread's zstd decompressor (a context is costly to create once per chunk)."""
     dctx = getattr(_LOCAL, "zstd", None)
     if dctx is None:
-        import zstandard
-
         dctx = _LOCAL.zstd = zstandard.ZstdDecompressor()
     return dctx
 
@@ -533,8 +531,6 @@ def decompress_chunk(
             if got != size or reader.read(1):
                 raise ValueError(f"{where} does not decompress to its {size} bytes")
     elif compression == "lz4":
-        import lz4.frame
-
         records = memoryview(lz4.frame.decompress(data))
     elif compression == "":
         records = memoryview(data)

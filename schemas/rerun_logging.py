@@ -54,7 +54,7 @@ class ViewerUnavailableError(WarehouseSTLError, RuntimeError):
 def rerun_module() -> Any:
     """The ``rerun`` module, with a clear error when the ``viz`` extra is missing."""
     try:
-        import rerun as rr
+        import rerun as rr  # rerun-sdk is the [viz] extra
     except ImportError:
         raise ViewerUnavailableError(
             "viewing needs Rerun: pip install 'warehouse-stl[viz]'"
@@ -434,7 +434,7 @@ def task_markdown(episode: Episode) -> str:
 def scene_view(origin: str = "world", **kwargs: Any) -> Any:
     """The 3-D view of the world, looked at from a top-down eye above the arena's south side
     (``kwargs`` go to ``rerun.blueprint.Spatial3DView``)."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # rerun-sdk is the [viz] extra
 
     return rrb.Spatial3DView(
         origin=origin,
@@ -450,7 +450,7 @@ def scene_view(origin: str = "world", **kwargs: Any) -> Any:
 
 def camera_grid(episode: Episode) -> Any:
     """One 2-D view per ceiling camera of ``episode``, in a grid."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # rerun-sdk is the [viz] extra
 
     cams = [
         rrb.Spatial2DView(origin=f"world/cameras/{c.name}", name=c.name) for c in episode.cameras
@@ -459,7 +459,7 @@ def camera_grid(episode: Episode) -> Any:
 
 
 def blueprint(episode: Episode) -> Any:
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # rerun-sdk is the [viz] extra
 
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -504,7 +504,7 @@ def mcap_blueprint(cameras: Sequence[str]) -> Any:
     Returns:
         A ``rerun.blueprint.Blueprint``; save it with ``.save(MCAP_APPLICATION_ID, path)``.
     """
-    import rerun as rr
+    import rerun as rr  # rerun-sdk is the [viz] extra
     import rerun.blueprint as rrb
 
     overrides = {t: rr.Points3D.from_fields(radii=r) for t, r in MCAP_POINT_RADII.items()}

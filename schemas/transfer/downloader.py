@@ -114,7 +114,7 @@ def byte_bar(total: int, desc: str) -> Any:
     """A tqdm bar labelled ``desc`` that counts bytes and shows them in MiB, as the summary
     lines do; None when tqdm is not installed."""
     try:
-        from tqdm.auto import tqdm
+        from tqdm.auto import tqdm  # tqdm is no dependency of schemas
     except ImportError:
         return None
     return tqdm(

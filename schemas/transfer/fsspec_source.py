@@ -34,7 +34,7 @@ class FsspecSource:
 
     def __init__(self, url: str, description: str) -> None:
         try:
-            import fsspec
+            import fsspec  # fsspec is the [s3] and [publish] extras
         except ImportError:
             raise DownloadError(
                 f"{url}: fsspec URLs need fsspec (and the protocol's package, e.g. s3fs): "

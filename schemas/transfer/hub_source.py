@@ -35,7 +35,7 @@ _LOGIN_HINT = "not logged in: run `hf auth login` or set HF_TOKEN"
 
 def _import_hub() -> Any:
     try:
-        import huggingface_hub
+        import huggingface_hub  # huggingface_hub is the [hub] extra
     except ImportError:
         raise DownloadError(
             "hf:// sources need huggingface_hub: pip install 'warehouse-stl[hub]'"
@@ -53,7 +53,7 @@ class HubSource:
 
     def __init__(self, repo_id: str, revision: str | None, source: str) -> None:
         hub = _import_hub()
-        from huggingface_hub import constants
+        from huggingface_hub import constants  # the [hub] extra, as in _import_hub
         from huggingface_hub.errors import (
             HfHubHTTPError,
             RepositoryNotFoundError,
@@ -88,7 +88,7 @@ class HubSource:
         self.description = f"{source} at {self.commit[:12]}"
         self._sizes: dict[str, int] | None = None
         if not self.offline:
-            from huggingface_hub.hf_api import RepoFile
+            from huggingface_hub.hf_api import RepoFile  # the [hub] extra
 
             try:
                 tree = api.list_repo_tree(
@@ -116,7 +116,7 @@ class HubSource:
     def _cached(self, path: str) -> tuple[Path, bool]:
         """The file at the pinned commit in the Hugging Face cache (fetched when missing), and
         whether it was there already."""
-        from huggingface_hub import try_to_load_from_cache
+        from huggingface_hub import try_to_load_from_cache  # the [hub] extra
         from huggingface_hub.errors import (
             EntryNotFoundError,
             HfHubHTTPError,
@@ -205,7 +205,7 @@ class HubSource:
 @functools.cache
 def _silent_tqdm() -> Any:
     """A tqdm class that draws nothing: the download shows one bar for all files."""
-    from tqdm.auto import tqdm
+    from tqdm.auto import tqdm  # tqdm is no dependency of schemas (huggingface_hub's is)
 
     class _Silent(tqdm):  # type: ignore[misc, valid-type]
         def __init__(self, *args: Any, **kwargs: Any) -> None:

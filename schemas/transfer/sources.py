@@ -95,7 +95,7 @@ def _known_fsspec_protocol(protocol: str) -> bool:
     if protocol in _REFUSED_PROTOCOLS:
         return False
     try:
-        from fsspec.registry import known_implementations, registry
+        from fsspec.registry import known_implementations, registry  # the [s3] extra
     except ImportError:
         return protocol in _FSSPEC_HINT_PROTOCOLS  # opened later, with the install hint
     return protocol in known_implementations or protocol in registry
