@@ -30,12 +30,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from loaders.cache import ImageCache, cache_key
-from loaders.decode import REDUCTION_FACTORS, decode_rgb, opencv, reduction_factor
+from loaders.collate import collate_episodes
+from loaders.decode import REDUCTION_FACTORS, decode_rgb, reduction_factor
+from loaders.download import default_target, download
 from schemas.episode import (
     PARSE_ERRORS,
     SUBSETS,
@@ -453,8 +456,6 @@ class EpisodeDataset(Dataset):
         ``hf://datasets/ORG/NAME``); files already present and intact are not fetched again.
         ``root`` defaults to a folder named after the source. ``kwargs`` go to the dataset.
         """
-        from loaders.download import default_target, download
-
         split_spec(split)
         target = Path(root) if root is not None else Path(default_target(source))
         download(source, to=target, splits=[split], workers=workers, progress=progress)
@@ -852,7 +853,6 @@ class EpisodeDataset(Dataset):
     ) -> None:
         """Decode view ``v`` (stored at ``size``, decoded at ``1/factor`` scale) into ``out``,
         resized to it: ``[H, W, 3]`` when channels-last, else ``[3, H, W]``."""
-        cv2 = opencv()
         h, w = size
         H, W = out.shape[:2] if self.channels_last else out.shape[1:]
         decoded = (-(-h // factor), -(-w // factor))
@@ -963,8 +963,6 @@ def make_loader(
     ``kwargs`` go to the ``DataLoader`` (a ``collate_fn`` of the caller's replaces
     ``collate_episodes``).
     """
-    from loaders.collate import collate_episodes
-
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if num_workers < 0:

@@ -3,39 +3,13 @@ scale when the output is small enough, other formats (PNG) by OpenCV."""
 
 from __future__ import annotations
 
-from typing import Any
-
+import cv2
 import numpy as np
+import simplejpeg
 
 from schemas.jpeg import jpeg_size
 
-__all__ = ["REDUCTION_FACTORS", "decode_rgb", "opencv", "reduction_factor"]
-
-_MODULES: dict[str, Any] = {}
-
-
-def _imported(module: str, package: str, purpose: str) -> Any:
-    """``module``, or an ImportError that says which package to install for ``purpose``
-    (looked up once: this runs for every decoded image)."""
-    found = _MODULES.get(module)
-    if found is not None:
-        return found
-    import importlib
-
-    try:
-        found = _MODULES[module] = importlib.import_module(module)
-    except ImportError:  # pragma: no cover - exercised only without the package
-        raise ImportError(f"{purpose} needs {package}: pip install {package}") from None
-    return found
-
-
-def opencv() -> Any:
-    """The ``cv2`` module (OpenCV), or an ImportError that says what to install."""
-    return _imported("cv2", "opencv-python-headless", "decoding episode images")
-
-
-def _simplejpeg() -> Any:
-    return _imported("simplejpeg", "simplejpeg", "decoding episode JPEGs")
+__all__ = ["REDUCTION_FACTORS", "decode_rgb", "reduction_factor"]
 
 
 #: Reduced-size decoding factors of libjpeg's DCT scaling, largest first.
@@ -74,12 +48,11 @@ def decode_rgb(
         h, w = -(-stored[0] // factor), -(-stored[1] // factor)
         if out is not None and (out.shape != (h, w, 3) or not out.flags.c_contiguous):
             raise ValueError(f"output {out.shape} does not fit the decoded {(h, w, 3)}")
-        return _simplejpeg().decode_jpeg(
+        return simplejpeg.decode_jpeg(
             data, "RGB", min_height=h, min_width=w, min_factor=factor, buffer=out
         )
     if factor != 1:
         raise ValueError("reduced decoding needs a JPEG")
-    cv2 = opencv()
     try:
         pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
     except cv2.error as exc:

@@ -8,6 +8,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from torch.utils.data import ConcatDataset, Subset
+
+from loaders.dataset import EpisodeDataset
 
 
 @dataclass(frozen=True)
@@ -56,10 +59,6 @@ class _Moments:
 
 def _episodes(dataset: Any) -> Iterable[tuple[str, np.ndarray, np.ndarray]]:
     """``(split, start_pose, trajectory)`` per episode, without decoding images if possible."""
-    from torch.utils.data import ConcatDataset, Subset
-
-    from loaders.dataset import EpisodeDataset
-
     if isinstance(dataset, EpisodeDataset):
         for i in range(len(dataset)):
             start, traj = dataset.poses(i)

@@ -14,8 +14,14 @@ from typing import Any
 
 from loaders.item_cache import DEFAULT_MAX_BYTES
 from models.config import DECODINGS, ENCODERS, PRESETS, get_config, parse_settings
+from models.evaluate import EvalError, evaluate
+from models.prediction_files import PredictionsPredictor, add_predict_parser
 from models.predictors import PREDICTORS, Predictor, make_predictor
+from models.report import check_out_folder, results_markdown, write_results
+from models.rollout import add_rollout_parser
 from models.smsp import MODEL_NAMES
+from models.train import train
+from models.tsp import TspConfig
 from schemas.cli import (
     EXIT_ERROR,
     ArgumentParser,
@@ -175,8 +181,6 @@ def _image_size(text: str) -> tuple[int, int]:
 
 def run_train(args: argparse.Namespace) -> int:
     """Train S-MSP or the baseline on a corpus."""
-    from models.train import train
-
     cfg = get_config(args.config)
     overrides = {
         "max_steps": args.max_steps,
@@ -272,15 +276,11 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def _eval_predictor(args: argparse.Namespace) -> Predictor:
     """The predictor ``smsp eval`` scores: a predictions file, or one made by name."""
-    from models.evaluate import EvalError
-
     predictions = getattr(args, "predictions", None)
     name = getattr(args, "name", None)
     if predictions is not None:
         if args.predictor is not None or args.checkpoint is not None:
             raise EvalError("--predictions scores a file: give no --predictor or --checkpoint")
-        from models.prediction_files import PredictionsPredictor
-
         return PredictionsPredictor(predictions, name=name)
     predictor = make_predictor(
         args.predictor or "model", args.checkpoint, args.device, data_root=args.data
@@ -292,10 +292,6 @@ def _eval_predictor(args: argparse.Namespace) -> Predictor:
 
 def run_eval(args: argparse.Namespace) -> int:
     """Score a predictor on the evaluation splits (the paper's Table I)."""
-    from models.evaluate import EvalError, evaluate
-    from models.report import check_out_folder, results_markdown, write_results
-    from models.tsp import TspConfig
-
     if args.limit is not None and args.limit < 1:
         raise EvalError(f"--limit must be a positive integer, got {args.limit}")
     if args.out is not None:
@@ -320,9 +316,6 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``smsp --help``."""
-    from models.prediction_files import add_predict_parser
-    from models.rollout import add_rollout_parser
-
     return [add_train_parser, add_eval_parser, add_predict_parser, add_rollout_parser]
 
 

@@ -7,6 +7,9 @@ import os
 from collections.abc import Mapping
 from pathlib import Path
 
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
 from models.train import SCORE_FIELDS
 from schemas.manifest import write_atomic_with
 
@@ -40,12 +43,9 @@ def plot_learning_curves(
     Returns:
         The written path.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     for label, run_dir in runs.items():
         try:
             curve = validation_curve(run_dir)
@@ -64,10 +64,7 @@ def plot_learning_curves(
     ax.legend(fontsize=7)
     fig.tight_layout()
     out = Path(out)
-    try:
-        write_atomic_with(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
-    finally:
-        plt.close(fig)
+    write_atomic_with(out, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     return out
 
 

@@ -111,7 +111,7 @@ class SwinBackbone(nn.Module):
     def __init__(self, weights: str, image_size: tuple[int, int]) -> None:
         super().__init__()
         try:
-            import timm  # optional dependency
+            import timm  # timm is in no extra: only the swin backbone needs it
         except ImportError as exc:
             raise BackboneUnavailableError(
                 "backbone 'swin' needs the optional package timm (pip install timm)"
@@ -237,7 +237,7 @@ class TextEncoder(nn.Module):
         self.max_len = cfg.max_text_len
         if self.kind == "hf":
             try:
-                from transformers import AutoModel, AutoTokenizer  # optional dependency
+                from transformers import AutoModel, AutoTokenizer  # transformers is in no extra
             except ImportError as exc:
                 raise BackboneUnavailableError(
                     "text_encoder 'hf' needs the optional package transformers"

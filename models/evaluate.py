@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from models.predictors import Predictor, split_episode_files
 from models.tsp import TspConfig, TspTask, repair
@@ -341,8 +342,6 @@ def _evaluate(
     )
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=sum(map(len, files.values())), desc="eval", unit="ep", file=sys.stderr)
     try:
         for split, paths in files.items():

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from tqdm import tqdm
 
 from models.predictors import (
     PREDICTORS,
@@ -183,7 +184,7 @@ def _read_parquet(
     path: Path, wanted: set[str] | None = None
 ) -> tuple[list[str], dict[str, Any], list[str]]:
     try:
-        import pyarrow.compute as pc
+        import pyarrow.compute as pc  # pyarrow is the [export] extra
         import pyarrow.parquet as pq
     except ImportError:
         raise PredictionsError(
@@ -325,7 +326,7 @@ def write_predictions(path: str | os.PathLike[str], predictions: Mapping[str, Ar
 
     def write_parquet(tmp: str) -> None:
         try:
-            import pyarrow as pa
+            import pyarrow as pa  # pyarrow is the [export] extra
             import pyarrow.parquet as pq
         except ImportError:
             raise PredictionsError(
@@ -443,8 +444,6 @@ def predict_to_file(
     files = episode_files(data_root, splits, limit)
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=sum(map(len, files.values())), desc="predict", unit="ep", file=sys.stderr)
     predictions: dict[str, FloatArray] = {}
     try:

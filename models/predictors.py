@@ -19,9 +19,14 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+import torch
 from numpy.typing import ArrayLike, NDArray
 
+from loaders.collate import collate_episodes
+from loaders.dataset import EpisodeDataset
+from models.checkpoint import load_model
 from models.config import reads_images
+from models.smsp import RETRIEVED_KEY, batch_to
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, Episode, read_episode
 from schemas.episode_names import is_episode_path
@@ -118,10 +123,6 @@ class ModelPredictor:
         path = Path(checkpoint)
         if not path.is_file():
             raise PredictorError(f"no checkpoint at {path}")
-        try:
-            from models.checkpoint import load_model
-        except ImportError as exc:  # the training module is what knows the checkpoint format
-            raise PredictorError(f"cannot load checkpoints: {exc}") from exc
         self.checkpoint = str(path)
         self.device = device
         try:
@@ -140,8 +141,6 @@ class ModelPredictor:
         return self._indexes[str(root)]
 
     def _dataset_index(self, path: Path) -> tuple[Any, int]:
-        from loaders.dataset import EpisodeDataset
-
         path = path.resolve()
         key = (str(path.parent.parent), path.parent.name)
         if key not in self._datasets:
@@ -156,11 +155,6 @@ class ModelPredictor:
 
     def predict(self, episodes: Sequence[Episode], paths: Sequence[Path]) -> FloatArray:
         """The model's free-running rollout, with the start pose prepended."""
-        import torch
-
-        from loaders.collate import collate_episodes
-        from models.smsp import batch_to
-
         if len(paths) != len(episodes):
             raise PredictorError("the model predictor needs the file path of every episode")
         items = []
@@ -169,8 +163,6 @@ class ModelPredictor:
             items.append(ds.load(i))
         batch = batch_to(collate_episodes(items), self.device)
         if self.model.cfg.retrieval_residual:
-            from models.smsp import RETRIEVED_KEY
-
             root = Path(paths[0]).resolve().parent.parent
             split = Path(paths[0]).resolve().parent.name
             found = self._retrieval(root).retrieved_paths(batch, leave_out=split == "train")

@@ -292,6 +292,7 @@ def plot_comparison(
 ) -> Path:
     """Grouped bar charts of Table I's columns, one bar per run (and per run + TSP): the strict
     success on top, the authors' criteria below, on the same axes."""
+    # start-up time of the CLI: smsp imports this module, and matplotlib takes ~0.2 s to import
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

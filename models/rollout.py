@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import tempfile
 import warnings
 from collections.abc import Sequence
@@ -32,14 +33,19 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
+from loaders.collate import collate_episodes
+from loaders.dataset import EpisodeDataset
+from models.checkpoint import CheckpointError, load_model
 from models.config import reads_images
 from models.moe import FREE_BUCKET, RoutingInfo, batch_buckets
 from models.predictors import PredictorError, RetrievalPredictor
 from models.residual import attach_retrieved
+from models.smsp import batch_to
+from models.tsp import TspTask, repair
 from schemas import stl
 from schemas.certify import Certificate
 from schemas.cli import add_connect_argument
-from schemas.episode import CorruptEpisodeError, Episode, read_episode
+from schemas.episode import CorruptEpisodeError, Episode, read_episode, read_metadata
 from schemas.errors import WarehouseSTLError
 from schemas.rerun_logging import (
     TIMELINE,
@@ -262,7 +268,7 @@ def _log_routing(rr: Any, rec: Any, routing: StepRouting) -> None:
 
 def rollout_blueprint(episode: Episode, routing: StepRouting, repaired: bool) -> Any:
     """Viewer layout: scene and texts left; cameras, robustness and routing right."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # rerun-sdk is the [viz] extra
 
     names = ["expert", "prediction"] + (["repaired"] if repaired else [])
     robustness = [
@@ -380,9 +386,6 @@ def load_item(
 
     The file need not sit in a corpus: it is opened as the only episode of a one-file split.
     """
-    from loaders.dataset import EpisodeDataset
-    from schemas.episode import read_metadata
-
     src = Path(path).resolve()
     split = read_metadata(src)["split"]
     with tempfile.TemporaryDirectory(prefix="smsp-rollout-") as tmp:
@@ -392,8 +395,6 @@ def load_item(
         try:
             link.symlink_to(src)
         except OSError:  # file systems without symlinks
-            import shutil
-
             shutil.copyfile(src, link)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*manifest.*")
@@ -424,10 +425,6 @@ def rollout(
         ViewerUnavailableError: without ``save``, no viewer can open (no display and no
             ``connect``, nothing listening at ``connect``, or the viewer did not start).
     """
-    from loaders.collate import collate_episodes
-    from models.checkpoint import CheckpointError, load_model
-    from models.smsp import batch_to
-
     ckpt, ep_path = Path(checkpoint), Path(episode_path)
     if not ckpt.is_file():
         raise RolloutError(f"no checkpoint at {ckpt}")
@@ -479,8 +476,6 @@ def rollout(
 
     repaired = None
     if tsp:
-        from models.tsp import TspTask, repair
-
         start = np.asarray(episode.start_pose, dtype=np.float64)
         try:
             repaired = repair(

@@ -32,7 +32,9 @@ from typing import Any
 import torch
 import torch.distributed
 from torch import Tensor, nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+from tqdm.auto import tqdm
 
 from loaders.collate import collate_episodes
 from loaders.dataset import EpisodeDataset
@@ -276,7 +278,7 @@ def _distributed() -> tuple[int, int, int]:
 
 def _tensorboard(run_dir: Path) -> Any:
     try:
-        from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
+        from torch.utils.tensorboard import SummaryWriter  # tensorboard is in no extra
     except ImportError:
         return None
     return SummaryWriter(str(run_dir / "tensorboard"))
@@ -302,10 +304,10 @@ class Trainer:
         self.rank, self.world, local = _distributed()
         self.device = torch.device(device)
         if self.world > 1:
-            import torch.distributed as dist
-
-            if not dist.is_initialized():
-                dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+            if not torch.distributed.is_initialized():
+                torch.distributed.init_process_group(
+                    "nccl" if self.device.type == "cuda" else "gloo"
+                )
             if self.device.type == "cuda":
                 self.device = torch.device("cuda", local)
                 torch.cuda.set_device(self.device)
@@ -434,8 +436,6 @@ class Trainer:
             self.generator.set_state(self._state["rng"]["sampling"])
             self.rng_state = self._state["rng"]
         if self.world > 1:
-            from torch.nn.parallel import DistributedDataParallel
-
             ids = [self.device.index] if self.device.type == "cuda" else None
             self.model = DistributedDataParallel(self.model, device_ids=ids)
         self.retrieval = _retrieval_index(train_data, self.cfg)
@@ -718,8 +718,6 @@ class _MetricsFile:
 def _progress(total: int, initial: int, enabled: bool) -> Any:
     if not enabled:
         return None
-    from tqdm.auto import tqdm
-
     return tqdm(total=total, initial=initial, desc="train", unit="step", file=sys.stderr)
 
 

@@ -127,7 +127,7 @@ def test_smsp_lets_a_bug_through_with_its_traceback(bug, tmp_path, monkeypatch, 
     def broken(*args: object, **kwargs: object) -> None:
         raise bug("a bug in the library")
 
-    monkeypatch.setattr("models.evaluate.evaluate", broken)
+    monkeypatch.setattr("models.cli.evaluate", broken)
     with pytest.raises(bug, match="a bug in the library"):
         smsp_cli.main(["eval", str(tmp_path), "--predictor", "expert", "--quiet"])
     assert capsys.readouterr().err == ""

@@ -365,9 +365,7 @@ def test_cli_prints_table_and_writes_results(corpus, tmp_path, capsys):
     for criterion in ("strict", "authors'"):
         assert f"| Expert | {criterion} | " + " | ".join(cells) + " |" in printed
     assert (out / "results.json").is_file()
-    bad = parser.parse_args(
-        ["eval", str(corpus), "--predictor", "expert", "--limit", "0"]
-    )
+    bad = parser.parse_args(["eval", str(corpus), "--predictor", "expert", "--limit", "0"])
     with pytest.raises(EvalError, match="--limit"):
         bad.run(bad)
 
@@ -387,7 +385,7 @@ def test_cli_out_is_checked_before_the_evaluation(corpus, tmp_path, capsys, monk
     else:
         (out / "results.json").mkdir(parents=True)
     ran = []
-    monkeypatch.setattr("models.evaluate.evaluate", lambda *a, **k: ran.append(1))
+    monkeypatch.setattr("models.cli.evaluate", lambda *a, **k: ran.append(1))
     argv = ["eval", str(corpus), "--predictor", "expert", "--out", str(out)]
     assert cli.main([*argv, "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
