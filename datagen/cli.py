@@ -1,8 +1,6 @@
 """The ``datagen`` command line: one subcommand per verb, each a thin wrapper over the library.
 
-A verb is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its arguments and
-sets ``run=run_<verb>``; list the adder in :func:`verbs`. :func:`schemas.cli.run_command` runs
-the verb and prints a project error as one line.
+Its verbs, listed in :func:`verbs`, are made as :mod:`schemas.cli` describes.
 """
 
 from __future__ import annotations
@@ -19,13 +17,12 @@ from typing import Any
 from datagen.extras import GEN_MODULES, VERIFY_MODULES, require_extra
 from schemas.cli import (
     EXIT_ERROR,
-    ArgumentParser,
     add_connect_argument,
     add_corpus_argument,
     add_quiet_argument,
     add_split_argument,
-    add_version_argument,
-    run_command,
+    build_command_parser,
+    main_with,
 )
 from schemas.errors import WarehouseSTLError
 
@@ -358,22 +355,12 @@ def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentPars
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``datagen`` parser with every verb registered."""
-    parser = ArgumentParser(prog="datagen", description="WarehouseSTL corpus generator")
-    add_version_argument(parser)
-    sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
-    for add in verbs():
-        add(sub)
-    return parser
+    return build_command_parser("datagen", "WarehouseSTL corpus generator", verbs())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the process exit code."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
-    return run_command(f"{parser.prog} {args.verb}", args.run, args)
+    return main_with(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -1,15 +1,13 @@
 """The ``smsp`` command line: ``smsp train ...`` (one sub-command per verb).
 
-A verb is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its arguments and
-sets ``run=run_<verb>``; list the adder in :func:`verbs`. :func:`schemas.cli.run_command` runs
-the verb and prints a project error as one line.
+Its verbs, listed in :func:`verbs`, are made as :mod:`schemas.cli` describes.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from loaders.item_cache import DEFAULT_MAX_BYTES
@@ -23,13 +21,12 @@ from models.smsp import MODEL_NAMES
 from models.train import train
 from models.tsp import TspConfig
 from schemas.cli import (
-    EXIT_ERROR,
-    ArgumentParser,
+    VerbAdder,
     add_corpus_argument,
     add_quiet_argument,
     add_split_argument,
-    add_version_argument,
-    run_command,
+    build_command_parser,
+    main_with,
 )
 from schemas.splits import EVAL_SPLITS
 
@@ -314,31 +311,21 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
+def verbs() -> list[VerbAdder]:
     """The adders of every verb, in the order of ``smsp --help``."""
     return [add_train_parser, add_eval_parser, add_predict_parser, add_rollout_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``smsp`` parser with every verb registered."""
-    parser = ArgumentParser(prog="smsp", description="S-MSP planner tools")
-    add_version_argument(parser)
-    sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
-    for add in verbs():
-        add(sub)
-    return parser
+    return build_command_parser("smsp", "S-MSP planner tools", verbs())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``smsp`` console script."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code) if isinstance(exc.code, int) else EXIT_ERROR
-    # A DataLoader worker's CorruptEpisodeError reaches here as a CorruptEpisodeError (it is
-    # constructible from the worker's message), so it is a user error like any other.
-    return run_command(f"smsp {args.verb}", args.run, args)
+    # A DataLoader worker's CorruptEpisodeError reaches run_command as a CorruptEpisodeError
+    # (it is constructible from the worker's message), so it is a user error like any other.
+    return main_with(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,12 @@
 """What every command line of the project shares: help format, ``--quiet``, ``--version``,
-the grammar of a corpus and of its splits, error reporting.
+the grammar of a corpus and of its splits, error reporting, and the skeleton of a CLI of verbs
+(``datagen``, ``smsp``).
 
 A verb of a CLI is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its
 parser and sets ``run=run_<verb>`` with ``set_defaults``; ``run_<verb>(args)`` is a thin
-entry point over the library that returns the exit code. :func:`run_command` runs it and
+entry point over the library that returns the exit code. The CLI module lists the adders in
+its ``verbs()``; :func:`build_command_parser` makes the CLI's parser from them, and
+:func:`main_with` parses a command line and runs its verb with :func:`run_command`, which
 turns the errors a user causes into one line on stderr.
 
 Every verb that reads a corpus takes it as the positional ``CORPUS``
@@ -18,7 +21,7 @@ import argparse
 import os
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +37,7 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "MAX_MESSAGE_CHARS",
     "USER_ERRORS",
+    "VerbAdder",
     "ArgumentParser",
     "HelpFormatter",
     "SplitListAction",
@@ -42,7 +46,9 @@ __all__ = [
     "add_quiet_argument",
     "add_split_argument",
     "add_version_argument",
+    "build_command_parser",
     "corpus_splits",
+    "main_with",
     "one_line",
     "package_version",
     "parse_split_list",
@@ -417,3 +423,40 @@ def run_command(
             raise
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
+
+
+#: Adds one verb's sub-parser to a CLI's sub-parsers (the ``add_subparsers`` action).
+VerbAdder = Callable[[Any], argparse.ArgumentParser]
+
+
+def build_command_parser(
+    prog: str, description: str, adders: Iterable[VerbAdder]
+) -> ArgumentParser:
+    """The parser of the CLI ``prog``: ``--version`` and one sub-command per verb.
+
+    Args:
+        prog: The command's name (``datagen``, ``smsp``).
+        description: What ``prog --help`` says the command is.
+        adders: The verbs' ``add_<verb>_parser``, in the order of the help; each sub-parser
+            is an :class:`ArgumentParser`, and the verb's name goes to ``args.verb``.
+    """
+    parser = ArgumentParser(prog=prog, description=description)
+    add_version_argument(parser)
+    sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
+    for add in adders:
+        add(sub)
+    return parser
+
+
+def main_with(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` (default: ``sys.argv[1:]``) with a parser of :func:`build_command_parser`
+    and run the verb's ``run`` with :func:`run_command`; returns the exit code.
+
+    ``--help`` and ``--version`` return 0, an argument error :data:`EXIT_ERROR` (argparse has
+    printed why); a verb's error is reported as ``PROG VERB: error: ...``.
+    """
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_ERROR
+    return run_command(f"{parser.prog} {args.verb}", args.run, args)
