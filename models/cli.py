@@ -1,29 +1,32 @@
 """The ``smsp`` command line: ``smsp train ...`` (one sub-command per verb).
 
-A verb is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its arguments and
-sets ``run=run_<verb>``; list the adder in :func:`verbs`. :func:`schemas.cli.run_command` runs
-the verb and prints a project error as one line.
+Its verbs, listed in :func:`verbs`, are made as :mod:`schemas.cli` describes.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from loaders.item_cache import DEFAULT_MAX_BYTES
 from models.config import DECODINGS, ENCODERS, PRESETS, get_config, parse_settings
+from models.evaluate import EvalError, evaluate
+from models.predict import PredictionsPredictor, add_predict_parser
 from models.predictors import PREDICTORS, Predictor, make_predictor
+from models.report import check_out_folder, results_markdown, write_results
+from models.rollout import add_rollout_parser
 from models.smsp import MODEL_NAMES
+from models.train import train
+from models.tsp import TspConfig
 from schemas.cli import (
-    EXIT_ERROR,
-    ArgumentParser,
+    VerbAdder,
     add_corpus_argument,
     add_quiet_argument,
     add_split_argument,
-    add_version_argument,
-    run_command,
+    build_command_parser,
+    main_with,
 )
 from schemas.splits import EVAL_SPLITS
 
@@ -175,8 +178,6 @@ def _image_size(text: str) -> tuple[int, int]:
 
 def run_train(args: argparse.Namespace) -> int:
     """Train S-MSP or the baseline on a corpus."""
-    from models.train import train
-
     cfg = get_config(args.config)
     overrides = {
         "max_steps": args.max_steps,
@@ -272,15 +273,11 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def _eval_predictor(args: argparse.Namespace) -> Predictor:
     """The predictor ``smsp eval`` scores: a predictions file, or one made by name."""
-    from models.evaluate import EvalError
-
     predictions = getattr(args, "predictions", None)
     name = getattr(args, "name", None)
     if predictions is not None:
         if args.predictor is not None or args.checkpoint is not None:
             raise EvalError("--predictions scores a file: give no --predictor or --checkpoint")
-        from models.predict import PredictionsPredictor
-
         return PredictionsPredictor(predictions, name=name)
     predictor = make_predictor(
         args.predictor or "model", args.checkpoint, args.device, data_root=args.data
@@ -292,10 +289,6 @@ def _eval_predictor(args: argparse.Namespace) -> Predictor:
 
 def run_eval(args: argparse.Namespace) -> int:
     """Score a predictor on the evaluation splits (the paper's Table I)."""
-    from models.evaluate import EvalError, evaluate
-    from models.report import check_out_folder, results_markdown, write_results
-    from models.tsp import TspConfig
-
     if args.limit is not None and args.limit < 1:
         raise EvalError(f"--limit must be a positive integer, got {args.limit}")
     if args.out is not None:
@@ -318,34 +311,21 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def verbs() -> list[Callable[[Any], argparse.ArgumentParser]]:
+def verbs() -> list[VerbAdder]:
     """The adders of every verb, in the order of ``smsp --help``."""
-    from models.predict import add_predict_parser
-    from models.rollout import add_rollout_parser
-
     return [add_train_parser, add_eval_parser, add_predict_parser, add_rollout_parser]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``smsp`` parser with every verb registered."""
-    parser = ArgumentParser(prog="smsp", description="S-MSP planner tools")
-    add_version_argument(parser)
-    sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
-    for add in verbs():
-        add(sub)
-    return parser
+    return build_command_parser("smsp", "S-MSP planner tools", verbs())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``smsp`` console script."""
-    parser = build_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code) if isinstance(exc.code, int) else EXIT_ERROR
-    # A DataLoader worker's CorruptEpisodeError reaches here as a CorruptEpisodeError (it is
-    # constructible from the worker's message), so it is a user error like any other.
-    return run_command(f"smsp {args.verb}", args.run, args)
+    # A DataLoader worker's CorruptEpisodeError reaches run_command as a CorruptEpisodeError
+    # (it is constructible from the worker's message), so it is a user error like any other.
+    return main_with(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from tqdm import tqdm
 
 from models.predictors import PREDICTORS, Predictor, make_predictor, split_episode_files
 from schemas.cli import add_corpus_argument, add_quiet_argument, add_split_argument
@@ -152,8 +153,6 @@ def predict_to_file(
     files = episode_files(data_root, splits, limit)
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=sum(map(len, files.values())), desc="predict", unit="ep", file=sys.stderr)
     predictions: dict[str, FloatArray] = {}
     try:

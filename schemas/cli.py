@@ -1,9 +1,12 @@
 """What every command line of the project shares: help format, ``--quiet``, ``--version``,
-the grammar of a corpus and of its splits, error reporting.
+the grammar of a corpus and of its splits, error reporting, and the skeleton of a CLI of verbs
+(``datagen``, ``smsp``).
 
 A verb of a CLI is a pair of functions: ``add_<verb>_parser(subparsers)`` declares its
 parser and sets ``run=run_<verb>`` with ``set_defaults``; ``run_<verb>(args)`` is a thin
-entry point over the library that returns the exit code. :func:`run_command` runs it and
+entry point over the library that returns the exit code. The CLI module lists the adders in
+its ``verbs()``; :func:`build_command_parser` makes the CLI's parser from them, and
+:func:`main_with` parses a command line and runs its verb with :func:`run_command`, which
 turns the errors a user causes into one line on stderr.
 
 Every verb that reads a corpus takes it as the positional ``CORPUS``
@@ -15,13 +18,17 @@ the verb's usage and one line ``PROG: error: ...``, and exits with :data:`EXIT_E
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from schemas import __version__
 from schemas.errors import DiskFullError, WarehouseSTLError, is_disk_full
+from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
+from schemas.splits import SPLIT_NAMES
 
 __all__ = [
     "ALL_SPLITS",
@@ -30,6 +37,7 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "MAX_MESSAGE_CHARS",
     "USER_ERRORS",
+    "VerbAdder",
     "ArgumentParser",
     "HelpFormatter",
     "SplitListAction",
@@ -38,7 +46,9 @@ __all__ = [
     "add_quiet_argument",
     "add_split_argument",
     "add_version_argument",
+    "build_command_parser",
     "corpus_splits",
+    "main_with",
     "one_line",
     "package_version",
     "parse_split_list",
@@ -151,8 +161,6 @@ def _corpus_alias_as_positional(argv: list[str], aliases: tuple[str, ...]) -> li
 def package_version() -> str:
     """The version of the code that runs: :data:`schemas.__version__` (equal to the package's
     version, which a test checks; an editable install's metadata can lag behind it)."""
-    from schemas import __version__
-
     return __version__
 
 
@@ -216,8 +224,6 @@ ALL_SPLITS = "all"
 
 
 def _split_names() -> tuple[str, ...]:
-    from schemas.splits import SPLIT_NAMES
-
     return SPLIT_NAMES
 
 
@@ -265,8 +271,6 @@ def corpus_splits(corpus: str | Path) -> tuple[str, ...] | None:
     """The splits a corpus folder holds, in table order: those its ``manifest.json`` lists
     episodes of, or without a manifest its split sub-folders; ``None`` when the folder or
     its manifest cannot be read (the verb then reports why)."""
-    from schemas.manifest import MANIFEST_NAME, ManifestError, load_manifest
-
     root = Path(corpus)
     if not root.is_dir():
         return None
@@ -376,8 +380,6 @@ def _disk_full_message(exc: BaseException) -> str:
 def _silence_stdout() -> None:
     """Point stdout at /dev/null, so that the flush at exit finds no closed pipe to complain
     about."""
-    import os
-
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
@@ -421,3 +423,40 @@ def run_command(
             raise
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR
+
+
+#: Adds one verb's sub-parser to a CLI's sub-parsers (the ``add_subparsers`` action).
+VerbAdder = Callable[[Any], argparse.ArgumentParser]
+
+
+def build_command_parser(
+    prog: str, description: str, adders: Iterable[VerbAdder]
+) -> ArgumentParser:
+    """The parser of the CLI ``prog``: ``--version`` and one sub-command per verb.
+
+    Args:
+        prog: The command's name (``datagen``, ``smsp``).
+        description: What ``prog --help`` says the command is.
+        adders: The verbs' ``add_<verb>_parser``, in the order of the help; each sub-parser
+            is an :class:`ArgumentParser`, and the verb's name goes to ``args.verb``.
+    """
+    parser = ArgumentParser(prog=prog, description=description)
+    add_version_argument(parser)
+    sub = parser.add_subparsers(dest="verb", required=True, parser_class=ArgumentParser)
+    for add in adders:
+        add(sub)
+    return parser
+
+
+def main_with(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> int:
+    """Parse ``argv`` (default: ``sys.argv[1:]``) with a parser of :func:`build_command_parser`
+    and run the verb's ``run`` with :func:`run_command`; returns the exit code.
+
+    ``--help`` and ``--version`` return 0, an argument error :data:`EXIT_ERROR` (argparse has
+    printed why); a verb's error is reported as ``PROG VERB: error: ...``.
+    """
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_ERROR
+    return run_command(f"{parser.prog} {args.verb}", args.run, args)

@@ -187,7 +187,7 @@ def _read_parquet(
     path: Path, wanted: set[str] | None = None
 ) -> tuple[list[str], dict[str, Any], list[str]]:
     try:
-        import pyarrow.compute as pc
+        import pyarrow.compute as pc  # pyarrow is the [export] extra
         import pyarrow.parquet as pq
     except ImportError:
         raise PredictionsError(
@@ -329,7 +329,7 @@ def write_predictions(path: str | os.PathLike[str], predictions: Mapping[str, Ar
 
     def write_parquet(tmp: str) -> None:
         try:
-            import pyarrow as pa
+            import pyarrow as pa  # pyarrow is the [export] extra
             import pyarrow.parquet as pq
         except ImportError:
             raise PredictionsError(

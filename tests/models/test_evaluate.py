@@ -385,7 +385,7 @@ def test_cli_out_is_checked_before_the_evaluation(corpus, tmp_path, capsys, monk
     else:
         (out / "results.json").mkdir(parents=True)
     ran = []
-    monkeypatch.setattr("models.evaluate.evaluate", lambda *a, **k: ran.append(1))
+    monkeypatch.setattr("models.cli.evaluate", lambda *a, **k: ran.append(1))
     argv = ["eval", str(corpus), "--predictor", "expert", "--out", str(out)]
     assert cli.main([*argv, "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
