@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import trimesh
+from PIL import Image
 
 from datagen.layout_types import Layout, Style, box_frame
 from schemas.geometry import Arena, Obstacle, Region, Shape
@@ -312,8 +313,6 @@ def export_glb(layout: Layout, path: str | os.PathLike[str]) -> Path:
     for i, part in enumerate(scene_parts(layout)):
         mesh = part.mesh.copy()
         if part.texture is not None and part.uv is not None:
-            from PIL import Image
-
             material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(part.texture))
             mesh.visual = trimesh.visual.TextureVisuals(uv=part.uv, material=material)
         else:

@@ -17,14 +17,20 @@ already built.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import enum
 import hashlib
+import importlib
 import json
+import multiprocessing as mp
 import os
+import signal
+import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -358,7 +364,6 @@ EpisodeHook = Callable[[str, int, bool], None]
 def _quiet_fds() -> Iterator[None]:
     """Send what C code writes to this process's stdout and stderr to /dev/null meanwhile
     (pybullet prints a "pybullet build time" banner when it is imported)."""
-    import sys
 
     with contextlib.suppress(AttributeError, ValueError):
         sys.stdout.flush()
@@ -383,7 +388,6 @@ def _quiet_fds() -> Iterator[None]:
 def _import_quietly(render: bool) -> None:
     """Import the native libraries of a build without their start-up output. An import that
     fails is left to fail, with its message, where the build needs the library."""
-    import importlib
 
     names = ["ompl.base", "ompl.geometric", *(["pybullet"] if render else [])]
     with _quiet_fds():
@@ -403,10 +407,6 @@ def _init_worker(parent_alive: Any, events: Any, render: bool) -> None:
     sends SIGKILL when the worker's parent (the fork server, which exits with the builder)
     dies, which stops a worker even inside C code that holds the GIL.
     """
-    import ctypes
-    import signal
-    import sys
-    import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the builder stops the pool on Ctrl-C
     if sys.platform.startswith("linux"):
@@ -432,7 +432,6 @@ def worker_pool(workers: int, events: Any = None, render: bool = True) -> Iterat
     With ``events`` (a queue of the same context), each worker puts ``(split, index,
     written)`` on it after each episode it finishes.
     """
-    import multiprocessing as mp
 
     # forkserver: pybullet and OMPL keep process-global state that must not be forked mid-use.
     ctx = mp.get_context("forkserver")
@@ -463,7 +462,6 @@ def _run_local(
         finally:
             set_episode_hook(None)
         return
-    import multiprocessing as mp
 
     events = mp.get_context("forkserver").SimpleQueue()
 
@@ -490,7 +488,7 @@ def _run_local(
 
 
 def _run_ray(jobs: Sequence[GroupJob], workers: int, address: str | None) -> Iterator[GroupResult]:
-    try:
+    try:  # Ray is the [ray] extra
         import ray
     except ImportError:
         raise BuildError("--executor ray needs Ray: pip install 'warehouse-stl[ray]'") from None
@@ -715,7 +713,6 @@ def _check_episodes_compatible(config: BuildConfig) -> None:
 def _corpus_train_count(config: BuildConfig) -> BuildConfig:
     """``config`` with :attr:`BuildConfig.corpus_train` read from the manifest at its
     ``out`` when it leaves ``train`` out and the corpus there lists train episodes."""
-    from dataclasses import replace
 
     if "train" in config.splits or config.corpus_train is not None:
         return config
@@ -942,7 +939,7 @@ def _postfix(bar: Any, report: BuildReport, failed: int) -> None:
 def _progress_bar(config: BuildConfig, total: int, initial: int) -> Any:
     if not config.progress:
         return None
-    try:
+    try:  # tqdm is the [gen] extra, and `datagen --help` loads this module without it
         from tqdm import tqdm
     except ImportError:
         return None

@@ -71,7 +71,7 @@ class FigureError(WarehouseSTLError, ValueError):
 
 
 def _pil() -> Any:
-    try:
+    try:  # Pillow is the [gen] extra, and the parser of `datagen render` loads this module
         from PIL import Image, ImageDraw, ImageFont
     except ImportError:
         raise FigureError("datagen render needs Pillow: pip install 'warehouse-stl[gen]'") from None

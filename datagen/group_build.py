@@ -10,7 +10,7 @@ import contextlib
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -258,6 +258,5 @@ def _stable_certificate(cert: Any) -> Any:
 
     Plan time depends on the machine; the builder reports it per stage instead.
     """
-    from dataclasses import replace
 
     return replace(cert, plan_time_s=0.0)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import os
+import pkgutil
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -39,7 +40,7 @@ _PARKED = (0.0, 0.0, -100.0)  # where the robot waits, far behind every camera's
 
 def _pybullet() -> ModuleType:
     """pybullet, imported on first use so that geometry-only users never load it."""
-    import pybullet
+    import pybullet  # the [gen] extra, never loaded by geometry-only builds
 
     return pybullet
 
@@ -120,8 +121,6 @@ class SceneRenderer:
     def _try_egl(self) -> None:
         p = _pybullet()
         try:
-            import pkgutil
-
             egl = pkgutil.get_loader("eglRenderer")
             if egl is None:
                 return

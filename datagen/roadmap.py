@@ -155,7 +155,7 @@ class LegPlanner:
         max_iterations: int = 20000,
         attempts: int = 2,
     ) -> None:
-        from ompl import base as ob
+        from ompl import base as ob  # OMPL is the [gen] extra; `datagen --help` imports this module
         from ompl import util as ou
 
         if robot_radius <= 0 or margin < 0:
@@ -228,7 +228,7 @@ class LegPlanner:
             ou.setLogLevel(level)
 
     def _solve_once(self, start: FloatArray, goal: FloatArray) -> FloatArray | None:
-        from ompl import geometric as og
+        from ompl import geometric as og  # OMPL is the [gen] extra, as above
 
         ob, si = self._ob, self._si
         s = si.allocState()

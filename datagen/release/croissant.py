@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -331,7 +332,7 @@ def croissant_text(manifest: Manifest, cameras: Sequence[str]) -> str:
 
 def shard_cameras(path: str | os.PathLike[str]) -> list[str]:
     """The camera names of a shard's image columns, in column order."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # pyarrow is the [export] extra
 
     names = pq.read_schema(path).names
     return [n.removeprefix("image_") for n in names if n.startswith("image_")]
@@ -353,7 +354,6 @@ def write_croissant(folder: str | os.PathLike[str], manifest: Manifest) -> Path:
 def update_croissant(root: str | os.PathLike[str]) -> Path:
     """Rewrite ``<root>/croissant.json`` for the shards listed in the corpus manifest and list
     it there (as ``datagen export`` does after writing them)."""
-    from dataclasses import replace
 
     base = Path(root)
     manifest = load_manifest(base)

@@ -85,7 +85,7 @@ class ExportError(WarehouseSTLError, ValueError):
 
 def arrow_type(col: Column) -> Any:
     """The Arrow type of ``col`` (as ``datasets`` lays out the same feature)."""
-    import pyarrow as pa
+    import pyarrow as pa  # pyarrow is the [export] extra
 
     scalar = {
         "text": pa.string(),
@@ -123,7 +123,7 @@ def hf_feature(col: Column) -> dict[str, Any]:
 
 def arrow_schema(cameras: Sequence[str]) -> Any:
     """The Arrow schema of an export, with the ``datasets`` features under ``huggingface``."""
-    import pyarrow as pa
+    import pyarrow as pa  # pyarrow is the [export] extra
 
     cols = columns_for(cameras)
     features = {c.name: hf_feature(c) for c in cols}
@@ -266,7 +266,7 @@ class ExportReport:
 
 def _write_parquet(target: Path, table: Any) -> None:
     """Write ``table`` to ``target`` through a hidden temporary file, synced, then renamed."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # pyarrow is the [export] extra
 
     write_atomic_with(
         target,
@@ -286,7 +286,7 @@ def _write_parquet(target: Path, table: Any) -> None:
 
 
 def _table(rows: list[dict[str, Any]], schema: Any, source: dict[str, Any]) -> Any:
-    import pyarrow as pa
+    import pyarrow as pa  # pyarrow is the [export] extra
 
     arrays = [pa.array([r[f.name] for r in rows], type=f.type) for f in schema]
     meta = {**schema.metadata, SOURCE_KEY.encode(): json.dumps(source, sort_keys=True).encode()}
@@ -477,7 +477,7 @@ def _progress(total: int, enabled: bool) -> Any:
     if not enabled:
         return None
     try:
-        from tqdm import tqdm
+        from tqdm import tqdm  # tqdm is not a core dependency
     except ImportError:
         return None
     return tqdm(total=total, unit="ep", desc="export", dynamic_ncols=True)
@@ -486,7 +486,7 @@ def _progress(total: int, enabled: bool) -> Any:
 def read_source(path: str | os.PathLike[str]) -> dict[str, Any]:
     """What a shard records under :data:`SOURCE_KEY` (split, episodes, their digest, shard i
     of n); raises :class:`ExportError` for a file that is not a shard of this exporter."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # pyarrow is the [export] extra
 
     try:
         meta = pq.read_schema(path).metadata or {}
@@ -518,7 +518,7 @@ def iter_shards(folder: str | os.PathLike[str]) -> Iterator[Path]:
 
 def run_export(args: argparse.Namespace) -> int:
     """Write the Parquet shards and ``croissant.json``, or only ``croissant.json``."""
-    try:
+    try:  # pyarrow is the [export] extra
         import pyarrow  # noqa: F401
     except ImportError:
         raise ExportError(

@@ -147,7 +147,7 @@ def corpus_info(root: str | Path, *, progress: bool = False) -> CorpusInfo:
     iterator: Any = entries
     if progress:
         try:
-            from tqdm import tqdm
+            from tqdm import tqdm  # tqdm is not a core dependency: info runs without extras
 
             iterator = tqdm(entries, unit="ep", desc="info")
         except ImportError:

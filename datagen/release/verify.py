@@ -135,7 +135,7 @@ def _shard_row_problems(
 ) -> list[str]:
     """Every row of every listed shard against the episode file it names (``rows``: digests
     by episode path), read a few rows at a time with Parquet page checksums verified."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # pyarrow is the [export] extra
 
     problems: list[str] = []
     for entry in shards:
@@ -383,7 +383,7 @@ def _export_problems(
                 f"(shards {', '.join(f'{i:05d}-of-{c:05d}' for i, c in sorted(found))}); "
                 "re-run datagen export"
             )
-    try:
+    try:  # pyarrow is the [export] extra
         import pyarrow  # noqa: F401
     except ImportError:
         if shards:
@@ -573,7 +573,7 @@ def _verify_locked(root: Path, workers: int, progress: bool, files_only: bool) -
     results = _map(_check_one, [(str(root), p) for p in episodes], workers)
     if progress:
         try:
-            from tqdm import tqdm
+            from tqdm import tqdm  # tqdm is not a core dependency
 
             results = tqdm(results, total=len(episodes), unit="ep", desc="verify")
         except ImportError:
@@ -599,7 +599,7 @@ def _rows_against_episodes(
     present = [e for e in shards if (root / e.path).is_file()]
     if not present:
         return []
-    try:
+    try:  # pyarrow is the [export] extra
         import pyarrow  # noqa: F401
     except ImportError:
         return []  # noted by the export checks
