@@ -5,18 +5,27 @@ Its verbs, listed in :func:`verbs`, are made as :mod:`schemas.cli` describes.
 
 from __future__ import annotations
 
-# The verbs import their modules inside add_*_parser and run_*, not here: ``datagen --help``
-# stays fast, and an install without the [gen] extra still lists and runs the verbs it can.
 import argparse
+import json
 import os
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from datagen.build import PRESETS, BuildConfig, BuildError, Executor, build
+from datagen.cameras import CameraRigConfig
+from datagen.episode_figure import add_render_parser
 from datagen.extras import GEN_MODULES, VERIFY_MODULES, require_extra
+from datagen.release.card import fill_card
+from datagen.release.checkpoints import add_models_parser
+from datagen.release.export import add_export_parser
+from datagen.release.info import corpus_info
+from datagen.release.publish import add_download_parser, add_publish_parser
+from datagen.release.verify import verify_corpus
+from datagen.rerun_view import view_episode
 from schemas.cli import (
-    EXIT_ERROR,
     add_connect_argument,
     add_corpus_argument,
     add_quiet_argument,
@@ -25,8 +34,7 @@ from schemas.cli import (
     main_with,
 )
 from schemas.errors import WarehouseSTLError
-
-EXIT_USAGE = EXIT_ERROR
+from schemas.splits import FAMILIES
 
 
 class CliError(WarehouseSTLError):
@@ -47,7 +55,6 @@ def _writable_file(path: str) -> Path:
 
 def add_layout_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``datagen layout``."""
-    from schemas.splits import FAMILIES  # not datagen.layouts: parsers load without [gen]
 
     p = sub.add_parser("layout", help="generate one layout and write a preview PNG")
     p.add_argument("--family", required=True, choices=FAMILIES, help="layout family")
@@ -61,11 +68,9 @@ def add_layout_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def run_layout(args: argparse.Namespace) -> int:
     """Write a layout's preview PNG (and GLB)."""
-    from dataclasses import replace
-
     require_extra("gen", GEN_MODULES, "generating a layout")
+    # These need the [gen] extra (cv2, trimesh, pybullet): the parser loads without them.
     from datagen.assets import export_glb
-    from datagen.cameras import CameraRigConfig
     from datagen.layouts import LayoutConfig, generate_layout
     from datagen.render import preview_image, render_static, write_png
 
@@ -85,7 +90,6 @@ def run_layout(args: argparse.Namespace) -> int:
 
 def add_build_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``datagen build``."""
-    from datagen.build import PRESETS
 
     p = sub.add_parser("build", help="build (or resume) corpus splits")
     add_split_argument(p, default="all", help="splits to build: a comma list, repeatable, or all")
@@ -160,7 +164,6 @@ def run_build(args: argparse.Namespace) -> int:
     """Build the requested splits; exit 1 when an episode failed."""
     needed = GEN_MODULES if args.render else tuple(m for m in GEN_MODULES if m != "pybullet")
     require_extra("gen", needed, "building a corpus")
-    from datagen.build import BuildConfig, Executor, build
 
     config = BuildConfig(
         out=Path(args.out),
@@ -197,7 +200,6 @@ def run_build(args: argparse.Namespace) -> int:
 def _build_announcer(args: argparse.Namespace) -> Callable[[Any], None]:
     """The ``before_start`` of ``datagen build``: print the plan and its estimate; on a
     terminal, have a full ``v1`` build (the default) confirmed unless ``--yes``."""
-    from datagen.build import BuildError
 
     def announce(plan: Any) -> None:
         ask = (
@@ -247,7 +249,6 @@ def add_verify_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 def run_verify(args: argparse.Namespace) -> int:
     """Print the verification report; exit 1 when the corpus has a problem."""
-    from datagen.release.verify import verify_corpus
 
     if not args.files_only:
         require_extra(
@@ -275,9 +276,6 @@ def add_info_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run_info(args: argparse.Namespace) -> int:
     """Print the corpus statistics."""
-    import json
-
-    from datagen.release.info import corpus_info
 
     info = corpus_info(args.dir)
     print(json.dumps(info.to_json(), indent=2) if args.json else info.to_markdown())
@@ -296,7 +294,6 @@ def add_view_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run_view(args: argparse.Namespace) -> int:
     """Show an episode in Rerun, or save its recording."""
-    from datagen.rerun_view import view_episode
 
     if not Path(args.episode).is_file():
         raise CliError(f"no such episode file: {args.episode}")
@@ -324,7 +321,6 @@ def add_card_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run_card(args: argparse.Namespace) -> int:
     """Fill the dataset card from a corpus."""
-    from datagen.release.card import fill_card
 
     path = fill_card(args.dir, args.card, args.recipe, set_size=args.set_size)
     print(f"updated {path}")
@@ -333,10 +329,6 @@ def run_card(args: argparse.Namespace) -> int:
 
 def verbs() -> list[Callable[[argparse._SubParsersAction], argparse.ArgumentParser]]:
     """The adders of every verb, in the order of ``datagen --help``."""
-    from datagen.episode_figure import add_render_parser
-    from datagen.release.checkpoints import add_models_parser
-    from datagen.release.export import add_export_parser
-    from datagen.release.publish import add_download_parser, add_publish_parser
 
     return [
         add_layout_parser,
