@@ -98,7 +98,7 @@ def test_datagen_lets_a_bug_through_with_its_traceback(bug, tmp_path, monkeypatc
     def broken(*args: object, **kwargs: object) -> None:
         raise bug("a bug in the library")
 
-    monkeypatch.setattr("datagen.release.info.corpus_info", broken)
+    monkeypatch.setattr("datagen.cli.corpus_info", broken)
     with pytest.raises(bug, match="a bug in the library"):
         datagen_cli.main(["info", str(tmp_path)])
     assert capsys.readouterr().err == ""
@@ -108,7 +108,7 @@ def test_datagen_exits_130_on_ctrl_c(tmp_path, monkeypatch, capsys):
     def interrupted(*args: object, **kwargs: object) -> None:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("datagen.release.info.corpus_info", interrupted)
+    monkeypatch.setattr("datagen.cli.corpus_info", interrupted)
     assert datagen_cli.main(["info", str(tmp_path)]) == EXIT_INTERRUPTED
     assert capsys.readouterr().err.strip() == "datagen info: interrupted"
 
