@@ -3,7 +3,8 @@
 :class:`TransientError` and :class:`PermanentError` are how a source tells the download whether
 to try a file again (:data:`TRANSIENT_STATUS` names the HTTP statuses worth another try); the
 download turns what is left of them into one :class:`DownloadError`, which carries the
-:class:`DownloadReport` of the run.
+:class:`DownloadReport` of the run. A publish that cannot go as asked raises
+:class:`PublishError` (:class:`HubPublishError` for a Hugging Face repository).
 """
 
 from __future__ import annotations
@@ -32,6 +33,18 @@ class SlowTransfer(TransientError):
 
 class RangeNotSatisfiable(WarehouseSTLError):
     """The server refused the resume offset (HTTP 416): start the file again."""
+
+
+class PublishError(WarehouseSTLError, RuntimeError):
+    """The corpus cannot be published as asked; ``problems`` lists what is wrong."""
+
+    def __init__(self, message: str, problems: list[str] | None = None) -> None:
+        super().__init__(message)
+        self.problems = list(problems or [])
+
+
+class HubPublishError(WarehouseSTLError, RuntimeError):
+    """The corpus cannot go to the Hub as asked (bad target, card, or a Hub refusal)."""
 
 
 class DownloadError(WarehouseSTLError, OSError):
