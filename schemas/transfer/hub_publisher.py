@@ -85,8 +85,7 @@ def _hub_errors(what: str) -> Iterator[None]:
     except HubPublishError:
         raise
     except Exception as exc:
-        # huggingface_hub is the [hub]/[publish] extra
-        from huggingface_hub.errors import HfHubHTTPError
+        from huggingface_hub.errors import HfHubHTTPError  # the [publish] extra
 
         try:
             import httpx2 as httpx  # the client's HTTP library in huggingface_hub >= 2
