@@ -16,7 +16,7 @@ _EXPORTS = {
     "make_loader": "loaders.dataset",
     "collate_episodes": "loaders.collate",
     "CollateError": "loaders.collate",
-    "ImageCache": "loaders.cache",
+    "ImageCache": "loaders.image_cache",
     "CachedItems": "loaders.item_cache",
     "Normalization": "loaders.stats",
     "compute_normalization": "loaders.stats",

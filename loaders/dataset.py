@@ -35,10 +35,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
 
-from loaders.cache import ImageCache, cache_key
 from loaders.collate import collate_episodes
 from loaders.decode import REDUCTION_FACTORS, decode_rgb, reduction_factor
 from loaders.download import default_target, download
+from loaders.image_cache import ImageCache, cache_key
 from schemas.episode import (
     PARSE_ERRORS,
     SUBSETS,
@@ -276,7 +276,7 @@ class EpisodeDataset(Dataset):
     ``transform`` is applied to each item dict. ``on_error="skip"`` replaces an unreadable
     episode by the next readable one (index order, wrapping; a warning names the file);
     ``"raise"`` raises :class:`schemas.episode.CorruptEpisodeError`. ``cache`` is None,
-    ``"memory"`` or a folder for decoded images (see :mod:`loaders.cache`).
+    ``"memory"`` or a folder for decoded images (see :mod:`loaders.image_cache`).
     ``images=False`` reads and decodes no camera view: items have no ``images`` key (for
     models that use only the map, such as the ``geometry`` encoder); after a file's first read
     an item then costs no chunk read at all.

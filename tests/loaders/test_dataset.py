@@ -24,9 +24,9 @@ from loaders import (
     compute_normalization,
     make_loader,
 )
-from loaders.cache import ImageCache
 from loaders.collate import CollateError
 from loaders.dataset import jpeg_size, reduction_factor
+from loaders.image_cache import ImageCache
 from schemas import stl
 from schemas.episode import CorruptEpisodeError, read_episode, write_episode
 from schemas.manifest import load_manifest
