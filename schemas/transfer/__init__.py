@@ -35,6 +35,7 @@ from schemas.transfer.base import (
     PART_SUFFIX,
     RATE_WINDOW_S,
     STALL_TIMEOUT_S,
+    byte_bar,
     part_path,
 )
 from schemas.transfer.downloader import (
@@ -42,7 +43,6 @@ from schemas.transfer.downloader import (
     DEFAULT_SOURCE_HINT,
     STALL_BUDGET_S,
     add_download_arguments,
-    byte_bar,
     default_target,
     download,
     run_download,

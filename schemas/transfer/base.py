@@ -1,5 +1,6 @@
 """What every source shares: the protocol a source and an open file follow, the pace a transfer
-must keep, and where the bytes of a file arrive before they are verified."""
+must keep, where the bytes of a file arrive before they are verified, and the byte bar that
+downloads and publishes show."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import time
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Protocol
+from typing import Any, BinaryIO, Protocol
 
 from schemas.transfer.errors import SlowTransfer
 
@@ -101,3 +102,21 @@ def identity(path: Path) -> Identity:
     """The :data:`Identity` of ``path`` (not following a link)."""
     st = path.lstat()
     return (st.st_size, st.st_mtime_ns, st.st_ino)
+
+
+def byte_bar(total: int, desc: str) -> Any:
+    """A tqdm bar labelled ``desc`` that counts bytes and shows them in MiB, as the summary
+    lines do; None when tqdm is not installed."""
+    try:
+        from tqdm.auto import tqdm  # tqdm is no dependency of schemas
+    except ImportError:
+        return None
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=" MiB",
+        unit_scale=1 / 2**20,
+        dynamic_ncols=True,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} MiB "
+        "[{elapsed}<{remaining}, {rate_noinv_fmt}]",
+    )

@@ -54,6 +54,7 @@ from schemas.transfer.base import (
     Pace,
     RateCheck,
     Source,
+    byte_bar,
     identity,
     part_path,
 )
@@ -108,24 +109,6 @@ class _SlowWatch:
 
 
 # --------------------------------------------------------------------------- download
-
-
-def byte_bar(total: int, desc: str) -> Any:
-    """A tqdm bar labelled ``desc`` that counts bytes and shows them in MiB, as the summary
-    lines do; None when tqdm is not installed."""
-    try:
-        from tqdm.auto import tqdm  # tqdm is no dependency of schemas
-    except ImportError:
-        return None
-    return tqdm(
-        total=total,
-        desc=desc,
-        unit=" MiB",
-        unit_scale=1 / 2**20,
-        dynamic_ncols=True,
-        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} MiB "
-        "[{elapsed}<{remaining}, {rate_noinv_fmt}]",
-    )
 
 
 class _Progress:
@@ -680,7 +663,6 @@ __all__ = [
     "DEFAULT_SOURCE_HINT",
     "STALL_BUDGET_S",
     "add_download_arguments",
-    "byte_bar",
     "default_target",
     "download",
     "run_download",

@@ -26,8 +26,7 @@ from typing import Any
 
 from schemas.locks import LOCK_NAMES, folder_lock
 from schemas.manifest import MANIFEST_NAME, resolve_inside, sha256_file
-from schemas.transfer.base import CHUNK
-from schemas.transfer.downloader import byte_bar
+from schemas.transfer.base import CHUNK, byte_bar
 from schemas.transfer.errors import PublishError
 from schemas.transfer.sources import parse_hf_url
 
