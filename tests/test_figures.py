@@ -637,6 +637,80 @@ EXPORT_QUOTES = [
     ),
 ]
 
+
+def loader_row(row: str, side: str, key: str) -> Callable[[dict[str, Any]], float]:
+    def get(f: dict[str, Any]) -> float:
+        return next(r[key] for r in f["rows"] if r["row"] == row and r["side"] == side)
+
+    return get
+
+
+LOADER_DEFAULT = "make_loader, default (0 workers)"
+LOADER_LIMIT = "decode limit, 2 thread(s)"
+
+
+def of_limit(f: dict[str, Any]) -> float:
+    limit = loader_row(LOADER_LIMIT, "", "samples_per_s")(f)
+    return 100 * loader_row(LOADER_DEFAULT, "new", "samples_per_s")(f) / limit
+
+
+def over_trainer(f: dict[str, Any]) -> float:
+    trainer = max(f["trainer_samples_per_s"].values())
+    return loader_row(LOADER_DEFAULT, "new", "samples_per_s")(f) / trainer
+
+
+# The loader against another checkout's (bench_loader --baseline).
+LOADER_QUOTES = [
+    load_quote(BENCH, "bench_loader"),
+    Quote(
+        README,
+        "the default `make_loader` at {} samples/s, {}× ({}× paired) the loaders of commit "
+        "09bc40e, {} % of the 2-thread decode limit and {}× what the `tiny` trainer consumes",
+        "bench_loader",
+        (
+            V(loader_row(LOADER_DEFAULT, "new", "samples_per_s"), ".0f"),
+            V(loader_row(LOADER_DEFAULT, "new", "new_over_baseline_best"), ".2f"),
+            V(loader_row(LOADER_DEFAULT, "new", "new_over_baseline_paired"), ".2f"),
+            V(of_limit, ".0f"),
+            V(over_trainer, ".1f"),
+        ),
+        row="Loading",
+    ),
+    *(
+        Quote(
+            BENCH,
+            f"| {label} | {{}}, {{}} | {{}}, {{}} | {{}}× ({{}}×) |",
+            "bench_loader",
+            (
+                V(loader_row(row, "new", "samples_per_s"), ".0f"),
+                V(loader_row(row, "new", "cpu_ms_per_sample"), ".2f"),
+                V(loader_row(row, "baseline", "samples_per_s"), ".0f"),
+                V(loader_row(row, "baseline", "cpu_ms_per_sample"), ".2f"),
+                V(loader_row(row, "new", "new_over_baseline_best"), ".2f"),
+                V(loader_row(row, "new", "new_over_baseline_paired"), ".2f"),
+            ),
+        )
+        for label, row in (
+            ("`make_loader`, default (0 workers, one reading thread per CPU)", LOADER_DEFAULT),
+            ("`make_loader`, `decode_threads=1`", "make_loader, decode_threads=1"),
+            ("`make_loader`, 2 workers", "make_loader, 2 workers"),
+        )
+    ),
+    Quote(
+        BENCH,
+        "reaches {} % of the 2-thread decode limit ({} samples/s) and {}× what the `tiny` "
+        "trainer consumes ({} samples/s free-running, {} with teacher forcing)",
+        "bench_loader",
+        (
+            V(of_limit, ".0f"),
+            V(loader_row(LOADER_LIMIT, "", "samples_per_s"), ".0f"),
+            V(over_trainer, ".1f"),
+            V(lambda f: f["trainer_samples_per_s"]["teacher forcing 0"], ".1f"),
+            V(lambda f: f["trainer_samples_per_s"]["teacher forcing 1"], ".1f"),
+        ),
+    ),
+]
+
 QUOTES: list[Quote] = [
     *RELEASE_QUOTES,
     *TRAINING_QUOTES,
@@ -649,6 +723,7 @@ QUOTES: list[Quote] = [
     *MODELS_QUOTES,
     *TSP_QUOTES,
     *EXPORT_QUOTES,
+    *LOADER_QUOTES,
 ]
 
 
@@ -672,6 +747,7 @@ ROWS: dict[str, Row] = {
     "Corpus build": Row(("bench_build",), settings=("1",)),
     "Models": Row(("bench_models",), settings=("1", "1.15")),
     "Parquet export": Row(("bench_export",)),
+    "Loading": Row(("bench_loader",), settings=("96", "144", "8", "09bc40e", "2", "7")),
     "The `v1` release": Row(
         ("release",),
         settings=("13,200",),
@@ -695,7 +771,6 @@ ROWS: dict[str, Row] = {
 #: README Figures rows no file backs yet: their figures stay as the docs give them until the
 #: benchmark is run again with ``--json`` (each takes from minutes to hours).
 NOT_YET_BACKED: tuple[str, ...] = (
-    "[Loading]",  # bench_loader --baseline CHECKOUT --rounds 7, under a corpus build
     "[Robustness to hostile input]",  # bench_fuzz, 828 s
     "[Whole commands under hostile use]",  # bench_commands
     "[Reading the formula against the map]",  # scripts/reproduce.py --profile cpu
