@@ -96,6 +96,11 @@ def load_quote(doc: str, name: str, row: str = "") -> Quote:
     )
 
 
+def load_word(run: dict[str, Any]) -> str:
+    """How a figures row names the load its file was measured under."""
+    return "under load" if run.get("under_load") else "idle"
+
+
 def pct(get: Callable[[dict[str, Any]], float]) -> Callable[[dict[str, Any]], float]:
     """A share (0–1) as a percentage."""
     return lambda f: 100 * get(f)
@@ -279,7 +284,7 @@ OVERFIT_QUOTES = [
     Quote(
         TRAINING,
         "the default, parallel with K = 6 and the summed barrier, {} / {} / {} % at {} m (seeds "
-        "{} and {})",
+        "{}–{})",
         "bench_overfit",
         (
             V(lambda f: _mean(f, "smsp", "success"), ".1f"),
@@ -385,13 +390,13 @@ EXPERT_QUOTES = [
     load_quote(BENCH, "bench_expert"),
     Quote(
         README,
-        "{} tasks | 0.4.0, under load (light: a one-thread training run on the other core), "
-        "the preferred {} m clearance on (the default): {} % "
+        "{} tasks | 0.4.0, {}, the preferred {} m clearance on (the default): {} % "
         "accepted, planning median {} s; median minimum swept clearance {} m (clearance off: "
         "planning median {} s, clearance {} m)",
         "bench_expert",
         (
             V(lambda f: f["tasks"], "d"),
+            V(load_word, "s", run=True),
             V(lambda f: f["preferred_clearance_m"], "g"),
             V(pct(lambda f: f["default_config"]["accepted_share"]), ".1f"),
             V(lambda f: f["default_config"]["planning_s_median"], ".3f"),
@@ -573,12 +578,11 @@ TSP_QUOTES = [
     load_quote(BENCH, "bench_tsp"),
     Quote(
         README,
-        "{} perturbed experts | 0.4.0, under load (light: a one-thread training run on the "
-        "other core): repairs {} % at {} ms per episode (M = {}; {} "
-        "CPU ms)",
+        "{} perturbed experts | 0.4.0, {}: repairs {} % at {} ms per episode (M = {}; {} CPU ms)",
         "bench_tsp",
         (
             V(lambda f: f["cases"], "d"),
+            V(load_word, "s", run=True),
             V(pct(tsp("default", "repaired_share")), ".0f"),
             V(tsp("default", "ms_per_episode"), ".0f"),
             V(tsp("default", "M"), "d"),
@@ -659,6 +663,38 @@ def over_trainer(f: dict[str, Any]) -> float:
     return loader_row(LOADER_DEFAULT, "new", "samples_per_s")(f) / trainer
 
 
+def clearance(config: str, key: str) -> Callable[[dict[str, Any]], float]:
+    return lambda f: f[config][key]
+
+
+# The expert's clearance as the card and the corpus docs give it (bench_expert, 300 tasks).
+CLEARANCE_QUOTES = [
+    Quote(
+        CARD,
+        "over {} benchmark tasks the median minimum swept clearance is {} m (p10 {} m, p90 {} m), "
+        "{} % of episodes come within 0.25 m (only at zones or start poses next to racks) and "
+        "{} % keep less than 0.4 m in transit (without the preference: {} m median, {} % under "
+        "0.25 m",
+        "bench_expert",
+        (
+            V(lambda f: f["tasks"], "d"),
+            V(clearance("clearance_on", "min swept clearance, median (m)"), ".2f"),
+            V(clearance("clearance_on", "min swept clearance, p10 (m)"), ".2f"),
+            V(clearance("clearance_on", "min swept clearance, p90 (m)"), ".2f"),
+            V(pct(clearance("clearance_on", "episodes with min clearance < 0.25 m")), ".0f"),
+            V(pct(clearance("clearance_on", "episodes with transit clearance < 0.4 m")), ".1f"),
+            V(clearance("clearance_off", "min swept clearance, median (m)"), ".2f"),
+            V(pct(clearance("clearance_off", "episodes with min clearance < 0.25 m")), ".0f"),
+        ),
+    ),
+    Quote(
+        CORPUS,
+        "the median minimum swept clearance is {} m",
+        "bench_expert",
+        (V(clearance("clearance_on", "min swept clearance, median (m)"), ".2f"),),
+    ),
+]
+
 # The loader against another checkout's (bench_loader --baseline).
 LOADER_QUOTES = [
     load_quote(BENCH, "bench_loader"),
@@ -711,6 +747,128 @@ LOADER_QUOTES = [
     ),
 ]
 
+
+def campaign(name: str, kind: str) -> Callable[[dict[str, Any]], float]:
+    """A fuzz campaign's reads that ended in ``kind``: "error", "ok" or "other"."""
+
+    def get(f: dict[str, Any]) -> float:
+        c = next(c for c in f["campaigns"] if c["name"] == name)
+        counts = {"error": 0, "ok": 0, "other": 0}
+        for reader in c["readers"].values():
+            for outcome, n in reader["outcomes"].items():
+                key = "error" if outcome.startswith("error") else "ok" if outcome == "ok" else ""
+                counts[key or "other"] += n
+        return counts[kind]
+
+    return get
+
+
+FUZZ_ROWS = (
+    ("episode bytes flipped, cut, zeroed, spliced, inserted, deleted", "episode bytes"),
+    ("index and record-header fields forged, CRCs recomputed", "forged index fields"),
+    ("chunk contents forged, CRCs and offsets recomputed", "forged chunk contents"),
+    ("metadata values forged, CRCs recomputed", "forged metadata values"),
+    ("manifests mutated (parsed; 600 also listed and downloaded)", "hostile manifests"),
+    ("HTTP servers: trickle, stall, reset, wrong length, redirects, …", "misbehaving servers"),
+    ("formulas from a grammar-aware mutator", "STL formulas"),
+)
+
+# Hostile input given to every reader (bench_fuzz) and whole commands (bench_commands).
+ROBUSTNESS_QUOTES = [
+    load_quote(BENCH, "bench_fuzz"),
+    Quote(
+        README,
+        "{} hostile inputs, {} reads: each ends in a project error naming the input or in a "
+        "correct result, none in anything else",
+        "bench_fuzz",
+        (
+            V(lambda f: sum(c["inputs"] for c in f["campaigns"]), ",d"),
+            V(
+                lambda f: sum(r["tried"] for c in f["campaigns"] for r in c["readers"].values()),
+                ",d",
+            ),
+        ),
+        row="Robustness to hostile input",
+    ),
+    *(
+        Quote(
+            BENCH,
+            f"| {label} | {{}} | {{}} | {{}} | {{}} | {{}} |",
+            "bench_fuzz",
+            (
+                V(
+                    lambda f, n=name: next(c for c in f["campaigns"] if c["name"] == n)["inputs"],
+                    ",d",
+                ),
+                V(
+                    lambda f, n=name: len(
+                        next(c for c in f["campaigns"] if c["name"] == n)["readers"]
+                    ),
+                    "d",
+                ),
+                V(campaign(name, "error"), ",d"),
+                V(campaign(name, "ok"), ",d"),
+                V(campaign(name, "other"), ",d"),
+            ),
+        )
+        for label, name in FUZZ_ROWS
+    ),
+    load_quote(BENCH, "bench_commands"),
+    Quote(
+        README,
+        "{} real CLI commands (concurrent pairs, kill -9 and rerun, odd names, padded frames, "
+        "memory bombs, a small tmpfs): each ends in a checked correct result or a one-line "
+        "error, none in anything else; peak RSS at most {} MiB",
+        "bench_commands",
+        (
+            V(lambda f: f["all"]["cases"], "d"),
+            V(lambda f: max(x["max_peak_rss_mib"] for x in f["families"]), ".0f"),
+        ),
+        row="Whole commands under hostile use",
+    ),
+    *(
+        Quote(
+            BENCH,
+            f"| {family} | {{}} | {{}} | {{}} | {{}} | {{}} |",
+            "bench_commands",
+            tuple(
+                V(
+                    lambda f, fam=family, k=k: next(x for x in f["families"] if x["family"] == fam)[
+                        k
+                    ],
+                    "d",
+                )
+                for k in ("cases", "correct", "error", "anything else")
+            )
+            + (
+                V(
+                    lambda f, fam=family: next(x for x in f["families"] if x["family"] == fam)[
+                        "max_peak_rss_mib"
+                    ],
+                    ".0f",
+                ),
+            ),
+        )
+        for family in (
+            "concurrent pairs",
+            "kill -9, then rerun",
+            "odd names",
+            "padded frames",
+            "memory bombs",
+            "small tmpfs",
+        )
+    ),
+    Quote(
+        BENCH,
+        "| all | {} | {} | {} | {} | |",
+        "bench_commands",
+        tuple(
+            V(lambda f, k=k: f["all"][k], "d")
+            for k in ("cases", "correct", "error", "anything else")
+        ),
+    ),
+]
+
 QUOTES: list[Quote] = [
     *RELEASE_QUOTES,
     *TRAINING_QUOTES,
@@ -724,6 +882,8 @@ QUOTES: list[Quote] = [
     *TSP_QUOTES,
     *EXPORT_QUOTES,
     *LOADER_QUOTES,
+    *CLEARANCE_QUOTES,
+    *ROBUSTNESS_QUOTES,
 ]
 
 
@@ -747,6 +907,8 @@ ROWS: dict[str, Row] = {
     "Corpus build": Row(("bench_build",), settings=("1",)),
     "Models": Row(("bench_models",), settings=("1", "1.15")),
     "Parquet export": Row(("bench_export",)),
+    "Robustness to hostile input": Row(("bench_fuzz",), settings=("8",)),
+    "Whole commands under hostile use": Row(("bench_commands",), settings=("9",)),
     "Loading": Row(("bench_loader",), settings=("96", "144", "8", "09bc40e", "2", "7")),
     "The `v1` release": Row(
         ("release",),
@@ -771,19 +933,13 @@ ROWS: dict[str, Row] = {
 #: README Figures rows no file backs yet: their figures stay as the docs give them until the
 #: benchmark is run again with ``--json`` (each takes from minutes to hours).
 NOT_YET_BACKED: tuple[str, ...] = (
-    "[Robustness to hostile input]",  # bench_fuzz, 828 s
-    "[Whole commands under hostile use]",  # bench_commands
     "[Reading the formula against the map]",  # scripts/reproduce.py --profile cpu
 )
 
 #: Other figures of the documents with no file yet, checked to be still there so this list
 #: stays honest: the cpu protocol's wall time, and the clearance of the 300-task planner run
 #: (``bench_expert.py`` without ``--quick``; the file holds a 100-task run).
-NOT_YET_BACKED_TEXT: tuple[tuple[str, str], ...] = (
-    (TRAINING, "83 min for the whole run"),
-    (CARD, "the median minimum swept clearance is 0.48 m (p10 0.31 m, p90 0.77 m)"),
-    (CORPUS, "the median minimum swept clearance is 0.48 m"),
-)
+NOT_YET_BACKED_TEXT: tuple[tuple[str, str], ...] = ((TRAINING, "83 min for the whole run"),)
 
 NUMBER = re.compile(r"(?<![\w.,])(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?![\w.])")
 VERSION = re.compile(r"\b\d+\.\d+\.\d+\b")

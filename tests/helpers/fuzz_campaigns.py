@@ -130,7 +130,8 @@ class EpisodeBench:
         for e in entries:
             (self.root / e.path).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(corpus / e.path, self.root / e.path)
-        save_manifest(self.root, dataclasses.replace(manifest, files=entries))
+        # The copy holds episodes only: the corpus's shipped checkpoints (if any) stay behind.
+        save_manifest(self.root, dataclasses.replace(manifest, files=entries, models={}))
         self.paths = [self.root / e.path for e in entries]
         self.originals = {p: p.read_bytes() for p in self.paths}
         self._refs: dict[tuple[str, Path], Any] = {}
