@@ -939,7 +939,10 @@ NOT_YET_BACKED: tuple[str, ...] = (
 #: Other figures of the documents with no file yet, checked to be still there so this list
 #: stays honest: the cpu protocol's wall time, and the clearance of the 300-task planner run
 #: (``bench_expert.py`` without ``--quick``; the file holds a 100-task run).
-NOT_YET_BACKED_TEXT: tuple[tuple[str, str], ...] = ((TRAINING, "83 min for the whole run"),)
+NOT_YET_BACKED_TEXT: tuple[tuple[str, str], ...] = (
+    (TRAINING, "83 min for the whole run"),
+    (TRAINING, "it took 47.4 min (baseline 18 min, S-MSP 21 min"),
+)
 
 NUMBER = re.compile(r"(?<![\w.,])(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?![\w.])")
 VERSION = re.compile(r"\b\d+\.\d+\.\d+\b")
