@@ -223,10 +223,6 @@ def add_quiet_argument(parser: argparse.ArgumentParser) -> None:
 ALL_SPLITS = "all"
 
 
-def _split_names() -> tuple[str, ...]:
-    return SPLIT_NAMES
-
-
 def parse_split_list(text: str) -> list[str]:
     """The split names of a comma list such as ``test,ood1`` (spaces around names ignored,
     duplicates dropped); ``all`` may be one of them.
@@ -236,7 +232,7 @@ def parse_split_list(text: str) -> list[str]:
             the valid names.
     """
     names = list(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
-    valid = (*_split_names(), ALL_SPLITS)
+    valid = (*SPLIT_NAMES, ALL_SPLITS)
     unknown = [s for s in names if s not in valid]
     if unknown or not names:
         what = f"unknown split {', '.join(map(repr, unknown))}" if unknown else "no split named"
@@ -280,8 +276,8 @@ def corpus_splits(corpus: str | Path) -> tuple[str, ...] | None:
         except (ManifestError, OSError, ValueError):
             return None
     else:
-        held = {s for s in _split_names() if (root / s).is_dir() and not (root / s).is_symlink()}
-    return tuple(s for s in _split_names() if s in held)
+        held = {s for s in SPLIT_NAMES if (root / s).is_dir() and not (root / s).is_symlink()}
+    return tuple(s for s in SPLIT_NAMES if s in held)
 
 
 def add_split_argument(
@@ -333,7 +329,7 @@ def add_split_argument(
         if expand_all and ALL_SPLITS in names:
             if given and held == ():
                 p.error(f"argument --split: {getattr(args, corpus)} holds no split")
-            args.splits = list(held or _split_names())
+            args.splits = list(held or SPLIT_NAMES)
 
     parser.add_check(check)
 
