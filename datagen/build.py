@@ -623,7 +623,7 @@ def tiny_build_args(**overrides: int) -> list[str]:
         raise ValueError(f"not a tiny corpus setting: {', '.join(unknown)}")
     args: list[str] = []
     for name, value in {**TINY_CONTENT, **overrides}.items():
-        args += [f"--{name.replace('_', '-')}", str(value)]  # the flags of CONTENT_FLAGS
+        args += [str(CONTENT_FLAGS[name]), str(value)]
     return args
 
 

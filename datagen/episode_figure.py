@@ -14,6 +14,7 @@ Drawn with Pillow (the ``gen`` extra); the episode is read by
 from __future__ import annotations
 
 import argparse
+import functools
 import io
 import math
 import os
@@ -78,6 +79,7 @@ def _pil() -> Any:
     return Image, ImageDraw, ImageFont
 
 
+@functools.cache
 def _font(size: int, bold: bool = False) -> Any:
     """DejaVu Sans when the system has it, else Pillow's own font."""
     _, _, font = _pil()

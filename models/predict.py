@@ -79,7 +79,8 @@ class PredictionsPredictor:
         """
         wanted = {p.stem: p for paths in evaluated.values() for p in paths}
         missing = [i for i in wanted if i not in self.names]
-        extra = [i for i in self.names if i not in set(in_splits)]
+        in_split_ids = set(in_splits)
+        extra = [i for i in self.names if i not in in_split_ids]
         # Only the scored episodes are decoded (and checked): an entry outside them,
         # whatever it declares, costs nothing.
         self.predictions = load_predictions(self.checkpoint, set(wanted) & self.names)

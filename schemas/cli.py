@@ -388,8 +388,6 @@ def run_command(
     prog: str,
     run: Callable[[argparse.Namespace], int],
     args: argparse.Namespace,
-    *,
-    user_errors: Callable[[BaseException], bool] | None = None,
 ) -> int:
     """``run(args)``, with the errors a user causes printed as ``PROG: error: ...``.
 
@@ -399,7 +397,7 @@ def run_command(
     such as what a build keeps), and :data:`EXIT_BROKEN_PIPE`, quietly, when the output's
     reader has gone (``| head``); a full disk or quota (``ENOSPC``, ``EDQUOT``, whatever
     library met it) is a user error too. Any other exception is a bug and propagates with its
-    traceback, unless ``user_errors`` (a further test) accepts it.
+    traceback.
     """
     try:
         code = int(run(args))
@@ -415,7 +413,7 @@ def run_command(
         if is_disk_full(exc):
             print(f"{prog}: error: {_disk_full_message(exc)}", file=sys.stderr)
             return EXIT_ERROR
-        if not isinstance(exc, USER_ERRORS) and not (user_errors and user_errors(exc)):
+        if not isinstance(exc, USER_ERRORS):
             raise
         print(f"{prog}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_ERROR

@@ -36,7 +36,6 @@ from schemas.manifest import (
     sha256_file,
 )
 from schemas.transfer import (
-    HubPublishError,
     PublishCounts,
     PublishError,
     PublishItem,
@@ -175,19 +174,16 @@ def publish(
         counts: PublishCounts
         notes: list[str] = []
         if to.startswith("hf://"):
-            try:
-                hub = publish_to_hub(
-                    base,
-                    manifest,
-                    to,
-                    token=token,
-                    card=card,
-                    tag=tag,
-                    progress=progress,
-                    keep_stale=keep_stale,
-                )
-            except HubPublishError as exc:
-                raise PublishError(str(exc)) from None
+            hub = publish_to_hub(
+                base,
+                manifest,
+                to,
+                token=token,
+                card=card,
+                tag=tag,
+                progress=progress,
+                keep_stale=keep_stale,
+            )
             counts, notes = hub, hub.notes
         else:
             items = _published_files(base, manifest)

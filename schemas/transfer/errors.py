@@ -43,7 +43,7 @@ class PublishError(WarehouseSTLError, RuntimeError):
         self.problems = list(problems or [])
 
 
-class HubPublishError(WarehouseSTLError, RuntimeError):
+class HubPublishError(PublishError):
     """The corpus cannot go to the Hub as asked (bad target, card, or a Hub refusal)."""
 
 
